@@ -1,0 +1,45 @@
+"""The `roadhealth` command: each flow module adds its own sub-commands through `register`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from pathlib import Path
+
+# Flow modules that contribute sub-commands; each defines register(subparsers).
+FLOW_MODULES = (
+    "flows.store_cmds",
+)
+
+
+def default_store() -> Path:
+    return Path(os.environ.get("ROADHEALTH_STORE", "store"))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="roadhealth", description=__doc__)
+    parser.add_argument("--store", type=Path, default=None,
+                        help="store folder (default $ROADHEALTH_STORE or ./store)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in FLOW_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from storage.errors import user_errors
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "store", None) is None:
+        args.store = default_store()
+    with user_errors() as status:
+        code = args.func(args)
+        status.code = int(code or 0)
+    return status.code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,208 @@
+"""Point cloud I/O: LAS/LAZ (laspy + lazrs) as the store's format, PLY/PCD through open3d for imports.
+
+A `Cloud` is plain numpy arrays plus a small JSON `meta` dict (units, frame, transforms) that
+travels inside the LAS file as a VLR, so a stored cloud says what frame and unit it is in.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from storage.atomic import atomic_path
+
+META_USER_ID = "roadhealth"
+META_RECORD_ID = 1
+SUPPORTED = (".las", ".laz", ".ply", ".pcd")
+
+
+class CloudError(ValueError):
+    """A point cloud file that cannot be used; the message is one line for the user."""
+
+
+@dataclass
+class Cloud:
+    xyz: np.ndarray  # (N, 3) float64
+    rgb: np.ndarray | None = None  # (N, 3) uint8
+    extra: dict[str, np.ndarray] = field(default_factory=dict)  # per-point scalar columns
+    meta: dict = field(default_factory=dict)  # units, frame, transforms, provenance notes
+
+    def __post_init__(self) -> None:
+        self.xyz = np.asarray(self.xyz, dtype=np.float64).reshape(-1, 3)
+        n = len(self.xyz)
+        if self.rgb is not None:
+            self.rgb = np.asarray(self.rgb).reshape(-1, 3)
+            if self.rgb.dtype != np.uint8:
+                self.rgb = np.clip(self.rgb, 0, 255).astype(np.uint8)
+            if len(self.rgb) != n:
+                raise CloudError(f"rgb has {len(self.rgb)} rows for {n} points")
+        for name, col in list(self.extra.items()):
+            col = np.asarray(col).reshape(-1)
+            if len(col) != n:
+                raise CloudError(f"extra column {name!r} has {len(col)} rows for {n} points")
+            self.extra[name] = col
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def subset(self, mask_or_index: np.ndarray) -> Cloud:
+        return Cloud(
+            xyz=self.xyz[mask_or_index],
+            rgb=None if self.rgb is None else self.rgb[mask_or_index],
+            extra={k: v[mask_or_index] for k, v in self.extra.items()},
+            meta=dict(self.meta),
+        )
+
+
+def _las_scale(xyz: np.ndarray) -> float:
+    """Finest power-of-ten scale (<= 0.1 mm for metric clouds) that keeps int32 coordinates in range."""
+    if len(xyz) == 0:
+        return 1e-4
+    extent = float(np.max(np.ptp(xyz, axis=0))) if len(xyz) > 1 else 1.0
+    needed = max(extent, 1e-6) / 2.0e9
+    return min(1e-4, 10.0 ** math.ceil(math.log10(needed)))
+
+
+def write_las(path: str | os.PathLike, cloud: Cloud) -> Path:
+    """Write LAS or LAZ (by suffix) atomically, keeping rgb, extra columns and meta."""
+    import laspy
+
+    path = Path(path)
+    has_rgb = cloud.rgb is not None
+    header = laspy.LasHeader(point_format=7 if has_rgb else 6, version="1.4")
+    scale = _las_scale(cloud.xyz)
+    header.scales = np.array([scale] * 3)
+    header.offsets = np.floor(cloud.xyz.min(axis=0)) if len(cloud) else np.zeros(3)
+    for name, col in cloud.extra.items():
+        dtype = col.dtype if col.dtype != np.bool_ else np.uint8
+        header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=np.dtype(dtype)))
+    header.vlrs.append(
+        laspy.VLR(
+            user_id=META_USER_ID,
+            record_id=META_RECORD_ID,
+            description="roadhealth meta (json)",
+            record_data=json.dumps(cloud.meta, sort_keys=True, default=_json_default).encode(),
+        )
+    )
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]
+    if has_rgb:
+        rgb16 = cloud.rgb.astype(np.uint16) * 257
+        las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
+    for name, col in cloud.extra.items():
+        las[name] = col.astype(np.uint8) if col.dtype == np.bool_ else col
+    with atomic_path(path) as tmp:
+        compressed = path.suffix.lower() == ".laz"
+        with open(tmp, "wb") as f:
+            las.write(f, do_compress=compressed, laz_backend=laspy.LazBackend.Lazrs if compressed else None)
+    return path
+
+
+def _json_default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _read_las(path: Path) -> Cloud:
+    import laspy
+
+    try:
+        las = laspy.read(path)
+    except Exception as exc:  # laspy raises many types for truncated/garbage files
+        raise CloudError(f"{path}: not a readable LAS/LAZ file ({type(exc).__name__}: {exc})") from None
+    xyz = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(np.float64)
+    dims = set(las.point_format.dimension_names)
+    rgb = None
+    if {"red", "green", "blue"} <= dims:
+        r, g, b = (np.asarray(las[c]) for c in ("red", "green", "blue"))
+        rgb16 = np.column_stack([r, g, b])
+        if len(rgb16) and rgb16.max() > 255:
+            rgb16 = rgb16 // 257
+        rgb = rgb16.astype(np.uint8)
+    extra = {name: np.asarray(las[name]) for name in las.point_format.extra_dimension_names}
+    meta: dict = {}
+    for vlr in las.header.vlrs:
+        if vlr.user_id == META_USER_ID and vlr.record_id == META_RECORD_ID:
+            meta = json.loads(bytes(vlr.record_data).decode() or "{}")
+    if "units" not in meta:
+        unit = _las_crs_units(las.header)
+        if unit:
+            meta["units"] = unit
+            meta["units_source"] = "las_crs"
+    return Cloud(xyz=xyz, rgb=rgb, extra=extra, meta=meta)
+
+
+def _las_crs_units(header) -> str | None:
+    """Linear unit named by the LAS CRS (WKT/GeoTIFF keys), if any."""
+    try:
+        crs = header.parse_crs()
+    except Exception:
+        return None
+    if crs is None:
+        return None
+    try:
+        name = crs.axis_info[0].unit_name.lower()
+    except Exception:
+        return None
+    for key, unit in (("metre", "m"), ("meter", "m"), ("foot", "ft"), ("millimetre", "mm")):
+        if key in name:
+            return unit
+    return None
+
+
+def _read_open3d(path: Path) -> Cloud:
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(str(path), format="auto", print_progress=False)
+    xyz = np.asarray(pcd.points, dtype=np.float64)
+    if len(xyz) == 0:
+        raise CloudError(f"{path}: no points could be read (empty, truncated or not a {path.suffix} cloud)")
+    rgb = (np.asarray(pcd.colors) * 255.0 + 0.5).astype(np.uint8) if pcd.has_colors() else None
+    return Cloud(xyz=xyz, rgb=rgb)
+
+
+def read_cloud(path: str | os.PathLike) -> Cloud:
+    """Read LAS/LAZ/PLY/PCD; raise CloudError with a one-line reason for anything unusable."""
+    path = Path(path)
+    if not path.exists():
+        raise CloudError(f"{path}: no such file")
+    if path.is_dir():
+        raise CloudError(f"{path}: is a directory, not a point cloud file")
+    suffix = path.suffix.lower()
+    if suffix not in SUPPORTED:
+        raise CloudError(f"{path}: unknown point cloud format {suffix or '(no suffix)'}; use one of {', '.join(SUPPORTED)}")
+    if path.stat().st_size == 0:
+        raise CloudError(f"{path}: file is empty")
+    if suffix in (".las", ".laz"):
+        with open(path, "rb") as f:
+            if f.read(4) != b"LASF":
+                raise CloudError(f"{path}: not a LAS/LAZ file (missing LASF signature)")
+        return _read_las(path)
+    return _read_open3d(path)
+
+
+def write_cloud(path: str | os.PathLike, cloud: Cloud) -> Path:
+    path = Path(path)
+    if path.suffix.lower() in (".las", ".laz"):
+        return write_las(path, cloud)
+    if path.suffix.lower() in (".ply", ".pcd"):
+        import open3d as o3d
+
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.xyz))
+        if cloud.rgb is not None:
+            pcd.colors = o3d.utility.Vector3dVector(cloud.rgb.astype(np.float64) / 255.0)
+        with atomic_path(path) as tmp:
+            final_tmp = tmp.with_suffix(path.suffix)
+            if not o3d.io.write_point_cloud(str(final_tmp), pcd):
+                raise CloudError(f"{path}: open3d could not write the cloud")
+            os.replace(final_tmp, tmp)
+        return path
+    raise CloudError(f"{path}: cannot write format {path.suffix}")

@@ -1,0 +1,209 @@
+"""The stage contract: a typed params dataclass, a pure function over a `StageIO`, and a thin CLI.
+
+A stage reads its inputs from paths, writes its outputs to paths the IO hands it (inside a
+temporary directory that the runner renames into the store only on success), reports metrics
+and warnings, and logs what it saw through `io.rec` — a small, rerun-agnostic `Recorder`.
+It never touches the catalog or rerun directly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class StageError(RuntimeError):
+    """A stage could not do its job; the message is one line for the user."""
+
+
+class Recorder(Protocol):
+    """What a stage may log for audit. Relative entity paths live under the survey's world."""
+
+    def set_frame(self, frame: int) -> None: ...
+    def points(self, path: str, xyz, colors=None, radii=None, labels=None) -> None: ...
+    def boxes3d(self, path: str, centers, half_sizes, quaternions_xyzw=None, labels=None, colors=None) -> None: ...
+    def boxes2d(self, path: str, xyxy, labels=None, colors=None) -> None: ...
+    def lines3d(self, path: str, strips, colors=None, radii=None) -> None: ...
+    def mesh(self, path: str, vertices, triangles, colors=None) -> None: ...
+    def image(self, path: str, image) -> None: ...
+    def depth(self, path: str, depth, meter: float = 1.0) -> None: ...
+    def pinhole(self, path: str, K, width: int, height: int, R_wc=None, t_wc=None) -> None: ...
+    def scalar(self, path: str, value: float) -> None: ...
+    def text(self, path: str, message: str, level: str = "INFO") -> None: ...
+
+
+class NullRecorder:
+    """Recorder that drops everything: for plain function calls and tests of pure logic."""
+
+    def __getattr__(self, name: str) -> Callable[..., None]:
+        return lambda *args, **kwargs: None
+
+
+@dataclass
+class StageIO:
+    """What a stage function is handed: input paths, an output directory, metrics, a recorder."""
+
+    inputs: dict[str, Path]
+    outdir: Path
+    rec: Recorder = field(default_factory=NullRecorder)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    outputs: dict[str, Path] = field(default_factory=dict)
+    kinds: dict[str, str] = field(default_factory=dict)
+    context: dict[str, Any] = field(default_factory=dict)  # e.g. survey metadata (camera height)
+
+    def input(self, name: str) -> Path:
+        try:
+            return self.inputs[name]
+        except KeyError:
+            raise StageError(f"missing input {name!r}; have {sorted(self.inputs)}") from None
+
+    def output(self, name: str, filename: str, kind: str | None = None) -> Path:
+        """Declare output `name`; returns the path to write it to (inside the temp outdir)."""
+        path = self.outdir / filename
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.outputs[name] = path
+        self.kinds[name] = kind or name
+        return path
+
+    def metric(self, name: str, value: Any) -> None:
+        self.metrics[name] = _plain(value)
+
+    def warn(self, message: str) -> None:
+        self.warnings.append(message)
+        print(f"warning: {message}", file=sys.stderr)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One pipeline step. `inputs` and `outputs` name artifacts; `fn(io, params)` does the work."""
+
+    name: str
+    fn: Callable[[StageIO, Any], None]
+    params: type
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    doc: str = ""
+    optional_inputs: tuple[str, ...] = ()
+
+    def default_params(self):
+        return self.params()
+
+    def make_params(self, overrides: dict[str, Any] | None = None):
+        """Params from defaults plus overrides, with a one-line error for unknown or bad keys."""
+        overrides = dict(overrides or {})
+        names = {f.name for f in dataclasses.fields(self.params)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise StageError(f"{self.name}: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+        hints = typing.get_type_hints(self.params)
+        coerced = {k: _coerce(self.name, k, v, hints.get(k)) for k, v in overrides.items()}
+        return self.params(**coerced)
+
+
+def _coerce(stage: str, key: str, value: Any, hint: Any) -> Any:
+    if not isinstance(value, str) or hint in (str, None):
+        return value
+    try:
+        if hint is bool:
+            if value.lower() in ("1", "true", "yes", "on"):
+                return True
+            if value.lower() in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(value)
+        if hint in (int, float):
+            return hint(value)
+        return json.loads(value)
+    except (ValueError, json.JSONDecodeError):
+        raise StageError(f"{stage}: parameter {key}={value!r} is not a valid {getattr(hint, '__name__', hint)}") from None
+
+
+def params_dict(params) -> dict[str, Any]:
+    return _plain(dataclasses.asdict(params))
+
+
+def canonical_json(obj: Any) -> str:
+    return json.dumps(_plain(obj), sort_keys=True, separators=(",", ":"), default=str)
+
+
+def run_plain(stage: Stage, params, inputs: dict[str, Path], outdir: Path, rec: Recorder | None = None,
+              context: dict | None = None) -> StageIO:
+    """Run a stage without a store: outputs land in `outdir` directly. For tests and one-offs."""
+    outdir.mkdir(parents=True, exist_ok=True)
+    io = StageIO(inputs={k: Path(v) for k, v in inputs.items()}, outdir=outdir, rec=rec or NullRecorder(),
+                 context=dict(context or {}))
+    stage.fn(io, params)
+    missing = [name for name in stage.outputs if name not in io.outputs]
+    if missing:
+        raise StageError(f"{stage.name}: did not write output(s) {', '.join(missing)}")
+    return io
+
+
+def stage_main(stage: Stage, argv: list[str] | None = None) -> int:
+    """`python -m stages.<name>`: run one stage on files, through the store when --store is given."""
+    parser = argparse.ArgumentParser(prog=f"python -m stages.{stage.name}", description=stage.doc or stage.fn.__doc__)
+    for name in stage.inputs + stage.optional_inputs:
+        parser.add_argument(f"--{name.replace('_', '-')}", dest=f"in_{name}", metavar="PATH",
+                            required=name in stage.inputs, help=f"input artifact '{name}'")
+    parser.add_argument("--out", type=Path, help="output directory (without --store)")
+    parser.add_argument("--store", type=Path, help="run through the store: cached, recorded, indexed")
+    parser.add_argument("--survey", default="adhoc", help="survey id when run through the store")
+    parser.add_argument("--param", "-p", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a parameter; known: " + ", ".join(f.name for f in dataclasses.fields(stage.params)))
+    args = parser.parse_args(argv)
+    try:
+        overrides = dict(_split_kv(kv) for kv in args.param)
+        params = stage.make_params(overrides)
+        inputs = {n: Path(getattr(args, f"in_{n}")) for n in stage.inputs + stage.optional_inputs
+                  if getattr(args, f"in_{n}") is not None}
+        for name, path in inputs.items():
+            if not path.exists():
+                raise StageError(f"input {name}: {path}: no such file")
+        if args.store:
+            from storage.runner import Session
+
+            with Session.open(args.store, survey_id=args.survey) as session:
+                result = session.run(stage, params, inputs)
+            for name, art in result.outputs.items():
+                print(f"{name}\t{art.path}")
+            print(f"run {result.run_id} ({result.status})")
+        else:
+            if args.out is None:
+                parser.error("give --out DIR or --store STORE")
+            io = run_plain(stage, params, inputs, args.out)
+            for name, path in io.outputs.items():
+                print(f"{name}\t{path}")
+            if io.metrics:
+                print(json.dumps(io.metrics, indent=2, sort_keys=True))
+    except (StageError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _split_kv(kv: str) -> tuple[str, str]:
+    if "=" not in kv:
+        raise StageError(f"--param expects KEY=VALUE, got {kv!r}")
+    k, v = kv.split("=", 1)
+    return k.strip(), v.strip()
