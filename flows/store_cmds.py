@@ -1,0 +1,154 @@
+"""Store sub-commands: import a cloud, query the catalog in SQL, trace lineage, open recordings."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from storage.catalog import Catalog
+from storage.runner import Session
+from storage.stage import StageError
+from storage.store import Store
+
+
+def _catalog(store: Path) -> Catalog:
+    path = Path(store) / "catalog.duckdb"
+    if not path.exists():
+        raise StageError(f"no catalog at {path}; run a flow with --store {store} first")
+    return Catalog(path)
+
+
+def cmd_import(args) -> int:
+    from stages import pointcloud_import
+
+    params = pointcloud_import.STAGE.make_params({"units": args.units, "nan_policy": args.nan_policy})
+    with Session.open(args.store, survey_id=args.survey, flow="import",
+                      survey_meta={"source_path": str(args.input)}, args={"input": str(args.input)}) as session:
+        result = session.run(pointcloud_import.STAGE, params, {"source": args.input})
+    art = result.outputs["cloud"]
+    print(f"{result.status}: {art.path}  ({result.metrics.get('n_points')} points, "
+          f"units {result.metrics.get('units_assumed')} from {result.metrics.get('units_source')})")
+    print(f"artifact {art.artifact_id}   recording {session.recording_path}")
+    return 0
+
+
+def format_table(cols: list[str], rows: list[tuple], max_width: int = 48) -> str:
+    def cell(v) -> str:
+        s = "NULL" if v is None else (f"{v:.6g}" if isinstance(v, float) else str(v))
+        return s if len(s) <= max_width else s[: max_width - 1] + "…"
+
+    cells = [[cell(v) for v in row] for row in rows]
+    widths = [max([len(c)] + [len(r[i]) for r in cells]) for i, c in enumerate(cols)]
+    line = "  ".join(c.ljust(w) for c, w in zip(cols, widths))
+    out = [line, "  ".join("-" * w for w in widths)]
+    out += ["  ".join(v.ljust(w) for v, w in zip(r, widths)) for r in cells]
+    out.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''})")
+    return "\n".join(out)
+
+
+def cmd_sql(args) -> int:
+    import duckdb
+
+    try:
+        cols, rows = _catalog(args.store).query(args.query)
+    except duckdb.Error as exc:
+        raise StageError(f"SQL: {str(exc).splitlines()[0]}") from None
+    if args.csv:
+        writer = csv.writer(sys.stdout)
+        writer.writerow(cols)
+        writer.writerows(rows)
+    elif args.json:
+        print(json.dumps([dict(zip(cols, r)) for r in rows], default=str, indent=1))
+    else:
+        print(format_table(cols, rows))
+    return 0
+
+
+def lineage_chain(catalog: Catalog, ident: str) -> list[str]:
+    """Lines describing how an artifact (or a run's outputs, or a pothole) came to be, back to sources."""
+    hits = catalog.rows("SELECT artifact_id FROM artifacts WHERE artifact_id LIKE ? || '%'", [ident])
+    if not hits:
+        hits = catalog.rows("SELECT artifact_id FROM run_outputs WHERE run_id = ?", [ident])
+    if not hits:
+        hits = catalog.rows("SELECT artifact_id FROM potholes WHERE pothole_id = ? OR survey_id || ':' || pothole_id = ?",
+                            [ident, ident])
+    if not hits:
+        raise StageError(f"no artifact, run or pothole matches {ident!r}")
+    lines: list[str] = []
+    seen: set[str] = set()
+
+    def walk(artifact_id: str, depth: int) -> None:
+        pad = "  " * depth
+        art = catalog.rows("SELECT * FROM artifacts WHERE artifact_id = ?", [artifact_id])[0]
+        size = f"{art['n_points']} points" if art["n_points"] is not None else (
+            f"{art['n_rows']} rows" if art["n_rows"] is not None else f"{art['bytes']} bytes")
+        lines.append(f"{pad}artifact {artifact_id[:16]}  {art['kind']} {art['path']} ({size})")
+        if artifact_id in seen:
+            return
+        seen.add(artifact_id)
+        if art["external"]:
+            lines.append(f"{pad}  source file (sha256 {artifact_id})")
+            return
+        run = catalog.rows("SELECT * FROM runs WHERE run_id = ?", [art["run_id"]])[0]
+        lines.append(f"{pad}  <- run {run['run_id']} stage={run['stage']} status={run['status']} "
+                     f"code={run['code_version']} finished={run['finished_at']}")
+        lines.append(f"{pad}     params {run['params']}")
+        for inp in catalog.rows("SELECT input_name, input_artifact_id FROM lineage WHERE artifact_id=? AND run_id=?",
+                                [artifact_id, run["run_id"]]):
+            lines.append(f"{pad}     input {inp['input_name']}:")
+            walk(inp["input_artifact_id"], depth + 3)
+
+    for hit in hits:
+        walk(hit["artifact_id"], 0)
+    return lines
+
+
+def cmd_lineage(args) -> int:
+    print("\n".join(lineage_chain(_catalog(args.store), args.id)))
+    return 0
+
+
+def cmd_open(args) -> int:
+    rows = _catalog(args.store).rows(
+        """SELECT recording_path FROM flow_runs WHERE survey_id = ? AND recording_path IS NOT NULL
+           ORDER BY finished_at DESC LIMIT ?""", [args.survey, 1 if not args.all else 1000])
+    if not rows:
+        raise StageError(f"no recording for survey {args.survey!r} in {args.store}")
+    paths = [str(Store(args.store).resolve(r["recording_path"])) for r in rows]
+    print("\n".join(paths))
+    viewer = shutil.which("rerun")
+    if viewer and not args.no_viewer:
+        subprocess.Popen([viewer, *paths])
+    elif not args.no_viewer:
+        print("(no rerun viewer on PATH; open the file(s) above with `rerun FILE.rrd` on a machine with a screen)")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("import", help="import a LAS/LAZ/PLY/PCD cloud into the store")
+    p.add_argument("input", type=Path)
+    p.add_argument("--survey", default="adhoc", help="survey id (default adhoc)")
+    p.add_argument("--units", default="auto", help="auto | m | cm | mm | ft | us-ft")
+    p.add_argument("--nan-policy", default="drop", choices=("drop", "refuse"))
+    p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("sql", help="run SQL on the catalog and print the result")
+    p.add_argument("query")
+    fmt = p.add_mutually_exclusive_group()
+    fmt.add_argument("--csv", action="store_true")
+    fmt.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_sql)
+
+    p = sub.add_parser("lineage", help="trace an artifact, run or pothole back to its source drive")
+    p.add_argument("id", help="artifact id (or prefix), run id, or pothole id (SURVEY:POTHOLE)")
+    p.set_defaults(func=cmd_lineage)
+
+    p = sub.add_parser("open", help="print a survey's latest recording and open the rerun viewer if present")
+    p.add_argument("survey")
+    p.add_argument("--all", action="store_true", help="all recordings of the survey")
+    p.add_argument("--no-viewer", action="store_true")
+    p.set_defaults(func=cmd_open)

@@ -1,0 +1,129 @@
+"""The artifact store's layout on disk, and registering surveys and external source files.
+
+    $STORE/catalog.duckdb
+    $STORE/surveys/<survey_id>/<stage>/<cache_key[:16]>/<files>
+    $STORE/recordings/<survey_id>/<flow_run_id>.rrd
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+from storage.atomic import sha256_file
+from storage.catalog import Catalog, to_json
+
+_SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+def check_id(kind: str, value: str) -> str:
+    if not _SAFE_ID.match(value or ""):
+        raise ValueError(f"bad {kind} {value!r}: use letters, digits, '.', '_' or '-' (max 128)")
+    return value
+
+
+def artifact_stats(path: Path) -> tuple[str, int, int | None, int | None]:
+    """(format, bytes, n_rows, n_points) read cheaply from headers."""
+    suffix = path.suffix.lower().lstrip(".")
+    n_rows = n_points = None
+    if suffix == "parquet":
+        import pyarrow.parquet as pq
+
+        n_rows = pq.ParquetFile(path).metadata.num_rows
+    elif suffix in ("las", "laz"):
+        import laspy
+
+        with laspy.open(path) as reader:
+            n_points = int(reader.header.point_count)
+    return suffix or "bin", path.stat().st_size, n_rows, n_points
+
+
+class Store:
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root).resolve()
+        if self.root.exists() and not self.root.is_dir():
+            raise ValueError(f"store {self.root} exists and is not a directory")
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.catalog = Catalog(self.root / "catalog.duckdb")
+
+    def stage_dir(self, survey_id: str, stage: str, cache_key: str) -> Path:
+        return self.root / "surveys" / check_id("survey id", survey_id) / stage / cache_key[:16]
+
+    def recording_path(self, survey_id: str, flow_run_id: str) -> Path:
+        return self.root / "recordings" / check_id("survey id", survey_id) / f"{flow_run_id}.rrd"
+
+    def relative(self, path: Path) -> str:
+        path = Path(path).resolve()
+        try:
+            return str(path.relative_to(self.root))
+        except ValueError:
+            return str(path)
+
+    def resolve(self, stored_path: str) -> Path:
+        p = Path(stored_path)
+        return p if p.is_absolute() else self.root / p
+
+    def register_survey(self, survey_id: str, meta: dict) -> None:
+        """Insert or update the survey row (route, date, source, camera)."""
+        check_id("survey id", survey_id)
+        source = meta.get("source_path")
+        sha = meta.get("source_sha256") or (sha256_file(source) if source and Path(source).is_file() else None)
+        camera = meta.get("camera") or {}
+        extra = {k: v for k, v in meta.items()
+                 if k not in ("route_id", "survey_date", "source_path", "source_sha256", "camera")}
+        with self.catalog.write() as con:
+            exists = con.execute("SELECT count(*) FROM surveys WHERE survey_id=?", [survey_id]).fetchone()[0]
+            values = [meta.get("route_id"), meta.get("survey_date"), str(source) if source else None, sha,
+                      to_json(camera), to_json(extra)]
+            if exists:
+                con.execute("""UPDATE surveys SET route_id=coalesce(?, route_id), survey_date=coalesce(?, survey_date),
+                               source_path=coalesce(?, source_path), source_sha256=coalesce(?, source_sha256),
+                               camera=?, meta=? WHERE survey_id=?""", values + [survey_id])
+            else:
+                con.execute("INSERT INTO surveys (route_id, survey_date, source_path, source_sha256, camera, meta,"
+                            " survey_id) VALUES (?,?,?,?,?,?,?)", values + [survey_id])
+
+    def register_external(self, path: Path, survey_id: str, name: str):
+        """An input file from outside the store becomes an artifact (by content hash), not a copy."""
+        from storage.runner import Artifact
+
+        path = Path(path)
+        if not path.exists():
+            raise ValueError(f"input {name}: {path}: no such file")
+        if path.is_dir():
+            return self._register_external_dir(path, survey_id, name)
+        sha = sha256_file(path)
+        fmt, nbytes, n_rows, n_points = _safe_stats(path)
+        with self.catalog.write() as con:
+            con.execute("""INSERT INTO artifacts (artifact_id, run_id, survey_id, stage, name, kind, path, format,
+                           bytes, n_rows, n_points, external) VALUES (?, NULL, ?, 'source', ?, 'source', ?, ?, ?, ?, ?, true)
+                           ON CONFLICT DO NOTHING""",
+                        [sha, survey_id, name, str(path.resolve()), fmt, nbytes, n_rows, n_points])
+        return Artifact(sha, path.resolve(), "source", name)
+
+    def _register_external_dir(self, path: Path, survey_id: str, name: str):
+        """A folder input (e.g. frames) is hashed as the sorted list of its files' names and hashes."""
+        import hashlib
+
+        from storage.runner import Artifact
+
+        h = hashlib.sha256()
+        total = 0
+        for f in sorted(p for p in path.rglob("*") if p.is_file()):
+            h.update(str(f.relative_to(path)).encode())
+            h.update(sha256_file(f).encode())
+            total += f.stat().st_size
+        sha = h.hexdigest()
+        with self.catalog.write() as con:
+            con.execute("""INSERT INTO artifacts (artifact_id, run_id, survey_id, stage, name, kind, path, format,
+                           bytes, external) VALUES (?, NULL, ?, 'source', ?, 'source', ?, 'dir', ?, true)
+                           ON CONFLICT DO NOTHING""", [sha, survey_id, name, str(path.resolve()), total])
+        return Artifact(sha, path.resolve(), "source", name)
+
+
+def _safe_stats(path: Path):
+    try:
+        return artifact_stats(path)
+    except Exception:  # an unreadable source is still a source; the stage reports what is wrong with it
+        return path.suffix.lower().lstrip(".") or "bin", path.stat().st_size, None, None
