@@ -1,0 +1,83 @@
+"""Sign box geometry shared by the sign stages: corners, projection, back-projection, box tables.
+
+Boxes follow storage/kitti.py: centre (x, y, z) in the rectified reference camera frame, size
+(w, h, t), yaw about the camera y-axis. Pixel coordinates are continuous with pixel centres at
+integers, so a mask pixel i covers [i - 0.5, i + 0.5].
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from storage.kitti import StereoCalib
+
+BOX_KEYS = ("x", "y", "z", "w", "h", "t", "yaw")
+STEPS = ("init", "rln", "refined")
+
+
+def box_axes(yaw) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit axes (width, height, normal) of boxes with the given yaw, each (..., 3)."""
+    yaw = np.asarray(yaw, dtype=np.float64)
+    c, s, zero, one = np.cos(yaw), np.sin(yaw), np.zeros_like(yaw), np.ones_like(yaw)
+    return (np.stack([c, zero, -s], -1), np.stack([zero, one, zero], -1), np.stack([s, zero, c], -1))
+
+
+def box_corners(box: np.ndarray) -> np.ndarray:
+    """(..., 7) boxes [x y z w h t yaw] -> (..., 8, 3) corners in the reference camera frame."""
+    box = np.asarray(box, dtype=np.float64)
+    ax, ay, an = box_axes(box[..., 6])
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64) / 2
+    half = signs * box[..., None, 3:6]
+    return (box[..., None, :3] + half[..., 0:1] * ax[..., None, :] + half[..., 1:2] * ay[..., None, :]
+            + half[..., 2:3] * an[..., None, :])
+
+
+def project(P: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """Points (..., 3) in the reference frame -> pixels (..., 2) with a 3x4 projection matrix."""
+    h = xyz @ P[:, :3].T + P[:, 3]
+    return h[..., :2] / h[..., 2:3]
+
+
+def reproject_box(P: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """The 2D box (..., 4) [u1 v1 u2 v2] that encloses the projected corners of a 3D box."""
+    uv = project(P, box_corners(box))
+    return np.concatenate([uv.min(-2), uv.max(-2)], -1)
+
+
+def backproject(calib: StereoCalib, u, v, z) -> np.ndarray:
+    """Pixels of the left colour camera at depth z -> points (..., 3) in the reference frame."""
+    u, v, z = (np.asarray(a, dtype=np.float64) for a in (u, v, z))
+    cam2 = np.stack([(u - calib.cx) * z / calib.fx, (v - calib.cy) * z / calib.fy, z], -1)
+    return cam2 - calib.t2
+
+
+def box_from_2d(calib: StereoCalib, uv_box, z: float, thickness: float) -> np.ndarray:
+    """A fronto-parallel 3D box whose face spans the 2D box at depth z (the report's projection)."""
+    u1, v1, u2, v2 = uv_box
+    c1, c2 = backproject(calib, np.array([u1, u2]), np.array([v1, v2]), np.array([z, z]))
+    centre = (c1 + c2) / 2
+    return np.array([*centre, c2[0] - c1[0], c2[1] - c1[1], thickness, 0.0])
+
+
+def box_columns(prefix: str, boxes: np.ndarray, P: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Table columns `<prefix>x .. <prefix>yaw`, corners and (with P) the reprojected 2D box."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    cols = {f"{prefix}{k}": boxes[:, i] for i, k in enumerate(BOX_KEYS)}
+    corners = box_corners(boxes)
+    for i in range(8):
+        for j, a in enumerate("xyz"):
+            cols[f"{prefix}c{i}_{a}"] = corners[:, i, j]
+    if P is not None:
+        rb = reproject_box(P, boxes) if len(boxes) else np.zeros((0, 4))
+        for j, k in enumerate(("ru1", "rv1", "ru2", "rv2")):
+            cols[f"{prefix}{k}"] = rb[:, j]
+    return cols
+
+
+def boxes_of(rows: list[dict], prefix: str = "") -> np.ndarray:
+    return np.array([[r[f"{prefix}{k}"] for k in BOX_KEYS] for r in rows], dtype=np.float64).reshape(-1, 7)
+
+
+def wrap_angle(a):
+    """Angles to (-pi/2, pi/2]: a plane's normal and its opposite give the same sign yaw."""
+    return (np.asarray(a) + np.pi / 2) % np.pi - np.pi / 2
