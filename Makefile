@@ -20,6 +20,7 @@ $(VENV_STAMP): pyproject.toml
 	@test -x $(PY) || python3.11 -m venv .venv || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip >/dev/null
 	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m storage.catalog
 	@touch $(VENV_STAMP)
 
 lint: setup

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import importlib
 import json
 import os
 import time
@@ -85,32 +86,36 @@ class CatalogBusy(RuntimeError):
     """Another process held the catalog longer than we were willing to wait."""
 
 
-def spatial_extension_path() -> Path | None:
-    """The spatial extension shipped as a PyPI package (the extension server is unreachable)."""
+def packaged_extension(name: str) -> Path | None:
+    """A DuckDB extension shipped as a PyPI package (the extension server is unreachable)."""
     try:
-        import duckdb_extension_spatial
+        module = importlib.import_module(f"duckdb_extension_{name}")
     except ImportError:
         return None
-    root = Path(duckdb_extension_spatial.__file__).parent / "extensions"
-    found = sorted(root.glob(f"v{duckdb.__version__}/*/spatial.duckdb_extension")) or sorted(
-        root.glob(f"v{duckdb.__version__}/spatial.duckdb_extension"))
+    root = Path(module.__file__).parent / "extensions"
+    found = sorted(root.glob(f"v{duckdb.__version__}/**/{name}.duckdb_extension"))
     return found[0] if found else None
 
 
 def load_spatial(con: duckdb.DuckDBPyConnection) -> bool:
-    path = spatial_extension_path()
+    path = packaged_extension("spatial")
     if path is None:
         return False
     con.execute(f"LOAD '{path}'")
     return True
 
 
-def install_spatial() -> Path | None:
-    """Copy the packaged extension into DuckDB's extension dir so `LOAD spatial` works everywhere."""
-    path = spatial_extension_path()
-    if path is not None:
-        duckdb.connect().execute(f"INSTALL '{path}'")
-    return path
+def install_extensions(names: tuple[str, ...] = ("spatial", "ducklake")) -> list[Path]:
+    """Install packaged extensions into DuckDB's extension dir so `LOAD spatial` works in any client."""
+    installed = []
+    con = duckdb.connect()
+    for name in names:
+        path = packaged_extension(name)
+        if path is not None:
+            con.execute(f"INSTALL '{path}'")
+            installed.append(path)
+    con.close()
+    return installed
 
 
 class Catalog:
@@ -208,3 +213,8 @@ def _version(con: duckdb.DuckDBPyConnection) -> int:
 
 def to_json(obj) -> str:
     return json.dumps(obj, sort_keys=True, default=str)
+
+
+if __name__ == "__main__":
+    for p in install_extensions():
+        print(f"installed DuckDB extension {p.stem}")

@@ -73,6 +73,8 @@ def write_las(path: str | os.PathLike, cloud: Cloud) -> Path:
     import laspy
 
     path = Path(path)
+    if not np.isfinite(cloud.xyz).all():
+        raise CloudError(f"{path.name}: LAS cannot hold NaN/inf coordinates; drop them first")
     has_rgb = cloud.rgb is not None
     header = laspy.LasHeader(point_format=7 if has_rgb else 6, version="1.4")
     scale = _las_scale(cloud.xyz)

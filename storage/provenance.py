@@ -10,6 +10,7 @@ import importlib.util
 import platform
 import socket
 import subprocess
+import sys
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -56,8 +57,21 @@ def host() -> str:
 
 
 def _module_file(name: str) -> Path | None:
-    spec = importlib.util.find_spec(name)
-    return Path(spec.origin) if spec and spec.origin and spec.origin.endswith(".py") else None
+    module = sys.modules.get(name)
+    origin = getattr(module, "__file__", None)
+    if origin is None:
+        try:
+            spec = importlib.util.find_spec(name)
+        except (ImportError, ValueError):
+            return None
+        origin = spec.origin if spec else None
+    return Path(origin) if origin and origin.endswith(".py") else None
+
+
+def module_name(module: str) -> str:
+    """The importable name of a module, also when it runs as `python -m pkg.mod` (`__main__`)."""
+    spec = getattr(sys.modules.get(module), "__spec__", None)
+    return spec.name if spec is not None and spec.name else module
 
 
 def _first_party_imports(path: Path) -> set[str]:
@@ -80,7 +94,7 @@ def code_hash(module: str) -> str:
     depends on its outputs, while an unrelated commit leaves every cached result valid.
     """
     seen: dict[str, Path] = {}
-    todo = [module]
+    todo = [module_name(module)]
     while todo:
         name = todo.pop()
         if name in seen:
