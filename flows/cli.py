@@ -10,7 +10,9 @@ from pathlib import Path
 
 # Flow modules that contribute sub-commands; each defines register(subparsers).
 FLOW_MODULES = (
+    "flows.potholes",
     "flows.store_cmds",
+    "flows.signs",
 )
 
 

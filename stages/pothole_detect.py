@@ -1,0 +1,351 @@
+"""Potholes from a road cloud: depressions below the road surface, grouped, measured, rated, guarded.
+
+1. Every point's height (above the levelled road plane, or above its tile's plane with
+   surface="plane") is averaged on a grid (cell size from the point density). Crown, warp and grade
+   changes are not planar, so a smooth surface through the
+   cells is fitted robustly (masked Gaussian normalised convolution, re-fitted without cells far below
+   or above it) and carried across depressions from their surroundings.
+2. Cells deeper than `rim_depth_m` below it form connected components (scipy.ndimage.label on the
+   grid: instances are merged across tile borders by construction); a component whose smoothed depth
+   reaches `min_depth_m` is a candidate.
+3. Each candidate is measured against its *local* surface: a plane fitted (our MSAC) to the ring of
+   cells just outside its rim. Max depth is the deepest lightly smoothed cell, area the cells inside
+   the rim outline, volume the integral of depth over that area.
+4. Guards against the report's false positives: a candidate whose outline and rim ring are not
+   covered by data (holes in the cloud) or whose point density is far below the road's (sparse
+   regions) is rejected as "no data" rather than reported as deep. Confidence combines coverage,
+   density and depth-to-noise.
+
+`surface="plane"` measures against the tile planes only (the report's notion of depth), and the
+report's detection (second-plane inliers) is used when the plane table came from `method=report`.
+With `surface="local"` the tile planes are not the reference: on a crowned road a tile's plane is
+bistable (it lands on either lane's cross slope), so the smooth surface is fitted to the levelled
+heights themselves; the planes remain the per-tile record of the road and the report's baseline.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from stages.msac import fit_plane
+from stages.plane_fit import second_plane_points, tile_planes
+from stages.road_grid import Grid, apply, invert, masked_smooth, read_transform, robust_surface
+from stages.severity import severity_astm, severity_fhwa
+from storage.pointcloud import Cloud, read_cloud, write_las
+from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.tables import read_rows, table_meta, write_table
+
+SURFACES = ("local", "plane")
+COLUMNS = ("pothole_id", "x", "y", "z", "max_depth_m", "mean_depth_m", "area_m2", "volume_m3", "diameter_m",
+           "length_m", "width_m", "severity_fhwa", "severity_astm", "n_points", "tile_id", "confidence",
+           "outline_wkt", "s_m", "t_m", "coverage", "density_ratio", "rim_rms_m", "units_assumed")
+
+
+@dataclass(frozen=True)
+class PotholeParams:
+    cell_m: float = 0.0  # 0: from the point density (about `points_per_cell` points a cell)
+    points_per_cell: float = 6.0
+    surface: str = "local"
+    surface_sigma_m: float = 0.3
+    min_depth_m: float = 0.013  # ASTM D6433's shallowest pothole class
+    rim_depth_m: float = 0.004  # outline of a depression
+    min_diameter_m: float = 0.10  # ASTM D6433's narrowest pothole class
+    ring_m: float = 0.08
+    min_coverage: float = 0.85
+    min_density_ratio: float = 0.35
+
+
+@dataclass
+class Surface:
+    """The gridded road around the potholes, in the levelled frame."""
+
+    grid: Grid
+    counts: np.ndarray
+    height: np.ndarray  # mean height above the tile plane per cell (NaN: no data)
+    surface: np.ndarray  # smooth road surface, same reference
+    plane_z: np.ndarray  # levelled z of the tile plane at each cell
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.counts > 0
+
+    @property
+    def depth(self) -> np.ndarray:
+        return self.surface - self.height
+
+
+def auto_cell(xy: np.ndarray, points_per_cell: float) -> float:
+    """Cell size giving about `points_per_cell` points in an occupied cell (density from a 10x coarser grid)."""
+    probe = Grid.covering(xy, 0.05 if np.ptp(xy[:, 0]) > 2 else max(float(np.ptp(xy[:, 0])) / 40, 1e-3))
+    counts = probe.counts(probe.flat_index(xy))
+    density = float(np.median(counts[counts > 0])) / probe.cell**2
+    return float(np.clip(math.sqrt(points_per_cell / density), 0.002, 0.1))
+
+
+def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, cell: float) -> Surface:
+    grid = Grid.covering(levelled[:, :2], cell, pad=3)
+    flat = grid.flat_index(levelled[:, :2])
+    counts = grid.counts(flat)
+    h = grid.mean(flat, height, counts)
+    plane_z = grid.mean(flat, levelled[:, 2] - height, counts)
+    if params.surface == "plane":
+        surface = np.where(counts > 0, 0.0, np.nan)
+    else:
+        surface, _ = robust_surface(h, counts > 0, params.surface_sigma_m / cell, (0.03, 0.01, 0.006))
+    return Surface(grid, counts, h, surface, plane_z)
+
+
+def disk(radius: int) -> np.ndarray:
+    return np.hypot(*np.mgrid[-radius:radius + 1, -radius:radius + 1]) <= radius
+
+
+def outline_polygon(mask: np.ndarray) -> np.ndarray:
+    """Outer boundary of a boolean mask as (K, 2) cell coordinates (col, row) at cell centres."""
+    import contourpy
+
+    padded = np.pad(mask.astype(np.float64), 1)
+    lines = contourpy.contour_generator(z=padded).lines(0.5)
+    if not lines:
+        return np.zeros((0, 2))
+    return max(lines, key=len) - 1.0
+
+
+@dataclass
+class Candidate:
+    label: int
+    filled: np.ndarray  # bool mask in the window
+    window: tuple[slice, slice]
+
+
+def candidates(surf: Surface, params: PotholeParams, report_cells: np.ndarray | None) -> list[Candidate]:
+    valid = surf.valid
+    depth = np.where(valid, surf.depth, np.nan)
+    smooth = np.where(valid, masked_smooth(depth, valid, 1.0), np.nan)
+    if report_cells is not None:
+        mask = report_cells
+    else:
+        mask = valid & (np.nan_to_num(smooth, nan=-1.0) > params.rim_depth_m)
+    labels, n = ndimage.label(mask, structure=np.ones((3, 3)))
+    if n == 0:
+        return []
+    peak = ndimage.maximum(np.nan_to_num(smooth, nan=-1.0), labels, index=np.arange(1, n + 1))
+    keep = np.flatnonzero(peak >= params.min_depth_m) + 1
+    pad = max(3, int(math.ceil(params.ring_m / surf.grid.cell)) + 2)
+    out = []
+    slices = ndimage.find_objects(labels)
+    ny, nx = labels.shape
+    for k in keep:
+        sy, sx = slices[k - 1]
+        win = (slice(max(sy.start - pad, 0), min(sy.stop + pad, ny)), slice(max(sx.start - pad, 0), min(sx.stop + pad, nx)))
+        out.append(Candidate(int(k), ndimage.binary_fill_holes(labels[win] == k), win))
+    return out
+
+
+def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count: float) -> dict:
+    """Depth, area, volume, shape, guards and confidence of one candidate (levelled frame)."""
+    g = surf.grid
+    win = cand.window
+    valid = surf.valid[win]
+    height = surf.height[win]
+    filled = cand.filled
+    ring_cells = max(2, int(round(params.ring_m / g.cell)))
+    grown = ndimage.binary_dilation(filled, disk(1))
+    ring = ndimage.binary_dilation(filled, disk(ring_cells + 1)) & ~grown
+    X, Y = (a[win] for a in g.centres())
+    footprint = filled | ring
+    coverage = float(valid[footprint].mean())
+    inside = filled & valid
+    density_ratio = float(surf.counts[win][inside].mean() / median_count) if inside.any() else 0.0
+    ring_ok = ring & valid
+    if params.surface == "plane" or ring_ok.sum() < 8:
+        local = np.zeros_like(height)
+        rim_rms = float(np.sqrt(np.nanmean(height[ring_ok] ** 2))) if ring_ok.any() else math.nan
+    else:
+        rim = np.column_stack([X[ring_ok], Y[ring_ok], height[ring_ok]])
+        fit = fit_plane(rim, max(0.004, 3 * float(np.std(rim[:, 2]))) if len(rim) > 3 else 0.004, seed=0)
+        a, b, c = fit.normal
+        local = -(a * X + b * Y + fit.d) / c
+        rim_rms = fit.rms
+    depth = np.where(valid, local - height, np.nan)
+    smooth = np.where(valid, masked_smooth(depth, valid, 1.0), np.nan)
+    cell_area = g.cell**2
+    area = float(filled.sum()) * cell_area
+    d_in = np.clip(depth[inside], 0.0, None)
+    max_depth = deepest(depth, smooth, inside, g.cell)
+    volume = float(d_in.sum()) * cell_area * (filled.sum() / max(inside.sum(), 1))
+    diameter = math.sqrt(4 * area / math.pi)
+    pts = np.column_stack([X[filled], Y[filled]])
+    centre = pts.mean(axis=0)
+    if len(pts) >= 3:
+        _, vecs = np.linalg.eigh(np.cov((pts - centre).T))
+        proj = (pts - centre) @ vecs
+        width, length = (np.ptp(proj, axis=0) + g.cell).tolist()
+    else:
+        width = length = g.cell * len(pts)
+    z = float(np.nanmean((surf.plane_z[win] + local)[inside])) if inside.any() else 0.0
+    snr = max_depth / max(3 * (rim_rms if math.isfinite(rim_rms) else 0.0), 0.002)
+    confidence = coverage * min(1.0, density_ratio) * (1 - math.exp(-snr))
+    outline = outline_polygon(filled)
+    outline_xy = np.column_stack([X[0, 0] + outline[:, 0] * g.cell, Y[0, 0] + outline[:, 1] * g.cell])
+    reasons = []
+    if coverage < params.min_coverage:
+        reasons.append("no_data")
+    if density_ratio < params.min_density_ratio:
+        reasons.append("sparse")
+    if max_depth < params.min_depth_m:
+        reasons.append("shallow")
+    if diameter < params.min_diameter_m:
+        reasons.append("small")
+    return {"s_m": float(centre[0]), "t_m": float(centre[1]), "z_level": z, "max_depth_m": max_depth,
+            "mean_depth_m": float(d_in.mean()) if len(d_in) else 0.0, "area_m2": area, "volume_m3": volume,
+            "diameter_m": diameter, "length_m": float(length), "width_m": float(width),
+            "coverage": coverage, "density_ratio": density_ratio, "rim_rms_m": rim_rms,
+            "confidence": float(confidence), "rejected": ",".join(reasons), "outline_level": outline_xy,
+            "local": local}
+
+
+def deepest(depth: np.ndarray, smooth: np.ndarray, inside: np.ndarray, cell: float) -> float:
+    """Max depth: a quadratic fitted to the cells around the deepest smoothed cell, at its peak.
+
+    Picking the deepest noisy cell biases the depth up; the deepest smoothed cell biases it down.
+    A local least-squares quadric removes both without assuming the bowl's shape elsewhere.
+    """
+    if not inside.any():
+        return 0.0
+    s = np.where(inside, smooth, -np.inf)
+    iy, ix = np.unravel_index(int(np.argmax(s)), s.shape)
+    r = 2
+    yy, xx = (a.ravel() for a in np.mgrid[max(iy - r, 0):min(iy + r + 1, s.shape[0]),
+                                           max(ix - r, 0):min(ix + r + 1, s.shape[1])])
+    ok = np.isfinite(depth[yy, xx])
+    if ok.sum() < 8:
+        return float(smooth[iy, ix])
+    u, v, d = (xx[ok] - ix).astype(float), (yy[ok] - iy).astype(float), depth[yy, xx][ok]
+    a = np.column_stack([np.ones_like(u), u, v, u * u, u * v, v * v])
+    c = np.linalg.lstsq(a, d, rcond=None)[0]
+    hess = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
+    if np.all(np.linalg.eigvalsh(hess) < 0):
+        uv = np.linalg.solve(hess, -c[1:3])
+        if np.all(np.abs(uv) <= r):
+            return float(c[0] + c[1] * uv[0] + c[2] * uv[1] + c[3] * uv[0] ** 2 + c[4] * uv[0] * uv[1]
+                         + c[5] * uv[1] ** 2)
+    return float(c[0])
+
+
+def wkt_polygon(xy: np.ndarray) -> str:
+    if len(xy) < 3:
+        return "POLYGON EMPTY"
+    ring = np.vstack([xy, xy[:1]]) if not np.allclose(xy[0], xy[-1]) else xy
+    return "POLYGON ((" + ", ".join(f"{x:.4f} {y:.4f}" for x, y in ring) + "))"
+
+
+def detect(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, report_points: np.ndarray | None = None
+           ) -> tuple[Surface, list[dict], np.ndarray, np.ndarray]:
+    """(surface grid, measured candidates (accepted and rejected), per-point pothole index (-1 none),
+    per-point depth below the local surface)."""
+    if params.surface not in SURFACES:
+        raise StageError(f"potholes: unknown surface {params.surface!r}; use local or plane")
+    cell = params.cell_m if params.cell_m > 0 else auto_cell(levelled[:, :2], params.points_per_cell)
+    surf = build_surface(levelled, height, params, cell)
+    flat = surf.grid.flat_index(levelled[:, :2])
+    report_cells = None
+    if report_points is not None:
+        share = surf.grid.mean(flat, report_points.astype(np.float64), surf.counts)
+        report_cells = np.nan_to_num(share) >= 0.5
+    median_count = float(np.median(surf.counts[surf.valid]))
+    found = [measure(surf, c, params, median_count) | {"cand": c} for c in candidates(surf, params, report_cells)]
+    found.sort(key=lambda m: (m["s_m"], m["t_m"]))
+    cell_owner = np.full(surf.grid.nx * surf.grid.ny, -1, dtype=np.int64)
+    cell_local = np.full(surf.grid.nx * surf.grid.ny, np.nan)
+    k = 0
+    for m in found:
+        if m["rejected"]:
+            continue
+        c = m["cand"]
+        owner2d = cell_owner.reshape(surf.grid.shape)[c.window]
+        owner2d[c.filled] = k
+        cell_local.reshape(surf.grid.shape)[c.window][c.filled] = m["local"][c.filled]
+        m["index"] = k
+        k += 1
+    point_owner = cell_owner[flat]
+    depth = np.where(point_owner >= 0, cell_local[flat] - height, np.nan)
+    return surf, found, point_owner, depth
+
+
+def pothole_detect(io: StageIO, params: PotholeParams) -> None:
+    """Find, measure and rate potholes; write the table, their points and the surface grid."""
+    cloud = read_cloud(io.input("cloud"))
+    if len(cloud) < 100:
+        raise StageError(f"potholes: only {len(cloud)} road points")
+    matrix = read_transform(io.input("transform"))
+    tiles = read_rows(io.input("tiles"))
+    planes = read_rows(io.input("planes"))
+    method = table_meta(io.input("planes")).get("method", "msac")
+    levelled = apply(matrix, cloud.xyz)
+    height, owner = tile_planes(levelled, tiles, planes)
+    report_points = second_plane_points(levelled, owner, tiles, planes) if method == "report" else None
+    if report_points is not None and params.surface == "local":
+        params = PotholeParams(**{**params.__dict__, "surface": "plane"})
+        io.warn("potholes: method=report measures depth from the tile planes (surface=plane), as the report did")
+    if params.surface == "local":
+        # On a crowned road each tile's plane lands on one lane's cross slope or the other's; the smooth
+        # local surface is fitted to the levelled heights directly and carries crown, grade and warp.
+        height = levelled[:, 2]
+    surf, found, point_owner, depth = detect(levelled, height, params, report_points)
+    back = invert(matrix)
+    units = cloud.meta.get("input_units", "m")
+    rows, rejected = [], {}
+    for m in found:
+        if m["rejected"]:
+            for reason in m["rejected"].split(","):
+                rejected[reason] = rejected.get(reason, 0) + 1
+            continue
+        centre = apply(back, np.array([[m["s_m"], m["t_m"], m["z_level"]]]))[0]
+        ring = m["outline_level"]
+        outline = apply(back, np.column_stack([ring, np.full(len(ring), m["z_level"])]))[:, :2]
+        tile = tiles[int(np.searchsorted([t["core_x0"] for t in tiles[1:]], m["s_m"], side="right"))]
+        rows.append({
+            "pothole_id": f"P{len(rows) + 1:04d}", "x": float(centre[0]), "y": float(centre[1]), "z": float(centre[2]),
+            "max_depth_m": m["max_depth_m"], "mean_depth_m": m["mean_depth_m"], "area_m2": m["area_m2"],
+            "volume_m3": m["volume_m3"], "diameter_m": m["diameter_m"], "length_m": m["length_m"],
+            "width_m": m["width_m"], "severity_fhwa": severity_fhwa(m["max_depth_m"]),
+            "severity_astm": severity_astm(m["max_depth_m"], m["diameter_m"]),
+            "n_points": int((point_owner == m["index"]).sum()), "tile_id": tile["tile_id"],
+            "confidence": m["confidence"], "outline_wkt": wkt_polygon(outline), "s_m": m["s_m"], "t_m": m["t_m"],
+            "coverage": m["coverage"], "density_ratio": m["density_ratio"], "rim_rms_m": m["rim_rms_m"],
+            "units_assumed": units,
+        })
+    meta = {"units_assumed": units, "units_source": cloud.meta.get("units_source", "unknown"), "method": method,
+            "surface": params.surface, "cell_m": surf.grid.cell, "input_to_level": matrix.tolist()}
+    write_table(io.output("potholes", "potholes.parquet", kind="potholes"),
+                rows if rows else {c: [] for c in COLUMNS}, meta=meta)
+    sel = point_owner >= 0
+    pts = cloud.subset(sel)
+    write_las(io.output("cloud", "potholes.laz", kind="pointcloud"),
+              Cloud(pts.xyz, pts.rgb, {"depth_m": depth[sel].astype(np.float32),
+                                       "pothole": (point_owner[sel] + 1).astype(np.uint16)}, meta={**cloud.meta, **meta}))
+    g = surf.grid
+    grid_path = io.output("grid", "surface_grid.npz", kind="grid")
+    with open(grid_path, "wb") as f:
+        np.savez_compressed(f, elevation=(surf.height - surf.surface).astype(np.float32),
+                            counts=surf.counts.astype(np.int32), grid=np.array([g.x0, g.y0, g.cell, g.nx, g.ny]))
+    io.metric("units_assumed", units)
+    io.metric("n_potholes", len(rows))
+    io.metric("n_rejected", rejected)
+    io.metric("cell_m", g.cell)
+    io.metric("n_pothole_points", int(sel.sum()))
+    for r in rows:
+        io.rec.points(f"potholes/{r['pothole_id']}", pts.xyz[point_owner[sel] == rows.index(r)],
+                      labels=[f"{r['pothole_id']} {1000 * r['max_depth_m']:.0f} mm"])
+
+
+STAGE = Stage(name="potholes", fn=pothole_detect, params=PotholeParams,
+              inputs=("cloud", "transform", "tiles", "planes"), outputs=("potholes", "cloud", "grid"),
+              doc="Pothole instances: depth/area/volume/severity with false-positive guards.")
+
+if __name__ == "__main__":
+    raise SystemExit(stage_main(STAGE))

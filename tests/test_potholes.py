@@ -1,0 +1,131 @@
+"""Pothole stages end to end on a generated road patch with exact truth, plus bad-input behaviour."""
+
+import math
+
+import numpy as np
+import pytest
+from potholes_fixture import BOWLS, DIP, HOLE, road_patch
+
+from stages import clean, heatmap, level, plane_fit, pothole_detect, road_isolate, tiles
+from storage.pointcloud import Cloud, read_cloud, write_las
+from storage.stage import StageError, run_plain
+from storage.tables import read_rows, table_meta
+
+
+def run_chain(tmp_path, xyz, method="msac", tiling="static", **pothole_overrides):
+    src = write_las(tmp_path / "in.laz", Cloud(xyz, meta={"input_units": "m"}))
+    c = run_plain(clean.STAGE, clean.CleanParams(), {"cloud": src}, tmp_path / "clean").outputs["cloud"]
+    t = run_plain(level.STAGE, level.LevelParams(), {"cloud": c}, tmp_path / "level").outputs["transform"]
+    r = run_plain(road_isolate.STAGE, road_isolate.RoadIsolateParams(), {"cloud": c, "transform": t},
+                  tmp_path / "road").outputs["cloud"]
+    tl = run_plain(tiles.STAGE, tiles.TilesParams(mode=tiling, length_m=5.0), {"cloud": r, "transform": t},
+                   tmp_path / "tiles").outputs["tiles"]
+    pl = run_plain(plane_fit.STAGE, plane_fit.PlaneFitParams(method=method), {"cloud": r, "transform": t, "tiles": tl},
+                   tmp_path / "planes").outputs["planes"]
+    io = run_plain(pothole_detect.STAGE, pothole_detect.STAGE.make_params(pothole_overrides),
+                   {"cloud": r, "transform": t, "tiles": tl, "planes": pl}, tmp_path / "potholes")
+    return {"clean": c, "transform": t, "road": r, "tiles": tl, "planes": pl, **{f"p_{k}": v for k, v in io.outputs.items()},
+            "metrics": io.metrics}
+
+
+def to_level(rows, matrix):
+    inv = np.linalg.inv(matrix)
+    return [inv[:3, :3] @ [r["x"], r["y"], r["z"]] + inv[:3, 3] for r in rows]
+
+
+@pytest.fixture(scope="module")
+def patch():
+    return road_patch(n=200_000)
+
+
+@pytest.fixture(scope="module")
+def static_run(tmp_path_factory, patch):
+    xyz, _ = patch
+    return run_chain(tmp_path_factory.mktemp("static"), xyz)
+
+
+def test_finds_every_pothole_and_measures_it(static_run, patch):
+    _, matrix = patch
+    rows = read_rows(static_run["p_potholes"])
+    found = to_level(rows, matrix)
+    assert len(rows) == len(BOWLS)  # no dip, no hole, no box edge, no tile border reported
+    for b in BOWLS:
+        d = [math.hypot(p[0] - b.x, p[1] - b.y) for p in found]
+        k = int(np.argmin(d))
+        r = rows[k]
+        assert d[k] < 0.2 * b.radius
+        assert abs(r["max_depth_m"] - b.depth) < 0.2 * b.depth + 0.003
+        assert abs(r["area_m2"] - b.area) < 0.3 * b.area
+        assert abs(r["volume_m3"] - b.volume) < 0.3 * b.volume
+        assert r["severity_fhwa"] in ("moderate", "high") and 0 < r["confidence"] <= 1
+        assert r["outline_wkt"].startswith("POLYGON ((") and r["n_points"] > 20
+    assert table_meta(static_run["p_potholes"])["units_assumed"] == "m"
+
+
+def test_no_data_hole_and_dip_are_not_potholes(static_run, patch):
+    _, matrix = patch
+    found = to_level(read_rows(static_run["p_potholes"]), matrix)
+    for x, y, r in (HOLE, (DIP.x, DIP.y, DIP.radius)):
+        assert all(math.hypot(p[0] - x, p[1] - y) > r for p in found)
+
+
+def test_pothole_cloud_has_depths_in_input_frame(static_run, patch):
+    xyz, _ = patch
+    pc = read_cloud(static_run["p_cloud"])
+    assert len(pc) > 0 and pc.extra["depth_m"].max() > 0.03
+    assert np.all(pc.xyz.min(axis=0) >= xyz.min(axis=0) - 1e-6) and np.all(pc.xyz.max(axis=0) <= xyz.max(axis=0) + 1e-6)
+
+
+def test_road_isolation_drops_clutter_keeps_potholes(static_run, patch):
+    _, matrix = patch
+    road = read_cloud(static_run["road"])
+    inv = np.linalg.inv(matrix)
+    lev = road.xyz @ inv[:3, :3].T + inv[:3, 3]
+    box = (lev[:, 0] > 1.1) & (lev[:, 0] < 1.9) & (lev[:, 1] > -1.9) & (lev[:, 1] < -1.3)
+    assert not box.any()
+    assert (np.abs(lev[:, 1]) > 2.6).mean() < 0.01  # curbs and verges gone
+    deep = BOWLS[1]
+    assert (np.hypot(lev[:, 0] - deep.x, lev[:, 1] - deep.y) < 0.1 * deep.radius).sum() > 5
+
+
+def test_sliding_windows_merge_duplicates(tmp_path, patch):
+    xyz, _ = patch
+    out = run_chain(tmp_path, xyz, tiling="sliding")
+    rows = read_rows(out["p_potholes"])
+    assert len(rows) == len(BOWLS)
+    assert len(read_rows(out["tiles"])) > 3
+
+
+def test_report_method_runs_two_planes_per_tile(tmp_path, patch):
+    xyz, _ = patch
+    out = run_chain(tmp_path, xyz, method="report")
+    planes = read_rows(out["planes"])
+    assert {p["plane"] for p in planes} == {0, 1}
+    assert all(p["trials"] > 0 for p in planes)
+
+
+def test_heatmap_png(tmp_path, static_run):
+    io = run_plain(heatmap.STAGE, heatmap.HeatmapParams(), {"grid": static_run["p_grid"], "potholes": static_run["p_potholes"]},
+                   tmp_path)
+    png = io.outputs["heatmap"].read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_level_recovers_tilt_of_30_degrees(tmp_path):
+    xyz, matrix = road_patch(n=30_000, tilt_deg=30.0, bowls=(), hole=None)
+    src = write_las(tmp_path / "in.laz", Cloud(xyz))
+    io = run_plain(level.STAGE, level.LevelParams(), {"cloud": src}, tmp_path / "lv")
+    assert abs(io.metrics["tilt_deg"] - 30.0) < 1.0
+    assert any("tilted" in w for w in io.warnings)
+
+
+def test_bad_inputs_are_one_line_errors(tmp_path):
+    tiny = write_las(tmp_path / "tiny.laz", Cloud(np.random.default_rng(0).uniform(size=(20, 3))))
+    with pytest.raises(StageError, match="only 20"):
+        run_plain(clean.STAGE, clean.CleanParams(), {"cloud": tiny}, tmp_path / "c")
+    noroad = write_las(tmp_path / "noroad.laz", Cloud(np.random.default_rng(0).uniform(0, 5, size=(5000, 3))))
+    with pytest.raises(StageError, match="no dominant road plane|no road"):
+        t = run_plain(level.STAGE, level.LevelParams(), {"cloud": noroad}, tmp_path / "l").outputs["transform"]
+        run_plain(road_isolate.STAGE, road_isolate.RoadIsolateParams(), {"cloud": noroad, "transform": t}, tmp_path / "r")
+    with pytest.raises(StageError, match="unknown mode"):
+        tiles.make_tiles(np.arange(10.0), tiles.TilesParams(mode="diagonal"))
