@@ -19,7 +19,7 @@ from scipy.ndimage import map_coordinates
 
 from stages.sign_geometry import project
 from storage.kitti import KittiStereo, StereoCalib, write_calib, write_labels, write_velodyne
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import StageError
 from storage.tables import write_table
 
 SHAPES = ("rectangle", "triangle", "circle", "octagon", "diamond")
@@ -349,17 +349,3 @@ def make_sign_scenes(params: SignSceneParams, out_dir: Path) -> list[dict]:
     write_table(out_dir / "signs_truth.parquet", truth, meta={"generator": "stages.synth.signs", **asdict(params)})
     (out_dir / "scene.json").write_text(json.dumps(asdict(params), indent=2))
     return truth
-
-
-def synth_signs(io: StageIO, params: SignSceneParams) -> None:
-    """Generate stereo sign scenes with exact truth (KITTI layout) as one artifact folder."""
-    out = io.output("scenes", "scenes", kind="kitti_stereo")
-    truth = make_sign_scenes(params, out)
-    io.metric("n_signs", len(truth))
-    io.metric("n_frames", params.n_frames)
-
-
-STAGE = Stage(name="synth_signs", fn=synth_signs, params=SignSceneParams, inputs=(), outputs=("scenes",))
-
-if __name__ == "__main__":
-    raise SystemExit(stage_main(STAGE))

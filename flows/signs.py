@@ -1,0 +1,288 @@
+"""`roadhealth signs`: traffic signs in 3D from KITTI-layout stereo (Study 2), and its generator and training.
+
+    roadhealth signs DATA_DIR --out DIR [--store STORE] [--detections FILE] [--gt FILE] [--lidar]
+    roadhealth signs synth --out DIR [--frames N] [--seed S] [--lidar] [--backgrounds KITTI_DIR]
+    roadhealth signs train-rln --out DIR [--scenes N] [--frames N] [--epochs E]
+    roadhealth signs train-detector [--out FILE] [--scenes N]
+
+stereo_depth -> sign_detect -> sign_mask -> sign_project -> rln -> sign_refine [-> sign_eval], each
+a stage run through a Session (cached, recorded and indexed with --store; a throwaway workspace without).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from stages import rln, sign_detect, sign_eval, sign_mask, sign_project, sign_refine, stereo_depth
+from stages.sign_geometry import STEPS
+from stages.synth.signs import SignSceneParams, make_sign_scenes
+from storage.kitti import KittiStereo
+from storage.runner import Artifact, Session
+from storage.stage import StageError
+from storage.tables import read_rows
+
+STEP_COLOURS = {"gt": (255, 255, 255), "init": (255, 120, 0), "rln": (0, 220, 255), "refined": (0, 200, 0)}
+
+
+def init_boxes(session: Session, data: Path, detections: Path | None = None, frames: str = "",
+               detect: sign_detect.SignDetectParams | None = None) -> dict[str, Artifact]:
+    """Depth, detections, masks and the initial 3D boxes of one stereo folder."""
+    out = {"depth": session.run(stereo_depth.STAGE, stereo_depth.StereoDepthParams(frames=frames),
+                                {"stereo": data}).outputs["depth"]}
+    det_in = {"stereo": data, **({"detections": detections} if detections else {})}
+    out["detections"] = session.run(sign_detect.STAGE, replace(detect or sign_detect.SignDetectParams(), frames=frames),
+                                    det_in).outputs["detections"]
+    out["masks"] = session.run(sign_mask.STAGE, sign_mask.SignMaskParams(),
+                               {"stereo": data, "detections": out["detections"]}).outputs["masks"]
+    out["init"] = session.run(sign_project.STAGE, sign_project.SignProjectParams(),
+                              {"stereo": data, "depth": out["depth"], "masks": out["masks"]}).outputs["boxes"]
+    return out
+
+
+def run_signs(session: Session, data: Path, detections: Path | None = None, gt: Path | None = None,
+              lidar: bool = False, rln_model: Path | None = None, frames: str = "") -> dict[str, Artifact]:
+    """The whole sign flow on one stereo folder; returns the artifacts by name."""
+    out = init_boxes(session, data, detections, frames)
+    model = rln_model if rln_model is not None else rln.DEFAULT_WEIGHTS
+    rln_in = {"stereo": data, "depth": out["depth"], "boxes": out["init"],
+              **({"model": model} if model.is_file() else {})}
+    out["rln"] = session.run(rln.STAGE, rln.RlnParams(), rln_in).outputs["boxes"]
+    ref_params = sign_refine.SignRefineParams(source="lidar" if lidar else "stereo")
+    out["boxes"] = session.run(sign_refine.STAGE, ref_params, {"stereo": data, "boxes": out["rln"],
+                                                               "depth": out["depth"], "masks": out["masks"]}
+                               ).outputs["boxes"]
+    if gt is not None:
+        ev = session.run(sign_eval.STAGE, sign_eval.SignEvalParams(), {"boxes": out["boxes"], "gt": gt})
+        out["boxes"], out["eval"] = ev.outputs["boxes"], ev.outputs["eval"]
+    return out
+
+
+def draw_boxes(ds: KittiStereo, rows: list[dict], out_dir: Path) -> list[Path]:
+    """Left images with each sign's reprojected box per step (and the truth when known)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for frame in sorted({r["frame"] for r in rows}):
+        img = ds.image(frame, 2)
+        for r in (r for r in rows if r["frame"] == frame):
+            boxes = [("gt", [r.get(f"gt_{k}") for k in ("u1", "v1", "u2", "v2")])]
+            boxes += [(s, [r.get(f"{s}_{k}") for k in ("ru1", "rv1", "ru2", "rv2")]) for s in STEPS]
+            for step, b in boxes:
+                if None in b or any(np.isnan(b)):
+                    continue
+                cv2.rectangle(img, (int(round(b[0])), int(round(b[1]))), (int(round(b[2])), int(round(b[3]))),
+                              STEP_COLOURS[step], 1)
+            cv2.putText(img, f"{r['cls']} {r['z']:.1f}m", (int(r["u1"]), max(10, int(r["v1"]) - 3)),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 255, 255), 1, cv2.LINE_AA)
+        path = out_dir / f"{frame}.png"
+        cv2.imwrite(str(path), img)
+        paths.append(path)
+    return paths
+
+
+def _store_given(args) -> Path | None:
+    """The store only when the user asked for one (--store here or globally, or $ROADHEALTH_STORE)."""
+    import os
+
+    from flows.cli import default_store
+
+    if args.signs_store is not None:
+        return args.signs_store
+    if args.store is not None and (os.environ.get("ROADHEALTH_STORE") or Path(args.store) != default_store()):
+        return args.store
+    return None
+
+
+def cmd_run(args) -> int:
+    t0 = time.perf_counter()
+    data = Path(args.data_dir)
+    ds = KittiStereo.open(data)
+    survey = args.survey or f"signs-{data.resolve().name}"
+    store = _store_given(args)
+    with Session.open(store, survey_id=survey, flow="signs", survey_meta={"source_path": str(data)},
+                      args={"data": str(data), "detections": str(args.detections), "gt": str(args.gt),
+                            "lidar": args.lidar}) as session:
+        arts = run_signs(session, data, args.detections, args.gt, args.lidar, args.rln, args.frames)
+        args.out.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(arts["boxes"].path, args.out / "sign_boxes.parquet")
+        if "eval" in arts:
+            shutil.copyfile(arts["eval"].path, args.out / "eval.parquet")
+        rows = read_rows(args.out / "sign_boxes.parquet")
+        for frame in sorted({r["frame"] for r in rows}):
+            session.recorder.image(f"/signs/{frame}/image", ds.image(frame, 2)[..., ::-1])
+        images = draw_boxes(ds, rows, args.out / "images")
+        summary = session.summary()
+        warnings = [(r.stage, w) for r in session.results for w in r.warnings]
+    print(summary)
+    for stage, w in warnings:
+        print(f"warning ({stage}): {w}")
+    print(f"{len(rows)} sign box(es) in {len({r['frame'] for r in rows})} frame(s); {len(images)} image(s) in "
+          f"{args.out / 'images'}; {time.perf_counter() - t0:.1f} s")
+    if "eval" in arts:
+        print(sign_eval.format_summary(read_rows(args.out / "eval.parquet")))
+    return 0
+
+
+def generate(out: Path, n_sets: int, frames: int, seed: int, backgrounds: str = "", lidar: bool = False,
+             supersample: int = 1) -> list[Path]:
+    """`n_sets` scene folders under out (seeds seed, seed+1, ...)."""
+    dirs = []
+    for k in range(n_sets):
+        d = out / f"scenes_{seed + k:04d}"
+        make_sign_scenes(SignSceneParams(n_frames=frames, seed=seed + k, backgrounds=backgrounds, lidar=lidar,
+                                         supersample=supersample), d)
+        dirs.append(d)
+    return dirs
+
+
+def rln_samples(session: Session, data: Path, detections: Path | None = None) -> tuple:
+    """Training tensors of one scene folder: the pipeline's initial boxes matched to the truth."""
+    arts = init_boxes(session, data, detections)
+    rows = read_rows(arts["init"].path)
+    truth = sign_eval.read_truth(data / "signs_truth.parquet")
+    pairs = sign_eval.match(rows, truth, 0.3)
+    rows = [rows[i] for i, _ in pairs]
+    ds = KittiStereo.open(data)
+    crops, feats, boxes, P = rln.build_inputs(ds, arts["depth"].path, rows)
+    gt = torch.tensor([[truth[j][k] for k in ("u1", "v1", "u2", "v2")] for _, j in pairs],
+                      dtype=torch.float64).reshape(-1, 4)
+    return crops, feats, boxes, P, gt
+
+
+def cmd_train_rln(args) -> int:
+    torch.set_num_threads(min(2, torch.get_num_threads()))
+    t0 = time.perf_counter()
+    work = Path(tempfile.mkdtemp(prefix="rln-scenes-"))
+    try:
+        dirs = [Path(d) for d in args.data] if args.data else generate(
+            work, args.scenes, args.frames, args.seed, args.backgrounds)
+        with Session.open(None, survey_id="train-rln", flow="signs-train-rln") as session:
+            samples = [rln_samples(session, d, Path(d) / "label_2" if args.gt_boxes else None) for d in dirs]
+        t_data = time.perf_counter() - t0
+        figures = rln.train_rln(samples, args.out, epochs=args.epochs, seed=args.seed)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    figures["data_seconds"] = t_data
+    print(f"RLN trained on {figures['n_train']} signs, tested on {figures['n_test']} from unseen scenes "
+          f"({figures['device']}, data {t_data:.0f} s, training {figures['train_seconds']:.0f} s)")
+    for name in ("train", "test"):
+        if f"{name}_reproj_error_init_pct" in figures:
+            print(f"{name:>6}: reprojection error {figures[f'{name}_reproj_error_init_pct']:.2f}% -> "
+                  f"{figures[f'{name}_reproj_error_rln_pct']:.2f}% after RLN")
+    print(f"wrote {args.out / 'rln.pt'}, {args.out / 'loss_curve.png'}, {args.out / 'rln_metrics.json'}")
+    return 0
+
+
+def cmd_train_detector(args) -> int:
+    torch.set_num_threads(min(2, torch.get_num_threads()))
+    work = Path(tempfile.mkdtemp(prefix="det-scenes-"))
+    try:
+        dirs = generate(work, args.scenes, args.frames, args.seed, args.backgrounds)
+        figures = sign_detect.train_detector(dirs, args.out, epochs=args.epochs, seed=args.seed)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"detector classifier: {figures['n_samples']} crops, held-out accuracy {figures['test_accuracy']:.3f}; "
+          f"wrote {figures['weights']} ({figures['bytes']} bytes)")
+    return 0
+
+
+def cmd_synth(args) -> int:
+    t0 = time.perf_counter()
+    params = SignSceneParams(n_frames=args.frames, seed=args.seed, lidar=args.lidar, backgrounds=args.backgrounds,
+                             width=args.width, height=args.height, fx=721.5377 * args.width / 1242,
+                             supersample=args.supersample)
+    truth = make_sign_scenes(params, args.out)
+    print(f"wrote {args.frames} stereo frame(s) with {len(truth)} sign(s) to {args.out} "
+          f"in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
+    run = argparse.ArgumentParser(prog="roadhealth signs", description=__doc__,
+                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    run.add_argument("data_dir", type=Path, help="KITTI-layout folder: image_2/, image_3/, calib/ or calib.txt")
+    run.add_argument("--out", type=Path, required=True, help="folder for sign_boxes.parquet, eval.parquet, images/")
+    run.add_argument("--detections", type=Path, default=None,
+                     help="external detections: CSV/Parquet frame,u1,v1,u2,v2,cls,score or a label_2 folder")
+    run.add_argument("--gt", type=Path, default=None, help="ground truth (same formats, or signs_truth.parquet)")
+    run.add_argument("--lidar", action="store_true", help="refine on velodyne/ points instead of stereo")
+    run.add_argument("--rln", type=Path, default=None, help="RLN checkpoint (default: the shipped weights)")
+    run.add_argument("--frames", default="", help="comma-separated frame names (default: all)")
+    run.add_argument("--survey", default=None, help="survey id (default: signs-<folder name>)")
+    run.add_argument("--store", dest="signs_store", type=Path, default=None, help="run through this store")
+    run.set_defaults(func=cmd_run)
+
+    synth = argparse.ArgumentParser(prog="roadhealth signs synth", description="generate stereo sign scenes")
+    synth.add_argument("--out", type=Path, required=True)
+    synth.add_argument("--frames", type=int, default=10)
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--width", type=int, default=1242)
+    synth.add_argument("--height", type=int, default=375)
+    synth.add_argument("--supersample", type=int, default=2)
+    synth.add_argument("--lidar", action="store_true", help="also write LiDAR-like velodyne/ scans")
+    synth.add_argument("--backgrounds", default="", help="KITTI stereo folder whose frames serve as backgrounds")
+    synth.set_defaults(func=cmd_synth)
+
+    train = argparse.ArgumentParser(prog="roadhealth signs train-rln", description="train the RLN")
+    train.add_argument("--out", type=Path, required=True, help="folder for rln.pt, loss_curve.png, rln_metrics.json")
+    train.add_argument("--data", nargs="*", default=None, help="scene folders with signs_truth.parquet "
+                                                               "(default: generate --scenes folders)")
+    train.add_argument("--scenes", type=int, default=6, help="generated scene folders; the first is the test split")
+    train.add_argument("--frames", type=int, default=8, help="frames per generated folder")
+    train.add_argument("--epochs", type=int, default=150)
+    train.add_argument("--seed", type=int, default=100)
+    train.add_argument("--backgrounds", default="", help="KITTI stereo folder as real backgrounds")
+    train.add_argument("--gt-boxes", action="store_true", help="train on truth boxes instead of the built-in detector")
+    train.set_defaults(func=cmd_train_rln)
+
+    det = argparse.ArgumentParser(prog="roadhealth signs train-detector", description="train the built-in detector")
+    det.add_argument("--out", type=Path, default=sign_detect.DEFAULT_WEIGHTS)
+    det.add_argument("--scenes", type=int, default=6)
+    det.add_argument("--frames", type=int, default=8)
+    det.add_argument("--epochs", type=int, default=12)
+    det.add_argument("--seed", type=int, default=500)
+    det.add_argument("--backgrounds", default="")
+    det.set_defaults(func=cmd_train_detector)
+    return {"run": run, "synth": synth, "train-rln": train, "train-detector": det}
+
+
+def cmd_signs(args) -> int:
+    parsers = _sub_parsers()
+    argv = list(args.signs_args)
+    name = argv[0] if argv and argv[0] in parsers else "run"
+    sub = parsers[name].parse_args(argv[1:] if name != "run" else argv)
+    sub.store = args.store
+    if not hasattr(sub, "signs_store"):
+        sub.signs_store = None
+    if name == "run" and not sub.data_dir.is_dir():
+        raise StageError(f"{sub.data_dir}: no such folder")
+    return sub.func(sub)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("signs", help="traffic signs in 3D from KITTI-layout stereo; also synth, train-rln, "
+                                            "train-detector", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter, add_help=False)
+    p.add_argument("-h", "--help", action=_Help, nargs=0, help="show this help and exit")
+    p.add_argument("signs_args", nargs=argparse.REMAINDER, metavar="DATA_DIR|synth|train-rln|train-detector ...")
+    p.set_defaults(func=cmd_signs)
+
+
+class _Help(argparse.Action):
+    """`roadhealth signs --help`: the flow's help and each sub-command's usage."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parsers = _sub_parsers()
+        parsers["run"].print_help()
+        for name in ("synth", "train-rln", "train-detector"):
+            print()
+            parsers[name].print_usage()
+        parser.exit()

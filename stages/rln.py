@@ -1,0 +1,266 @@
+"""The Reprojection Loss Network: a small CNN that corrects a sign's 3D box so its reprojection fits the 2D truth.
+
+Input: image + depth + validity crops around each box's reprojection, plus the box's image
+geometry. Output: bounded corrections of the box's centre (x, y), size (w, h) and yaw; depth z is
+kept, since a box's reprojection cannot tell its distance. Trained with the GIoU loss (our own,
+torchvision is not available) on the reprojected box, plus the report's edge error, with Adam.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from stages.sign_geometry import BOX_KEYS, box_columns, boxes_of
+from stages.stereo_depth import load_depth
+from storage.kitti import KittiStereo
+from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.tables import read_rows, write_table
+
+CROP = 40
+INNER = 24  # the box spans the central INNER pixels of the crop
+DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "rln.pt"
+_LIMITS = torch.tensor([0.25, 0.25, 0.2, 0.2, 0.6])  # max |dx/w|, |dy/h|, |dlog w|, |dlog h|, |dyaw| (rad)
+
+
+@dataclass(frozen=True)
+class RlnParams:
+    frames: str = ""
+
+
+class ReprojectionLossNet(nn.Module):
+    """Crops (5, 40, 40) + box features (6) -> bounded corrections (dx/w, dy/h, dlog w, dlog h, dyaw)."""
+
+    def __init__(self, width: int = 32):
+        super().__init__()
+        self.conv = nn.Sequential(
+            nn.Conv2d(5, width, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(width, width, 3, padding=1, stride=2), nn.ReLU(),
+            nn.Conv2d(width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
+            nn.Conv2d(2 * width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
+            nn.Flatten(), nn.Linear(2 * width * 5 * 5, 128), nn.ReLU())
+        self.head = nn.Sequential(nn.Linear(128 + 6, 64), nn.ReLU(), nn.Linear(64, 5))
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
+
+    def forward(self, crops: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.head(torch.cat([self.conv(crops), feats], 1))) * _LIMITS
+
+
+def apply_corrections(boxes: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """Boxes (n, 7) corrected by the net's output (n, 5)."""
+    x, y, z, w, h, t, yaw = boxes.unbind(1)
+    return torch.stack([x + delta[:, 0] * w, y + delta[:, 1] * h, z, w * torch.exp(delta[:, 2]),
+                        h * torch.exp(delta[:, 3]), t, yaw + delta[:, 4]], 1)
+
+
+def reproject_torch(P: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """Differentiable 2D box (n, 4) of the projected corners of boxes (n, 7) under per-box P (n, 3, 4)."""
+    x, y, z, w, h, t, yaw = boxes.unbind(1)
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    signs = torch.tensor([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
+                         dtype=boxes.dtype) / 2
+    lx, ly, lz = (signs[None, :, 0] * w[:, None], signs[None, :, 1] * h[:, None], signs[None, :, 2] * t[:, None])
+    px = x[:, None] + lx * c[:, None] + lz * s[:, None]
+    py = y[:, None] + ly
+    pz = z[:, None] - lx * s[:, None] + lz * c[:, None]
+    pts = torch.stack([px, py, pz, torch.ones_like(px)], -1)  # (n, 8, 4)
+    uvw = torch.einsum("nij,nkj->nki", P, pts)
+    uv = uvw[..., :2] / uvw[..., 2:3]
+    return torch.cat([uv.min(1).values, uv.max(1).values], 1)
+
+
+def giou_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """1 - generalised IoU (Rezatofighi et al. 2019) per pair of boxes [u1 v1 u2 v2]."""
+    area = lambda b: (b[:, 2] - b[:, 0]).clamp(min=0) * (b[:, 3] - b[:, 1]).clamp(min=0)  # noqa: E731
+    lt, rb = torch.maximum(pred[:, :2], gt[:, :2]), torch.minimum(pred[:, 2:], gt[:, 2:])
+    inter = (rb - lt).clamp(min=0).prod(1)
+    union = area(pred) + area(gt) - inter
+    iou = inter / union.clamp(min=1e-9)
+    hull = (torch.maximum(pred[:, 2:], gt[:, 2:]) - torch.minimum(pred[:, :2], gt[:, :2])).clamp(min=0).prod(1)
+    return 1 - (iou - (hull - union) / hull.clamp(min=1e-9))
+
+
+def edge_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """The report's reprojection error as a fraction (not %), per box."""
+    w = (gt[:, 2] - gt[:, 0]).clamp(min=1e-6)
+    h = (gt[:, 3] - gt[:, 1]).clamp(min=1e-6)
+    return ((pred - gt).abs() / torch.stack([w, h, w, h], 1)).mean(1)
+
+
+def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rbox: np.ndarray, z: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The crop (5, 40, 40) around a reprojected box and its feature vector (6)."""
+    u1, v1, u2, v2 = rbox
+    sx, sy = max(u2 - u1, 1.0) / INNER, max(v2 - v1, 1.0) / INNER
+    off = (CROP - INNER) / 2
+    src = np.float32([[u1 - off * sx, v1 - off * sy], [u2 + off * sx, v1 - off * sy], [u1 - off * sx, v2 + off * sy]])
+    M = cv2.getAffineTransform(src, np.float32([[0, 0], [CROP, 0], [0, CROP]]))
+    warp = lambda a, flags: cv2.warpAffine(a, M, (CROP, CROP), flags=flags, borderMode=cv2.BORDER_REPLICATE)  # noqa: E731
+    rgb = warp(img, cv2.INTER_LINEAR).astype(np.float32) / 255.0 - 0.5
+    d = warp(depth, cv2.INTER_NEAREST)
+    rel = np.clip(np.where(d > 0, d / max(z, 1e-3) - 1.0, 1.0), -1, 1).astype(np.float32)
+    ok = warp(valid.astype(np.float32), cv2.INTER_NEAREST)
+    crop = np.concatenate([rgb.transpose(2, 0, 1), rel[None], ok[None]], 0)
+    h, w = img.shape[:2]
+    feats = np.array([u1 / w, v1 / h, u2 / w, v2 / h, np.log(max(u2 - u1, 1.0) / 50.0), np.log(max(z, 0.1) / 20.0)],
+                     np.float32)
+    return crop, feats
+
+
+def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], prefix: str = "init_"
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Crops, features, boxes (n, 7) and projection matrices (n, 3, 4) for table rows."""
+    crops, feats, mats = [], [], []
+    cache: dict = {}
+    for r in rows:
+        frame = r["frame"]
+        if frame not in cache:
+            calib = ds.calib(frame)
+            cache = {frame: (ds.image(frame, 2), *load_depth(depth_path, frame, calib), calib)}
+        img, depth, valid, calib = cache[frame]
+        rbox = np.array([r[f"{prefix}ru1"], r[f"{prefix}rv1"], r[f"{prefix}ru2"], r[f"{prefix}rv2"]])
+        c, f = make_inputs(img, depth, valid, rbox, r[f"{prefix}z"])
+        crops.append(c)
+        feats.append(f)
+        mats.append(calib.P2)
+    boxes = boxes_of(rows, prefix)
+    return (torch.from_numpy(np.array(crops, np.float32).reshape(-1, 5, CROP, CROP)),
+            torch.from_numpy(np.array(feats, np.float32).reshape(-1, 6)),
+            torch.from_numpy(boxes), torch.from_numpy(np.array(mats, np.float64).reshape(-1, 3, 4)))
+
+
+def load_rln(path: Path) -> ReprojectionLossNet:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        model = ReprojectionLossNet(state.get("width", 32))
+        model.load_state_dict(state["model"])
+    except (OSError, RuntimeError, KeyError, TypeError, AttributeError) as exc:
+        raise StageError(f"{path}: not a ReprojectionLossNet checkpoint ({type(exc).__name__})") from None
+    return model.eval()
+
+
+def correct(model: ReprojectionLossNet, crops, feats, boxes) -> np.ndarray:
+    with torch.no_grad():
+        return apply_corrections(boxes, model(crops, feats).double()).numpy()
+
+
+def rln(io: StageIO, params: RlnParams) -> None:
+    """Corrected boxes (sign_boxes_rln.parquet): `rln_*` columns; without a model they equal `init_*`."""
+    ds = KittiStereo.open(io.input("stereo"))
+    rows = read_rows(io.input("boxes"))
+    if params.frames:
+        wanted = set(params.frames.split(","))
+        rows = [r for r in rows if r["frame"] in wanted]
+    if "model" in io.inputs and rows:
+        crops, feats, boxes, _ = build_inputs(ds, io.input("depth"), rows)
+        new = correct(load_rln(io.input("model")), crops, feats, boxes)
+    else:
+        new = boxes_of(rows, "init_")
+        if rows:
+            io.warn("no RLN model given; rln boxes equal the initial boxes")
+    out = []
+    for r, b in zip(rows, new):
+        row = dict(r)
+        row.update({k: float(v[0]) for k, v in box_columns("rln_", b[None], ds.calib(r["frame"]).P2).items()})
+        row.update({k: float(b[i]) for i, k in enumerate(BOX_KEYS)})
+        out.append(row)
+    write_table(io.output("boxes", "sign_boxes_rln.parquet", kind="table"), out)
+    io.metric("n_boxes", len(out))
+
+
+def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 150, lr: float = 1e-3, test_fraction: float = 0.25,
+              seed: int = 0, device: str | None = None) -> dict:
+    """Train on (crops, feats, boxes, P, gt_boxes) sample tensors; writes rln.pt, loss_curve.png, metrics.
+
+    The split is by sample groups (one per scene folder) so test signs come from unseen scenes.
+    """
+    torch.manual_seed(seed)
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    n_test_groups = max(1, int(round(len(samples) * test_fraction))) if len(samples) > 1 else 0
+    cat = lambda group, k: torch.cat([g[k] for g in group]) if group else torch.zeros(0)  # noqa: E731
+    train_g, test_g = samples[n_test_groups:], samples[:n_test_groups]
+    if not train_g or not len(cat(train_g, 0)):
+        raise StageError("train-rln: no training signs (did the detector find any matched to the truth?)")
+    tr = [cat(train_g, k).to(dev) for k in range(5)]
+    te = [cat(test_g, k).to(dev) for k in range(5)] if test_g else None
+    model = ReprojectionLossNet().to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
+    curve = {"train": [], "test": []}
+
+    def loss_of(data, train: bool):
+        crops, feats, boxes, P, gt = data
+        delta = model(crops, feats).double()
+        pred = reproject_torch(P, apply_corrections(boxes, delta))
+        loss = giou_loss(pred, gt) + edge_error(pred, gt)
+        if train:
+            loss = loss + 1e-3 * (delta ** 2).sum(1)
+        return loss.mean(), pred
+
+    t0 = time.perf_counter()
+    n = len(tr[0])
+    for _ in range(epochs):
+        model.train()
+        total = 0.0
+        for idx in torch.randperm(n, device=dev).split(64):
+            opt.zero_grad()
+            loss, _ = loss_of([a[idx] for a in tr], True)
+            loss.backward()
+            opt.step()
+            total += float(loss) * len(idx)
+        sched.step()
+        curve["train"].append(total / n)
+        if te is not None:
+            model.eval()
+            with torch.no_grad():
+                curve["test"].append(float(loss_of(te, False)[0]))
+    model.eval()
+    figures = {"epochs": epochs, "n_train": n, "n_test": len(te[0]) if te else 0,
+               "train_seconds": time.perf_counter() - t0, "device": str(dev)}
+    with torch.no_grad():
+        for name, data in (("train", tr), ("test", te)):
+            if data is None:
+                continue
+            before = reproject_torch(data[3], data[2])
+            _, after = loss_of(data, False)
+            figures[f"{name}_reproj_error_init_pct"] = float(edge_error(before, data[4]).mean() * 100)
+            figures[f"{name}_reproj_error_rln_pct"] = float(edge_error(after, data[4]).mean() * 100)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.save({"model": model.cpu().state_dict(), "width": 32, "figures": figures}, out_dir / "rln.pt")
+    _plot_curve(curve, out_dir / "loss_curve.png")
+    (out_dir / "rln_metrics.json").write_text(json.dumps(figures, indent=2))
+    return figures
+
+
+def _plot_curve(curve: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(curve["train"], label="train")
+    if curve["test"]:
+        ax.plot(curve["test"], label="test")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("GIoU loss + edge error")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+STAGE = Stage(name="rln", fn=rln, params=RlnParams, inputs=("stereo", "depth", "boxes"), outputs=("boxes",),
+              optional_inputs=("model",))
+
+if __name__ == "__main__":
+    raise SystemExit(stage_main(STAGE))

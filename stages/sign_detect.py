@@ -1,0 +1,239 @@
+"""2D sign detections per frame: an external detector's file, or our small offline detector.
+
+The built-in detector is colour proposals (the saturated reds, blues and yellows of sign faces)
+scored by a tiny CNN (`SignClassifier`, ~90k weights) that we train on generated scenes with
+`roadhealth signs train-detector`; its weights ship in stages/weights/. A user's TorchScript
+detector (image tensor in, list of {boxes, scores, labels} out, as torchvision detectors return)
+can replace it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from stages.stereo_depth import select_frames
+from storage.kitti import KittiStereo, read_detections, write_detections
+from storage.stage import Stage, StageError, StageIO, stage_main
+
+CLASSES = ("background", "rectangle", "triangle", "circle", "octagon", "diamond")
+CROP = 32
+DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sign_detector.pt"
+_HSV_RANGES = (  # (h_lo, h_hi, s_min, v_min) for the sign colour families in OpenCV's 0..180 hue
+    (0, 10, 90, 60), (170, 180, 90, 60), (100, 130, 120, 50), (18, 35, 120, 100))
+
+
+@dataclass(frozen=True)
+class SignDetectParams:
+    min_score: float = 0.5
+    min_side_px: int = 5
+    max_side_frac: float = 0.5  # proposals larger than this fraction of the image height are dropped
+    nms_iou: float = 0.3
+    frames: str = ""
+    checkpoint: str = ""  # our classifier's weights or a TorchScript detector; empty = shipped weights
+
+
+class SignClassifier(nn.Module):
+    """Tiny CNN: a 32x32 crop around a proposal -> background or one of the sign shapes."""
+
+    def __init__(self, n_classes: int = len(CLASSES)):
+        super().__init__()
+        self.features = nn.Sequential(
+            nn.Conv2d(3, 16, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
+            nn.Conv2d(16, 32, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
+            nn.Conv2d(32, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2))
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(64 * 4 * 4, 64), nn.ReLU(), nn.Linear(64, n_classes))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(x))
+
+
+def colour_proposals(img: np.ndarray, p: SignDetectParams) -> np.ndarray:
+    """Boxes (n, 4) [u1 v1 u2 v2] of connected regions in sign colours."""
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    boxes = []
+    masks = [(h >= lo) & (h < hi) & (s >= smin) & (v >= vmin) for lo, hi, smin, vmin in _HSV_RANGES]
+    for m in (masks[0] | masks[1], masks[2], masks[3]):
+        m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        n, _, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        for x, y, w, hh, area in stats[1:]:
+            if min(w, hh) < p.min_side_px or max(w, hh) > p.max_side_frac * img.shape[0]:
+                continue
+            if not 0.33 <= w / hh <= 3.0 or area < 0.2 * w * hh:
+                continue
+            boxes.append([x - 0.5, y - 0.5, x + w - 0.5, y + hh - 0.5])
+    return np.array(boxes, dtype=np.float64).reshape(-1, 4)
+
+
+def crops(img: np.ndarray, boxes: np.ndarray, pad: float = 0.15) -> torch.Tensor:
+    """Normalised (n, 3, 32, 32) crops of the boxes, padded by a fraction of their size."""
+    out = np.zeros((len(boxes), CROP, CROP, 3), np.float32)
+    for i, (u1, v1, u2, v2) in enumerate(boxes):
+        du, dv = (u2 - u1) * pad, (v2 - v1) * pad
+        src = np.float32([[u1 - du, v1 - dv], [u2 + du, v1 - dv], [u1 - du, v2 + dv]])
+        dst = np.float32([[0, 0], [CROP, 0], [0, CROP]])
+        out[i] = cv2.warpAffine(img, cv2.getAffineTransform(src, dst), (CROP, CROP), flags=cv2.INTER_AREA,
+                                borderMode=cv2.BORDER_REPLICATE)
+    return torch.from_numpy(out / 255.0 - 0.5).permute(0, 3, 1, 2).contiguous()
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise IoU (n, m) of boxes [u1 v1 u2 v2]."""
+    a, b = np.asarray(a, float).reshape(-1, 4), np.asarray(b, float).reshape(-1, 4)
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=-1)
+    area = lambda x: np.prod(np.clip(x[:, 2:] - x[:, :2], 0, None), axis=-1)  # noqa: E731
+    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> list[int]:
+    keep: list[int] = []
+    for i in np.argsort(-scores):
+        if all(box_iou(boxes[i], boxes[j])[0, 0] <= iou for j in keep):
+            keep.append(int(i))
+    return keep
+
+
+def load_classifier(path: Path) -> SignClassifier:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        model = SignClassifier()
+        model.load_state_dict(state["model"] if "model" in state else state)
+    except (OSError, RuntimeError, KeyError, TypeError) as exc:
+        raise StageError(f"{path}: not SignClassifier weights ({type(exc).__name__})") from None
+    return model.eval()
+
+
+def detect_builtin(model: SignClassifier, img: np.ndarray, p: SignDetectParams) -> list[dict]:
+    boxes = colour_proposals(img, p)
+    if not len(boxes):
+        return []
+    with torch.no_grad():
+        prob = torch.softmax(model(crops(img, boxes)), 1).numpy()
+    score = 1.0 - prob[:, 0]
+    ok = np.flatnonzero(score >= p.min_score)
+    keep = [ok[i] for i in nms(boxes[ok], score[ok], p.nms_iou)]
+    return [{"u1": boxes[i, 0], "v1": boxes[i, 1], "u2": boxes[i, 2], "v2": boxes[i, 3],
+             "cls": CLASSES[1 + int(np.argmax(prob[i, 1:]))], "score": float(score[i])} for i in keep]
+
+
+def detect_torchscript(model, img: np.ndarray, p: SignDetectParams) -> list[dict]:
+    x = torch.from_numpy(img[..., ::-1].copy()).permute(2, 0, 1).float() / 255.0
+    with torch.no_grad():
+        out = model([x])
+    out = out[1] if isinstance(out, tuple) else out  # scripted torchvision detectors return (losses, dets)
+    det = out[0]
+    rows = []
+    for box, score, label in zip(det["boxes"].tolist(), det["scores"].tolist(), det["labels"].tolist()):
+        if score >= p.min_score:
+            rows.append({"u1": box[0], "v1": box[1], "u2": box[2], "v2": box[3], "cls": f"label{label}",
+                         "score": float(score)})
+    return rows
+
+
+def sign_detect(io: StageIO, params: SignDetectParams) -> None:
+    """Detections table (frame,u1,v1,u2,v2,cls,score): passthrough of a given file, else the built-in."""
+    ds = KittiStereo.open(io.input("stereo"))
+    frames = select_frames(ds, params.frames)
+    if "detections" in io.inputs:
+        rows = [r for r in read_detections(io.input("detections")) if r["frame"] in set(frames)]
+        rows = [{c: r[c] for c in ("frame", "u1", "v1", "u2", "v2", "cls", "score")} for r in rows]
+        io.metric("source", "file")
+    else:
+        path = Path(params.checkpoint) if params.checkpoint else DEFAULT_WEIGHTS
+        if not path.is_file():
+            raise StageError(f"{path}: no detector weights; train them with `roadhealth signs train-detector`")
+        scripted = None
+        try:
+            scripted = torch.jit.load(str(path), map_location="cpu")
+        except (RuntimeError, ValueError):
+            model = load_classifier(path)
+        rows = []
+        for frame in frames:
+            img = ds.image(frame, 2)
+            found = detect_torchscript(scripted, img, params) if scripted else detect_builtin(model, img, params)
+            rows.extend({"frame": frame, **r} for r in found)
+        io.metric("source", "torchscript" if scripted else "builtin")
+    for frame in frames:
+        boxes = [[r["u1"], r["v1"], r["u2"], r["v2"]] for r in rows if r["frame"] == frame]
+        if boxes:
+            io.rec.boxes2d(f"/signs/{frame}/boxes2d/detections", np.array(boxes),
+                           labels=[r["cls"] for r in rows if r["frame"] == frame])
+    write_detections(io.output("detections", "detections.parquet", kind="table"), rows)
+    io.metric("n_detections", len(rows))
+
+
+def detector_samples(scene_dir: Path, rng: np.random.Generator, p: SignDetectParams) -> tuple[torch.Tensor, np.ndarray]:
+    """Labelled crops from a generated scene folder: proposals, jittered truth boxes, random background."""
+    from storage.tables import read_rows
+
+    ds = KittiStereo.open(scene_dir)
+    truth = read_rows(scene_dir / "signs_truth.parquet")
+    xs, ys = [], []
+    for frame in ds.frames():
+        img = ds.image(frame, 2)
+        gt = [r for r in truth if r["frame"] == frame]
+        gt_boxes = np.array([[r["u1"], r["v1"], r["u2"], r["v2"]] for r in gt]).reshape(-1, 4)
+        gt_cls = np.array([CLASSES.index(r["cls"]) for r in gt], dtype=int)
+        props = colour_proposals(img, p)
+        hgt, wid = img.shape[:2]
+        sides = rng.uniform(8, 60, (6, 1))
+        corner = rng.uniform([0, 0], [wid - 60, hgt - 60], (6, 2))
+        jitter = np.repeat(gt_boxes, 3, 0)
+        size = np.tile(jitter[:, 2:] - jitter[:, :2], 2)
+        jitter = jitter + rng.uniform(-0.12, 0.12, jitter.shape) * size
+        boxes = np.concatenate([props, jitter, np.hstack([corner, corner + sides])])
+        iou = box_iou(boxes, gt_boxes) if len(gt_boxes) else np.zeros((len(boxes), 0))
+        best = iou.max(1) if iou.shape[1] else np.zeros(len(boxes))
+        label = np.where(best >= 0.5, gt_cls[iou.argmax(1)] if iou.shape[1] else 0, 0)
+        keep = (best >= 0.5) | (best < 0.3)
+        xs.append(crops(img, boxes[keep]))
+        ys.append(label[keep])
+    return torch.cat(xs), np.concatenate(ys)
+
+
+def train_detector(scene_dirs: list[Path], out: Path, epochs: int = 12, seed: int = 0) -> dict:
+    """Train the built-in detector's classifier on generated scenes; writes weights and returns figures."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    p = SignDetectParams()
+    parts = [detector_samples(d, rng, p) for d in scene_dirs]
+    x, y = torch.cat([a for a, _ in parts]), torch.from_numpy(np.concatenate([b for _, b in parts]))
+    perm = torch.randperm(len(x))
+    n_test = max(1, len(x) // 5)
+    test, train = perm[:n_test], perm[n_test:]
+    model = SignClassifier()
+    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+    counts = torch.bincount(y[train], minlength=len(CLASSES)).float().clamp(min=1)
+    loss_fn = nn.CrossEntropyLoss(weight=(counts.sum() / counts) ** 0.5)
+    for _ in range(epochs):
+        model.train()
+        for idx in train[torch.randperm(len(train))].split(64):
+            xb = x[idx]
+            if torch.rand(1).item() < 0.5:  # brightness jitter
+                xb = (xb + 0.5) * torch.empty(len(xb), 1, 1, 1).uniform_(0.6, 1.3) - 0.5
+            opt.zero_grad()
+            loss = loss_fn(model(xb), y[idx])
+            loss.backward()
+            opt.step()
+    model.eval()
+    with torch.no_grad():
+        pred = model(x[test]).argmax(1)
+    acc = float((pred == y[test]).float().mean())
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"model": model.state_dict(), "classes": CLASSES, "seed": seed, "epochs": epochs}, out)
+    return {"n_samples": len(x), "test_accuracy": acc, "weights": str(out), "bytes": out.stat().st_size}
+
+
+STAGE = Stage(name="sign_detect", fn=sign_detect, params=SignDetectParams, inputs=("stereo",),
+              outputs=("detections",), optional_inputs=("detections",))
+
+if __name__ == "__main__":
+    raise SystemExit(stage_main(STAGE))

@@ -1,0 +1,167 @@
+"""Geometric refinement of each sign's 3D box from the sign's own points.
+
+The points (stereo depth inside the mask, or LiDAR inside the 2D box) get a robust plane: RANSAC
+keeps off the pole and the background, then PCA on the inliers gives the plane from its two
+largest eigenvectors and the normal from the smallest. The angle between normal and the camera's
+optical axis (the report's eq. 5, theta = arccos |n . z|) sets the box's yaw; the box is then
+centred on the plane where the ray through the 2D box centre meets it, and its width and height
+shrink to the sign's extent: the rays through the tight 2D box's edges, cut by the plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.sign_geometry import BOX_KEYS, STEPS, backproject, box_columns, boxes_of
+from stages.sign_mask import load_masks
+from stages.sign_project import mask_depths
+from stages.stereo_depth import load_depth
+from storage.kitti import KittiStereo, StereoCalib
+from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.tables import read_rows, write_table
+
+
+@dataclass(frozen=True)
+class SignRefineParams:
+    source: str = "stereo"  # stereo | lidar
+    ransac_iters: int = 200
+    min_inlier_m: float = 0.04  # plane inlier threshold floor; stereo widens it with depth noise
+    disparity_noise_px: float = 0.3
+    min_points: int = 8
+    max_abs_yaw_deg: float = 75.0  # planes turned further than this from the camera are not trusted
+    seed: int = 0
+
+
+def fit_plane(points: np.ndarray, threshold: float, iters: int, rng: np.random.Generator
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """RANSAC then PCA: (centroid, unit normal, inlier mask), or None for degenerate point sets."""
+    n = len(points)
+    best = None
+    for _ in range(iters):
+        a, b, c = points[rng.choice(n, 3, replace=False)]
+        normal = np.cross(b - a, c - a)
+        norm = np.linalg.norm(normal)
+        if norm < 1e-9:
+            continue
+        inl = np.abs((points - a) @ (normal / norm)) <= threshold
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    if best is None or best.sum() < 3:
+        return None
+    centroid = points[best].mean(0)
+    _, s, vt = np.linalg.svd(points[best] - centroid, full_matrices=False)
+    if len(s) < 3 or s[1] < 1e-6 * max(s[0], 1e-12):
+        return None
+    normal = vt[2]
+    inl = np.abs((points - centroid) @ normal) <= threshold
+    return centroid, normal * (1 if normal[2] >= 0 else -1), inl
+
+
+def ray_plane(calib: StereoCalib, u, v, centroid: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """Where the left camera's rays through pixels (u, v) meet the plane, in the reference frame."""
+    origin = backproject(calib, 0.0 * np.asarray(u), 0.0 * np.asarray(v), 0.0 * np.asarray(u))  # camera centre
+    through = backproject(calib, u, v, np.ones_like(np.asarray(u, float)))
+    d = through - origin
+    t = ((centroid - origin) @ normal) / (d @ normal)
+    return origin + t[..., None] * d
+
+
+def refine_box(calib: StereoCalib, box2d, points: np.ndarray, threshold: float, p: SignRefineParams,
+               rng: np.random.Generator) -> tuple[np.ndarray, dict] | None:
+    """The box rotated, centred and sized on the sign's plane, and fit figures; None if the fit is unusable."""
+    if len(points) < p.min_points:
+        return None
+    fit = fit_plane(points, threshold, p.ransac_iters, rng)
+    if fit is None:
+        return None
+    centroid, normal, inl = fit
+    yaw = float(np.arctan2(normal[0], normal[2]))
+    if abs(np.degrees(yaw)) > p.max_abs_yaw_deg or abs(normal[1]) > 0.5:
+        return None
+    vertical = np.array([normal[0], 0.0, normal[2]]) / np.hypot(normal[0], normal[2])  # signs stand upright
+    u1, v1, u2, v2 = box2d
+    uc, vc = (u1 + u2) / 2, (v1 + v2) / 2
+    pts = ray_plane(calib, np.array([uc, u1, u2, uc, uc]), np.array([vc, vc, vc, v1, v2]), centroid, vertical)
+    centre = pts[0]
+    w, h = float(np.linalg.norm(pts[2] - pts[1])), float(np.linalg.norm(pts[4] - pts[3]))
+    theta = float(np.degrees(np.arccos(min(1.0, abs(normal[2])))))
+    return np.array([*centre, w, h, 0.0, yaw]), {"plane_angle_deg": theta, "n_points": int(len(points)),
+                                                 "n_inliers": int(inl.sum())}
+
+
+def lidar_points(calib: StereoCalib, scan: np.ndarray, box2d, z_hint: float) -> np.ndarray:
+    """LiDAR points (reference frame) that project inside the 2D box and lie near the expected depth."""
+    xyz = calib.velo_to_ref(scan[:, :3])
+    front = xyz[:, 2] > 0.5
+    xyz = xyz[front]
+    uvw = xyz @ calib.P2[:, :3].T + calib.P2[:, 3]
+    uv = uvw[:, :2] / uvw[:, 2:3]
+    u1, v1, u2, v2 = box2d
+    inside = (uv[:, 0] >= u1) & (uv[:, 0] <= u2) & (uv[:, 1] >= v1) & (uv[:, 1] <= v2)
+    near = np.abs(xyz[:, 2] - z_hint) <= max(2.0, 0.25 * z_hint)
+    return xyz[inside & near]
+
+
+def sign_refine(io: StageIO, params: SignRefineParams) -> None:
+    """Refined boxes (sign_boxes_refined.parquet): `refined_*` columns, and x..yaw set to the final box."""
+    if params.source not in ("stereo", "lidar"):
+        raise StageError(f"source must be stereo or lidar, got {params.source!r}")
+    ds = KittiStereo.open(io.input("stereo"))
+    rows = read_rows(io.input("boxes"))
+    prev = [s for s in STEPS[:-1] if rows and f"{s}_x" in rows[0]][-1:] or ["init"]
+    boxes_in = boxes_of(rows, f"{prev[0]}_") if rows else np.zeros((0, 7))
+    masks = load_masks(io.input("masks"))[1] if params.source == "stereo" else None
+    rng = np.random.default_rng(params.seed)
+    kept, out = 0, []
+    cache: dict = {}
+    for r, box in zip(rows, boxes_in):
+        frame = r["frame"]
+        calib = ds.calib(frame)
+        box2d = (r["u1"], r["v1"], r["u2"], r["v2"])
+        if params.source == "stereo":
+            if frame not in cache:
+                cache = {frame: load_depth(io.input("depth"), frame, calib)}
+            depth, valid = cache[frame]
+            z, uv, _ = mask_depths(depth, valid, *masks[r["det_index"]], 1, 200.0)
+            pts = backproject(calib, uv[:, 0], uv[:, 1], z)
+            sigma_z = box[2] ** 2 / (calib.fx * calib.baseline) * params.disparity_noise_px
+            threshold = max(params.min_inlier_m, 2.5 * sigma_z)
+        else:
+            if not ds.has_velodyne(frame):
+                raise StageError(f"source=lidar but frame {frame} has no velodyne/{frame}.bin")
+            pts = lidar_points(calib, ds.velodyne(frame), box2d, box[2])
+            threshold = params.min_inlier_m
+        refined = refine_box(calib, box2d, pts, threshold, params, rng)
+        row = dict(r)
+        if refined is None:
+            new_box, info = box, {"plane_angle_deg": float("nan"), "n_points": int(len(pts)), "n_inliers": 0}
+        else:
+            (new_box, info), kept = refined, kept + 1
+            new_box[5] = box[5]
+        row.update({"refine_source": params.source, "refined_ok": refined is not None, **info})
+        row.update({k: float(v[0]) for k, v in box_columns("refined_", new_box[None], calib.P2).items()})
+        row.update({k: float(new_box[i]) for i, k in enumerate(BOX_KEYS)})
+        out.append(row)
+    write_table(io.output("boxes", "sign_boxes_refined.parquet", kind="table"), out)
+    io.metric("n_refined", kept)
+    io.metric("n_kept_previous", len(out) - kept)
+    _record(io, out)
+
+
+def _record(io: StageIO, rows: list[dict]) -> None:
+    for frame in sorted({r["frame"] for r in rows}):
+        fr = [r for r in rows if r["frame"] == frame]
+        b = boxes_of(fr)
+        yaw_half = b[:, 6] / 2  # rotation about the camera y-axis as a quaternion (x, y, z, w)
+        quats = np.stack([np.zeros(len(b)), np.sin(yaw_half), np.zeros(len(b)), np.cos(yaw_half)], -1)
+        io.rec.boxes3d(f"/signs/{frame}/boxes3d", b[:, :3], b[:, 3:6] / 2, quaternions_xyzw=quats,
+                       labels=[r["cls"] for r in fr])
+
+
+STAGE = Stage(name="sign_refine", fn=sign_refine, params=SignRefineParams, inputs=("stereo", "boxes"),
+              outputs=("boxes",), optional_inputs=("depth", "masks"))
+
+if __name__ == "__main__":
+    raise SystemExit(stage_main(STAGE))
