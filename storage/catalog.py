@@ -66,7 +66,6 @@ MIGRATIONS: list[list[str]] = [
             SELECT t.track_id, p.*, s.route_id, s.survey_date
             FROM potholes p JOIN surveys s USING (survey_id)
             LEFT JOIN pothole_tracks t ON t.survey_id = p.survey_id AND t.pothole_id = p.pothole_id
-                                      AND t.run_id = p.run_id
             ORDER BY t.track_id, s.survey_date""",
         """CREATE VIEW pothole_growth AS
             SELECT track_id, route_id, survey_id, survey_date, pothole_id,
@@ -80,6 +79,38 @@ MIGRATIONS: list[list[str]] = [
             WINDOW w AS (PARTITION BY track_id ORDER BY survey_date)""",
     ],
 ]
+
+
+# Artifact kinds whose rows are indexed into a domain table: the current result per survey.
+DOMAIN_TABLES = {"potholes": "potholes", "sign_boxes": "sign_boxes"}
+# Rows that depend on a survey's domain rows and go stale when those are replaced.
+DEPENDENT_ROWS = {"potholes": ("pothole_tracks",)}
+
+
+def index_domain_rows(con: duckdb.DuckDBPyConnection, kind: str, survey_id: str, run_id: str,
+                      artifact_id: str, parquet_path: Path) -> int:
+    """Make `parquet_path` the survey's current rows of the domain table for `kind`.
+
+    Columns are matched by name; ones the file lacks stay NULL, so the table can grow new
+    columns without breaking older artifacts.
+    """
+    table = DOMAIN_TABLES[kind]
+    current = con.execute(f"SELECT DISTINCT artifact_id FROM {table} WHERE survey_id = ?", [survey_id]).fetchall()
+    if current == [(artifact_id,)]:
+        return 0
+    con.execute(f"DELETE FROM {table} WHERE survey_id = ?", [survey_id])
+    for dependent in DEPENDENT_ROWS.get(kind, ()):
+        con.execute(f"DELETE FROM {dependent} WHERE survey_id = ?", [survey_id])
+    table_cols = [r[0] for r in con.execute(
+        "SELECT column_name FROM information_schema.columns WHERE table_name = ? ORDER BY ordinal_position",
+        [table]).fetchall()]
+    file_cols = {r[0] for r in con.execute("DESCRIBE SELECT * FROM read_parquet(?)", [str(parquet_path)]).fetchall()}
+    data_cols = [c for c in table_cols if c not in ("survey_id", "run_id", "artifact_id") and c in file_cols]
+    select = ", ".join(f'"{c}"' for c in data_cols)
+    con.execute(f"INSERT INTO {table} (survey_id, run_id, artifact_id{', ' if select else ''}{select}) "
+                f"SELECT ?, ?, ?{', ' if select else ''}{select} FROM read_parquet(?)",
+                [survey_id, run_id, artifact_id, str(parquet_path)])
+    return con.execute(f"SELECT count(*) FROM {table} WHERE survey_id = ?", [survey_id]).fetchone()[0]
 
 
 class CatalogBusy(RuntimeError):

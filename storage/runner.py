@@ -24,7 +24,7 @@ from typing import Any
 
 from storage import provenance
 from storage.atomic import atomic_dir, sha256_file
-from storage.catalog import to_json
+from storage.catalog import DOMAIN_TABLES, index_domain_rows, to_json
 from storage.stage import NullRecorder, Stage, StageError, StageIO, canonical_json, params_dict
 from storage.store import Store, artifact_stats
 
@@ -194,6 +194,7 @@ class Session:
                     con.execute("INSERT INTO lineage VALUES (?, ?, ?, ?)", [art.artifact_id, in_id, in_name, run_id])
             con.execute("UPDATE runs SET status='ok', finished_at=?, seconds=?, metrics=?, warnings=? WHERE run_id=?",
                         [_now(), seconds, to_json(io.metrics), to_json(io.warnings), run_id])
+            self._index_domain(con, outputs, run_id)
         result = StageResult(stage.name, run_id, "ok", outputs, io.metrics, io.warnings, seconds)
         self.results.append(result)
         return result
@@ -257,11 +258,17 @@ class Session:
                  hit["run_id"], to_json(hit["metrics"]), to_json(hit["warnings"])])
             for name, art in hit["outputs"].items():
                 con.execute("INSERT INTO run_outputs VALUES (?, ?, ?)", [run_id, name, art.artifact_id])
+            self._index_domain(con, hit["outputs"], run_id)
         self.recorder.text("log", f"{stage.name}: cache hit, outputs of {hit['run_id']} reused "
                                   f"(its recording holds what that run logged)")
         result = StageResult(stage.name, run_id, "cached", hit["outputs"], hit["metrics"], hit["warnings"])
         self.results.append(result)
         return result
+
+    def _index_domain(self, con, outputs: dict[str, Artifact], run_id: str) -> None:
+        for art in outputs.values():
+            if art.kind in DOMAIN_TABLES and art.path.suffix == ".parquet":
+                index_domain_rows(con, art.kind, self.survey_id, run_id, art.artifact_id, art.path)
 
     # ------------------------------------------------------------------ bookkeeping
     def _mark_dead_runs(self) -> None:

@@ -127,3 +127,33 @@ def _safe_stats(path: Path):
         return artifact_stats(path)
     except Exception:  # an unreadable source is still a source; the stage reports what is wrong with it
         return path.suffix.lower().lstrip(".") or "bin", path.stat().st_size, None, None
+
+
+def record_pothole_tracks(store: Store, previous_survey: str, current_survey: str, run_id: str,
+                          matches: list[dict]) -> dict[str, str]:
+    """Give each current pothole a track id: its predecessor's track if matched, a new one if not.
+
+    Tracks of the previous survey are created on first use, so the first survey of a route
+    needs no comparison of its own. Returns current pothole id -> track id.
+    """
+    with store.catalog.write() as con:
+        prev_tracks = dict(con.execute("SELECT pothole_id, track_id FROM pothole_tracks WHERE survey_id = ?",
+                                       [previous_survey]).fetchall())
+        if not prev_tracks:
+            for (pid,) in con.execute("SELECT pothole_id FROM potholes WHERE survey_id = ?", [previous_survey]).fetchall():
+                prev_tracks[pid] = f"{previous_survey}:{pid}"
+                con.execute("INSERT INTO pothole_tracks VALUES (?, ?, ?, ?, NULL, NULL, NULL)",
+                            [prev_tracks[pid], previous_survey, pid, run_id])
+        con.execute("DELETE FROM pothole_tracks WHERE survey_id = ?", [current_survey])
+        assigned = {}
+        for m in matches:
+            pid = m.get("pothole_id")
+            if pid is None:
+                continue
+            prev_pid = m.get("previous_pothole_id")
+            track = prev_tracks.get(prev_pid) if prev_pid is not None else None
+            assigned[pid] = track or f"{current_survey}:{pid}"
+            con.execute("INSERT INTO pothole_tracks VALUES (?, ?, ?, ?, ?, ?, ?)",
+                        [assigned[pid], current_survey, pid, run_id, m.get("distance_m"),
+                         previous_survey if prev_pid is not None else None, prev_pid])
+    return assigned
