@@ -54,7 +54,7 @@ def cmd_sql(args) -> int:
     import duckdb
 
     try:
-        cols, rows = _catalog(args.store).query(args.query)
+        cols, rows = _catalog(args.store).query(args.query, spatial=True)
     except duckdb.Error as exc:
         raise StageError(f"SQL: {str(exc).splitlines()[0]}") from None
     if args.csv:

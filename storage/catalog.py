@@ -192,11 +192,13 @@ class Catalog:
                 con.close()
 
     @contextlib.contextmanager
-    def read(self) -> Iterator[duckdb.DuckDBPyConnection]:
+    def read(self, spatial: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A read-only connection; `spatial` loads ST_* functions (0.5 s, so only for user queries)."""
         with self._locked(exclusive=False):
             con = duckdb.connect(str(self.path), read_only=True)
             try:
-                load_spatial(con)
+                if spatial:
+                    load_spatial(con)
                 yield con
             finally:
                 con.close()
@@ -223,8 +225,8 @@ class Catalog:
                 con.execute("INSERT INTO schema_version VALUES (?, current_timestamp)", [version + 1])
             return SCHEMA_VERSION
 
-    def query(self, sql: str, params: list | None = None) -> tuple[list[str], list[tuple]]:
-        with self.read() as con:
+    def query(self, sql: str, params: list | None = None, spatial: bool = False) -> tuple[list[str], list[tuple]]:
+        with self.read(spatial=spatial) as con:
             cur = con.execute(sql, params or [])
             cols = [d[0] for d in cur.description] if cur.description else []
             return cols, cur.fetchall()

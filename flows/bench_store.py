@@ -1,0 +1,61 @@
+"""Platform overheads: what the runner, catalog and recording cost per stage run."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flows.store_cmds import format_table
+from stages import pointcloud_import
+from storage.pointcloud import Cloud, write_las
+from storage.runner import Session
+from storage.stage import run_plain
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _cloud(path: Path, n: int) -> Path:
+    rng = np.random.default_rng(0)
+    xyz = np.c_[rng.uniform(0, 60, n), rng.uniform(0, 7, n), rng.normal(0, 0.003, n)]
+    return write_las(path, Cloud(xyz=xyz, rgb=rng.integers(0, 255, (n, 3))))
+
+
+def main() -> None:
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for n in (100_000, 1_000_000):
+            src = _cloud(tmp / f"c{n}.laz", n)
+            t0 = time.perf_counter()
+            run_plain(pointcloud_import.STAGE, pointcloud_import.ImportParams(), {"source": src}, tmp / f"plain{n}")
+            plain = time.perf_counter() - t0
+            store = tmp / f"store{n}"
+            t0 = time.perf_counter()
+            with Session.open(store, survey_id="bench") as s:
+                s.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(), {"source": src})
+            first = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            with Session.open(store, survey_id="bench") as s:
+                hit = s.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(), {"source": src})
+            cached = time.perf_counter() - t0
+            rows.append((f"import {n:,} pts", f"{plain:.2f}", f"{first:.2f}", f"{first - plain:.2f}",
+                         f"{cached:.3f}", hit.status))
+        store = tmp / "store_writers"
+        srcs = [_cloud(tmp / f"w{i}.laz", 50_000) for i in range(4)]
+        t0 = time.perf_counter()
+        procs = [subprocess.Popen([sys.executable, "-m", "flows.cli", "--store", str(store), "import", str(p),
+                                   "--survey", f"w{i}"], cwd=ROOT, stdout=subprocess.DEVNULL)
+                 for i, p in enumerate(srcs)]
+        codes = [p.wait() for p in procs]
+        writers = time.perf_counter() - t0
+    print(format_table(["case", "plain_s", "through_store_s", "overhead_s", "cache_hit_s", "second_run"], rows))
+    print(f"\n4 concurrent CLI writers into one store: {writers:.1f} s wall, exit codes {codes}")
+
+
+if __name__ == "__main__":
+    main()
