@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from storage import provenance
-from storage.atomic import atomic_dir, sha256_file
+from storage.atomic import atomic_dir, sha256_path
 from storage.catalog import DOMAIN_TABLES, index_domain_rows, to_json
 from storage.stage import NullRecorder, Stage, StageError, StageIO, canonical_json, params_dict
 from storage.store import Store, artifact_stats
@@ -166,7 +166,7 @@ class Session:
                 if absent:
                     raise StageError(f"{stage.name}: did not write output(s) {', '.join(absent)}")
                 rel_outputs = {n: p.relative_to(tmp) for n, p in io.outputs.items()}
-                hashes = {n: sha256_file(p) for n, p in io.outputs.items()}
+                hashes = {n: sha256_path(p) for n, p in io.outputs.items()}
                 stats = {n: artifact_stats(p) for n, p in io.outputs.items()}
         except BaseException as exc:
             seconds = time.perf_counter() - t0
@@ -236,7 +236,7 @@ class Session:
         outputs = {}
         for r in mine:
             path = self.store.root / r["path"]
-            if not path.exists() or path.stat().st_size != r["bytes"]:
+            if not path.exists() or artifact_stats(path)[1] != r["bytes"]:
                 return None  # artifact lost or damaged on disk: recompute
             outputs[r["name"]] = Artifact(r["artifact_id"], path, r["kind"], r["name"])
         return {"run_id": run_id, "outputs": outputs, "metrics": json.loads(mine[0]["metrics"] or "{}"),

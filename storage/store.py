@@ -11,7 +11,7 @@ import os
 import re
 from pathlib import Path
 
-from storage.atomic import sha256_file
+from storage.atomic import sha256_file, sha256_path
 from storage.catalog import Catalog, to_json
 
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
@@ -25,6 +25,8 @@ def check_id(kind: str, value: str) -> str:
 
 def artifact_stats(path: Path) -> tuple[str, int, int | None, int | None]:
     """(format, bytes, n_rows, n_points) read cheaply from headers."""
+    if path.is_dir():
+        return "dir", sum(f.stat().st_size for f in path.rglob("*") if f.is_file()), None, None
     suffix = path.suffix.lower().lstrip(".")
     n_rows = n_points = None
     if suffix == "parquet":
@@ -91,9 +93,7 @@ class Store:
         path = Path(path)
         if not path.exists():
             raise ValueError(f"input {name}: {path}: no such file")
-        if path.is_dir():
-            return self._register_external_dir(path, survey_id, name)
-        sha = sha256_file(path)
+        sha = sha256_path(path)
         fmt, nbytes, n_rows, n_points = _safe_stats(path)
         with self.catalog.write() as con:
             con.execute("""INSERT INTO artifacts (artifact_id, run_id, survey_id, stage, name, kind, path, format,
@@ -101,26 +101,6 @@ class Store:
                            ON CONFLICT DO NOTHING""",
                         [sha, survey_id, name, str(path.resolve()), fmt, nbytes, n_rows, n_points])
         return Artifact(sha, path.resolve(), "source", name)
-
-    def _register_external_dir(self, path: Path, survey_id: str, name: str):
-        """A folder input (e.g. frames) is hashed as the sorted list of its files' names and hashes."""
-        import hashlib
-
-        from storage.runner import Artifact
-
-        h = hashlib.sha256()
-        total = 0
-        for f in sorted(p for p in path.rglob("*") if p.is_file()):
-            h.update(str(f.relative_to(path)).encode())
-            h.update(sha256_file(f).encode())
-            total += f.stat().st_size
-        sha = h.hexdigest()
-        with self.catalog.write() as con:
-            con.execute("""INSERT INTO artifacts (artifact_id, run_id, survey_id, stage, name, kind, path, format,
-                           bytes, external) VALUES (?, NULL, ?, 'source', ?, 'source', ?, 'dir', ?, true)
-                           ON CONFLICT DO NOTHING""", [sha, survey_id, name, str(path.resolve()), total])
-        return Artifact(sha, path.resolve(), "source", name)
-
 
 def _safe_stats(path: Path):
     try:
