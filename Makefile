@@ -6,7 +6,7 @@ STORE ?= $(or $(ROADHEALTH_STORE),store)
 SURVEY ?= demo
 RH := $(PY) -m flows.cli --store $(STORE)
 
-.PHONY: setup test lint demo bench clean-store potholes import
+.PHONY: setup test lint demo bench clean-store potholes FORCE
 
 setup: $(VENV_STAMP)
 
@@ -38,12 +38,43 @@ bench: setup
 clean-store:
 	rm -rf $(STORE)
 
-# --- per-stage file targets for one survey: Make reruns what is stale, the runner skips what is cached ---
-SURVEY_DIR := $(STORE)/surveys/$(SURVEY)
+# --- per-stage file targets for one survey ------------------------------------------------------
+# make potholes INPUT=road.laz SURVEY=s1 STORE=store [PARAMS_clean="-p std_ratio=2.5" ...]
+# Each stage's .out file lists its output artifacts; Make reruns a stage when its inputs' .out files
+# or its PARAMS_<stage> change, and the runner itself skips any stage whose cache key is unchanged.
+MK := $(STORE)/make/$(SURVEY)
 INPUT ?=
+out_of = $$(awk -F'\t' '$$1=="$(2)"{print $$2}' $(MK)/$(1).out)
 
-import: $(SURVEY_DIR)/.stamp_import
-$(SURVEY_DIR)/.stamp_import: $(INPUT)
-	@test -n "$(INPUT)" || (echo "usage: make import INPUT=cloud.laz SURVEY=id STORE=dir" >&2; exit 2)
-	$(RH) import $(INPUT) --survey $(SURVEY)
-	@mkdir -p $(SURVEY_DIR) && touch $@
+define run_stage
+	@mkdir -p $(MK)
+	$(PY) -m stages.$(1) --store $(STORE) --survey $(SURVEY) $(2) $(PARAMS_$(1)) > $@.part && mv $@.part $@
+	@cat $@
+endef
+
+$(MK)/params.%: FORCE
+	@mkdir -p $(MK); echo '$(PARAMS_$*)' | cmp -s - $@ || echo '$(PARAMS_$*)' > $@
+
+$(MK)/pointcloud_import.out: $(INPUT) $(MK)/params.pointcloud_import | setup
+	@test -n "$(INPUT)" || (echo "usage: make potholes INPUT=cloud.laz SURVEY=id STORE=dir" >&2; exit 2)
+	$(call run_stage,pointcloud_import,--source $(INPUT))
+$(MK)/clean.out: $(MK)/pointcloud_import.out $(MK)/params.clean
+	$(call run_stage,clean,--cloud $(call out_of,pointcloud_import,cloud))
+$(MK)/level.out: $(MK)/clean.out $(MK)/params.level
+	$(call run_stage,level,--cloud $(call out_of,clean,cloud))
+$(MK)/road_isolate.out: $(MK)/clean.out $(MK)/level.out $(MK)/params.road_isolate
+	$(call run_stage,road_isolate,--cloud $(call out_of,clean,cloud) --transform $(call out_of,level,transform))
+ROAD = --cloud $(call out_of,road_isolate,cloud) --transform $(call out_of,level,transform)
+$(MK)/tiles.out: $(MK)/road_isolate.out $(MK)/params.tiles
+	$(call run_stage,tiles,$(ROAD))
+$(MK)/plane_fit.out: $(MK)/tiles.out $(MK)/params.plane_fit
+	$(call run_stage,plane_fit,$(ROAD) --tiles $(call out_of,tiles,tiles))
+$(MK)/pothole_detect.out: $(MK)/plane_fit.out $(MK)/params.pothole_detect
+	$(call run_stage,pothole_detect,$(ROAD) --tiles $(call out_of,tiles,tiles) --planes $(call out_of,plane_fit,planes))
+$(MK)/heatmap.out: $(MK)/pothole_detect.out $(MK)/params.heatmap
+	$(call run_stage,heatmap,--grid $(call out_of,pothole_detect,grid) --potholes $(call out_of,pothole_detect,potholes))
+
+potholes: $(MK)/heatmap.out
+	@echo "potholes: $$(awk -F'\t' '$$1=="potholes"{print $$2}' $(MK)/pothole_detect.out)"
+
+FORCE:
