@@ -12,6 +12,7 @@ from pathlib import Path
 FLOW_MODULES = (
     "flows.potholes",
     "flows.store_cmds",
+    "flows.compare",
     "flows.signs",
 )
 
