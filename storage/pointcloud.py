@@ -63,7 +63,7 @@ def _las_scale(xyz: np.ndarray) -> float:
     """Finest power-of-ten scale (<= 0.1 mm for metric clouds) that keeps int32 coordinates in range."""
     if len(xyz) == 0:
         return 1e-4
-    extent = float(np.max(np.ptp(xyz, axis=0))) if len(xyz) > 1 else 1.0
+    extent = float(np.max(xyz.max(axis=0) - np.floor(xyz.min(axis=0)))) if len(xyz) > 1 else 1.0  # from the offset
     needed = max(extent, 1e-6) / 2.0e9
     return min(1e-4, 10.0 ** math.ceil(math.log10(needed)))
 
