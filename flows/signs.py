@@ -4,6 +4,7 @@
     roadhealth signs synth --out DIR [--frames N] [--seed S] [--lidar] [--backgrounds KITTI_DIR]
     roadhealth signs train-rln --out DIR [--scenes N] [--frames N] [--epochs E]
     roadhealth signs train-detector [--out FILE] [--scenes N]
+    roadhealth signs train-depth --out FILE [--scenes N] [--epochs E]
 
 stereo_depth -> sign_detect -> sign_mask -> sign_project -> rln -> sign_refine [-> sign_eval], each
 a stage run through a Session (cached, recorded and indexed with --store; a throwaway workspace without).
@@ -15,7 +16,6 @@ import argparse
 import shutil
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -34,12 +34,13 @@ STEP_COLOURS = {"gt": (255, 255, 255), "init": (255, 120, 0), "rln": (0, 220, 25
 
 
 def init_boxes(session: Session, data: Path, detections: Path | None = None, frames: str = "",
-               detect: sign_detect.SignDetectParams | None = None) -> dict[str, Artifact]:
+               depth_model: Path | None = None) -> dict[str, Artifact]:
     """Depth, detections, masks and the initial 3D boxes of one stereo folder."""
+    depth_in = {"stereo": data, **({"model": depth_model} if depth_model else {})}
     out = {"depth": session.run(stereo_depth.STAGE, stereo_depth.StereoDepthParams(frames=frames),
-                                {"stereo": data}).outputs["depth"]}
+                                depth_in).outputs["depth"]}
     det_in = {"stereo": data, **({"detections": detections} if detections else {})}
-    out["detections"] = session.run(sign_detect.STAGE, replace(detect or sign_detect.SignDetectParams(), frames=frames),
+    out["detections"] = session.run(sign_detect.STAGE, sign_detect.SignDetectParams(frames=frames),
                                     det_in).outputs["detections"]
     out["masks"] = session.run(sign_mask.STAGE, sign_mask.SignMaskParams(),
                                {"stereo": data, "detections": out["detections"]}).outputs["masks"]
@@ -49,9 +50,10 @@ def init_boxes(session: Session, data: Path, detections: Path | None = None, fra
 
 
 def run_signs(session: Session, data: Path, detections: Path | None = None, gt: Path | None = None,
-              lidar: bool = False, rln_model: Path | None = None, frames: str = "") -> dict[str, Artifact]:
+              lidar: bool = False, rln_model: Path | None = None, frames: str = "",
+              depth_model: Path | None = None) -> dict[str, Artifact]:
     """The whole sign flow on one stereo folder; returns the artifacts by name."""
-    out = init_boxes(session, data, detections, frames)
+    out = init_boxes(session, data, detections, frames, depth_model)
     model = rln_model if rln_model is not None else rln.DEFAULT_WEIGHTS
     rln_in = {"stereo": data, "depth": out["depth"], "boxes": out["init"],
               **({"model": model} if model.is_file() else {})}
@@ -110,7 +112,7 @@ def cmd_run(args) -> int:
     with Session.open(store, survey_id=survey, flow="signs", survey_meta={"source_path": str(data)},
                       args={"data": str(data), "detections": str(args.detections), "gt": str(args.gt),
                             "lidar": args.lidar}) as session:
-        arts = run_signs(session, data, args.detections, args.gt, args.lidar, args.rln, args.frames)
+        arts = run_signs(session, data, args.detections, args.gt, args.lidar, args.rln, args.frames, args.depth_model)
         args.out.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(arts["boxes"].path, args.out / "sign_boxes.parquet")
         if "eval" in arts:
@@ -194,6 +196,21 @@ def cmd_train_detector(args) -> int:
     return 0
 
 
+def cmd_train_depth(args) -> int:
+    from stages.depth_net import train_depth_net
+
+    torch.set_num_threads(min(2, torch.get_num_threads()))
+    work = Path(tempfile.mkdtemp(prefix="depth-scenes-"))
+    try:
+        dirs = generate(work, args.scenes, args.frames, args.seed)
+        figures = train_depth_net(dirs, args.out, epochs=args.epochs, seed=args.seed)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"depth net: {figures['n_frames']} frames, {figures['epochs']} epochs in {figures['seconds']:.0f} s, "
+          f"smooth-L1 {figures['loss_first']:.3f} -> {figures['loss_last']:.3f}; wrote {args.out}")
+    return 0
+
+
 def cmd_synth(args) -> int:
     t0 = time.perf_counter()
     params = SignSceneParams(n_frames=args.frames, seed=args.seed, lidar=args.lidar, backgrounds=args.backgrounds,
@@ -215,6 +232,8 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     run.add_argument("--gt", type=Path, default=None, help="ground truth (same formats, or signs_truth.parquet)")
     run.add_argument("--lidar", action="store_true", help="refine on velodyne/ points instead of stereo")
     run.add_argument("--rln", type=Path, default=None, help="RLN checkpoint (default: the shipped weights)")
+    run.add_argument("--depth-model", type=Path, default=None,
+                     help="learned depth net checkpoint (from train-depth) instead of SGBM")
     run.add_argument("--frames", default="", help="comma-separated frame names (default: all)")
     run.add_argument("--survey", default=None, help="survey id (default: signs-<folder name>)")
     run.add_argument("--store", dest="signs_store", type=Path, default=None, help="run through this store")
@@ -251,7 +270,15 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     det.add_argument("--seed", type=int, default=500)
     det.add_argument("--backgrounds", default="")
     det.set_defaults(func=cmd_train_detector)
-    return {"run": run, "synth": synth, "train-rln": train, "train-detector": det}
+    depth = argparse.ArgumentParser(prog="roadhealth signs train-depth",
+                                    description="train the learned stereo depth net (stereo_depth checkpoint=...)")
+    depth.add_argument("--out", type=Path, required=True, help="checkpoint file to write")
+    depth.add_argument("--scenes", type=int, default=3)
+    depth.add_argument("--frames", type=int, default=8)
+    depth.add_argument("--epochs", type=int, default=10)
+    depth.add_argument("--seed", type=int, default=700)
+    depth.set_defaults(func=cmd_train_depth)
+    return {"run": run, "synth": synth, "train-rln": train, "train-detector": det, "train-depth": depth}
 
 
 def cmd_signs(args) -> int:
@@ -272,7 +299,7 @@ def register(subparsers) -> None:
                                             "train-detector", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter, add_help=False)
     p.add_argument("-h", "--help", action=_Help, nargs=0, help="show this help and exit")
-    p.add_argument("signs_args", nargs=argparse.REMAINDER, metavar="DATA_DIR|synth|train-rln|train-detector ...")
+    p.add_argument("signs_args", nargs=argparse.REMAINDER, metavar="DATA_DIR|synth|train-rln|train-detector|train-depth ...")
     p.set_defaults(func=cmd_signs)
 
 
@@ -282,7 +309,7 @@ class _Help(argparse.Action):
     def __call__(self, parser, namespace, values, option_string=None):
         parsers = _sub_parsers()
         parsers["run"].print_help()
-        for name in ("synth", "train-rln", "train-detector"):
+        for name in ("synth", "train-rln", "train-detector", "train-depth"):
             print()
             parsers[name].print_usage()
         parser.exit()

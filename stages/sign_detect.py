@@ -150,11 +150,14 @@ def sign_detect(io: StageIO, params: SignDetectParams) -> None:
         path = Path(params.checkpoint) if params.checkpoint else DEFAULT_WEIGHTS
         if not path.is_file():
             raise StageError(f"{path}: no detector weights; train them with `roadhealth signs train-detector`")
-        scripted = None
+        scripted = model = None
         try:
-            scripted = torch.jit.load(str(path), map_location="cpu")
-        except (RuntimeError, ValueError):
             model = load_classifier(path)
+        except StageError:
+            try:
+                scripted = torch.jit.load(str(path), map_location="cpu")
+            except (RuntimeError, ValueError):
+                raise StageError(f"{path}: neither SignClassifier weights nor a TorchScript detector") from None
         rows = []
         for frame in frames:
             img = ds.image(frame, 2)

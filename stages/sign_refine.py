@@ -1,8 +1,10 @@
 """Geometric refinement of each sign's 3D box from the sign's own points.
 
-The points (stereo depth inside the mask, or LiDAR inside the 2D box) get a robust plane: RANSAC
-keeps off the pole and the background, then PCA on the inliers gives the plane from its two
-largest eigenvectors and the normal from the smallest. The angle between normal and the camera's
+The points (stereo inside the mask, or LiDAR inside the 2D box) get a robust plane: RANSAC keeps
+off the pole and the background, then PCA on the inliers gives the plane from its two largest
+eigenvectors and the normal from the smallest. Stereo points are fitted as (u, v, disparity):
+a 3D plane is a plane there too, and disparity noise is the same at every pixel while depth noise
+grows with z squared, so the fit is far better conditioned; the plane then maps back to 3D. The angle between normal and the camera's
 optical axis (the report's eq. 5, theta = arccos |n . z|) sets the box's yaw; the box is then
 centred on the plane where the ray through the 2D box centre meets it, and its width and height
 shrink to the sign's extent: the rays through the tight 2D box's edges, cut by the plane.
@@ -27,10 +29,10 @@ from storage.tables import read_rows, write_table
 class SignRefineParams:
     source: str = "stereo"  # stereo | lidar
     ransac_iters: int = 200
-    min_inlier_m: float = 0.04  # plane inlier threshold floor; stereo widens it with depth noise
-    disparity_noise_px: float = 0.3
+    lidar_inlier_m: float = 0.05  # LiDAR plane inlier threshold
+    stereo_inlier_px: float = 0.5  # stereo plane inlier threshold in disparity
     min_points: int = 8
-    max_abs_yaw_deg: float = 75.0  # planes turned further than this from the camera are not trusted
+    max_abs_yaw_deg: float = 50.0  # planes turned further than this from the camera are not trusted
     seed: int = 0
 
 
@@ -68,15 +70,32 @@ def ray_plane(calib: StereoCalib, u, v, centroid: np.ndarray, normal: np.ndarray
     return origin + t[..., None] * d
 
 
+def uvd_plane_to_3d(calib: StereoCalib, centroid: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A plane fitted in (u, v, disparity) as a point and unit normal in the reference frame."""
+    a, b = -normal[0] / normal[2], -normal[1] / normal[2]  # d = a u + b v + c
+    c = centroid[2] - a * centroid[0] - b * centroid[1]
+    n3 = np.array([a * calib.fx, b * calib.fy, a * calib.cx + b * calib.cy + c])
+    n3 /= np.linalg.norm(n3)
+    point = backproject(calib, centroid[0], centroid[1], calib.fx * calib.baseline / centroid[2])
+    return point, n3 * (1 if n3[2] >= 0 else -1)
+
+
 def refine_box(calib: StereoCalib, box2d, points: np.ndarray, threshold: float, p: SignRefineParams,
-               rng: np.random.Generator) -> tuple[np.ndarray, dict] | None:
-    """The box rotated, centred and sized on the sign's plane, and fit figures; None if the fit is unusable."""
+               rng: np.random.Generator, uvd: bool) -> tuple[np.ndarray, dict] | None:
+    """The box rotated, centred and sized on the sign's plane, and fit figures; None if the fit is unusable.
+
+    `points` are 3D (LiDAR) or (u, v, disparity) rows (stereo, `uvd`).
+    """
     if len(points) < p.min_points:
         return None
     fit = fit_plane(points, threshold, p.ransac_iters, rng)
     if fit is None:
         return None
     centroid, normal, inl = fit
+    if uvd:
+        if abs(normal[2]) < 1e-6:
+            return None
+        centroid, normal = uvd_plane_to_3d(calib, centroid, normal)
     yaw = float(np.arctan2(normal[0], normal[2]))
     if abs(np.degrees(yaw)) > p.max_abs_yaw_deg or abs(normal[1]) > 0.5:
         return None
@@ -91,17 +110,22 @@ def refine_box(calib: StereoCalib, box2d, points: np.ndarray, threshold: float, 
                                                  "n_inliers": int(inl.sum())}
 
 
-def lidar_points(calib: StereoCalib, scan: np.ndarray, box2d, z_hint: float) -> np.ndarray:
-    """LiDAR points (reference frame) that project inside the 2D box and lie near the expected depth."""
+def lidar_points(calib: StereoCalib, scan: np.ndarray, box2d) -> np.ndarray:
+    """LiDAR points (reference frame) that project inside the 2D box, front-most depth cluster only.
+
+    The sign is the nearest surface inside its box (background shows through the corners of round
+    and triangular plates, the pole is behind), so stereo's depth guess is not needed here.
+    """
     xyz = calib.velo_to_ref(scan[:, :3])
-    front = xyz[:, 2] > 0.5
-    xyz = xyz[front]
+    xyz = xyz[xyz[:, 2] > 0.5]
     uvw = xyz @ calib.P2[:, :3].T + calib.P2[:, 3]
     uv = uvw[:, :2] / uvw[:, 2:3]
     u1, v1, u2, v2 = box2d
-    inside = (uv[:, 0] >= u1) & (uv[:, 0] <= u2) & (uv[:, 1] >= v1) & (uv[:, 1] <= v2)
-    near = np.abs(xyz[:, 2] - z_hint) <= max(2.0, 0.25 * z_hint)
-    return xyz[inside & near]
+    xyz = xyz[(uv[:, 0] >= u1) & (uv[:, 0] <= u2) & (uv[:, 1] >= v1) & (uv[:, 1] <= v2)]
+    if not len(xyz):
+        return xyz
+    front = np.percentile(xyz[:, 2], 10)
+    return xyz[(xyz[:, 2] >= front - 0.5) & (xyz[:, 2] <= front + 1.5)]
 
 
 def sign_refine(io: StageIO, params: SignRefineParams) -> None:
@@ -125,15 +149,14 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
                 cache = {frame: load_depth(io.input("depth"), frame, calib)}
             depth, valid = cache[frame]
             z, uv, _ = mask_depths(depth, valid, *masks[r["det_index"]], 1, 200.0)
-            pts = backproject(calib, uv[:, 0], uv[:, 1], z)
-            sigma_z = box[2] ** 2 / (calib.fx * calib.baseline) * params.disparity_noise_px
-            threshold = max(params.min_inlier_m, 2.5 * sigma_z)
+            pts = np.column_stack([uv, calib.fx * calib.baseline / z]) if z.size else np.zeros((0, 3))
+            threshold = params.stereo_inlier_px
         else:
             if not ds.has_velodyne(frame):
                 raise StageError(f"source=lidar but frame {frame} has no velodyne/{frame}.bin")
-            pts = lidar_points(calib, ds.velodyne(frame), box2d, box[2])
-            threshold = params.min_inlier_m
-        refined = refine_box(calib, box2d, pts, threshold, params, rng)
+            pts = lidar_points(calib, ds.velodyne(frame), box2d)
+            threshold = params.lidar_inlier_m
+        refined = refine_box(calib, box2d, pts, threshold, params, rng, uvd=params.source == "stereo")
         row = dict(r)
         if refined is None:
             new_box, info = box, {"plane_angle_deg": float("nan"), "n_points": int(len(pts)), "n_inliers": 0}

@@ -3,7 +3,7 @@
 SGBM (OpenCV) gives sub-pixel disparity; a left-right consistency check drops occluded and
 mismatched pixels, and holes are filled row-wise from the farther neighbour so later stages can
 still sample every pixel while knowing which ones were measured (`valid`). Depth = fx*B/disparity
-with fx and B from P2/P3. A user's checkpoint of `CostVolumeDepthNet` replaces SGBM when given.
+with fx and B from P2/P3. A `CostVolumeDepthNet` checkpoint (optional input `model`) replaces SGBM when given.
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ class StereoDepthParams:
     lr_max_diff: float = 1.0  # left-right check tolerance in pixels
     fill_holes: bool = True
     frames: str = ""  # comma-separated frame names; empty = all
-    checkpoint: str = ""  # learned CostVolumeDepthNet weights (torch); empty = SGBM
 
 
 def select_frames(ds: KittiStereo, frames: str) -> list[str]:
@@ -50,8 +49,13 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, p: StereoDepthParams) ->
     sgbm = cv2.StereoSGBM.create(minDisparity=0, numDisparities=p.num_disparities, blockSize=bs,
                                  P1=8 * bs * bs, P2=32 * bs * bs, disp12MaxDiff=-1, uniquenessRatio=p.uniqueness,
                                  speckleWindowSize=100, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-    disp_l = sgbm.compute(gl, gr).astype(np.float32) / 16.0
-    disp_r = sgbm.compute(gr[:, ::-1].copy(), gl[:, ::-1].copy())[:, ::-1].astype(np.float32) / 16.0
+    # pad so pixels near the image edges get the full disparity range (SGBM leaves the first
+    # num_disparities columns empty otherwise); the pad is cut off again
+    pad = p.num_disparities
+    padded = [cv2.copyMakeBorder(g, 0, 0, pad, 0, cv2.BORDER_REPLICATE) for g in (gl, gr)]
+    disp_l = sgbm.compute(*padded)[:, pad:].astype(np.float32) / 16.0
+    flipped = [cv2.copyMakeBorder(g[:, ::-1], 0, 0, pad, 0, cv2.BORDER_REPLICATE) for g in (gr, gl)]
+    disp_r = sgbm.compute(*flipped)[:, pad:][:, ::-1].astype(np.float32) / 16.0
     h, w = disp_l.shape
     cols = np.arange(w)[None, :] - np.round(disp_l).astype(int)
     inside = (cols >= 0) & (disp_l > 0)
@@ -92,10 +96,10 @@ def stereo_depth(io: StageIO, params: StereoDepthParams) -> None:
     """Dense left-camera disparity for every selected frame (SGBM + LR check + hole filling, or a net)."""
     ds = KittiStereo.open(io.input("stereo"))
     net = None
-    if params.checkpoint:
+    if "model" in io.inputs:  # a learned CostVolumeDepthNet checkpoint instead of SGBM
         from stages.depth_net import load_depth_net
 
-        net = load_depth_net(Path(params.checkpoint))
+        net = load_depth_net(io.input("model"))
     arrays: dict[str, np.ndarray] = {}
     valid_frac = []
     for frame in select_frames(ds, params.frames):
@@ -122,7 +126,8 @@ def stereo_depth(io: StageIO, params: StereoDepthParams) -> None:
     io.metric("valid_fraction", float(np.mean(valid_frac)) if valid_frac else 0.0)
 
 
-STAGE = Stage(name="stereo_depth", fn=stereo_depth, params=StereoDepthParams, inputs=("stereo",), outputs=("depth",))
+STAGE = Stage(name="stereo_depth", fn=stereo_depth, params=StereoDepthParams, inputs=("stereo",), outputs=("depth",),
+              optional_inputs=("model",))
 
 if __name__ == "__main__":
     raise SystemExit(stage_main(STAGE))

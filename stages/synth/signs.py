@@ -197,8 +197,8 @@ def cast(patches: list[Patch], origin: np.ndarray, dirs: np.ndarray, P: np.ndarr
 
 
 def render(patches: list[Patch], P: np.ndarray, width: int, height: int, ss: int, noise: _Noise,
-           background: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Ray-cast one camera: BGR image (H, W, 3) and per-pixel sign coverage labels (0 = none, k+1 = sign k)."""
+           background: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ray-cast one camera: BGR image (H, W, 3), sign labels (0 = none, k+1 = sign k) and depth (0 = sky)."""
     K, centre = P[:, :3], -np.linalg.solve(P[:, :3], P[:, 3])
     offs = (np.arange(ss) + 0.5) / ss - 0.5
     us = (np.arange(width)[:, None] + offs[None]).ravel()
@@ -225,7 +225,9 @@ def render(patches: list[Patch], P: np.ndarray, width: int, height: int, ss: int
     labels = np.zeros((height, width), np.uint8)
     for k in range(int(sign_of.max()) + 1):
         labels[(sign_ids == k).mean(axis=(1, 3)) >= 0.5] = k + 1
-    return np.clip(img, 0, 255).astype(np.uint8), labels
+    depth = (t * dirs[:, 2]).reshape(height, ss, width, ss).min(axis=(1, 3))
+    depth = np.where(np.isfinite(depth), depth, 0.0)
+    return np.clip(img, 0, 255).astype(np.uint8), labels, depth
 
 
 def _background_patches(rng: np.random.Generator, cam_h: float) -> list[Patch]:
@@ -285,8 +287,9 @@ def _sign_patches(rng: np.random.Generator, p: SignSceneParams, calib: StereoCal
 
 
 def lidar_scan(patches: list[Patch], rng: np.random.Generator, sigma_m: float = 0.02) -> np.ndarray:
-    """HDL-64-like scan of the patches: (N, 4) x, y, z, reflectance in the LiDAR frame."""
-    elev = np.deg2rad(np.linspace(2.0, -24.8, 64))
+    """A 96-beam scan (+15 to -25 deg, 0.42 deg apart, like current 128-beam units; an HDL-64's +2 deg top
+    beam passes over near signs) of the patches: (N, 4) x, y, z, reflectance in the LiDAR frame."""
+    elev = np.deg2rad(np.linspace(15.0, -25.0, 96))
     azim = np.deg2rad(np.arange(-45.0, 45.0, 0.09))
     ee, aa = np.meshgrid(elev, azim, indexing="ij")
     d_velo = np.stack([np.cos(ee) * np.cos(aa), np.cos(ee) * np.sin(aa), np.sin(ee)], -1).reshape(-1, 3)
@@ -308,7 +311,8 @@ def make_sign_scenes(params: SignSceneParams, out_dir: Path) -> list[dict]:
     bg_frames = bg.frames() if bg else []
     rng = np.random.default_rng(params.seed)
     noise = _Noise(rng)
-    for sub in ("image_2", "image_3", "calib", "label_2", "masks_2") + (("velodyne",) if params.lidar else ()):
+    subs = ("image_2", "image_3", "calib", "label_2", "masks_2") + ((), ("depth_2",))[not bg]
+    for sub in subs + (("velodyne",) if params.lidar else ()):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
     truth: list[dict] = []
     for f in range(params.n_frames):
@@ -334,13 +338,15 @@ def make_sign_scenes(params: SignSceneParams, out_dir: Path) -> list[dict]:
             if made:
                 patches.extend(made[0])
                 rows.append({"frame": frame, "sign_id": len(rows), **made[1]})
-        left, labels = render(patches, calib.P2, wid, hgt, params.supersample, noise, imgs[0] if imgs else None)
-        right, _ = render(patches, calib.P3, wid, hgt, params.supersample, noise, imgs[1] if imgs else None)
+        left, labels, depth = render(patches, calib.P2, wid, hgt, params.supersample, noise, imgs[0] if imgs else None)
+        right, _, _ = render(patches, calib.P3, wid, hgt, params.supersample, noise, imgs[1] if imgs else None)
         for r in rows:
             r["mask_pixels"] = int((labels == r["sign_id"] + 1).sum())
         cv2.imwrite(str(out_dir / "image_2" / f"{frame}.png"), left)
         cv2.imwrite(str(out_dir / "image_3" / f"{frame}.png"), right)
         cv2.imwrite(str(out_dir / "masks_2" / f"{frame}.png"), labels)
+        if not bg:  # depth truth (KITTI style: uint16, metres x 256); with real backgrounds it is unknown
+            cv2.imwrite(str(out_dir / "depth_2" / f"{frame}.png"), np.clip(depth * 256, 0, 65535).astype(np.uint16))
         write_calib(out_dir / "calib" / f"{frame}.txt", calib)
         write_labels(out_dir / "label_2" / f"{frame}.txt", rows)
         if params.lidar:

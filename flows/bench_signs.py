@@ -1,0 +1,217 @@
+"""Study 2 figures: stereo depth on real GT pairs, the report's table on held-out generated scenes,
+stereo and LiDAR refinement, and real KITTI odometry frames end to end (timing, sign position stability).
+
+    python -m flows.bench_signs [--data ../shared/data] [--out bench_out/signs] [--frames N]
+
+Prints tables of figures (not pass/fail); the issue's targets are shown beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from flows.signs import draw_boxes, generate, run_signs
+from stages import rln
+from stages.sign_eval import format_summary
+from stages.stereo_depth import StereoDepthParams, fill_holes, sgbm_disparity
+from storage.kitti import KittiStereo
+from storage.runner import Session
+from storage.tables import read_rows
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def read_pfm(path: Path) -> np.ndarray:
+    """Middlebury PFM disparity (rows stored bottom to top; inf = unknown)."""
+    with open(path, "rb") as f:
+        kind = f.readline().strip()
+        w, h = (int(x) for x in f.readline().split())
+        scale = float(f.readline())
+        data = np.fromfile(f, dtype="<f4" if scale < 0 else ">f4")
+    channels = 3 if kind == b"PF" else 1
+    return np.flipud(data.reshape(h, w, channels)[..., 0] if channels == 3 else data.reshape(h, w))
+
+
+def depth_figures(disp: np.ndarray, gt: np.ndarray, focal_baseline: float, doffs: float = 0.0) -> dict:
+    """D1-all (|err| > 3 px and > 5 %) over GT pixels (no prediction counts as an error), and depth abs-rel."""
+    known = np.isfinite(gt) & (gt > 0)
+    err = np.abs(disp - gt)
+    bad = known & ((disp <= 0) | ((err > 3) & (err > 0.05 * gt)))
+    both = known & (disp > 0)
+    z, z_gt = focal_baseline / (disp[both] + doffs), focal_baseline / (gt[both] + doffs)
+    return {"D1_all_pct": 100 * bad.sum() / known.sum(), "abs_rel": float(np.mean(np.abs(z - z_gt) / z_gt)),
+            "density_pct": 100 * both.sum() / known.sum()}
+
+
+def bench_stereo(data: Path) -> list[tuple]:
+    rows = []
+    k = data / "stereo_gt_sttr" / "KITTI_2015" / "training"
+    if k.is_dir():
+        left, right = cv2.imread(str(k / "image_2" / "000046_10.png")), cv2.imread(str(k / "image_3" / "000046_10.png"))
+        gt = cv2.imread(str(k / "disp_occ_0" / "000046_10.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
+        t0 = time.perf_counter()
+        disp, valid = sgbm_disparity(left, right, StereoDepthParams())
+        filled = fill_holes(disp, valid)
+        dt = time.perf_counter() - t0
+        rows.append(("KITTI 2015 000046 (LR-checked)", depth_figures(np.where(valid, disp, 0), gt, 721.5 * 0.54), dt))
+        rows.append(("KITTI 2015 000046 (holes filled)", depth_figures(filled, gt, 721.5 * 0.54), dt))
+    m = data / "stereo_gt_sttr" / "MIDDLEBURY_2014" / "trainingQ" / "Motorcycle"
+    if m.is_dir():
+        calib = dict(line.split("=", 1) for line in (m / "calib.txt").read_text().split())
+        f = float(calib["cam0"].strip("[").split()[0])
+        left, right = cv2.imread(str(m / "im0.png")), cv2.imread(str(m / "im1.png"))
+        gt = read_pfm(m / "disp0GT.pfm")
+        t0 = time.perf_counter()
+        disp, valid = sgbm_disparity(left, right, StereoDepthParams(num_disparities=96))
+        filled = fill_holes(disp, valid)
+        dt = time.perf_counter() - t0
+        fb, doffs = f * float(calib["baseline"]) / 1000.0, float(calib["doffs"])
+        rows.append(("Middlebury Motorcycle Q (LR-checked)", depth_figures(np.where(valid, disp, 0), gt, fb, doffs), dt))
+        rows.append(("Middlebury Motorcycle Q (holes filled)", depth_figures(filled, gt, fb, doffs), dt))
+    return rows
+
+
+def bench_generated(out: Path, n_sets: int, frames: int, lidar: bool) -> list[tuple[str, list[dict]]]:
+    """The flow with the built-in detector on held-out scenes (seeds 900+: unseen by RLN/detector training)."""
+    dirs = generate(out / "scenes", n_sets, frames, 900, lidar=lidar, supersample=2)
+    summaries = {}
+    with Session.open(None, survey_id="bench-signs", flow="bench-signs") as session:
+        for d in dirs:
+            for source in ("stereo", "lidar") if lidar else ("stereo",):
+                arts = run_signs(session, d, gt=d / "signs_truth.parquet", lidar=source == "lidar")
+                summaries.setdefault(source, []).append(read_rows(arts["boxes"].path))
+    return [(source, sum(per, [])) for source, per in summaries.items()]
+
+
+def summarise(rows: list[dict], truth_total: int) -> list[dict]:
+    """Per-step summary over all held-out scenes, from the per-sign rows."""
+    from stages.sign_eval import _mean
+
+    matched = [r for r in rows if r.get("gt_index", -1) >= 0]
+    out = []
+    for s in ("init", "rln", "refined"):
+        near = [r for r in matched if r["gt_range_m"] <= 30.0]
+        big_near = [r for r in near if max(r["gt_w"], r["gt_h"]) >= 0.5]
+        out.append({"step": s, "n_pred": len(rows), "n_gt": truth_total, "n_matched": len(matched),
+                    "precision": len(matched) / max(len(rows), 1), "recall": len(matched) / max(truth_total, 1),
+                    "reproj_error_pct": _mean(r[f"reproj_error_{s}"] for r in matched),
+                    "one_minus_iou": _mean(1 - r[f"iou_{s}"] for r in matched),
+                    "centre_err_m": _mean(r[f"centre_err_{s}"] for r in matched),
+                    "centre_err_pct_range": _mean(100 * r[f"centre_err_{s}"] / r["gt_range_m"] for r in matched),
+                    "centre_err_pct_range_near": _mean(100 * r[f"centre_err_{s}"] / r["gt_range_m"] for r in near),
+                    "size_err_m": _mean(r[f"size_err_{s}"] for r in matched),
+                    "yaw_err_deg": _mean(r[f"yaw_err_{s}"] for r in matched),
+                    "yaw_err_deg_near_big": _mean(r[f"yaw_err_{s}"] for r in big_near)})
+    return out
+
+
+def by_range(rows: list[dict]) -> list[str]:
+    lines = []
+    for lo, hi in ((5, 15), (15, 30), (30, 45), (45, 61)):
+        sel = [r for r in rows if r.get("gt_index", -1) >= 0 and lo <= r["gt_range_m"] < hi]
+        if sel:
+            ce = [100 * r["centre_err_refined"] / r["gt_range_m"] for r in sel]
+            lines.append(f"  {lo:>2}-{hi:<2} m: {len(sel):3d} signs  centre err {np.mean(ce):5.2f}% of range "
+                         f"(median {np.median(ce):5.2f}%)  yaw init {np.mean([r['yaw_err_init'] for r in sel]):5.1f} "
+                         f"-> refined {np.mean([r['yaw_err_refined'] for r in sel]):5.1f} deg  reproj "
+                         f"{np.mean([r['reproj_error_init'] for r in sel]):5.2f}% -> "
+                         f"{np.mean([r['reproj_error_rln'] for r in sel]):5.2f}%")
+    return lines
+
+
+def read_poses(path: Path) -> np.ndarray:
+    vals = np.loadtxt(path)
+    return vals[:, 1:13].reshape(-1, 3, 4)
+
+
+def bench_kitti(data: Path, out: Path) -> dict:
+    """Built-in detector end to end on the KITTI odometry frames; world positions of signs seen repeatedly."""
+    root = data / "kitti_odom02_stereo"
+    t0 = time.perf_counter()
+    with Session.open(None, survey_id="bench-kitti-signs", flow="bench-signs") as session:
+        arts = run_signs(session, root)
+        rows = read_rows(arts["boxes"].path)
+        stage_s = {r.stage: r.seconds for r in session.results}
+    wall = time.perf_counter() - t0
+    draw_boxes(KittiStereo.open(root), rows, out / "kitti_images")
+    poses = read_poses(root / "poses_02_first20_with_time.txt")
+    world = []
+    for r in rows:
+        T = poses[int(r["frame"])]
+        world.append(T[:, :3] @ np.array([r["x"], r["y"], r["z"]]) + T[:, 3])
+    world = np.array(world).reshape(-1, 3)
+    tracks: list[list[int]] = []
+    for i in np.argsort([r["z"] for r in rows]):
+        for tr in tracks:
+            if np.linalg.norm(world[tr].mean(0) - world[i]) < 2.0 and rows[i]["frame"] not in {rows[j]["frame"] for j in tr}:
+                tr.append(int(i))
+                break
+        else:
+            tracks.append([int(i)])
+    tracks.sort(key=len, reverse=True)
+    stable = []
+    for tr in tracks[:3]:
+        if len(tr) < 3:
+            continue
+        pts = world[tr]
+        ranges = [rows[j]["z"] for j in tr]
+        stable.append({"n_frames": len(tr), "cls": rows[tr[0]]["cls"], "world_xyz": pts.mean(0).round(2).tolist(),
+                       "std_m": pts.std(0).round(3).tolist(), "max_dev_m": float(np.linalg.norm(pts - pts.mean(0), axis=1).max()),
+                       "range_m": f"{min(ranges):.1f}-{max(ranges):.1f}"})
+    return {"n_frames": len({r["frame"] for r in rows}), "n_boxes": len(rows), "wall_s": wall, "stage_s": stage_s,
+            "tracks": stable}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m flows.bench_signs", description=__doc__)
+    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--out", type=Path, default=Path("bench_out/signs"))
+    ap.add_argument("--sets", type=int, default=3, help="held-out generated scene folders")
+    ap.add_argument("--frames", type=int, default=8, help="frames per held-out folder")
+    ap.add_argument("--skip", nargs="*", default=[], choices=["stereo", "generated", "kitti"])
+    args = ap.parse_args(argv)
+    torch.set_num_threads(min(2, torch.get_num_threads()))
+    args.out.mkdir(parents=True, exist_ok=True)
+    if "stereo" not in args.skip:
+        print("## Stereo depth (SGBM) on real pairs with GT disparity")
+        print(f"{'pair':40s} {'D1-all %':>9s} {'abs-rel':>8s} {'density %':>9s} {'seconds':>8s}")
+        for name, fig, dt in bench_stereo(args.data):
+            print(f"{name:40s} {fig['D1_all_pct']:9.2f} {fig['abs_rel']:8.3f} {fig['density_pct']:9.1f} {dt:8.2f}")
+    if "generated" not in args.skip:
+        ckpt = torch.load(rln.DEFAULT_WEIGHTS, map_location="cpu", weights_only=True) if rln.DEFAULT_WEIGHTS.is_file() else {}
+        fig = ckpt.get("figures", {})
+        if fig:
+            print("\n## RLN training figures of the shipped checkpoint (report: train 18.65% -> 0.97%, test 16.30% -> 0.57%)")
+            for name in ("train", "test"):
+                print(f"{name:>6}: {fig[f'{name}_reproj_error_init_pct']:.2f}% -> {fig[f'{name}_reproj_error_rln_pct']:.2f}%"
+                      f"  ({fig[f'n_{name}']} signs)")
+        t0 = time.perf_counter()
+        results = bench_generated(args.out, args.sets, args.frames, lidar=True)
+        n_truth = sum(len(read_rows(d)) for d in sorted((args.out / "scenes").glob("scenes_*/signs_truth.parquet")))
+        print(f"\n## Held-out generated scenes ({args.sets}x{args.frames} frames, seeds 900+, built-in detector), "
+              f"{time.perf_counter() - t0:.0f} s")
+        print("targets: reprojection after RLN <= 0.5%; centre <= 3% of range within 30 m; yaw <= 5 deg (>= 0.5 m, <= 30 m)")
+        for source, rows in results:
+            print(f"\n# refinement on {source} points")
+            print(format_summary(summarise(rows, n_truth)))
+            print("\n".join(by_range(rows)))
+    if "kitti" not in args.skip and (args.data / "kitti_odom02_stereo").is_dir():
+        k = bench_kitti(args.data, args.out)
+        print(f"\n## Real KITTI odometry 02, {k['n_frames']} frames with detections, built-in detector, no GT boxes")
+        print(f"whole flow {k['wall_s']:.1f} s (target <= 120 s on 2 cores); stages: "
+              + ", ".join(f"{s} {v:.1f}s" for s, v in k["stage_s"].items()))
+        print(f"{k['n_boxes']} sign boxes; pictures in {args.out / 'kitti_images'}")
+        for t in k["tracks"]:
+            print(f"  sign seen in {t['n_frames']} frames ({t['cls']}, range {t['range_m']} m): world {t['world_xyz']} "
+                  f"std {t['std_m']} m, max deviation {t['max_dev_m']:.2f} m")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,197 @@
+"""Study 2 (traffic signs in 3D from stereo): generator truth, KITTI I/O, and each stage on generated scenes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from stages import rln, sign_eval, sign_refine
+from stages.sign_detect import box_iou
+from stages.sign_geometry import box_corners, project, reproject_box
+from stages.stereo_depth import StereoDepthParams, disparity_to_depth, fill_holes, sgbm_disparity
+from stages.synth.signs import SignSceneParams, make_sign_scenes
+from storage.kitti import (
+    KittiError,
+    KittiStereo,
+    parse_calib,
+    read_detections,
+    read_labels,
+    write_calib,
+    write_detections,
+)
+from storage.tables import read_rows
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(width=621, height=188, fx=360.77, supersample=1)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("signs") / "scenes"
+    make_sign_scenes(SignSceneParams(n_frames=3, seed=3, max_range_m=25.0, lidar=True, **SMALL), out)
+    return out
+
+
+def test_generator_truth_matches_masks_and_labels(scenes):
+    truth = read_rows(scenes / "signs_truth.parquet")
+    assert len(truth) == 9 and {r["cls"] for r in truth} <= {"rectangle", "triangle", "circle", "octagon", "diamond"}
+    for r in truth:
+        labels = cv2.imread(str(scenes / "masks_2" / f"{r['frame']}.png"), cv2.IMREAD_UNCHANGED)
+        ys, xs = np.nonzero(labels == r["sign_id"] + 1)
+        mask_box = [xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5]
+        assert np.allclose(mask_box, [r["u1"], r["v1"], r["u2"], r["v2"]], atol=1.0)
+        assert 5.0 <= r["z"] <= 25.0 and abs(np.degrees(r["yaw"])) <= 40.0
+    labels = read_labels(scenes / "label_2" / "000000.txt")
+    first = [r for r in truth if r["frame"] == "000000"]
+    for a, b in zip(labels, first):
+        assert np.allclose([a[k] for k in "xyzwht"] + [a["yaw"]], [b[k] for k in "xyzwht"] + [b["yaw"]], atol=1e-3)
+
+
+def test_generator_right_view_has_the_sign_plane_disparity(scenes):
+    """A sign pixel's colour in the left image reappears in the right image shifted by fx*B/z of the plane."""
+    ds = KittiStereo.open(scenes)
+    calib = ds.calib("000000")
+    r = min((r for r in read_rows(scenes / "signs_truth.parquet") if r["frame"] == "000000"), key=lambda r: r["z"])
+    left, right = ds.image("000000", 2).astype(float), ds.image("000000", 3).astype(float)
+    v, u = int(round((r["v1"] + r["v2"]) / 2)), int(round((r["u1"] + r["u2"]) / 2))
+    patch = left[v - 2:v + 3, u - 3:u + 4]
+    costs = [np.abs(right[v - 2:v + 3, u - 3 - d:u + 4 - d] - patch).sum() for d in range(0, 120)]
+    expected = calib.fx * calib.baseline / r["z"]  # the plate centre is at depth z
+    assert abs(int(np.argmin(costs)) - expected) <= 1.5
+
+
+def test_calib_and_detection_files_round_trip(tmp_path, scenes):
+    calib = KittiStereo.open(scenes).calib("000001")
+    assert calib.baseline == pytest.approx(0.54) and calib.fx == pytest.approx(360.77)
+    write_calib(tmp_path / "c.txt", calib)
+    again = parse_calib(tmp_path / "c.txt")
+    assert np.allclose(again.P3, calib.P3) and np.allclose(again.Tr_velo_to_cam, calib.Tr_velo_to_cam)
+    rows = [{"frame": "000001", "u1": 1.0, "v1": 2.0, "u2": 30.5, "v2": 40.0, "cls": "circle", "score": 0.9}]
+    for name in ("d.csv", "d.parquet"):
+        write_detections(tmp_path / name, rows)
+        assert read_detections(tmp_path / name) == rows
+    (tmp_path / "bad.csv").write_text("frame,u1\n1,2\n")
+    with pytest.raises(KittiError, match="missing column"):
+        read_detections(tmp_path / "bad.csv")
+    with pytest.raises(KittiError, match="P2"):
+        (tmp_path / "broken.txt").write_text("P0: 1 2 3\n")
+        parse_calib(tmp_path / "broken.txt")
+
+
+def test_sgbm_depth_on_signs_within_a_few_percent(scenes):
+    ds = KittiStereo.open(scenes)
+    errs = []
+    for r in read_rows(scenes / "signs_truth.parquet"):
+        calib = ds.calib(r["frame"])
+        disp, valid = sgbm_disparity(ds.image(r["frame"], 2), ds.image(r["frame"], 3), StereoDepthParams(num_disparities=64))
+        depth = disparity_to_depth(fill_holes(disp, valid), calib)
+        labels = cv2.imread(str(scenes / "masks_2" / f"{r['frame']}.png"), cv2.IMREAD_UNCHANGED)
+        z = depth[(labels == r["sign_id"] + 1) & valid]
+        if r["z"] < 15 and z.size > 20:
+            errs.append(abs(np.median(z) - r["z"]) / r["z"])
+    assert errs and np.median(errs) < 0.03
+
+
+def test_fill_holes_takes_the_farther_neighbour():
+    disp = np.array([[10.0, 0, 0, 20.0, 0]], np.float32)
+    valid = disp > 0
+    assert fill_holes(disp, valid).tolist() == [[10, 10, 10, 20, 20]]
+
+
+def test_reprojection_error_is_the_reports_edge_formula():
+    gt = np.array([[100.0, 50.0, 110.0, 70.0]])  # 10 px wide, 20 px high
+    pred = gt + np.array([1.0, 2.0, 1.0, 0.0])  # left/right off by 1 px (10 %), top off by 2 px (10 %)
+    assert sign_eval.reprojection_error(pred, gt)[0] == pytest.approx((10 + 10 + 10 + 0) / 4)
+
+
+def test_torch_reprojection_and_giou():
+    box = np.array([[1.0, -1.2, 12.0, 0.8, 0.6, 0.02, 0.4]])
+    P = np.array([[700.0, 0, 600, 10], [0, 700, 180, 0], [0, 0, 1, 0]])
+    got = rln.reproject_torch(torch.tensor(P)[None], torch.tensor(box))
+    assert np.allclose(got.numpy(), reproject_box(P, box), atol=1e-9)
+    a = torch.tensor([[0.0, 0, 10, 10], [0, 0, 10, 10]], requires_grad=True)
+    b = torch.tensor([[0.0, 0, 10, 10], [20, 20, 30, 30]])
+    loss = rln.giou_loss(a, b)
+    assert loss[0].item() == pytest.approx(0.0) and 1.0 < loss[1].item() < 2.0
+    loss.sum().backward()
+    assert torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
+
+
+def test_plane_refinement_recovers_yaw_despite_outliers():
+    rng = np.random.default_rng(0)
+    yaw = np.radians(25.0)
+    box = np.array([0.5, -1.0, 15.0, 0.9, 0.9, 0.02, yaw])
+    ax, an = np.array([np.cos(yaw), 0, -np.sin(yaw)]), np.array([np.sin(yaw), 0, np.cos(yaw)])
+    a, b = rng.uniform(-0.45, 0.45, (2, 300))
+    pts = box[:3] + a[:, None] * ax + b[:, None] * np.array([0, 1, 0]) + rng.normal(0, 0.01, (300, 1)) * an
+    pole = np.stack([np.full(40, 0.5), np.linspace(-0.5, 1.6, 40), np.full(40, 15.05)], -1)
+    background = rng.uniform([-2, -3, 30], [2, 1, 40], (30, 3))
+    fit = sign_refine.fit_plane(np.vstack([pts, pole, background]), 0.04, 200, rng)
+    assert fit is not None
+    _, normal, inliers = fit
+    assert abs(np.degrees(np.arctan2(normal[0], normal[2])) - 25.0) < 1.0
+    assert inliers[:300].mean() > 0.95 and inliers[340:].mean() < 0.1  # the background is off the plane
+
+
+def test_box_corners_follow_kitti_yaw_convention():
+    corners = box_corners(np.array([0.0, 0, 10, 2.0, 1.0, 0.0, np.pi / 2]))
+    assert np.allclose(np.ptp(corners[:, 2]), 2.0) and np.allclose(np.ptp(corners[:, 0]), 0.0, atol=1e-12)
+    uv = project(np.hstack([np.eye(3), np.zeros((3, 1))]), np.array([[1.0, 2.0, 4.0]]))
+    assert np.allclose(uv, [[0.25, 0.5]])
+
+
+def test_flow_end_to_end_with_truth_boxes_and_lidar(scenes, tmp_path):
+    """The whole flow with the truth's boxes as detections: masks tighten, depth and refinement hold up."""
+    from flows.cli import main
+
+    out = tmp_path / "out"
+    code = main(["signs", str(scenes), "--out", str(out), "--detections", str(scenes / "label_2"),
+                 "--gt", str(scenes / "signs_truth.parquet"), "--lidar"])
+    assert code == 0
+    rows = read_rows(out / "sign_boxes.parquet")
+    summary = {r["step"]: r for r in read_rows(out / "eval.parquet")}
+    assert len(rows) == 9 and set(summary) == {"init", "rln", "refined"}
+    assert {"frame", "sign_id", "cls", "x", "y", "z", "w", "h", "t", "yaw", "reproj_error_init",
+            "reproj_error_refined", "depth_m", "depth_spread_m", "refined_c7_z"} <= set(rows[0])
+    assert summary["init"]["reproj_error_pct"] < 15.0
+    assert np.median([100 * r["centre_err_init"] / r["gt_range_m"] for r in rows]) < 3.0  # stereo IQM depth
+    assert summary["refined"]["centre_err_pct_range"] < 1.0 and summary["refined"]["yaw_err_deg"] < 3.0  # LiDAR plane
+    assert summary["init"]["yaw_err_deg"] > 2 * summary["refined"]["yaw_err_deg"]
+    assert len(list((out / "images").glob("*.png"))) == 3
+
+
+def test_builtin_detector_finds_generated_signs(scenes, tmp_path):
+    from stages import sign_detect
+    from storage.stage import run_plain
+
+    io = run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(), {"stereo": scenes}, tmp_path)
+    dets = read_detections(io.outputs["detections"])
+    truth = read_rows(scenes / "signs_truth.parquet")
+    pairs = sign_eval.match(dets, truth, 0.5)
+    assert len(pairs) / len(truth) >= 0.6 and len(pairs) / max(len(dets), 1) >= 0.6
+
+
+def test_mask_tightens_a_loose_box(scenes, tmp_path):
+    from stages.sign_mask import SignMaskParams, clean_mask, grabcut_mask
+
+    ds = KittiStereo.open(scenes)
+    r = min(read_rows(scenes / "signs_truth.parquet"), key=lambda r: r["z"])
+    gt = np.array([r["u1"], r["v1"], r["u2"], r["v2"]])
+    size = np.tile(gt[2:] - gt[:2], 2)
+    loose = gt + np.array([-0.2, -0.2, 0.2, 0.2]) * size
+    mask, (x0, y0) = grabcut_mask(ds.image(r["frame"], 2), loose, SignMaskParams())
+    ys, xs = np.nonzero(clean_mask(mask))
+    tight = np.array([xs.min() + x0 - 0.5, ys.min() + y0 - 0.5, xs.max() + x0 + 0.5, ys.max() + y0 + 0.5])
+    assert box_iou(tight, gt)[0, 0] > 0.85 > box_iou(loose, gt)[0, 0]
+
+
+def test_bad_input_is_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "flows.cli", "signs", str(tmp_path / "nope"), "--out", str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 1 and proc.stderr.strip().startswith("error:") and len(proc.stderr.strip().splitlines()) == 1
