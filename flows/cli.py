@@ -13,7 +13,9 @@ FLOW_MODULES = (
     "flows.potholes",
     "flows.store_cmds",
     "flows.compare",
+    "flows.demo",
     "flows.signs",
+    "flows.synth",
 )
 
 

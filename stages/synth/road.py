@@ -160,7 +160,7 @@ class PotholeTruth:
     tilt: float = 0.0  # bowls: b in (1 + b rho cos(phi - psi))
     tilt_dir: float = 0.0  # psi
     water_filled: bool = False
-    water_z: float = float("nan")  # world z of the flat water surface when water_filled
+    water_z: float | None = None  # world z of the flat water surface when water_filled
     half_length_m: float = 0.0  # patches: half size along local u
     half_width_m: float = 0.0  # patches: half size along local v
     raise_m: float = 0.0  # patches: height above the undamaged surface (0 = flush)
@@ -374,6 +374,7 @@ class RoadScene:
     shape: dict = field(default_factory=dict)  # random but fixed road-shape constants (from the seed)
 
     CENTERLINE_STEP_M = 0.02
+    NEWTON_STEPS = 3
 
     def __post_init__(self) -> None:
         p = self.params
@@ -390,6 +391,7 @@ class RoadScene:
         self._cx = cx - cx[i0]
         self._cy = cy - cy[i0]
         self._frame_tables = (self._cx, self._cy, np.cos(th), np.sin(th), self.curvature(self._s_grid))
+        self._frame_slopes = tuple(np.append(np.diff(a), 0.0) for a in self._frame_tables)
         self._features_by_id = {f.pothole_id: f for f in self.potholes}
 
     # --- centreline and road coordinates ------------------------------------------------------
@@ -411,11 +413,7 @@ class RoadScene:
         g = (np.asarray(s, dtype=np.float64) - self.s_min) * (1.0 / self.CENTERLINE_STEP_M)
         i = np.clip(np.floor(g), 0, len(self._s_grid) - 2).astype(np.int64)
         f = g - i
-        out = []
-        for arr in self._frame_tables:
-            a = arr[i]
-            out.append(a + f * (arr[i + 1] - a))
-        return tuple(out)
+        return tuple(a[i] + f * d[i] for a, d in zip(self._frame_tables, self._frame_slopes))
 
     def centerline(self, s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World x, y and heading (rad) of the centreline at arc length s."""
@@ -434,7 +432,7 @@ class RoadScene:
         y = np.asarray(y, dtype=np.float64)
         s = np.interp(x, self._cx, self._s_grid)  # the centreline never turns past 90 degrees
         t = np.zeros_like(s)
-        for _ in range(4):
+        for _ in range(self.NEWTON_STEPS):
             cx, cy, ct, st, k = self._frame(s)
             dx, dy = x - cx, y - cy
             t = -dx * st + dy * ct
@@ -563,9 +561,9 @@ class RoadScene:
                 "s": float(s_t[0][0]),
                 "t": float(s_t[1][0]),
                 "max_depth_m": max_depth,
-                "mean_depth_m": g["volume_m3"] / area,
+                "mean_depth_m": float(g["volume_m3"] / area),
                 "area_m2": area,
-                "volume_m3": g["volume_m3"],
+                "volume_m3": float(g["volume_m3"]),
                 "diameter_m": diameter,
                 "length_m": float(np.ptp(along)),
                 "width_m": float(np.ptp(across)),
@@ -574,7 +572,7 @@ class RoadScene:
                 "severity_fhwa": severity_fhwa(max_depth) if is_pothole else "none",
                 "severity_astm": severity_astm(max_depth, diameter) if is_pothole else "none",
                 "water_filled": bool(f.water_filled),
-                "water_z": float(f.water_z) if f.water_filled else float("nan"),
+                "water_z": float(f.water_z) if f.water_filled else None,
                 "steep_walls": bool(f.is_bowl and f.wall_p >= 4.0),
             })
         return rows
@@ -770,6 +768,29 @@ class _Placer:
     def free(self, x: float, y: float, r: float, gap: float = 0.08) -> bool:
         return all(math.hypot(x - ox, y - oy) > r + orad + gap for ox, oy, orad in self.taken)
 
+    def claim(self, x: float, y: float, r: float) -> bool:
+        if self.free(x, y, r):
+            self.taken.append((x, y, r))
+            return True
+        return False
+
+    def place_at_edge(self, bowl: PotholeTruth, r: float, side: float, gap: float, tries: int = 200):
+        """The bowl moved so its rim comes within `gap` of the curb on `side` (+1 left, -1 right)."""
+        scene, hw = self.scene, self.scene.half_width
+        L = scene.params.length_m
+        for _ in range(tries):
+            s = np.array([float(self.rng.uniform(1.0, L - 1.0))])
+            t = np.array([side * (hw - gap - bowl.bound_radius)])
+            for _step in range(2):  # the rim's lateral reach depends a little on where the road bends
+                x, y = scene.to_world(s, t)
+                rim = replace(bowl, x=float(x[0]), y=float(y[0])).rim_polygon(720)
+                reach = float(np.max(side * scene.to_road(rim[:, 0], rim[:, 1])[1]))
+                t = t - side * (reach - (hw - gap))
+            x, y = scene.to_world(s, t)
+            if self.claim(float(x[0]), float(y[0]), r):
+                return replace(bowl, x=float(x[0]), y=float(y[0]))
+        return None
+
     def place(self, r: float, s_range: tuple[float, float], t_range: tuple[float, float], tries: int = 400):
         hw = self.scene.half_width
         for _ in range(tries):
@@ -884,21 +905,24 @@ def make_road(params: RoadParams) -> RoadScene:
     for i in range(n):
         r_place = 0.5 * diam[i] * 1.35 * GROWTH_HEADROOM
         pos = None
+        steep = bool(rng.uniform() < 0.5)
+        if roles[i] == "edge":
+            bowl = make_bowl(rng, next_id, "pothole", 0.0, 0.0, float(diam[i]), float(depths[i]), steep)
+            side = 1.0 if rng.uniform() < 0.5 else -1.0
+            placed = placer.place_at_edge(bowl, r_place, side, float(rng.uniform(0.1, 0.3)))
+            if placed is not None:
+                features.append(placed)
+                next_id += 1
+                continue
         if roles[i] == "cluster":
             if cluster_centre is None:
                 cluster_centre = (float(rng.uniform(0.15 * L, 0.85 * L)), float(rng.uniform(-hw * 0.5, hw * 0.5)))
             cs, ct = cluster_centre
             pos = placer.place(r_place, (cs - 1.8, cs + 1.8), (ct - 1.5, ct + 1.5))
-        elif roles[i] == "edge":
-            side = 1.0 if rng.uniform() < 0.5 else -1.0
-            gap = float(rng.uniform(0.1, 0.3))
-            t_c = side * (hw - gap - 0.5 * diam[i] * 1.35)
-            pos = placer.place(0.5 * diam[i] * 1.35, (1.0, L - 1.0), (t_c - 0.01, t_c + 0.01))
         if pos is None:
             pos = placer.place(r_place, (1.0, L - 1.0), (-hw, hw))
         if pos is None:
             continue  # the road is too crowded: fewer potholes (the truth table says how many)
-        steep = bool(rng.uniform() < 0.5)
         features.append(make_bowl(rng, next_id, "pothole", pos[0], pos[1], float(diam[i]), float(depths[i]), steep))
         next_id += 1
     for _ in range(params.n_dips):
@@ -932,7 +956,7 @@ def with_water(scene: RoadScene, fills: dict[int, float]) -> RoadScene:
         if f.pothole_id in fills and f.is_bowl:
             features.append(replace(f, water_filled=True, water_z=water_level(scene, f, fills[f.pothole_id])))
         else:
-            features.append(replace(f, water_filled=False, water_z=float("nan")))
+            features.append(replace(f, water_filled=False, water_z=None))
     return RoadScene(params=scene.params, potholes=features, objects=scene.objects, shape=scene.shape)
 
 
