@@ -70,6 +70,16 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _insert_run(con, run_id: str, session: Session, stage: str, key: dict, **columns) -> None:
+    """One `runs` row with the provenance every run carries, plus `columns` (status, timings, ...)."""
+    commit, dirty = provenance.git_state()
+    row = {"run_id": run_id, "flow_run_id": session.flow_run_id, "survey_id": session.survey_id, "stage": stage,
+           **key, "code_version": provenance.code_version(), "git_commit": commit, "git_dirty": dirty,
+           "library_versions": to_json(provenance.library_versions()), "host": provenance.host(),
+           "pid": os.getpid(), "started_at": _now(), **columns}
+    con.execute(f"INSERT INTO runs ({', '.join(row)}) VALUES ({', '.join('?' * len(row))})", list(row.values()))
+
+
 class Session:
     """One flow run: executes stages (cached when possible) and owns the run's recording."""
 
@@ -140,21 +150,15 @@ class Session:
             {"stage": stage.name, "params": params_hash, "inputs": input_ids, "code": code_hash,
              "context": context or {}}).encode()).hexdigest()
 
+        key = {"params": to_json(pdict), "params_hash": params_hash, "input_ids": to_json(input_ids),
+               "cache_key": cache_key, "code_hash": code_hash}
         hit = self._cache_lookup(cache_key)
         if hit is not None:
-            return self._record_cache_hit(stage, hit, pdict, params_hash, input_ids, cache_key, code_hash)
+            return self._record_cache_hit(stage, hit, key)
 
         run_id = _new_id("run")
-        commit, dirty = provenance.git_state()
-        started = _now()
         with self.catalog.write() as con:
-            con.execute(
-                """INSERT INTO runs (run_id, flow_run_id, survey_id, stage, params, params_hash, input_ids,
-                   cache_key, code_version, code_hash, git_commit, git_dirty, library_versions, host, pid,
-                   started_at, status) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?, 'running')""",
-                [run_id, self.flow_run_id, self.survey_id, stage.name, to_json(pdict), params_hash,
-                 to_json(input_ids), cache_key, provenance.code_version(), code_hash, commit, dirty,
-                 to_json(provenance.library_versions()), provenance.host(), os.getpid(), started])
+            _insert_run(con, run_id, self, stage.name, key, status="running")
         t0 = time.perf_counter()
         final_dir = self.store.stage_dir(self.survey_id, stage.name, cache_key)
         try:
@@ -242,20 +246,11 @@ class Session:
         return {"run_id": run_id, "outputs": outputs, "metrics": json.loads(mine[0]["metrics"] or "{}"),
                 "warnings": json.loads(mine[0]["warnings"] or "[]")}
 
-    def _record_cache_hit(self, stage, hit, pdict, params_hash, input_ids, cache_key, code_hash) -> StageResult:
+    def _record_cache_hit(self, stage, hit, key: dict) -> StageResult:
         run_id = _new_id("run")
-        commit, dirty = provenance.git_state()
-        now = _now()
         with self.catalog.write() as con:
-            con.execute(
-                """INSERT INTO runs (run_id, flow_run_id, survey_id, stage, params, params_hash, input_ids,
-                   cache_key, code_version, code_hash, git_commit, git_dirty, library_versions, host, pid,
-                   started_at, finished_at, seconds, status, cached_from, metrics, warnings)
-                   VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,0,'cached',?,?,?)""",
-                [run_id, self.flow_run_id, self.survey_id, stage.name, to_json(pdict), params_hash,
-                 to_json(input_ids), cache_key, provenance.code_version(), code_hash, commit, dirty,
-                 to_json(provenance.library_versions()), provenance.host(), os.getpid(), now, now,
-                 hit["run_id"], to_json(hit["metrics"]), to_json(hit["warnings"])])
+            _insert_run(con, run_id, self, stage.name, key, status="cached", finished_at=_now(), seconds=0.0,
+                        cached_from=hit["run_id"], metrics=to_json(hit["metrics"]), warnings=to_json(hit["warnings"]))
             for name, art in hit["outputs"].items():
                 con.execute("INSERT INTO run_outputs VALUES (?, ?, ?)", [run_id, name, art.artifact_id])
             self._index_domain(con, hit["outputs"], run_id)
