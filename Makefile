@@ -33,7 +33,7 @@ demo: setup
 	$(RH) demo
 
 bench: setup
-	$(PY) -m flows.bench
+	$(PY) -m flows.bench $(AREAS)
 
 clean-store:
 	rm -rf $(STORE)

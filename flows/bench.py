@@ -1,6 +1,7 @@
 """`make bench`: every area's benchmark, each printing a table of figures (not pass/fail).
 
-`python -m flows.bench [AREA ...]` runs some of them; areas are the keys of BENCHES.
+`python -m flows.bench [AREA ...]` (`make bench AREAS="potholes signs"`) runs some of them; each
+area's own module takes options too: `python -m flows.bench_potholes --help`.
 """
 
 from __future__ import annotations
@@ -11,6 +12,9 @@ import time
 
 BENCHES = {
     "store": "flows.bench_store",
+    "synth": "flows.bench_synth",
+    "potholes": "flows.bench_potholes",
+    "signs": "flows.bench_signs",
 }
 
 
@@ -23,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     for area in areas:
         print(f"\n=== bench: {area} ===", flush=True)
         t0 = time.perf_counter()
-        importlib.import_module(BENCHES[area]).main()
+        importlib.import_module(BENCHES[area]).main([])
         print(f"({area}: {time.perf_counter() - t0:.1f} s)", flush=True)
     return 0
 

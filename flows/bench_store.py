@@ -25,7 +25,7 @@ def _cloud(path: Path, n: int) -> Path:
     return write_las(path, Cloud(xyz=xyz, rgb=rng.integers(0, 255, (n, 3))))
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
