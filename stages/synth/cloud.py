@@ -207,7 +207,8 @@ def _occluded_by_boxes(scene: RoadScene, xyz: np.ndarray, s: np.ndarray, t: np.n
         so, to = (float(v[0]) for v in scene.to_road(np.array([obj.x]), np.array([obj.y])))
         side = 1.0 if to >= t_cam else -1.0
         near_edge = side * (to - t_cam) - 0.5 * obj.size[1] - 0.05
-        cand = np.flatnonzero((np.abs(s - so) < 0.5 * obj.size[0] + 8.0) & (side * (t - t_cam) > near_edge))
+        # the view straight across (ds = 0) can only be blocked within the car's length (+ yaw slack)
+        cand = np.flatnonzero((np.abs(s - so) < 0.5 * obj.size[0] + 0.3) & (side * (t - t_cam) > near_edge))
         if len(cand) == 0:
             continue
         p = xyz[cand]
@@ -274,7 +275,7 @@ def _photogrammetry(scene: RoadScene, params: CloudParams, rng: np.random.Genera
                 dropouts.append((float(dx[0]), float(dy[0]), r, float(rng.uniform(0.5, 1.0))))
                 break
 
-    keep_s, keep_t, keep_xyz, keep_ids = [], [], [], []
+    kept: list[dict] = []
     have, want = 0, n_ground
     for _round in range(3):  # top up what holes removed, so the count is close to n_points
         if have >= want:
@@ -283,7 +284,8 @@ def _photogrammetry(scene: RoadScene, params: CloudParams, rng: np.random.Genera
         s, t = _sample_ground(scene, rng, m, dens, s0, s1)
         x, y = scene.to_world(s, t)
         depth, ids = scene.feature_depth(x, y)
-        z = scene._undamaged_st(s, t) - depth
+        noise = scene.surface_noise(s, t)
+        z = scene._undamaged_st(s, t, noise) - depth
         xyz = np.column_stack([x, y, z])
         drop = _occluded_by_boxes(scene, xyz, s, t, t_cam, params.camera_height_m)
         for dx, dy, r, asp in dropouts:
@@ -294,20 +296,16 @@ def _photogrammetry(scene: RoadScene, params: CloudParams, rng: np.random.Genera
             drop |= wet
         else:
             xyz[wet, 2] = water[wet]
-        keep = ~drop
-        keep_s.append(s[keep])
-        keep_t.append(t[keep])
-        keep_xyz.append(xyz[keep])
-        keep_ids.append(ids[keep])
-        have += int(keep.sum())
-    s = np.concatenate(keep_s)[:want]
-    t = np.concatenate(keep_t)[:want]
-    xyz = np.concatenate(keep_xyz)[:want]
-    ids = np.concatenate(keep_ids)[:want]
+        keep = np.flatnonzero(~drop)
+        kept.append({"s": s[keep], "t": t[keep], "xyz": xyz[keep], "ids": ids[keep], "wet": wet[keep],
+                     **{k: v[keep] for k, v in noise.items()}})
+        have += len(keep)
+    cols = {k: np.concatenate([part[k] for part in kept])[:want] for k in kept[0]}
+    s, t, xyz, ids = cols.pop("s"), cols.pop("t"), cols.pop("xyz"), cols.pop("ids")
+    wet = cols.pop("wet") & (params.water == "surface")
     label = ground_labels(scene, s, t, ids)
-    wet = np.isfinite(scene.water_surface(xyz[:, 0], xyz[:, 1])) & (params.water == "surface")
     label[wet] = LABEL_IDS["water"]
-    rgb = scene.ground_albedo_st(s, t, xyz[:, 0], xyz[:, 1], xyz[:, 2]).astype(np.float64)
+    rgb = scene.ground_albedo_st(s, t, xyz[:, 0], xyz[:, 1], xyz[:, 2], noise=cols).astype(np.float64)
     parts_xyz, parts_rgb, parts_label, parts_ids = [xyz], [rgb], [label], [ids]
     cam = camera_path(scene, params, step_m=1.0)
     for obj, w in zip(objects, obj_weight):
@@ -478,10 +476,10 @@ def sample_cloud(scene: RoadScene, params: CloudParams | None = None) -> Cloud:
         label = np.concatenate([label, np.full(len(out), LABEL_IDS["outlier"], dtype=np.uint8)])
         ids = np.concatenate([ids, np.full(len(out), -1, dtype=np.int32)])
         extra = {k: np.concatenate([v, np.zeros(len(out), dtype=v.dtype)]) for k, v in extra.items()}
-    rgb = rgb + rng.normal(0.0, 3.0, rgb.shape)  # sensor colour noise
+    rgb = rgb + rng.integers(-4, 5, rgb.shape)  # sensor colour noise
     order = rng.permutation(len(xyz))  # no tell-tale ordering of outliers or objects
     T = cloud_from_world(params)
-    xyz_c = apply(T, xyz[order])
+    xyz_c = xyz[order] if np.array_equal(T, np.eye(4)) else apply(T, xyz[order])
     path_c = apply(T, camera_path(scene, params))
     unit_known = params.scale == 1.0
     meta = {

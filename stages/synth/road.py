@@ -43,6 +43,7 @@ _LATTICE_MASK = (1 << _LATTICE_BITS) - 1
 _lattice_rng = np.random.default_rng(20240613)
 _PERM = _lattice_rng.permutation(1 << _LATTICE_BITS).astype(np.int64)
 _VALUES = _lattice_rng.uniform(-1.0, 1.0, 1 << _LATTICE_BITS)
+_VALUES32 = _VALUES.astype(np.float32)
 
 
 def _salt_offsets(salt: int) -> tuple[int, int]:
@@ -57,24 +58,30 @@ def lattice(iu: np.ndarray, iv: np.ndarray, salt: int) -> np.ndarray:
 
 
 def value_noise(u: np.ndarray, v: np.ndarray, cell: float, salt: int) -> np.ndarray:
-    """Smooth value noise in [-1, 1] with lattice spacing `cell` (same units as u, v)."""
+    """Smooth value noise in [-1, 1] (float32) with lattice spacing `cell` (same units as u, v)."""
     gu = np.asarray(u, dtype=np.float64) * (1.0 / cell)
     gv = np.asarray(v, dtype=np.float64) * (1.0 / cell)
     fu = np.floor(gu)
     fv = np.floor(gv)
     ou, ov = _salt_offsets(salt)
-    iu = fu.astype(np.int64) + ou
-    iv = fv.astype(np.int64) + ov
-    fu = gu - fu
-    fv = gv - fv
+    iu = fu.astype(np.int64)
+    iv = fv.astype(np.int64)
+    iu += ou
+    iv += ov
+    fu = (gu - fu).astype(np.float32)
+    fv = (gv - fv).astype(np.float32)
     fu = fu * fu * (3.0 - 2.0 * fu)
     fv = fv * fv * (3.0 - 2.0 * fv)
     pa = _PERM[iu & _LATTICE_MASK]
     pb = _PERM[(iu + 1) & _LATTICE_MASK]
-    n00 = _VALUES[(pa + iv) & _LATTICE_MASK]
-    n10 = _VALUES[(pb + iv) & _LATTICE_MASK]
-    n01 = _VALUES[(pa + iv + 1) & _LATTICE_MASK]
-    n11 = _VALUES[(pb + iv + 1) & _LATTICE_MASK]
+    pa += iv
+    pb += iv
+    n00 = _VALUES32[pa & _LATTICE_MASK]
+    n10 = _VALUES32[pb & _LATTICE_MASK]
+    pa += 1
+    pb += 1
+    n01 = _VALUES32[pa & _LATTICE_MASK]
+    n11 = _VALUES32[pb & _LATTICE_MASK]
     r0 = n00 + (n10 - n00) * fu
     r1 = n01 + (n11 - n01) * fu
     return r0 + (r1 - r0) * fv
@@ -447,7 +454,20 @@ class RoadScene:
 
     # --- surface --------------------------------------------------------------------------------
 
-    def _road_profile(self, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+    _SURFACE_NOISE = {"uneven_long": (1.7, 1, True), "uneven_mid": (0.45, 2, True), "tex_fine": (0.012, 3, False),
+                      "tex_mid": (0.035, 4, False)}  # name: (cell m, salt offset, clipped to the carriageway)
+
+    def surface_noise(self, s: np.ndarray, t: np.ndarray, fields=tuple(_SURFACE_NOISE)) -> dict[str, np.ndarray]:
+        """The noise fields the surface is made of; the albedo reuses them (aggregate relief shows in colour)."""
+        salt = self.shape["salt"]
+        tc = np.clip(t, -self.half_width, self.half_width)
+        out = {}
+        for name in fields:
+            cell, k, clipped = self._SURFACE_NOISE[name]
+            out[name] = value_noise(s, tc if clipped else t, cell, salt + k)
+        return out
+
+    def _road_profile(self, s: np.ndarray, t: np.ndarray, noise: dict | None = None) -> np.ndarray:
         """Smooth carriageway surface (grade, crown, warp, unevenness) at road coords; no texture."""
         p, sh = self.params, self.shape
         wg = 2 * math.pi / p.grade_wavelength_m
@@ -458,22 +478,22 @@ class RoadScene:
         else:
             z = z - p.cross_slope * t
         z = z + sh["warp"] * np.sin(2 * math.pi * s / sh["warp_wavelength"] + sh["warp_phase"]) * t
-        salt = sh["salt"]
-        z = z + p.unevenness_m * (0.7 * value_noise(s, t, 1.7, salt + 1) + 0.3 * value_noise(s, t, 0.45, salt + 2))
-        return z
+        if noise is None:
+            noise = self.surface_noise(s, t, ("uneven_long", "uneven_mid"))
+        return z + p.unevenness_m * (0.7 * noise["uneven_long"] + 0.3 * noise["uneven_mid"])
 
-    def _undamaged_st(self, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def _undamaged_st(self, s: np.ndarray, t: np.ndarray, noise: dict | None = None) -> np.ndarray:
         p, sh = self.params, self.shape
         hw = self.half_width
-        tc = np.clip(t, -hw, hw)
-        z = self._road_profile(s, tc)
-        salt = sh["salt"]
-        z = z + p.texture_m * (0.65 * value_noise(s, t, 0.012, salt + 3) + 0.35 * value_noise(s, t, 0.035, salt + 4))
+        noise = noise if noise is not None else self.surface_noise(s, t)
+        z = self._road_profile(s, np.clip(t, -hw, hw), noise)
+        z += p.texture_m * (0.65 * noise["tex_fine"] + 0.35 * noise["tex_mid"])
         e = np.abs(t) - hw  # distance outside the carriageway edge
         off = e > 0
         if np.any(off):
             eo = e[off]
             so, to = s[off], t[off]
+            salt = sh["salt"]
             curb = p.curb_height_m * _smoothstep(eo / 0.03)
             verge = _smoothstep((eo - 0.18) / 0.08)
             grass = 0.02 + 0.015 * value_noise(so, to, 0.6, salt + 5) + 0.006 * value_noise(so, to, 0.15, salt + 6)
@@ -485,23 +505,53 @@ class RoadScene:
         s, t = self.to_road(x, y)
         return self._undamaged_st(s, t)
 
+    FEATURE_CELL_M = 0.25
+
+    def _feature_cells(self) -> tuple[np.ndarray, float, float]:
+        """World-aligned raster of which features (bit k = self.potholes[k]) may touch each 25 cm cell."""
+        if not hasattr(self, "_feature_raster"):
+            c = self.FEATURE_CELL_M
+            if self.potholes:
+                lo = np.min([[f.x - f.bound_radius, f.y - f.bound_radius] for f in self.potholes], axis=0) - c
+                hi = np.max([[f.x + f.bound_radius, f.y + f.bound_radius] for f in self.potholes], axis=0) + c
+            else:
+                lo, hi = np.zeros(2), np.full(2, c)
+            shape = (int(math.ceil((hi[0] - lo[0]) / c)) + 1, int(math.ceil((hi[1] - lo[1]) / c)) + 1)
+            bits = [np.zeros(shape, dtype=np.uint64) for _ in range((len(self.potholes) + 63) // 64 or 1)]
+            for k, f in enumerate(self.potholes):
+                i0, i1 = (int(math.floor((v - lo[0]) / c)) for v in (f.x - f.bound_radius, f.x + f.bound_radius))
+                j0, j1 = (int(math.floor((v - lo[1]) / c)) for v in (f.y - f.bound_radius, f.y + f.bound_radius))
+                bits[k // 64][i0:i1 + 1, j0:j1 + 1] |= np.uint64(1 << (k % 64))
+            self._feature_raster = (bits, float(lo[0]), float(lo[1]))
+        return self._feature_raster
+
     def feature_depth(self, x, y) -> tuple[np.ndarray, np.ndarray]:
         """Summed feature depth (m, negative where patches are raised) and the feature id (-1 none)."""
         x = np.asarray(x, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
-        depth = np.zeros(np.broadcast(x, y).shape)
-        ids = np.full(depth.shape, -1, dtype=np.int32)
-        for f in self.potholes:
-            rb = f.bound_radius
-            sel = (np.abs(x - f.x) < rb) & (np.abs(y - f.y) < rb)
-            if not np.any(sel):
-                continue
-            d = f.depth(x[sel], y[sel])
-            depth[sel] += d
-            inside = f.footprint(x[sel], y[sel])
-            idx = np.flatnonzero(sel)[inside]
-            ids.flat[idx] = f.pothole_id
-        return depth, ids
+        shape = np.broadcast(x, y).shape
+        x, y = np.broadcast_to(x, shape).ravel(), np.broadcast_to(y, shape).ravel()
+        depth = np.zeros(len(x))
+        ids = np.full(len(x), -1, dtype=np.int32)
+        if self.potholes:
+            bits, x0, y0 = self._feature_cells()
+            c = self.FEATURE_CELL_M
+            i = np.floor((x - x0) / c).astype(np.int64)
+            j = np.floor((y - y0) / c).astype(np.int64)
+            cand = np.flatnonzero((i >= 0) & (i < bits[0].shape[0]) & (j >= 0) & (j < bits[0].shape[1]))
+            ic, jc = i[cand], j[cand]
+            for word, raster in enumerate(bits):
+                w = raster[ic, jc]
+                busy = w != 0
+                cw, w = cand[busy], w[busy]
+                for k in range(64 * word, min(64 * word + 64, len(self.potholes))):
+                    sel = cw[(w & np.uint64(1 << (k % 64))) != 0]
+                    if len(sel) == 0:
+                        continue
+                    f = self.potholes[k]
+                    depth[sel] += f.depth(x[sel], y[sel])
+                    ids[sel[f.footprint(x[sel], y[sel])]] = f.pothole_id
+        return depth.reshape(shape), ids.reshape(shape)
 
     def height(self, x, y) -> np.ndarray:
         """Ground z at world x, y: surface with crown, grade, texture, curbs, verges, potholes, patches."""
@@ -613,24 +663,31 @@ class RoadScene:
     # --- appearance and mesh ---------------------------------------------------------------------
 
     def ground_albedo_st(self, s: np.ndarray, t: np.ndarray, x: np.ndarray, y: np.ndarray,
-                         z: np.ndarray | None = None) -> np.ndarray:
-        """Ground colour at known road coordinates; with z, points on standing water are coloured as water."""
+                         z: np.ndarray | None = None, noise: dict | None = None) -> np.ndarray:
+        """Ground colour at known road coordinates; with z, points on standing water are coloured as water.
+
+        `noise` is surface_noise(s, t) when the caller has it already (the cloud sampler does).
+        Grain at 6, 12 and 35 mm plus 0.45 m blotches: contrast at every scale a feature detector uses.
+        """
         salt = self.shape["salt"] + 100
         hw = self.half_width
+        if noise is None:
+            noise = self.surface_noise(s, t, ("uneven_mid", "tex_fine", "tex_mid"))
         n_fine = value_noise(s, t, 0.006, salt)
-        grain = 0.5 * n_fine + 0.3 * value_noise(s, t, 0.02, salt + 1) + 0.2 * value_noise(s, t, 0.08, salt + 2)
-        blotch = value_noise(s, t, 0.6, salt + 3)
-        grey = 88.0 + 26.0 * grain + 10.0 * blotch
+        grain = 0.45 * n_fine + 0.35 * noise["tex_fine"] + 0.2 * noise["tex_mid"]
+        blotch = noise["uneven_mid"]
+        grey = 88.0 + 28.0 * grain + 10.0 * blotch
         stones = lattice(np.floor(s / 0.008).astype(np.int64), np.floor(t / 0.008).astype(np.int64), salt + 4)
         grey = np.where(stones > 0.86, grey + 70.0, np.where(stones < -0.9, grey - 35.0, grey))
         rgb = np.stack([grey, grey, grey * 1.02], axis=-1)
         # lane markings: solid edge lines, dashed lane dividers (3 m line, 6 m gap), worn
-        wear = value_noise(s, t, 0.05, salt + 5) > -0.55
-        paint = (np.abs(np.abs(t) - (hw - 0.25)) < 0.06) & wear
+        paint = np.abs(np.abs(t) - (hw - 0.25)) < 0.06
         lanes = max(self.params.lanes, 1)
         for k in range(1, lanes):
             t_div = -hw + k * self.params.width_m / lanes
-            paint |= (np.abs(t - t_div) < 0.06) & (np.mod(s, 9.0) < 3.0) & wear
+            paint |= (np.abs(t - t_div) < 0.06) & (np.mod(s, 9.0) < 3.0)
+        paint = np.flatnonzero(paint)
+        paint = paint[value_noise(s[paint], t[paint], 0.05, salt + 5) > -0.55]
         rgb[paint] = np.array([225.0, 225.0, 215.0]) + 15.0 * grain[paint, None]
         # patches darker and smoother, pothole interiors brown-grey loose aggregate
         depth, ids = self.feature_depth(x, y)
@@ -664,8 +721,9 @@ class RoadScene:
         s, t = self.to_road(xyz[:, 0], xyz[:, 1])
         rgb = self.ground_albedo_st(s, t, xyz[:, 0], xyz[:, 1], xyz[:, 2])
         if self.objects:
-            ground = self.height_st(s, t, xyz[:, 0], xyz[:, 1])
-            above = np.flatnonzero(xyz[:, 2] > ground + 0.02)
+            near = np.flatnonzero(self._near_objects(s, t))
+            ground = self.height_st(s[near], t[near], xyz[near, 0], xyz[near, 1])
+            above = near[xyz[near, 2] > ground + 0.02]
             if len(above):
                 pts = xyz[above]
                 shade = value_noise(pts[:, 0] + pts[:, 2], pts[:, 1] - pts[:, 2], 0.05, self.shape["salt"] + 200)
@@ -675,6 +733,32 @@ class RoadScene:
                         col = np.array(obj.color, dtype=np.float64) * (1.0 + 0.12 * shade[hit, None])
                         rgb[above[hit]] = np.clip(col, 0, 255).astype(np.uint8)
         return rgb
+
+    OBJECT_CELL_M = 0.25
+
+    def _near_objects(self, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """True for road coordinates within ~a cell of some object's footprint (a cached coarse raster)."""
+        if not hasattr(self, "_object_cells"):
+            c = self.OBJECT_CELL_M
+            ns = int(math.ceil((self.s_max - self.s_min) / c)) + 1
+            nt = int(math.ceil(2 * self.t_extent / c)) + 1
+            cells = np.zeros((ns, nt), dtype=bool)
+            gs = self.s_min + c * np.arange(ns)
+            gt = -self.t_extent + c * np.arange(nt)
+            for obj in self.objects:
+                so, to = (float(v[0]) for v in self.to_road(np.array([obj.x]), np.array([obj.y])))
+                r = obj.footprint_radius + 2 * c
+                i0, i1 = np.searchsorted(gs, [so - r, so + r])
+                j0, j1 = np.searchsorted(gt, [to - r, to + r])
+                cells[max(i0 - 1, 0):i1 + 1, max(j0 - 1, 0):j1 + 1] = True
+            self._object_cells = cells
+        cells = self._object_cells
+        i = np.floor((s - self.s_min) / self.OBJECT_CELL_M).astype(np.int64)
+        j = np.floor((t + self.t_extent) / self.OBJECT_CELL_M).astype(np.int64)
+        ok = (i >= 0) & (i < cells.shape[0]) & (j >= 0) & (j < cells.shape[1])
+        out = np.zeros(len(s), dtype=bool)
+        out[ok] = cells[i[ok], j[ok]]
+        return out
 
     def mesh_parts(self, res_m: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """mesh() plus, per triangle, the object index it belongs to (-1 for the ground)."""
