@@ -14,6 +14,7 @@ FLOW_MODULES = (
     "flows.store_cmds",
     "flows.compare",
     "flows.demo",
+    "flows.nightly",
     "flows.signs",
     "flows.synth",
 )

@@ -1,0 +1,40 @@
+"""The nightly job on an inbox of point-cloud drives: potholes per survey, tracked across the route."""
+
+from __future__ import annotations
+
+import json
+
+from stages import synth_cloud
+from storage.catalog import Catalog
+from storage.stage import run_plain
+from storage.tables import read_rows
+
+
+def _drive(inbox, survey_id, date, weeks, frame):
+    folder = inbox / survey_id
+    io = run_plain(synth_cloud.STAGE, synth_cloud.SynthCloudParams(seed=3, n_points=400_000, weeks_later=weeks,
+                                                                  frame=frame, length_m=40.0), {}, folder)
+    (folder / "drive.json").write_text(json.dumps({"survey_id": survey_id, "route_id": "r7", "survey_date": date,
+                                                   "cloud": io.outputs["cloud"].name}))
+    return read_rows(io.outputs["truth_links"])
+
+
+def test_nightly_tracks_growth_and_reruns_from_cache(tmp_path, cli):
+    inbox = tmp_path / "inbox"
+    _drive(inbox, "s-2026-09-01", "2026-09-01", 0.0, "world")
+    links = _drive(inbox, "s-2026-10-13", "2026-10-13", 6.0, "local")
+    (inbox / "broken").mkdir()
+    (inbox / "broken" / "drive.json").write_text("{not json")
+    store = tmp_path / "store"
+    rc, out, err = cli("--store", store, "nightly", inbox)
+    assert rc == 1 and "FAILED broken" in err  # the bad drive fails alone
+    assert out.count("ok     ") == 2 and "tracked" in out
+    cat = Catalog(store / "catalog.duckdb")
+    n_tracked = cat.rows("SELECT count(*) AS n FROM pothole_growth WHERE survey_id = 's-2026-10-13' "
+                         "AND depth_change_m IS NOT NULL")[0]["n"]
+    carried = [r for r in links if r["old_id"] is not None and r["new_id"] is not None]
+    assert len(carried) >= 2 and n_tracked >= 2
+    growth = cat.rows("SELECT depth_change_m FROM pothole_growth WHERE depth_change_m IS NOT NULL")
+    assert sum(g["depth_change_m"] > 0 for g in growth) >= len(growth) / 2  # the generator deepens potholes
+    rc, out, err = cli("--store", store, "nightly", inbox)
+    assert "(0 cached)" not in out and out.count("cached)") == 2
