@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=8, help="frames per held-out folder")
     ap.add_argument("--skip", nargs="*", default=[], choices=["stereo", "generated", "kitti"])
     args = ap.parse_args(argv)
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     args.out.mkdir(parents=True, exist_ok=True)
     if "stereo" not in args.skip:
         print("## Stereo depth (SGBM) on real pairs with GT disparity")

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from stages import rln, sign_detect, sign_eval, sign_mask, sign_project, sign_refine, stereo_depth
-from stages.sign_geometry import STEPS
+from stages.sign_geometry import STEPS, boxes_of
 from stages.synth.signs import SignSceneParams, make_sign_scenes
 from storage.kitti import KittiStereo
 from storage.runner import Artifact, Session
@@ -104,6 +104,7 @@ def _store_given(args) -> Path | None:
 
 
 def cmd_run(args) -> int:
+    torch.set_num_threads(1)
     t0 = time.perf_counter()
     data = Path(args.data_dir)
     ds = KittiStereo.open(data)
@@ -145,31 +146,37 @@ def generate(out: Path, n_sets: int, frames: int, seed: int, backgrounds: str = 
     return dirs
 
 
-def rln_samples(session: Session, data: Path, detections: Path | None = None) -> tuple:
-    """Training tensors of one scene folder: the pipeline's initial boxes matched to the truth."""
+def rln_samples(session: Session, data: Path, detections: Path | None = None, copies: int = 0, seed: int = 0
+                ) -> tuple:
+    """Training tensors of one scene folder: the pipeline's initial boxes matched to the truth,
+    plus `copies` perturbed variants of each (augmentation)."""
     arts = init_boxes(session, data, detections)
     rows = read_rows(arts["init"].path)
     truth = sign_eval.read_truth(data / "signs_truth.parquet")
     pairs = sign_eval.match(rows, truth, 0.3)
     rows = [rows[i] for i, _ in pairs]
+    boxes = rln.perturb(boxes_of(rows, "init_"), np.random.default_rng(seed), copies)
     ds = KittiStereo.open(data)
-    crops, feats, boxes, P = rln.build_inputs(ds, arts["depth"].path, rows)
-    gt = torch.tensor([[truth[j][k] for k in ("u1", "v1", "u2", "v2")] for _, j in pairs],
+    crops, feats, boxes, P = rln.build_inputs(ds, arts["depth"].path, rows * (copies + 1), boxes)
+    gt = torch.tensor([[truth[j][k] for k in ("u1", "v1", "u2", "v2")] for _, j in pairs] * (copies + 1),
                       dtype=torch.float64).reshape(-1, 4)
     return crops, feats, boxes, P, gt
 
 
 def cmd_train_rln(args) -> int:
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     t0 = time.perf_counter()
+    test_groups = 1
     work = Path(tempfile.mkdtemp(prefix="rln-scenes-"))
     try:
         dirs = [Path(d) for d in args.data] if args.data else generate(
             work, args.scenes, args.frames, args.seed, args.backgrounds)
         with Session.open(None, survey_id="train-rln", flow="signs-train-rln") as session:
-            samples = [rln_samples(session, d, Path(d) / "label_2" if args.gt_boxes else None) for d in dirs]
+            samples = [rln_samples(session, d, Path(d) / "label_2" if args.gt_boxes else None,
+                                   copies=0 if k < test_groups else args.augment, seed=args.seed + k)
+                       for k, d in enumerate(dirs)]
         t_data = time.perf_counter() - t0
-        figures = rln.train_rln(samples, args.out, epochs=args.epochs, seed=args.seed)
+        figures = rln.train_rln(samples, args.out, epochs=args.epochs, seed=args.seed, test_groups=test_groups)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     figures["data_seconds"] = t_data
@@ -184,7 +191,7 @@ def cmd_train_rln(args) -> int:
 
 
 def cmd_train_detector(args) -> int:
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     work = Path(tempfile.mkdtemp(prefix="det-scenes-"))
     try:
         dirs = generate(work, args.scenes, args.frames, args.seed, args.backgrounds)
@@ -199,7 +206,7 @@ def cmd_train_detector(args) -> int:
 def cmd_train_depth(args) -> int:
     from stages.depth_net import train_depth_net
 
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     work = Path(tempfile.mkdtemp(prefix="depth-scenes-"))
     try:
         dirs = generate(work, args.scenes, args.frames, args.seed)
@@ -254,9 +261,10 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--out", type=Path, required=True, help="folder for rln.pt, loss_curve.png, rln_metrics.json")
     train.add_argument("--data", nargs="*", default=None, help="scene folders with signs_truth.parquet "
                                                                "(default: generate --scenes folders)")
-    train.add_argument("--scenes", type=int, default=6, help="generated scene folders; the first is the test split")
+    train.add_argument("--scenes", type=int, default=5, help="generated scene folders; the first is the test split")
     train.add_argument("--frames", type=int, default=8, help="frames per generated folder")
-    train.add_argument("--epochs", type=int, default=150)
+    train.add_argument("--epochs", type=int, default=40)
+    train.add_argument("--augment", type=int, default=6, help="perturbed copies of each training box")
     train.add_argument("--seed", type=int, default=100)
     train.add_argument("--backgrounds", default="", help="KITTI stereo folder as real backgrounds")
     train.add_argument("--gt-boxes", action="store_true", help="train on truth boxes instead of the built-in detector")

@@ -124,7 +124,7 @@ def train_depth_net(scene_dirs: list[Path], out: Path, epochs: int = 20, lr: flo
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss)
+            total += loss.item()
         curve.append(total / max(len(frames), 1))
     out.parent.mkdir(parents=True, exist_ok=True)
     config = {"n_bins": net.n_bins, "min_depth": net.min_depth, "max_depth": net.max_depth, "feat": net.feat}

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from stages.sign_geometry import BOX_KEYS, box_columns, boxes_of
+from stages.sign_geometry import BOX_KEYS, box_columns, boxes_of, reproject_box
 from stages.stereo_depth import load_depth
 from storage.kitti import KittiStereo
 from storage.stage import Stage, StageError, StageIO, stage_main
@@ -38,12 +38,12 @@ class RlnParams:
 class ReprojectionLossNet(nn.Module):
     """Crops (5, 40, 40) + box features (6) -> bounded corrections (dx/w, dy/h, dlog w, dlog h, dyaw)."""
 
-    def __init__(self, width: int = 32):
+    def __init__(self, width: int = 16):
         super().__init__()
         self.conv = nn.Sequential(
             nn.Conv2d(5, width, 3, padding=1), nn.ReLU(),
-            nn.Conv2d(width, width, 3, padding=1, stride=2), nn.ReLU(),
             nn.Conv2d(width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
+            nn.Conv2d(2 * width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
             nn.Conv2d(2 * width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
             nn.Flatten(), nn.Linear(2 * width * 5 * 5, 128), nn.ReLU())
         self.head = nn.Sequential(nn.Linear(128 + 6, 64), nn.ReLU(), nn.Linear(64, 5))
@@ -115,32 +115,45 @@ def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rbox: np.
     return crop, feats
 
 
-def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], prefix: str = "init_"
+def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Crops, features, boxes (n, 7) and projection matrices (n, 3, 4) for table rows."""
+    """Crops, features, boxes (n, 7) and projection matrices (n, 3, 4) for 3D boxes of table rows' frames."""
     crops, feats, mats = [], [], []
     cache: dict = {}
-    for r in rows:
+    for r, box in zip(rows, boxes):
         frame = r["frame"]
         if frame not in cache:
             calib = ds.calib(frame)
             cache = {frame: (ds.image(frame, 2), *load_depth(depth_path, frame, calib), calib)}
         img, depth, valid, calib = cache[frame]
-        rbox = np.array([r[f"{prefix}ru1"], r[f"{prefix}rv1"], r[f"{prefix}ru2"], r[f"{prefix}rv2"]])
-        c, f = make_inputs(img, depth, valid, rbox, r[f"{prefix}z"])
+        c, f = make_inputs(img, depth, valid, reproject_box(calib.P2, box), box[2])
         crops.append(c)
         feats.append(f)
         mats.append(calib.P2)
-    boxes = boxes_of(rows, prefix)
     return (torch.from_numpy(np.array(crops, np.float32).reshape(-1, 5, CROP, CROP)),
             torch.from_numpy(np.array(feats, np.float32).reshape(-1, 6)),
-            torch.from_numpy(boxes), torch.from_numpy(np.array(mats, np.float64).reshape(-1, 3, 4)))
+            torch.from_numpy(np.asarray(boxes, np.float64).reshape(-1, 7)),
+            torch.from_numpy(np.array(mats, np.float64).reshape(-1, 3, 4)))
+
+
+def perturb(boxes: np.ndarray, rng: np.random.Generator, copies: int, scale: float = 0.06) -> np.ndarray:
+    """Training augmentation: each box plus `copies` shifted and resized variants, as loose boxes are."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    out = [boxes]
+    for _ in range(copies):
+        b = boxes.copy()
+        b[:, 0] += rng.normal(0, scale, len(b)) * b[:, 3]
+        b[:, 1] += rng.normal(0, scale, len(b)) * b[:, 4]
+        b[:, 3] *= np.exp(rng.normal(0, scale, len(b)))
+        b[:, 4] *= np.exp(rng.normal(0, scale, len(b)))
+        out.append(b)
+    return np.concatenate(out)
 
 
 def load_rln(path: Path) -> ReprojectionLossNet:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-        model = ReprojectionLossNet(state.get("width", 32))
+        model = ReprojectionLossNet(state["width"])
         model.load_state_dict(state["model"])
     except (OSError, RuntimeError, KeyError, TypeError, AttributeError) as exc:
         raise StageError(f"{path}: not a ReprojectionLossNet checkpoint ({type(exc).__name__})") from None
@@ -160,7 +173,7 @@ def rln(io: StageIO, params: RlnParams) -> None:
         wanted = set(params.frames.split(","))
         rows = [r for r in rows if r["frame"] in wanted]
     if "model" in io.inputs and rows:
-        crops, feats, boxes, _ = build_inputs(ds, io.input("depth"), rows)
+        crops, feats, boxes, _ = build_inputs(ds, io.input("depth"), rows, boxes_of(rows, "init_"))
         new = correct(load_rln(io.input("model")), crops, feats, boxes)
     else:
         new = boxes_of(rows, "init_")
@@ -176,17 +189,17 @@ def rln(io: StageIO, params: RlnParams) -> None:
     io.metric("n_boxes", len(out))
 
 
-def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 150, lr: float = 1e-3, test_fraction: float = 0.25,
+def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float = 1e-3, test_groups: int = 1,
               seed: int = 0, device: str | None = None) -> dict:
     """Train on (crops, feats, boxes, P, gt_boxes) sample tensors; writes rln.pt, loss_curve.png, metrics.
 
-    The split is by sample groups (one per scene folder) so test signs come from unseen scenes.
+    The split is by sample groups (one per scene folder): the first `test_groups` are held out, so
+    test signs come from unseen scenes.
     """
     torch.manual_seed(seed)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    n_test_groups = max(1, int(round(len(samples) * test_fraction))) if len(samples) > 1 else 0
     cat = lambda group, k: torch.cat([g[k] for g in group]) if group else torch.zeros(0)  # noqa: E731
-    train_g, test_g = samples[n_test_groups:], samples[:n_test_groups]
+    train_g, test_g = samples[test_groups:], samples[:test_groups]
     if not train_g or not len(cat(train_g, 0)):
         raise StageError("train-rln: no training signs (did the detector find any matched to the truth?)")
     tr = [cat(train_g, k).to(dev) for k in range(5)]
@@ -215,7 +228,7 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 150, lr: float 
             loss, _ = loss_of([a[idx] for a in tr], True)
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += loss.item() * len(idx)
         sched.step()
         curve["train"].append(total / n)
         if te is not None:
@@ -234,7 +247,8 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 150, lr: float 
             figures[f"{name}_reproj_error_init_pct"] = float(edge_error(before, data[4]).mean() * 100)
             figures[f"{name}_reproj_error_rln_pct"] = float(edge_error(after, data[4]).mean() * 100)
     out_dir.mkdir(parents=True, exist_ok=True)
-    torch.save({"model": model.cpu().state_dict(), "width": 32, "figures": figures}, out_dir / "rln.pt")
+    torch.save({"model": model.cpu().state_dict(), "width": model.conv[0].out_channels, "figures": figures},
+               out_dir / "rln.pt")
     _plot_curve(curve, out_dir / "loss_curve.png")
     (out_dir / "rln_metrics.json").write_text(json.dumps(figures, indent=2))
     return figures

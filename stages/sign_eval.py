@@ -131,7 +131,7 @@ def sign_eval(io: StageIO, params: SignEvalParams) -> None:
     """Per-sign errors (sign_boxes.parquet) and the per-step summary (eval.parquet)."""
     rows = read_rows(io.input("boxes"))
     out, summary = evaluate(rows, read_truth(io.input("gt")), params)
-    write_table(io.output("boxes", "sign_boxes.parquet", kind="table"), out)
+    write_table(io.output("boxes", "sign_boxes.parquet", kind="sign_boxes"), out)
     write_table(io.output("eval", "eval.parquet", kind="table"), summary)
     for s in summary:
         io.metric(f"reproj_error_pct_{s['step']}", s["reproj_error_pct"])

@@ -157,6 +157,9 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
             pts = lidar_points(calib, ds.velodyne(frame), box2d)
             threshold = params.lidar_inlier_m
         refined = refine_box(calib, box2d, pts, threshold, params, rng, uvd=params.source == "stereo")
+        xyz = backproject(calib, pts[:, 0], pts[:, 1], calib.fx * calib.baseline / pts[:, 2]) \
+            if params.source == "stereo" else pts
+        io.rec.points(f"/signs/{frame}/points/{r['sign_id']}", xyz)
         row = dict(r)
         if refined is None:
             new_box, info = box, {"plane_angle_deg": float("nan"), "n_points": int(len(pts)), "n_inliers": 0}
@@ -167,7 +170,7 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
         row.update({k: float(v[0]) for k, v in box_columns("refined_", new_box[None], calib.P2).items()})
         row.update({k: float(new_box[i]) for i, k in enumerate(BOX_KEYS)})
         out.append(row)
-    write_table(io.output("boxes", "sign_boxes_refined.parquet", kind="table"), out)
+    write_table(io.output("boxes", "sign_boxes_refined.parquet", kind="sign_boxes"), out)
     io.metric("n_refined", kept)
     io.metric("n_kept_previous", len(out) - kept)
     _record(io, out)

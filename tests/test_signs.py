@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from stages import rln, sign_eval, sign_refine
+from flows.signs import rln_samples
+from stages import rln, sign_eval, sign_refine, stereo_depth
 from stages.sign_detect import box_iou
-from stages.sign_geometry import box_corners, project, reproject_box
+from stages.sign_geometry import box_columns, box_corners, boxes_of, project, reproject_box
 from stages.stereo_depth import StereoDepthParams, disparity_to_depth, fill_holes, sgbm_disparity
 from stages.synth.signs import SignSceneParams, make_sign_scenes
 from storage.kitti import (
@@ -25,10 +26,21 @@ from storage.kitti import (
     write_calib,
     write_detections,
 )
-from storage.tables import read_rows
+from storage.runner import Session
+from storage.stage import run_plain
+from storage.tables import read_rows, write_table
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(width=621, height=188, fx=360.77, supersample=1)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """The nets here are tiny: on a shared CPU one thread is several times faster than two."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
@@ -195,3 +207,39 @@ def test_bad_input_is_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "flows.cli", "signs", str(tmp_path / "nope"), "--out", str(tmp_path)],
                           cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 1 and proc.stderr.strip().startswith("error:") and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_rln_training_lowers_the_reprojection_error_and_its_checkpoint_runs(scenes, tmp_path):
+    with Session.open(None, survey_id="t", flow="t") as session:
+        group = rln_samples(session, scenes, scenes / "label_2")
+    figures = rln.train_rln([group, group], tmp_path / "rln", epochs=40, seed=0, device="cpu")
+    assert (tmp_path / "rln" / "loss_curve.png").stat().st_size > 1000
+    assert figures["train_reproj_error_rln_pct"] < figures["train_reproj_error_init_pct"]
+
+    truth = read_rows(scenes / "signs_truth.parquet")
+    calib = KittiStereo.open(scenes).calib("000000")
+    init = [{"frame": r["frame"], "sign_id": str(r["sign_id"]), "cls": r["cls"],
+             **{k: r[k] for k in ("u1", "v1", "u2", "v2")},
+             **{k: float(v[0]) for k, v in box_columns("init_", boxes_of([r])[None, 0], calib.P2).items()}}
+            for r in truth]
+    write_table(tmp_path / "init.parquet", init)
+    depth = run_plain(stereo_depth.STAGE, StereoDepthParams(num_disparities=64), {"stereo": scenes}, tmp_path / "d")
+    io = run_plain(rln.STAGE, rln.RlnParams(), {"stereo": scenes, "depth": depth.outputs["depth"],
+                                                "boxes": tmp_path / "init.parquet", "model": tmp_path / "rln" / "rln.pt"},
+                   tmp_path / "out")
+    out = read_rows(io.outputs["boxes"])
+    assert len(out) == len(truth) and all(np.isfinite(r["rln_x"]) for r in out)
+    assert any(abs(r["rln_w"] - r["init_w"]) > 1e-6 for r in out)  # the trained net does move boxes
+
+
+def test_learned_depth_net_trains_and_replaces_sgbm(scenes, tmp_path):
+    from stages.depth_net import train_depth_net
+
+    torch.manual_seed(0)
+    figures = train_depth_net([scenes], tmp_path / "depth.pt", epochs=6, crop=(96, 256))
+    assert figures["loss_last"] < figures["loss_first"]
+    io = run_plain(stereo_depth.STAGE, StereoDepthParams(frames="000000"),
+                   {"stereo": scenes, "model": tmp_path / "depth.pt"}, tmp_path / "out")
+    with np.load(io.outputs["depth"]) as z:
+        disp = z["disp_000000"]
+    assert disp.shape == (188, 621) and np.isfinite(disp).all() and (disp > 0).all()
