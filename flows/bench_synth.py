@@ -19,12 +19,13 @@ import numpy as np
 
 
 def _timed(fn):
-    t0 = time.perf_counter()
+    """(result, (wall seconds, CPU seconds of this process)): CPU time is what a shared machine's load hides."""
+    t0, c0 = time.perf_counter(), time.process_time()
     out = fn()
-    return out, time.perf_counter() - t0
+    return out, (time.perf_counter() - t0, time.process_time() - c0)
 
 
-def run(quick: bool, out: Path) -> list[tuple[str, str, float]]:
+def run(quick: bool, out: Path) -> list[tuple[str, str, tuple[float, float] | float]]:
     from stages import synth_cloud
     from stages.synth.cloud import CloudParams, sample_cloud
     from stages.synth.repeat import RepeatParams, evolve
@@ -32,7 +33,7 @@ def run(quick: bool, out: Path) -> list[tuple[str, str, float]]:
     from storage.pointcloud import write_las
     from storage.stage import run_plain
 
-    rows: list[tuple[str, str, float]] = []
+    rows: list[tuple[str, str, tuple[float, float] | float]] = []
     scene, dt = _timed(lambda: make_road(RoadParams()))
     rows.append(("scene: make_road (60 m, 13 features, 26 objects)", "1 scene", dt))
     n = 200_000 if quick else 1_000_000
@@ -66,7 +67,7 @@ def run(quick: bool, out: Path) -> list[tuple[str, str, float]]:
     io, dt = _timed(lambda: run_plain(synth_cloud.STAGE, params, {}, out / "stage"))
     rows.append(("`synth road` stage: cloud.laz + truth parquet + heightfield npz", f"{io.metrics['n_points']:,} pts", dt))
     for name, secs in io.metrics["seconds"].items():
-        rows.append((f"  of which {name}", "", secs))
+        rows.append((f"  of which {name} (wall)", "", secs))
     return rows
 
 
@@ -81,9 +82,11 @@ def main(argv: list[str] | None = None) -> int:
         rows = run(args.quick, out)
     print(f"synthetic road generator timings ({os.cpu_count()} CPUs visible, load avg {os.getloadavg()[0]:.1f})")
     width = max(len(r[0]) for r in rows)
-    print(f"{'output':<{width}}  {'size':>16}  {'seconds':>8}")
+    print(f"{'output':<{width}}  {'size':>16}  {'wall s':>8}  {'CPU s':>8}")
     for name, size, secs in rows:
-        print(f"{name:<{width}}  {size:>16}  {secs:8.2f}")
+        wall, cpu = secs if isinstance(secs, tuple) else (secs, float("nan"))
+        cpu_txt = "" if cpu != cpu else f"{cpu:8.2f}"
+        print(f"{name:<{width}}  {size:>16}  {wall:8.2f}  {cpu_txt:>8}")
     return 0
 
 

@@ -113,6 +113,7 @@ def synth_cloud(io: StageIO, params: SynthCloudParams) -> None:
     t3 = time.perf_counter()
     rows = truth_rows(scene, cp)
     meta = {"frame": "world", "units": "m", "truth_world_from_cloud": cloud.meta["truth_world_from_cloud"],
+            "truth_method": "analytic: closed-form radial integrals (Beta functions), exact angular trapezoid sums",
             "road": asdict(scene.params), "cloud": asdict(cp), "weeks_later": params.weeks_later}
     write_table(io.output("truth_potholes", "truth_potholes.parquet", kind="truth_potholes"), rows, meta=meta)
     write_table(io.output("truth_links", "truth_links.parquet", kind="truth_links"), links, meta=meta,

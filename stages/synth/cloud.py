@@ -112,9 +112,13 @@ def camera_path(scene: RoadScene, params: CloudParams, step_m: float = 5.0) -> n
 def ground_labels(scene: RoadScene, s: np.ndarray, t: np.ndarray, ids: np.ndarray) -> np.ndarray:
     e = np.abs(t) - scene.half_width
     label = np.where(e <= 0, 0, np.where(e < CURB_BAND_M, 1, 2)).astype(np.uint8)
-    kind_label = {"pothole": 3, "dip": 4, "patch": 5}
-    for f in scene.potholes:
-        label[ids == f.pothole_id] = kind_label[f.kind]
+    if scene.potholes:
+        kind_label = {"pothole": 3, "dip": 4, "patch": 5}
+        by_id = np.zeros(max(f.pothole_id for f in scene.potholes) + 1, dtype=np.uint8)
+        for f in scene.potholes:
+            by_id[f.pothole_id] = kind_label[f.kind]
+        on = np.flatnonzero(ids >= 0)
+        label[on] = by_id[ids[on]]
     return label
 
 
@@ -246,12 +250,6 @@ def _segment_hits_box(p: np.ndarray, q: np.ndarray, obj: SceneObject) -> np.ndar
     return inside_slab & (tmax >= np.maximum(tmin, 0.0)) & (tmin <= 1.0)
 
 
-def _sample_ground(scene: RoadScene, rng: np.random.Generator, n: int, dens: _Density, s0: float, s1: float):
-    s = rng.uniform(s0, s1, n)
-    t = dens.sample_t(rng.uniform(0.0, 1.0, n))
-    return s, t
-
-
 def _photogrammetry(scene: RoadScene, params: CloudParams, rng: np.random.Generator):
     s0, s1 = s_range(scene, params)
     t_cam = camera_offset(scene, params)
@@ -281,7 +279,7 @@ def _photogrammetry(scene: RoadScene, params: CloudParams, rng: np.random.Genera
         if have >= want:
             break
         m = int((want - have) * (1.0 if _round == 0 else 1.15)) + 16
-        s, t = _sample_ground(scene, rng, m, dens, s0, s1)
+        s, t = rng.uniform(s0, s1, m), dens.sample_t(rng.uniform(0.0, 1.0, m))
         x, y = scene.to_world(s, t)
         depth, ids = scene.feature_depth(x, y)
         noise = scene.surface_noise(s, t)
@@ -369,9 +367,12 @@ def _lidar(scene: RoadScene, params: CloudParams, rng: np.random.Generator):
         w = scene.water_surface(p[:, 0], p[:, 1])
         return p[:, 2] - np.where(np.isfinite(w), np.maximum(z, np.nan_to_num(w)), z)
 
-    ra, rb = rg - 0.01, rg + 0.01
-    fa, fb = gap(ra), gap(rb)
-    for _ in range(4):
+    ra = rg
+    fa = gap(ra)
+    rb = ra - fa / np.where(np.abs(dg[:, 2]) > 1e-3, dg[:, 2], -1e-3)  # first step as if the ground were level
+    rb = np.where(np.abs(rb - rg) < 0.5, rb, rg + 0.001)
+    fb = gap(rb)
+    for _ in range(2):
         denom = np.where(np.abs(fb - fa) > 1e-15, fb - fa, 1e-15)
         rn = rb - fb * (rb - ra) / denom
         rn = np.where(np.isfinite(rn) & (np.abs(rn - rg) < 0.5), rn, rg)

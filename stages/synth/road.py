@@ -439,13 +439,12 @@ class RoadScene:
         y = np.asarray(y, dtype=np.float64)
         s = np.interp(x, self._cx, self._s_grid)  # the centreline never turns past 90 degrees
         t = np.zeros_like(s)
-        for _ in range(self.NEWTON_STEPS):
+        for _ in range(self.NEWTON_STEPS):  # the last step moves s by ~1e-7 m: t is final to ~1e-12 m
             cx, cy, ct, st, k = self._frame(s)
             dx, dy = x - cx, y - cy
             t = -dx * st + dy * ct
             s = s + (dx * ct + dy * st) / (1.0 - k * t)
-        cx, cy, ct, st, _ = self._frame(s)
-        return s, -(x - cx) * st + (y - cy) * ct
+        return s, t
 
     def road_mask(self, x, y) -> np.ndarray:
         """True on the carriageway (between the curbs)."""
@@ -691,9 +690,10 @@ class RoadScene:
         rgb[paint] = np.array([225.0, 225.0, 215.0]) + 15.0 * grain[paint, None]
         # patches darker and smoother, pothole interiors brown-grey loose aggregate
         depth, ids = self.feature_depth(x, y)
+        inside = np.flatnonzero(ids >= 0)
         for f in self.potholes:
-            on = ids == f.pothole_id
-            if not np.any(on):
+            on = inside[ids[inside] == f.pothole_id]
+            if len(on) == 0:
                 continue
             if f.kind == "patch":
                 rgb[on] = (52.0 + 10.0 * grain[on])[:, None] * np.array([1.0, 1.0, 1.03])
