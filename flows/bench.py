@@ -15,6 +15,7 @@ BENCHES = {
     "synth": "flows.bench_synth",
     "potholes": "flows.bench_potholes",
     "signs": "flows.bench_signs",
+    "compare": "flows.bench_compare",
 }
 
 
