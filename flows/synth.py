@@ -31,6 +31,8 @@ def _cloud_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--points", type=int, default=2_000_000, help="about this many points (photogrammetry)")
     p.add_argument("--sensor", choices=("photogrammetry", "lidar"), default="photogrammetry")
     p.add_argument("--noise", type=float, default=0.003, help="Gaussian noise sigma (m)")
+    p.add_argument("--noise-growth", type=float, default=0.0,
+                   help="sigma grows by this fraction per metre of lateral distance from the drive")
     p.add_argument("--outliers", type=float, default=0.01, help="outlier fraction")
     p.add_argument("--frame", choices=("world", "local", "sfm"), default="world",
                    help="world; local: random yaw and origin, z up; sfm: arbitrary rotation and origin")
@@ -43,6 +45,7 @@ def _params(args: argparse.Namespace, **over) -> synth_cloud.SynthCloudParams:
     return synth_cloud.SynthCloudParams(
         seed=args.seed, length_m=args.length, width_m=args.width, lanes=args.lanes, n_potholes=args.potholes,
         n_water=args.water, water=args.water_mode, n_points=args.points, sensor=args.sensor, noise_m=args.noise,
+        noise_growth_per_m=args.noise_growth,
         outlier_fraction=args.outliers, frame=args.frame, scale=args.scale, units=args.units,
         heightfield_res_m=args.heightfield_res, **over)
 

@@ -43,6 +43,7 @@ class SynthCloudParams:
     n_points: int = 2_000_000
     sensor: str = "photogrammetry"  # or "lidar"
     noise_m: float = 0.003
+    noise_growth_per_m: float = 0.0
     outlier_fraction: float = 0.01
     frame: str = "world"  # world | local | sfm
     scale: float = 1.0
@@ -65,6 +66,7 @@ def road_params(p: SynthCloudParams) -> RoadParams:
 
 def cloud_params(p: SynthCloudParams) -> CloudParams:
     return CloudParams(n_points=p.n_points, sensor=p.sensor, seed=p.seed, noise_m=p.noise_m,
+                       noise_growth_per_m=p.noise_growth_per_m,
                        outlier_fraction=p.outlier_fraction, camera_t_m=p.camera_t_m, water=p.water,
                        frame=p.frame, scale=p.scale, units=p.units)
 

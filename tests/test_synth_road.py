@@ -149,6 +149,18 @@ def test_noise_sigma_and_outlier_fraction(scene, cloud):
         assert np.any(lab == LABEL_IDS[name]), name
 
 
+def test_noise_can_grow_with_distance_from_the_drive(scene):
+    c = sample_cloud(scene, CloudParams(n_points=60_000, seed=5, noise_growth_per_m=0.2, outlier_fraction=0.0))
+    road = c.extra["label"] == LABEL_IDS["road"]
+    xyz = c.xyz[road]
+    _, t = scene.to_road(xyz[:, 0], xyz[:, 1])
+    d = np.abs(t - c.meta["camera_path_xy"][0][1])
+    resid = xyz[:, 2] - scene.height(xyz[:, 0], xyz[:, 1])
+    near, far = resid[d < 0.5], resid[(d > 4.5) & (d < 5.5)]
+    assert float(np.std(near)) == pytest.approx(0.003 * 1.05, rel=0.1)
+    assert float(np.std(far)) == pytest.approx(0.003 * 2.0, rel=0.1)
+
+
 def test_density_falls_with_distance_from_the_drive(scene, cloud):
     lab = cloud.extra["label"]
     ground = np.isin(lab, [LABEL_IDS[n] for n in ("road", "verge", "curb")])

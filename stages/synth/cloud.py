@@ -42,6 +42,7 @@ class CloudParams:
     sensor: str = "photogrammetry"  # "photogrammetry" | "lidar"
     seed: int = 0
     noise_m: float = 0.003  # Gaussian sigma per axis (photogrammetry) or along the ray (lidar)
+    noise_growth_per_m: float = 0.0  # photogrammetry: sigma x (1 + growth x lateral distance from the drive)
     outlier_fraction: float = 0.01
     camera_t_m: float | None = None  # lateral offset of the drive; None: middle of the right lane
     camera_height_m: float = 1.5
@@ -69,6 +70,8 @@ class CloudParams:
             raise ValueError(f"n_points must be >= 1000, got {self.n_points}")
         if self.noise_m < 0 or not math.isfinite(self.noise_m):
             raise ValueError(f"noise_m must be >= 0, got {self.noise_m}")
+        if self.noise_growth_per_m < 0:
+            raise ValueError(f"noise_growth_per_m must be >= 0, got {self.noise_growth_per_m}")
         if not 0 <= self.outlier_fraction < 0.5:
             raise ValueError(f"outlier_fraction must be in [0, 0.5), got {self.outlier_fraction}")
         if self.water not in ("surface", "hole"):
@@ -319,7 +322,11 @@ def _photogrammetry(scene: RoadScene, params: CloudParams, rng: np.random.Genera
         parts_ids.append(np.full(n, -1, dtype=np.int32))
     xyz = np.vstack(parts_xyz)
     if params.noise_m > 0:
-        xyz = xyz + rng.normal(0.0, params.noise_m, xyz.shape)
+        sigma = params.noise_m
+        if params.noise_growth_per_m > 0:  # reconstruction error grows with the distance from the cameras
+            _, t_all = scene.to_road(xyz[:, 0], xyz[:, 1])
+            sigma = params.noise_m * (1.0 + params.noise_growth_per_m * np.abs(t_all - t_cam))[:, None]
+        xyz = xyz + rng.normal(0.0, 1.0, xyz.shape) * sigma
     return xyz, np.vstack(parts_rgb), np.concatenate(parts_label), np.concatenate(parts_ids), {}
 
 
