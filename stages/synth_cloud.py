@@ -124,8 +124,11 @@ def synth_cloud(io: StageIO, params: SynthCloudParams) -> None:
     write_heightfield(io.output("truth_heightfield", "truth_heightfield.npz", kind="heightfield"),
                       scene.heightfield(params.heightfield_res_m), meta)
     t5 = time.perf_counter()
+    n_potholes = sum(r["is_pothole"] for r in rows)
+    if params.weeks_later == 0 and n_potholes < params.n_potholes:
+        io.warn(f"the {params.length_m:g} m road had room for {n_potholes} of {params.n_potholes} potholes")
     io.metric("n_points", len(cloud))
-    io.metric("n_potholes", sum(r["is_pothole"] for r in rows))
+    io.metric("n_potholes", n_potholes)
     io.metric("n_features", len(rows))
     io.metric("seconds", {"scene": t1 - t0, "cloud": t2 - t1, "write_laz": t3 - t2, "truth_tables": t4 - t3,
                           "heightfield": t5 - t4})
