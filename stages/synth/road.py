@@ -1,8 +1,8 @@
 """The synthetic road scene: a curved, graded, crowned road with potholes whose truth is exact.
 
 World frame: right-handed, z up, metres. The centreline starts at the origin heading +x and
-bends gently (curvature varies along the road). Road coordinates are (s, t): s the arc length
-along the centreline, t the lateral offset (positive to the left of the direction of travel).
+bends gently (one bend over 60 m, S-curves over long roads). Road coordinates are (s, t): s the arc
+length along the centreline, t the lateral offset (positive to the left of the direction of travel).
 
 The ground is `undamaged(s, t) - sum(feature depth)`. The undamaged surface carries everything
 a real road has (longitudinal grade that changes, crown/cross-slope, a slow warp, unevenness,
@@ -33,6 +33,8 @@ from stages.severity import severity_astm, severity_fhwa
 N_RIM_ANGLES = 4096
 POTHOLE_MIN_DEPTH_M = 0.013  # shallower bowls are "dips": not potholes (ASTM D6433 lower bound)
 GROWTH_HEADROOM = 1.4  # features are spaced so a repeat survey may widen them by this factor
+CURVE_PEAK = 1.5  # peak curvature / curvature_per_m
+CURVE_WAVELENGTH_M = (200.0, 400.0)  # of the curvature's oscillation along the road
 
 # ---------------------------------------------------------------------------------------------
 # deterministic value noise (permutation lattice): no stored grids per scene, same on every call
@@ -104,7 +106,7 @@ class RoadParams:
     lanes: int = 2
     seed: int = 0
     cross_slope: float = 0.02  # crown fall each side (one-way fall when lanes == 1)
-    curvature_per_m: float = 0.002  # mean horizontal curvature (1/m); varies +-50% along the road
+    curvature_per_m: float = 0.002  # horizontal curvature scale (1/m): peaks at 1.5x, bends both ways on long roads
     n_potholes: int = 8  # true potholes (max depth >= 13 mm)
     n_low_severity: int = 2  # of those, 13-25 mm deep
     n_clustered: int = 3  # of those, placed as one tight cluster
@@ -133,9 +135,9 @@ class RoadParams:
             raise ValueError(f"width_m must be in 2..30, got {self.width_m}")
         if self.lanes < 1:
             raise ValueError(f"lanes must be >= 1, got {self.lanes}")
-        if abs(self.curvature_per_m) * (self.length_m + 2 * self.margin_m) * 1.5 > 1.2:
-            raise ValueError("curvature_per_m too large for this length: the road would turn more than ~70 degrees")
-        if abs(self.curvature_per_m) * 1.5 * (self.width_m / 2 + self.verge_width_m + 3) > 0.3:
+        if 2 * CURVE_PEAK * abs(self.curvature_per_m) * CURVE_WAVELENGTH_M[1] / (2 * math.pi) > 1.2:
+            raise ValueError("curvature_per_m too large: the road would turn more than ~70 degrees")
+        if abs(self.curvature_per_m) * CURVE_PEAK * (self.width_m / 2 + self.verge_width_m + 3) > 0.3:
             raise ValueError("curvature_per_m too large for this width: the road coordinates would fold")
         counts = ("n_potholes", "n_low_severity", "n_clustered", "n_edge", "n_dips", "n_patches", "n_water",
                   "n_parked_cars", "n_bushes", "n_trees", "n_cones")
@@ -404,16 +406,18 @@ class RoadScene:
     # --- centreline and road coordinates ------------------------------------------------------
 
     def curvature(self, s: np.ndarray) -> np.ndarray:
+        """1.5 k0 cos(w s + phase): one gentle bend over a short road, S-curves over a long one."""
         sh = self.shape
-        k0 = self.params.curvature_per_m
-        return k0 * (1.0 + 0.5 * np.sin(2 * math.pi * np.asarray(s) / sh["curve_wavelength"] + sh["curve_phase"]))
+        w = 2 * math.pi / sh["curve_wavelength"]
+        return CURVE_PEAK * self.params.curvature_per_m * np.cos(w * np.asarray(s, dtype=np.float64) + sh["curve_phase"])
 
     def heading(self, s: np.ndarray) -> np.ndarray:
+        """Heading (rad from +x): the integral of the curvature, 0 at s = 0."""
         sh = self.shape
-        k0 = self.params.curvature_per_m
         w = 2 * math.pi / sh["curve_wavelength"]
         s = np.asarray(s, dtype=np.float64)
-        return k0 * (s - 0.5 / w * (np.cos(w * s + sh["curve_phase"]) - math.cos(sh["curve_phase"])))
+        k = CURVE_PEAK * self.params.curvature_per_m
+        return k / w * (np.sin(w * s + sh["curve_phase"]) - math.sin(sh["curve_phase"]))
 
     def _frame(self, s: np.ndarray) -> tuple[np.ndarray, ...]:
         """Centreline x, y, cos/sin heading and curvature at s, interpolated on the 2 cm grid."""
@@ -807,8 +811,8 @@ def _draw_shape(rng: np.random.Generator, params: RoadParams) -> dict:
     return {
         "grade": grade,
         "grade_phase": float(rng.uniform(0, 2 * math.pi)),
-        "curve_wavelength": float(rng.uniform(80.0, 160.0)),
-        "curve_phase": float(rng.uniform(0, 2 * math.pi)),
+        "curve_wavelength": float(rng.uniform(CURVE_WAVELENGTH_M[0], CURVE_WAVELENGTH_M[1])),
+        "curve_phase": float(rng.uniform(-0.4, 0.4)),
         "warp": float(rng.uniform(0.003, 0.006)),
         "warp_wavelength": float(rng.uniform(30.0, 60.0)),
         "warp_phase": float(rng.uniform(0, 2 * math.pi)),
