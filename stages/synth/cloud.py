@@ -263,8 +263,8 @@ def _photogrammetry(scene: RoadScene, params: CloudParams, rng: np.random.Genera
     obj_t = [float(scene.to_road(np.array([o.x]), np.array([o.y]))[1][0]) for o in objects]
     obj_weight = np.array([_object_area(o) * float(dens.weight(tt)) for o, tt in zip(objects, obj_t)])
     ground_weight = (s1 - s0) * dens.integral
-    k = n_body / (ground_weight + float(obj_weight.sum()))  # points per m^2 at the camera path
-    n_ground = int(round(k * ground_weight))
+    per_m2 = n_body / (ground_weight + float(obj_weight.sum()))  # points per m^2 at the camera path
+    n_ground = int(round(per_m2 * ground_weight))
     # dropouts: reconstruction holes away from the potholes
     dropouts = []
     for _ in range(params.n_dropouts):
@@ -310,11 +310,13 @@ def _photogrammetry(scene: RoadScene, params: CloudParams, rng: np.random.Genera
     parts_xyz, parts_rgb, parts_label, parts_ids = [xyz], [rgb], [label], [ids]
     cam = camera_path(scene, params, step_m=1.0)
     for obj, w in zip(objects, obj_weight):
-        n = int(rng.poisson(k * w))
+        n = int(rng.poisson(per_m2 * w))
         if n == 0:
             continue
         cam_pt = cam[np.argmin(np.hypot(cam[:, 0] - obj.x, cam[:, 1] - obj.y))]
         pts = _object_surface(obj, rng, n, cam_pt)
+        pts = pts[pts[:, 2] > scene.height(pts[:, 0], pts[:, 1])]  # what is buried (bush bottoms, pole feet) is unseen
+        n = len(pts)
         shade = 1.0 + 0.12 * rng.uniform(-1, 1, n)
         parts_xyz.append(pts)
         parts_rgb.append(np.array(obj.color, dtype=np.float64)[None, :] * shade[:, None])
