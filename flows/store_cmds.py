@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -121,10 +122,13 @@ def cmd_open(args) -> int:
     paths = [str(Store(args.store).resolve(r["recording_path"])) for r in rows]
     print("\n".join(paths))
     viewer = shutil.which("rerun")
-    if viewer and not args.no_viewer:
+    has_screen = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform == "darwin"
+    if args.no_viewer:
+        return 0
+    if viewer and has_screen:
         subprocess.Popen([viewer, *paths])
-    elif not args.no_viewer:
-        print("(no rerun viewer on PATH; open the file(s) above with `rerun FILE.rrd` on a machine with a screen)")
+    else:
+        print(f"(no screen or no viewer here; on a machine with one: rerun {' '.join(paths)})")
     return 0
 
 

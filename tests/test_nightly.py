@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from stages import synth_cloud
 from storage.catalog import Catalog
+from storage.recording import entity_summary
 from storage.stage import run_plain
 from storage.tables import read_rows
 
@@ -36,5 +38,15 @@ def test_nightly_tracks_growth_and_reruns_from_cache(tmp_path, cli):
     assert len(carried) >= 2 and n_tracked >= 2
     growth = cat.rows("SELECT depth_change_m FROM pothole_growth WHERE depth_change_m IS NOT NULL")
     assert sum(g["depth_change_m"] > 0 for g in growth) >= len(growth) / 2  # the generator deepens potholes
+    pothole = cat.rows("SELECT pothole_id FROM potholes WHERE survey_id = 's-2026-10-13' LIMIT 1")[0]["pothole_id"]
+    rc, out, _ = cli("--store", store, "lineage", f"s-2026-10-13:{pothole}", check=True)
+    assert "stage=potholes" in out and "stage=pointcloud_import" in out and "source file" in out
+
     rc, out, err = cli("--store", store, "nightly", inbox)
     assert "(0 cached)" not in out and out.count("cached)") == 2
+    rc, out, _ = cli("--store", store, "open", "s-2026-10-13", "--all", "--no-viewer", check=True)
+    recordings = [Path(p) for p in out.split()]
+    assert len(recordings) == 4 and all(p.suffix == ".rrd" and p.exists() for p in recordings)  # 2 jobs, 2 compares
+    first_run = max((entity_summary(p) for p in recordings), key=len)  # the run that computed everything
+    assert any(e.startswith("/world/s-2026-10-13/potholes/") for e in first_run)
+    assert any("/tiles/" in e for e in first_run)
