@@ -63,7 +63,7 @@ def bench_stereo(data: Path) -> list[tuple]:
         rows.append(("KITTI 2015 000046 (holes filled)", depth_figures(filled, gt, 721.5 * 0.54), dt))
     m = data / "stereo_gt_sttr" / "MIDDLEBURY_2014" / "trainingQ" / "Motorcycle"
     if m.is_dir():
-        calib = dict(line.split("=", 1) for line in (m / "calib.txt").read_text().split())
+        calib = dict(line.split("=", 1) for line in (m / "calib.txt").read_text().splitlines() if "=" in line)
         f = float(calib["cam0"].strip("[").split()[0])
         left, right = cv2.imread(str(m / "im0.png")), cv2.imread(str(m / "im1.png"))
         gt = read_pfm(m / "disp0GT.pfm")

@@ -135,13 +135,13 @@ def cmd_run(args) -> int:
 
 
 def generate(out: Path, n_sets: int, frames: int, seed: int, backgrounds: str = "", lidar: bool = False,
-             supersample: int = 1) -> list[Path]:
+             supersample: int = 1, signs_per_frame: int = 3) -> list[Path]:
     """`n_sets` scene folders under out (seeds seed, seed+1, ...)."""
     dirs = []
     for k in range(n_sets):
         d = out / f"scenes_{seed + k:04d}"
         make_sign_scenes(SignSceneParams(n_frames=frames, seed=seed + k, backgrounds=backgrounds, lidar=lidar,
-                                         supersample=supersample), d)
+                                         supersample=supersample, signs_per_frame=signs_per_frame), d)
         dirs.append(d)
     return dirs
 
@@ -170,7 +170,7 @@ def cmd_train_rln(args) -> int:
     work = Path(tempfile.mkdtemp(prefix="rln-scenes-"))
     try:
         dirs = [Path(d) for d in args.data] if args.data else generate(
-            work, args.scenes, args.frames, args.seed, args.backgrounds)
+            work, args.scenes, args.frames, args.seed, args.backgrounds, signs_per_frame=args.signs_per_frame)
         with Session.open(None, survey_id="train-rln", flow="signs-train-rln") as session:
             samples = [rln_samples(session, d, Path(d) / "label_2" if args.gt_boxes else None,
                                    copies=0 if k < test_groups else args.augment, seed=args.seed + k)
@@ -263,7 +263,8 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
                                                                "(default: generate --scenes folders)")
     train.add_argument("--scenes", type=int, default=5, help="generated scene folders; the first is the test split")
     train.add_argument("--frames", type=int, default=8, help="frames per generated folder")
-    train.add_argument("--epochs", type=int, default=40)
+    train.add_argument("--signs-per-frame", type=int, default=5)
+    train.add_argument("--epochs", type=int, default=60)
     train.add_argument("--augment", type=int, default=6, help="perturbed copies of each training box")
     train.add_argument("--seed", type=int, default=100)
     train.add_argument("--backgrounds", default="", help="KITTI stereo folder as real backgrounds")

@@ -1,7 +1,8 @@
 """A pixel mask and outline per detected sign, which tightens the detector's loose axis-aligned box.
 
-Box-prompted segmentation: GrabCut (OpenCV) by default, SAM (`segment_anything`) when the user
-gives a checkpoint and has the package. Then outlier removal (largest component, holes filled,
+Box-prompted segmentation: GrabCut (OpenCV) by default, on an upsampled crop for small signs so
+the box edges land between pixels; SAM (`segment_anything`) when the user gives a checkpoint and
+has the package. Then outlier removal (largest component, holes filled,
 pole trimmed) and the convex polygonal contour; the tight box is that contour's extent.
 """
 
@@ -23,7 +24,9 @@ class SignMaskParams:
     grabcut_iters: int = 3
     rect_margin_px: float = 2.0  # the prompt box grows by this much on each side
     context: float = 0.4  # crop = box grown by this fraction, for the colour models
-    min_side_px: int = 8  # smaller boxes keep the detector box as mask
+    min_side_px: float = 4.0  # smaller boxes keep the detector box as mask
+    upsample_to_px: float = 64.0  # small signs are segmented on an upsampled crop about this wide
+    max_upsample: int = 8
     min_fill: float = 0.25  # masks covering less of the box than this are rejected
     poly_epsilon: float = 0.02  # polygon simplification, fraction of the perimeter
     sam_checkpoint: str = ""
@@ -40,25 +43,47 @@ def _sam_predictor(p: SignMaskParams):
     return SamPredictor(sam_model_registry[p.sam_model](checkpoint=p.sam_checkpoint))
 
 
-def grabcut_mask(img: np.ndarray, box, p: SignMaskParams) -> tuple[np.ndarray, tuple[int, int]]:
-    """Foreground mask of a crop around the box and the crop's (x0, y0) origin."""
+def crop_around(img: np.ndarray, box, context: float) -> tuple[np.ndarray, tuple[int, int]]:
+    """The image around a box, grown by `context` of its size plus 4 px, and the crop's (x0, y0)."""
     h, w = img.shape[:2]
     u1, v1, u2, v2 = box
-    cu, cv = (u2 - u1) * p.context + 4, (v2 - v1) * p.context + 4
+    cu, cv = (u2 - u1) * context + 4, (v2 - v1) * context + 4
     x0, y0 = max(0, int(np.floor(u1 - cu))), max(0, int(np.floor(v1 - cv)))
     x1, y1 = min(w, int(np.ceil(u2 + cu)) + 1), min(h, int(np.ceil(v2 + cv)) + 1)
-    crop = img[y0:y1, x0:x1]
-    m = p.rect_margin_px
-    rx0, ry0 = max(0, int(np.floor(u1 + 0.5 - m)) - x0), max(0, int(np.floor(v1 + 0.5 - m)) - y0)
-    rx1, ry1 = min(x1 - x0, int(np.ceil(u2 + 0.5 + m)) - x0), min(y1 - y0, int(np.ceil(v2 + 0.5 + m)) - y0)
-    rect_mask = np.zeros(crop.shape[:2], np.uint8)
-    rect_mask[ry0:ry1, rx0:rx1] = 1
-    if min(u2 - u1, v2 - v1) < p.min_side_px or rx1 - rx0 < 3 or ry1 - ry0 < 3:
-        return rect_mask.astype(bool), (x0, y0)
+    return img[y0:y1, x0:x1], (x0, y0)
+
+
+def box_mask(shape: tuple[int, int], box, origin: tuple[int, int], scale: int, margin: float = 0.0) -> np.ndarray:
+    """Pixels of a crop at `scale` x resolution that a box (image coordinates) covers."""
+    u1, v1, u2, v2 = box
+    x0, y0 = origin
+    rx0, ry0 = max(0, int(np.floor((u1 - margin - x0 + 0.5) * scale))), max(0, int(np.floor((v1 - margin - y0 + 0.5) * scale)))
+    rx1, ry1 = int(np.ceil((u2 + margin - x0 + 0.5) * scale)), int(np.ceil((v2 + margin - y0 + 0.5) * scale))
+    mask = np.zeros(shape, bool)
+    mask[ry0:ry1, rx0:rx1] = True
+    return mask
+
+
+def grabcut_mask(img: np.ndarray, box, p: SignMaskParams) -> tuple[np.ndarray, tuple[int, int], int]:
+    """Foreground mask of a crop around the box, upsampled `scale` times, the crop's (x0, y0) and the scale.
+
+    Small signs are segmented on a crop upsampled to about `upsample_to_px` across, which gives
+    GrabCut enough pixels for its colour models and puts the mask's edges at sub-pixel precision.
+    """
+    crop, origin = crop_around(img, box, p.context)
+    side = max(min(box[2] - box[0], box[3] - box[1]), 1.0)
+    scale = int(np.clip(np.ceil(p.upsample_to_px / side), 1, p.max_upsample))
+    if scale > 1:
+        crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
+    rect = box_mask(crop.shape[:2], box, origin, scale, p.rect_margin_px)
+    ys, xs = np.nonzero(rect)
+    if side < p.min_side_px or not len(xs) or np.ptp(xs) < 3 or np.ptp(ys) < 3:
+        return box_mask(crop.shape[:2], box, origin, scale), origin, scale
     gc = np.zeros(crop.shape[:2], np.uint8)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    cv2.grabCut(crop, gc, (rx0, ry0, rx1 - rx0, ry1 - ry0), bgd, fgd, p.grabcut_iters, cv2.GC_INIT_WITH_RECT)
-    return (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD), (x0, y0)
+    r = (int(xs.min()), int(ys.min()), int(np.ptp(xs)) + 1, int(np.ptp(ys)) + 1)
+    cv2.grabCut(crop, gc, r, bgd, fgd, p.grabcut_iters, cv2.GC_INIT_WITH_RECT)
+    return (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD), origin, scale
 
 
 def clean_mask(mask: np.ndarray) -> np.ndarray:
@@ -111,22 +136,21 @@ def sign_mask(io: StageIO, params: SignMaskParams) -> None:
             box = (d["u1"], d["v1"], d["u2"], d["v2"])
             if predictor is not None:
                 masks, _, _ = predictor.predict(box=np.array(box), multimask_output=False)
-                raw, origin = masks[0], (0, 0)
+                raw, origin, scale = masks[0], (0, 0), 1
             else:
-                raw, origin = grabcut_mask(img, box, params)
-            mask = clean_mask(raw)
+                raw, origin, scale = grabcut_mask(img, box, params)
+            fine = clean_mask(raw)
             area_box = max((box[2] - box[0]) * (box[3] - box[1]), 1.0)
-            if mask.sum() < params.min_fill * area_box:
+            if fine.sum() < params.min_fill * area_box * scale * scale:
                 fallback += 1
-                mask = np.zeros_like(raw, dtype=bool)
-                x0, y0 = origin
-                mask[max(0, int(round(box[1] + 0.5)) - y0):int(round(box[3] + 0.5)) - y0,
-                     max(0, int(round(box[0] + 0.5)) - x0):int(round(box[2] + 0.5)) - x0] = True
-            poly = outline(mask, params.poly_epsilon) + np.array(origin)
-            ys, xs = np.nonzero(mask)
-            tb = [xs.min() + origin[0] - 0.5, ys.min() + origin[1] - 0.5,
-                  xs.max() + origin[0] + 0.5, ys.max() + origin[1] + 0.5]
-            tight[i] = tb
+                fine = box_mask(raw.shape, box, origin, scale)
+            poly = (outline(fine, params.poly_epsilon) + 0.5) / scale - 0.5 + np.array(origin)
+            ys, xs = np.nonzero(fine)
+            tight[i] = [origin[0] - 0.5 + xs.min() / scale, origin[1] - 0.5 + ys.min() / scale,
+                        origin[0] - 0.5 + (xs.max() + 1) / scale, origin[1] - 0.5 + (ys.max() + 1) / scale]
+            hh, ww = fine.shape[0] // scale, fine.shape[1] // scale
+            cover = fine[:hh * scale, :ww * scale].reshape(hh, scale, ww, scale).mean(axis=(1, 3))
+            mask = cover >= 0.5 if (cover >= 0.5).any() else cover > 0
             out[f"mask_{i}"] = mask
             out[f"origin_{i}"] = np.array(origin)
             out[f"poly_{i}"] = poly

@@ -197,10 +197,12 @@ def test_mask_tightens_a_loose_box(scenes, tmp_path):
     gt = np.array([r["u1"], r["v1"], r["u2"], r["v2"]])
     size = np.tile(gt[2:] - gt[:2], 2)
     loose = gt + np.array([-0.2, -0.2, 0.2, 0.2]) * size
-    mask, (x0, y0) = grabcut_mask(ds.image(r["frame"], 2), loose, SignMaskParams())
+    mask, (x0, y0), s = grabcut_mask(ds.image(r["frame"], 2), loose, SignMaskParams())
     ys, xs = np.nonzero(clean_mask(mask))
-    tight = np.array([xs.min() + x0 - 0.5, ys.min() + y0 - 0.5, xs.max() + x0 + 0.5, ys.max() + y0 + 0.5])
-    assert box_iou(tight, gt)[0, 0] > 0.85 > box_iou(loose, gt)[0, 0]
+    tight = np.array([x0 - 0.5 + xs.min() / s, y0 - 0.5 + ys.min() / s, x0 - 0.5 + (xs.max() + 1) / s,
+                      y0 - 0.5 + (ys.max() + 1) / s])
+    assert box_iou(tight, gt)[0, 0] > 0.9 > box_iou(loose, gt)[0, 0]
+    assert sign_eval.reprojection_error(tight, gt)[0] < 3.0
 
 
 def test_bad_input_is_one_line(tmp_path):
