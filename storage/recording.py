@@ -21,9 +21,13 @@ def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
 
 
 class RerunRecorder:
-    """Implements storage.stage.Recorder on a rerun RecordingStream saved to a file."""
+    """Implements storage.stage.Recorder on a rerun RecordingStream saved to a file.
 
-    def __init__(self, path: str | os.PathLike, recording_id: str, world_prefix: str):
+    Clouds above `max_points` are logged as an even subsample (and say so), so years of nightly
+    recordings stay a size one can keep; the full clouds are artifacts in the store.
+    """
+
+    def __init__(self, path: str | os.PathLike, recording_id: str, world_prefix: str, max_points: int = 1_000_000):
         import rerun as rr
 
         self._rr = rr
@@ -32,6 +36,7 @@ class RerunRecorder:
         self.stream = rr.RecordingStream("roadhealth", recording_id=recording_id)
         self.stream.save(str(self.path))
         self.prefix = world_prefix.strip("/")
+        self.max_points = max_points
         self.stream.log(self.prefix or "world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
     def _entity(self, path: str) -> str:
@@ -45,6 +50,12 @@ class RerunRecorder:
         self.stream.set_time("frame", sequence=int(frame))
 
     def points(self, path, xyz, colors=None, radii=None, labels=None) -> None:
+        xyz = np.asarray(xyz)
+        if len(xyz) > self.max_points:
+            step = -(-len(xyz) // self.max_points)
+            self.text(f"{path}/note", f"{len(xyz)} points, logged every {step}th")
+            xyz, colors, radii, labels = (v if v is None or np.ndim(v) == 0 or len(v) != len(xyz) else v[::step]
+                                          for v in (xyz, colors, radii, labels))
         self.stream.log(self._entity(path), self._rr.Points3D(np.asarray(xyz, dtype=np.float32), colors=colors,
                                                               radii=radii, labels=labels))
 

@@ -271,3 +271,17 @@ def test_catalog_lock_serialises_writers(tmp_path):
         """)], cwd=ROOT, capture_output=True, text=True)
     assert other.stdout.strip() == "busy" and time.monotonic() - t0 >= 0.3
     assert Path(tmp_path / "c.duckdb").exists()
+
+
+def test_recorder_subsamples_huge_clouds_and_says_so(tmp_path):
+    from storage.recording import RerunRecorder
+
+    rec = RerunRecorder(tmp_path / "r.rrd", "rid", "world/s", max_points=1000)
+    rec.points("cloud/big", np.random.default_rng(0).random((5500, 3)), colors=np.zeros((5500, 3), np.uint8))
+    rec.points("/signs/000001/points", np.zeros((10, 3)))
+    rec.close()
+    summary = entity_summary(tmp_path / "r.rrd")
+    assert summary["/world/s/cloud/big"]["positions"] == 917  # every 6th of 5500
+    assert summary["/world/s/cloud/big"]["colors"] == 917
+    assert summary["/world/s/cloud/big/note"]["text"] == 1
+    assert summary["/signs/000001/points"]["positions"] == 10
