@@ -25,7 +25,9 @@ def default_store() -> Path:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="roadhealth", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="roadhealth", description="Camera survey drives in; a queryable, auditable history of road damage out.",
+        epilog="Every job records its runs, artifacts and lineage in STORE/catalog.duckdb (query with `roadhealth sql`).")
     parser.add_argument("--store", type=Path, default=None,
                         help="store folder (default $ROADHEALTH_STORE or ./store)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
