@@ -1,0 +1,349 @@
+"""Dense multi-view reconstruction in torch: plane sweep, ZNCC, geometric consistency, fusion.
+
+pycolmap's wheels have no dense stereo without CUDA, so this is our own. For every reference
+keyframe a family of planes is swept through the scene; each neighbour keyframe is warped onto
+the reference through each plane and compared by windowed ZNCC; the best plane per pixel (with
+parabolic sub-plane refinement) gives depth, the ZNCC its confidence. Depth maps that agree with
+their neighbours' depth maps survive (geometric consistency) and are fused on a voxel grid into
+a coloured cloud with per-point confidence.
+
+Road mode sweeps planes parallel to the local road plane (fitted to the sparse SfM points seen by
+the reference camera) at heights relative to it: the hypotheses are spent where the road is, and
+the vertical sampling (a few mm) is what pothole depths need. Fronto mode sweeps fronto-parallel
+planes in inverse depth between the sparse points' depth range, for scenes that are not roads.
+Runs on CUDA when torch sees a GPU, else on the CPU threads allowed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from stages.msac import fit_plane
+from stages.sfm import camera_matrices, read_cameras
+from storage.pointcloud import Cloud, read_cloud, write_las
+from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.tables import read_rows
+
+
+@dataclass(frozen=True)
+class DenseParams:
+    mode: str = "road"  # road | fronto
+    depth_width: int = 320  # depth maps at this width (keyframes are downscaled to it, never up)
+    source_offsets: tuple[int, ...] = (-2, -1, 1, 2)  # neighbour keyframes (by order) compared with a reference
+    best_k: int = 2  # aggregate the best k source costs per pixel (occlusion robust)
+    n_planes: int = 96
+    height_min: float = -0.12  # road mode: sweep from this height (fraction of the camera height) ...
+    height_max: float = 0.08  # ... to this one, relative to the local road plane
+    max_range: float = 12.0  # road mode: keep pixels whose road depth is below this many camera heights
+    window: int = 7  # ZNCC window (pixels, odd)
+    min_zncc: float = 0.6
+    min_texture: float = 2.0  # grey-level std in the window below which a pixel is not matched
+    consistency_tol: float = 0.01  # relative depth disagreement allowed between views
+    min_consistent: int = 1  # neighbour depth maps that must agree
+    voxel: float = 0.008  # fusion voxel, fraction of the median camera height (road) / median depth (fronto)
+    ref_stride: int = 1
+    threads: int = 2
+    model: int = 0  # SfM model to densify
+
+
+@dataclass
+class View:
+    keyframe: int
+    K: np.ndarray
+    R: np.ndarray  # x_cam = R @ x_world + t
+    t: np.ndarray
+    grey: np.ndarray  # float32 (H, W)
+    rgb: np.ndarray  # uint8 (H, W, 3)
+
+    @property
+    def centre(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+
+def load_views(frames_path, cameras_path, p: DenseParams) -> list[View]:
+    """Undistorted, rescaled keyframes with their poses, in keyframe order."""
+    frames = {r["keyframe"]: r for r in read_rows(frames_path)}
+    root = frames_path.parent
+    views = []
+    for row in read_cameras(cameras_path, p.model):
+        K, R, t = camera_matrices(row)
+        bgr = cv2.imread(str(root / frames[row["keyframe"]]["image"]), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise StageError(f"keyframe image {frames[row['keyframe']]['image']} is missing or unreadable")
+        if row["k1"]:
+            K_cv = K.copy()
+            K_cv[:2, 2] -= 0.5  # OpenCV puts pixel centres on integers, COLMAP on halves
+            bgr = cv2.undistort(bgr, K_cv, np.array([row["k1"], 0, 0, 0]))
+        h, w = bgr.shape[:2]
+        f = min(1.0, p.depth_width / w)
+        size = (max(8, round(w * f)), max(8, round(h * f)))
+        bgr = cv2.resize(bgr, size, interpolation=cv2.INTER_AREA) if size != (w, h) else bgr
+        Ks = K.copy()
+        Ks[0] *= size[0] / w
+        Ks[1] *= size[1] / h
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        views.append(View(row["keyframe"], Ks, R, t, cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32), rgb))
+    return views
+
+
+def pixel_rays(K: np.ndarray, h: int, w: int) -> np.ndarray:
+    """(H, W, 3) camera rays with z = 1 through pixel centres (COLMAP convention)."""
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+
+
+def road_normal_prior(views: list[View], i: int) -> np.ndarray:
+    """Road 'up' in world coordinates at view i: the image-up axis made orthogonal to the travel direction.
+
+    A survey camera does not roll and moves along the road, so the road normal lies in the camera's
+    y-z plane and is perpendicular to the direction of travel; this holds whatever the pitch.
+    """
+    a, b = views[max(i - 1, 0)].centre, views[min(i + 1, len(views) - 1)].centre
+    travel = (b - a) / max(np.linalg.norm(b - a), 1e-12)
+    up = -views[i].R[1]  # camera -y axis in world coordinates
+    n = up - (up @ travel) * travel
+    return n / np.linalg.norm(n)
+
+
+def local_road_plane(view: View, sparse_xyz: np.ndarray, up_world: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Road plane in the reference camera frame: (unit normal towards the camera, camera height).
+
+    The height is the densest band of sparse points below the camera along the prior normal (the
+    road dominates the lower image); the normal is then refined by MSAC on that band, and kept only
+    if it stays within 8 degrees of the prior (a wall or car side must not become the road).
+    """
+    cam = sparse_xyz @ view.R.T + view.t
+    h, w = view.grey.shape
+    uv = cam[:, :2] / np.maximum(cam[:, 2:3], 1e-9) * [view.K[0, 0], view.K[1, 1]] + view.K[:2, 2]
+    seen = (cam[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    pts = cam[seen]
+    n_prior = view.R @ up_world
+    below = -(pts @ n_prior)  # height of the camera above each point along the prior normal
+    pts, below = pts[below > 0], below[below > 0]
+    if len(pts) < 10:
+        return None
+    tol = 0.03 * float(np.median(below))
+    counts = (np.abs(below[:, None] - below[None, :]) < tol).sum(1)
+    height = float(np.median(below[np.abs(below - below[np.argmax(counts)]) < tol]))
+    band = pts[np.abs(below - height) < 2 * tol]
+    n = n_prior
+    if len(band) >= 10:
+        fit = fit_plane(band, max_distance=tol, seed=0)
+        cand = fit.normal if fit.normal @ n_prior > 0 else -fit.normal
+        if cand @ n_prior > np.cos(np.radians(8.0)):
+            n = cand
+            height = float(np.median(-(band[fit.inliers] @ n)))
+    return n, height
+
+
+def _box(x, r: int):
+    import torch.nn.functional as F
+
+    x = F.avg_pool2d(x, (1, 2 * r + 1), stride=1, padding=(0, r), count_include_pad=False)
+    return F.avg_pool2d(x, (2 * r + 1, 1), stride=1, padding=(r, 0), count_include_pad=False)
+
+
+def sweep(ref: View, sources: list[View], normal: np.ndarray, offsets: np.ndarray, p: DenseParams, device
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Depth and confidence maps of `ref` from planes {x : normal.x = offsets[k]} (reference frame)."""
+    import torch
+    import torch.nn.functional as F
+
+    h, w = ref.grey.shape
+    rays = torch.from_numpy(pixel_rays(ref.K, h, w).astype(np.float32)).to(device)
+    n = torch.from_numpy(normal.astype(np.float32)).to(device)
+    n_dot_r = rays @ n  # (H, W)
+    r = p.window // 2
+    I_r = torch.from_numpy(ref.grey).to(device)[None, None]
+    mu_r = _box(I_r, r)
+    sd_r = (_box(I_r * I_r, r) - mu_r ** 2).clamp_min(0).sqrt()
+    textured = sd_r[0, 0] > p.min_texture
+    src_t = [torch.from_numpy(s.grey).to(device)[None, None] for s in sources]
+    rel = []
+    for s in sources:
+        R_rs = s.R @ ref.R.T
+        rel.append((torch.from_numpy((s.K @ R_rs).astype(np.float32)).to(device),
+                    torch.from_numpy((s.K @ (s.t - R_rs @ ref.t)).astype(np.float32)).to(device)))
+    costs = torch.empty((len(offsets), h, w), device=device)
+    chunk = 8
+    for k0 in range(0, len(offsets), chunk):
+        off = torch.tensor(offsets[k0:k0 + chunk], dtype=torch.float32, device=device)
+        depth = off[:, None, None] / n_dot_r  # (C, H, W)
+        pts = rays[None] * depth[..., None]  # (C, H, W, 3)
+        per_src = []
+        for I_s, (KR, Kt), s in zip(src_t, rel, sources):
+            proj = pts @ KR.T + Kt
+            z = proj[..., 2]
+            uv = proj[..., :2] / z.clamp_min(1e-6)[..., None]
+            hs, ws = s.grey.shape
+            grid = torch.stack([uv[..., 0] / ws * 2 - 1, uv[..., 1] / hs * 2 - 1], -1)
+            warped = F.grid_sample(I_s.expand(len(off), -1, -1, -1), grid, mode="bilinear",
+                                   padding_mode="zeros", align_corners=False)
+            inside = (z > 0) & (grid.abs() <= 1).all(-1)
+            mu_w = _box(warped, r)
+            var_w = (_box(warped * warped, r) - mu_w ** 2).clamp_min(0)
+            cov = _box(warped * I_r, r) - mu_w * mu_r
+            zncc = (cov / (var_w.sqrt() * sd_r + 1e-3))[:, 0]
+            per_src.append(torch.where(inside & (var_w[:, 0] > p.min_texture ** 2), 1 - zncc, 2.0))
+        stacked = torch.stack(per_src, 0)
+        k = min(p.best_k, len(sources))
+        costs[k0:k0 + chunk] = stacked.topk(k, dim=0, largest=False).values.mean(0)
+    best_cost, best = costs.min(0)
+    # parabolic sub-plane refinement on the cost curve
+    kc = best.clamp(1, len(offsets) - 2)
+    c0 = costs.gather(0, (kc - 1)[None])[0]
+    c1 = costs.gather(0, kc[None])[0]
+    c2 = costs.gather(0, (kc + 1)[None])[0]
+    denom = c0 - 2 * c1 + c2
+    frac = torch.where(denom > 1e-6, 0.5 * (c0 - c2) / denom, torch.zeros_like(denom)).clamp(-0.5, 0.5)
+    step = float(offsets[1] - offsets[0]) if len(offsets) > 1 else 0.0
+    off_best = torch.from_numpy(offsets.astype(np.float32)).to(device)[kc] + frac * step
+    interior = (best > 0) & (best < len(offsets) - 1)
+    depth = off_best / n_dot_r
+    conf = 1 - best_cost
+    valid = interior & textured & (conf >= p.min_zncc) & (depth > 0)
+    return (torch.where(valid, depth, torch.zeros_like(depth)).cpu().numpy(),
+            torch.where(valid, conf, torch.zeros_like(conf)).cpu().numpy())
+
+
+def hypotheses(views: list[View], i: int, sparse_xyz: np.ndarray, p: DenseParams
+               ) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(plane normal in ref frame, plane offsets, scene unit) for the sweep, or None if unsupported."""
+    ref = views[i]
+    if p.mode == "road":
+        plane = local_road_plane(ref, sparse_xyz, road_normal_prior(views, i))
+        if plane is None:
+            return None
+        n, height = plane
+        # a plane at `dh` above the road: n.x + height = dh, i.e. (-n).x = height - dh
+        heights = np.linspace(p.height_min, p.height_max, p.n_planes) * height
+        return -n, height - heights, height
+    if p.mode == "fronto":
+        cam = sparse_xyz @ ref.R.T + ref.t
+        z = cam[cam[:, 2] > 0, 2]
+        if len(z) < 20:
+            return None
+        lo, hi = np.percentile(z, [2, 98])
+        inv = np.linspace(1 / (0.8 * lo), 1 / (1.2 * hi), p.n_planes)
+        return np.array([0.0, 0.0, 1.0]), 1 / inv, float(np.median(z))
+    raise StageError(f"dense: unknown mode {p.mode!r}; use road or fronto")
+
+
+def _road_mask(ref: View, normal: np.ndarray, offset: float, unit: float, p: DenseParams) -> np.ndarray:
+    h, w = ref.grey.shape
+    depth = offset / (pixel_rays(ref.K, h, w) @ normal)
+    return (depth > 0) & (depth < p.max_range * unit)
+
+
+def consistent(views: list[View], depths: dict[int, np.ndarray], i: int, neighbours: list[int], p: DenseParams
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points of view i's valid pixels, how many neighbour depth maps agree with each, the pixel mask."""
+    ref = views[i]
+    d = depths[i]
+    h, w = d.shape
+    valid = d > 0
+    cam = pixel_rays(ref.K, h, w)[valid] * d[valid, None]
+    world = (cam - ref.t) @ ref.R
+    agree = np.zeros(len(world), np.int32)
+    for j in neighbours:
+        if j not in depths:
+            continue
+        nb = views[j]
+        c = world @ nb.R.T + nb.t
+        uv = c[:, :2] / np.maximum(c[:, 2:3], 1e-9) * [nb.K[0, 0], nb.K[1, 1]] + nb.K[:2, 2]
+        ui, vi = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        ok = (c[:, 2] > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+        dn = np.zeros(len(world))
+        dn[ok] = depths[j][vi[ok], ui[ok]]
+        agree += (ok & (dn > 0) & (np.abs(c[:, 2] - dn) <= p.consistency_tol * dn)).astype(np.int32)
+    return world, agree, valid
+
+
+def fuse(points: np.ndarray, rgb: np.ndarray, conf: np.ndarray, views_n: np.ndarray, voxel: float) -> Cloud:
+    """Average points, colours and confidence per voxel; keep the per-voxel support."""
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    wsum = np.bincount(inverse, weights=conf)
+
+    def wmean(col: np.ndarray) -> np.ndarray:
+        return np.bincount(inverse, weights=col * conf) / wsum
+
+    xyz = np.column_stack([wmean(points[:, k]) for k in range(3)])
+    colors = np.column_stack([wmean(rgb[:, k].astype(float)) for k in range(3)])
+    agree = np.zeros(len(counts), np.int64)
+    np.maximum.at(agree, inverse, views_n)
+    return Cloud(xyz=xyz, rgb=colors, extra={"confidence": (wsum / counts).astype(np.float32),
+                                              "samples": np.minimum(counts, 65535).astype(np.uint16),
+                                              "views_agreeing": np.minimum(agree, 255).astype(np.uint8)})
+
+
+def dense(io: StageIO, params: DenseParams) -> None:
+    """Depth maps for every reference keyframe, checked against neighbours, fused into dense.laz."""
+    import torch
+
+    torch.set_num_threads(max(1, params.threads))
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    frames_path, cameras_path = io.input("frames"), io.input("cameras")
+    views = load_views(frames_path, cameras_path, params)
+    if len(views) < 2:
+        raise StageError(f"dense: SfM model {params.model} has {len(views)} registered keyframe(s); need 2")
+    sparse = read_cloud(io.input("sparse"))
+    sparse_xyz = sparse.xyz[sparse.extra["model"] == params.model] if "model" in sparse.extra else sparse.xyz
+    refs = list(range(0, len(views), max(1, params.ref_stride)))
+    depths: dict[int, np.ndarray] = {}
+    confs: dict[int, np.ndarray] = {}
+    units: list[float] = []
+    neighbours: dict[int, list[int]] = {}
+    for i in refs:
+        nb = [i + o for o in params.source_offsets if 0 <= i + o < len(views)]
+        hyp = hypotheses(views, i, sparse_xyz, params)
+        if not nb or hyp is None:
+            continue
+        normal, offsets, unit = hyp
+        depth, conf = sweep(views[i], [views[j] for j in nb], normal, offsets, params, device)
+        if params.mode == "road":
+            keep = _road_mask(views[i], normal, float(offsets[len(offsets) // 2]), unit, params)
+            depth, conf = np.where(keep, depth, 0), np.where(keep, conf, 0)
+        depths[i], confs[i], neighbours[i] = depth, conf, nb
+        units.append(unit)
+        io.rec.set_frame(views[i].keyframe)
+        io.rec.depth("camera/depth", depth)
+    if not depths:
+        raise StageError("dense: no reference keyframe had enough sparse points to set up the sweep")
+    pts, cols, cfs, sup = [], [], [], []
+    n_depth_px = n_consistent = 0
+    for i in depths:
+        world, agree, valid = consistent(views, depths, i, neighbours[i], params)
+        good = agree >= params.min_consistent
+        n_depth_px += len(world)
+        n_consistent += int(good.sum())
+        pts.append(world[good])
+        cols.append(views[i].rgb[valid][good])
+        cfs.append(confs[i][valid][good])
+        sup.append(agree[good])
+    points = np.concatenate(pts)
+    if len(points) == 0:
+        raise StageError("dense: no depth survived the consistency check (poses or texture too poor)")
+    unit = float(np.median(units))
+    cloud = fuse(points, np.concatenate(cols), np.concatenate(cfs), np.concatenate(sup), params.voxel * unit)
+    cloud.meta = {"units": "sfm", "frame": "sfm", "mode": params.mode, "scene_unit": unit,
+                  "scene_unit_is": "median camera height above road" if params.mode == "road" else "median depth",
+                  "cameras": str(cameras_path)}
+    write_las(io.output("cloud", "dense.laz", kind="pointcloud"), cloud)
+    io.metric("reference_views", len(depths))
+    io.metric("depth_pixels", n_depth_px)
+    io.metric("consistent_fraction", n_consistent / max(n_depth_px, 1))
+    io.metric("dense_points", len(cloud))
+    io.metric("device", device.type)
+    io.rec.points("cloud/dense", cloud.xyz, cloud.rgb)
+
+
+STAGE = Stage(name="dense", fn=dense, params=DenseParams, inputs=("frames", "cameras", "sparse"),
+              outputs=("cloud",))
+
+if __name__ == "__main__":
+    raise SystemExit(stage_main(STAGE))

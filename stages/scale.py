@@ -1,0 +1,195 @@
+"""Metric scale and a levelled road frame for a monocular reconstruction.
+
+Monocular SfM is defined up to a similarity. The camera's mounting height above the road (from
+drive.json) fixes it: around each camera's foot point the dense road surface gives a local plane,
+and the camera-to-plane distance is that height in SfM units. GNSS distance travelled is the
+fallback. The cloud is then rotated so the mean road normal is +z, x points along the drive and
+the origin is the first camera's foot point; the method, scale and its uncertainty are recorded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.msac import fit_plane
+from stages.sfm import camera_matrices, read_cameras
+from storage.pointcloud import read_cloud, write_las
+from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.tables import read_rows, table_meta, write_table
+
+METHODS = ("auto", "camera_height", "gnss")
+
+
+@dataclass(frozen=True)
+class ScaleParams:
+    method: str = "auto"  # auto: camera height when known, else GNSS
+    camera_height_m: float = 0.0  # 0 = from the drive metadata
+    foot_radius: float = 1.0  # road disk around each camera's foot point, in camera heights
+    min_points: int = 50
+    model: int = 0
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity dst ~ s R src + t (Umeyama 1991); returns (s, R, t)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.eye(src.shape[1])
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[-1, -1] = -1
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (a ** 2).sum(1).mean()) if with_scale else 1.0
+    return s, R, mu_d - s * R @ mu_s
+
+
+def camera_heights(cloud_xyz: np.ndarray, centres: np.ndarray, ups: np.ndarray, unit: float, p: ScaleParams
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Per camera: distance to the local road plane under it (SfM units) and that plane's normal."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(cloud_xyz)
+    heights, normals = [], []
+    for c, up in zip(centres, ups):
+        foot = c - unit * up
+        idx = tree.query_ball_point(foot, p.foot_radius * unit)
+        if len(idx) < p.min_points:
+            heights.append(np.nan)
+            normals.append(up)
+            continue
+        fit = fit_plane(cloud_xyz[idx], max_distance=0.01 * unit, seed=0)
+        n = fit.normal if fit.normal @ up > 0 else -fit.normal
+        d = fit.d if fit.normal @ up > 0 else -fit.d
+        heights.append(float(c @ n + d))
+        normals.append(n)
+    return np.array(heights), np.array(normals)
+
+
+def _gnss_scale(frames: list[dict], centres_by_kf: dict[int, np.ndarray]) -> tuple[float, float] | None:
+    """Scale from a 2-D similarity of camera centres to GNSS east/north, and its relative uncertainty."""
+    rows = [r for r in frames if r.get("east_m") is not None and r["keyframe"] in centres_by_kf]
+    if len(rows) < 3:
+        return None
+    gnss = np.array([[r["east_m"], r["north_m"]] for r in rows])
+    cams = np.array([centres_by_kf[r["keyframe"]] for r in rows])
+    # project the SfM track onto its best-fit plane before the 2-D fit (the road is nearly level)
+    mu = cams.mean(0)
+    _, _, Vt = np.linalg.svd(cams - mu)
+    flat = (cams - mu) @ Vt[:2].T
+    s, R, t = umeyama(flat, gnss)
+    if np.linalg.det(R) < 0:
+        flat[:, 1] *= -1
+        s, R, t = umeyama(flat, gnss)
+    resid = gnss - (s * flat @ R.T + t)
+    length = float(np.linalg.norm(np.diff(gnss, axis=0), axis=1).sum())
+    if length <= 0:
+        return None
+    return s, float(np.sqrt((resid ** 2).sum(1).mean()) / length)
+
+
+def levelled_frame(centres: np.ndarray, up: np.ndarray, foot0: np.ndarray) -> np.ndarray:
+    """4x4 rotation+translation (metric units already applied) that puts the road normal on +z."""
+    z = up / np.linalg.norm(up)
+    travel = centres[-1] - centres[0]
+    x = travel - (travel @ z) * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.vstack([x, y, z])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ foot0
+    return T
+
+
+def scale(io: StageIO, params: ScaleParams) -> None:
+    """Scale the dense cloud and cameras to metres in a levelled road frame."""
+    if params.method not in METHODS:
+        raise StageError(f"scale: unknown method {params.method!r}; use one of {', '.join(METHODS)}")
+    cloud = read_cloud(io.input("cloud"))
+    cams = read_cameras(io.input("cameras"), params.model)
+    if len(cams) < 2 or len(cloud) == 0:
+        raise StageError("scale: need at least 2 cameras and a non-empty cloud")
+    frames_path = io.inputs.get("frames")
+    frames = read_rows(frames_path) if frames_path else []
+    drive = (table_meta(frames_path).get("drive") or {}) if frames_path else {}
+    height_m = params.camera_height_m or float(io.context.get("camera_height_m") or drive.get("camera_height_m") or 0)
+    mats = [camera_matrices(r) for r in cams]
+    centres = np.array([-R.T @ t for _, R, t in mats])
+    ups = _road_ups(mats, centres)
+    unit = float(cloud.meta.get("scene_unit") or np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1)))
+    h_sfm, normals = camera_heights(cloud.xyz, centres, ups, unit, params)
+    ok = np.isfinite(h_sfm) & (h_sfm > 0)
+    method = params.method
+    if method == "auto":
+        method = "camera_height" if height_m > 0 and ok.sum() >= 3 else "gnss"
+    if method == "camera_height":
+        if height_m <= 0:
+            raise StageError("scale: camera height unknown: give camera_height_m or camera_height_m in drive.json")
+        if ok.sum() < 3:
+            raise StageError(f"scale: only {int(ok.sum())} camera(s) have enough road under them to fit a plane")
+        per_cam = height_m / h_sfm[ok]
+        s = float(np.median(per_cam))
+        mad = 1.4826 * float(np.median(np.abs(per_cam - s)))
+        rel_unc = mad / s / np.sqrt(ok.sum())
+        io.metric("camera_height_sfm_units", float(np.median(h_sfm[ok])))
+    else:
+        found = _gnss_scale(frames, {r["keyframe"]: c for r, c in zip(cams, centres)})
+        if found is None:
+            raise StageError("scale: no camera height and no GNSS track: metric scale cannot be set")
+        s, rel_unc = found
+    up = np.median(normals[ok], axis=0) if ok.any() else ups.mean(0)
+    up /= np.linalg.norm(up)
+    foot0 = centres[0] - (h_sfm[0] if ok[0] else unit) * up
+    T = levelled_frame(centres, up, foot0)
+    T[:3, :] *= s  # rotate, then scale: x_m = s * (R x + t)
+    metric = cloud.subset(np.arange(len(cloud)))
+    metric.xyz = cloud.xyz @ T[:3, :3].T + T[:3, 3]
+    metric.meta = {**cloud.meta, "units": "m", "frame": "levelled road frame (z up along the road normal)",
+                   "scale": s, "scale_method": method, "scale_rel_uncertainty": rel_unc,
+                   "sfm_to_metric": T.tolist()}
+    write_las(io.output("cloud", "metric.laz", kind="pointcloud"), metric)
+    write_table(io.output("cameras", "cameras_metric.parquet", kind="cameras"),
+                _transform_cameras(cams, mats, T, s), meta={"units": "m", "sfm_to_metric": T.tolist(),
+                                                             "scale": s, "scale_method": method})
+    io.metric("scale", s)
+    io.metric("scale_method", method)
+    io.metric("scale_rel_uncertainty", rel_unc)
+    io.metric("cameras_with_plane", int(ok.sum()))
+    io.rec.points("cloud/metric", metric.xyz, metric.rgb)
+
+
+def _road_ups(mats, centres: np.ndarray) -> np.ndarray:
+    """Per camera the image-up axis made orthogonal to the travel direction (no-roll survey camera)."""
+    ups = []
+    for i, (_, R, _) in enumerate(mats):
+        a, b = centres[max(i - 1, 0)], centres[min(i + 1, len(centres) - 1)]
+        travel = (b - a) / max(np.linalg.norm(b - a), 1e-12)
+        up = -R[1]
+        up = up - (up @ travel) * travel
+        ups.append(up / np.linalg.norm(up))
+    return np.array(ups)
+
+
+def _transform_cameras(cams: list[dict], mats, T: np.ndarray, s: float) -> list[dict]:
+    """Camera rows in the metric frame (same columns as cameras.parquet)."""
+    from scipy.spatial.transform import Rotation
+
+    Rm = T[:3, :3] / s
+    out = []
+    for row, (_, R, t) in zip(cams, mats):
+        C = -R.T @ t
+        Cm = T[:3, :3] @ C + T[:3, 3]
+        R_new = R @ Rm.T
+        t_new = -R_new @ Cm
+        qx, qy, qz, qw = Rotation.from_matrix(R_new).as_quat()
+        out.append({**row, "qw": qw, "qx": qx, "qy": qy, "qz": qz, "tx": t_new[0], "ty": t_new[1], "tz": t_new[2],
+                    "cx": Cm[0], "cy": Cm[1], "cz": Cm[2]})
+    return out
+
+
+STAGE = Stage(name="scale", fn=scale, params=ScaleParams, inputs=("cloud", "cameras"), outputs=("cloud", "cameras"),
+              optional_inputs=("frames",))
+
+if __name__ == "__main__":
+    raise SystemExit(stage_main(STAGE))

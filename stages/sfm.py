@@ -1,0 +1,199 @@
+"""Structure from motion with pycolmap: SIFT, sequential matching, incremental mapping.
+
+Monocular SfM gives camera poses and a sparse cloud up to an unknown similarity; the dense and
+scale stages build on it. Known intrinsics (from drive.json) are held fixed, which makes a
+forward-moving road camera much better conditioned; otherwise one SIMPLE_RADIAL camera is
+estimated for the whole drive. Broken tracks give several models: all are kept, model 0 is the
+largest.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from storage.pointcloud import Cloud, write_las
+from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.tables import read_rows, table_meta, write_table
+
+
+@dataclass(frozen=True)
+class SfmParams:
+    max_features: int = 4096
+    peak_threshold: float = 0.002  # SIFT contrast threshold; COLMAP's 0.0067 finds too little on asphalt
+    max_image_size: int = 1600
+    overlap: int = 8  # sequential neighbours matched per image
+    vocab_tree_path: str = ""  # a COLMAP vocabulary tree file enables loop closure
+    use_known_intrinsics: bool = True
+    min_model_size: int = 3
+    init_min_tri_angle: float = 4.0  # degrees; COLMAP's 16 rejects most forward-driving pairs
+    init_min_inliers: int = 30
+    abs_pose_min_inliers: int = 15
+    num_threads: int = 2
+    seed: int = 0
+
+
+def known_intrinsics(meta: dict) -> dict | None:
+    """fx, fy, cx, cy from the drive metadata carried in frames.parquet, if the drive has them."""
+    intr = (meta.get("drive") or {}).get("intrinsics")
+    if intr and all(k in intr for k in ("fx", "fy", "cx", "cy")):
+        return {k: float(intr[k]) for k in ("fx", "fy", "cx", "cy")}
+    return None
+
+
+def _quiet_colmap() -> None:
+    import pycolmap
+
+    pycolmap.logging.minloglevel = int(pycolmap.logging.Level.WARNING)
+    pycolmap.logging.stderrthreshold = int(pycolmap.logging.Level.ERROR)
+
+
+def sfm(io: StageIO, params: SfmParams) -> None:
+    """Reconstruct keyframe poses and a sparse cloud; write cameras.parquet and sparse.las."""
+    import pycolmap
+
+    _quiet_colmap()
+    frames_path = io.input("frames")
+    rows = read_rows(frames_path)
+    meta = table_meta(frames_path)
+    if len(rows) < 2:
+        raise StageError(f"{frames_path}: SfM needs at least 2 keyframes, got {len(rows)}")
+    image_root = frames_path.parent
+    names = [r["image"] for r in rows]
+    intr = known_intrinsics(meta) if params.use_known_intrinsics else None
+
+    work = Path(tempfile.mkdtemp(prefix="sfm_"))
+    try:
+        db = work / "database.db"
+        reader = pycolmap.ImageReaderOptions()
+        if intr:
+            reader.camera_model = "PINHOLE"
+            reader.camera_params = f"{intr['fx']},{intr['fy']},{intr['cx']},{intr['cy']}"
+        else:
+            reader.camera_model = "SIMPLE_RADIAL"
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = params.num_threads
+        extraction.max_image_size = params.max_image_size
+        extraction.sift.max_num_features = params.max_features
+        extraction.sift.peak_threshold = params.peak_threshold
+        pycolmap.extract_features(db, image_root, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = params.num_threads
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = params.overlap
+        pairing.num_threads = params.num_threads
+        if params.vocab_tree_path:
+            pairing.loop_detection = True
+            pairing.vocab_tree_path = params.vocab_tree_path
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = params.num_threads
+        options.random_seed = params.seed
+        options.min_model_size = params.min_model_size
+        options.extract_colors = True
+        options.mapper.init_min_tri_angle = params.init_min_tri_angle
+        options.mapper.init_min_num_inliers = params.init_min_inliers
+        options.mapper.abs_pose_min_num_inliers = params.abs_pose_min_inliers
+        if intr:
+            options.ba_refine_focal_length = False
+            options.ba_refine_extra_params = False
+            options.mapper.abs_pose_refine_focal_length = False
+            options.mapper.abs_pose_refine_extra_params = False
+        done = [0]
+
+        def progress() -> None:
+            done[0] += 1
+            print(f"\rsfm: registered {done[0]}/{len(names)}", end="", file=sys.stderr, flush=True)
+
+        models = pycolmap.incremental_mapping(db, image_root, work / "sparse", options=options,
+                                              next_image_callback=progress)
+        print(file=sys.stderr)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    if not models:
+        raise StageError(f"SfM could not reconstruct any model from {len(names)} keyframes "
+                         "(too little texture or overlap?)")
+    ordered = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
+    keyframe_of = {r["image"]: r["keyframe"] for r in rows}
+    cam_rows = [row for i, model in enumerate(ordered) for row in _camera_rows(i, model, keyframe_of)]
+    registered = [m.num_reg_images() for m in ordered]
+    out_meta = {"n_models": len(ordered), "registered_per_model": registered, "keyframes": len(names),
+                "intrinsics": "known" if intr else "estimated",
+                "mean_reprojection_error_px": float(ordered[0].compute_mean_reprojection_error()),
+                "width": meta.get("width"), "height": meta.get("height"), "frames": str(frames_path)}
+    write_table(io.output("cameras", "cameras.parquet", kind="cameras"), cam_rows, meta=out_meta)
+    sparse = _sparse_cloud(ordered)
+    write_las(io.output("sparse", "sparse.las", kind="pointcloud"), sparse)
+    io.metric("keyframes", len(names))
+    io.metric("registered", registered[0])
+    io.metric("registered_fraction", registered[0] / len(names))
+    io.metric("n_models", len(ordered))
+    io.metric("sparse_points", len(sparse))
+    io.metric("mean_reprojection_error_px", out_meta["mean_reprojection_error_px"])
+    if len(ordered) > 1:
+        io.warn(f"SfM split into {len(ordered)} models ({registered}); model 0 (largest) is used downstream")
+    centres = np.array([[r["cx"], r["cy"], r["cz"]] for r in cam_rows if r["model"] == 0])
+    io.rec.lines3d("camera/path", [centres])
+    io.rec.points("cloud/sparse", sparse.xyz, sparse.rgb)
+
+
+def _camera_rows(model_index: int, model, keyframe_of: dict) -> list[dict]:
+    rows = []
+    for image in model.images.values():
+        if not image.has_pose:
+            continue
+        pose = image.cam_from_world()
+        qx, qy, qz, qw = (float(v) for v in pose.rotation.quat)
+        tx, ty, tz = (float(v) for v in pose.translation)
+        centre = image.projection_center()
+        cam = image.camera
+        K = cam.calibration_matrix()
+        extra = [float(cam.params[i]) for i in cam.extra_params_idxs()]
+        rows.append({"model": model_index, "keyframe": int(keyframe_of[image.name]), "image": image.name,
+                     "qw": qw, "qx": qx, "qy": qy, "qz": qz, "tx": tx, "ty": ty, "tz": tz,
+                     "cx": float(centre[0]), "cy": float(centre[1]), "cz": float(centre[2]),
+                     "camera_model": cam.model.name, "width": int(cam.width), "height": int(cam.height),
+                     "fx": float(K[0, 0]), "fy": float(K[1, 1]), "ppx": float(K[0, 2]), "ppy": float(K[1, 2]),
+                     "k1": extra[0] if extra else 0.0, "n_points": int(image.num_points3D)})
+    return sorted(rows, key=lambda r: r["keyframe"])
+
+
+def _sparse_cloud(models: list) -> Cloud:
+    xyz, rgb, err, track, model_ix = [], [], [], [], []
+    for i, model in enumerate(models):
+        for p in model.points3D.values():
+            xyz.append(p.xyz)
+            rgb.append(p.color)
+            err.append(p.error)
+            track.append(p.track.length())
+            model_ix.append(i)
+    return Cloud(xyz=np.array(xyz).reshape(-1, 3), rgb=np.array(rgb, dtype=np.uint8).reshape(-1, 3),
+                 extra={"reproj_error": np.array(err, np.float32), "track_length": np.array(track, np.uint16),
+                        "model": np.array(model_ix, np.uint8)},
+                 meta={"units": "sfm", "frame": "sfm", "note": "sparse SfM points, arbitrary similarity frame"})
+
+
+def read_cameras(path: Path, model: int = 0) -> list[dict]:
+    """Camera rows of one SfM model, ordered by keyframe."""
+    return [r for r in read_rows(path) if r["model"] == model]
+
+
+def camera_matrices(row: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, R_cw, t_cw) of a camera row: x_cam = R_cw @ x_world + t_cw."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_quat([row["qx"], row["qy"], row["qz"], row["qw"]]).as_matrix()
+    K = np.array([[row["fx"], 0, row["ppx"]], [0, row["fy"], row["ppy"]], [0, 0, 1.0]])
+    return K, R, np.array([row["tx"], row["ty"], row["tz"]])
+
+
+STAGE = Stage(name="sfm", fn=sfm, params=SfmParams, inputs=("frames",), outputs=("cameras", "sparse"))
+
+if __name__ == "__main__":
+    raise SystemExit(stage_main(STAGE))
