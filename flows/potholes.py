@@ -51,20 +51,32 @@ def detect_potholes(session: Session, cloud: Artifact | Path, options: PotholeOp
     """
     o = options or PotholeOptions()
     o.validate()
+    road = prepare_road(session, cloud, o, context)
+    return {**road, **find_potholes(session, road, o)}
+
+
+def prepare_road(session: Session, cloud: Artifact | Path, o: PotholeOptions, context: dict | None = None
+                 ) -> dict[str, Artifact]:
+    """clean -> level -> road_isolate: the part every plane-fit method shares."""
     out: dict[str, Artifact] = {}
     out["clean"] = session.run(clean.STAGE, o.clean, {"cloud": cloud}).outputs["cloud"]
     out["transform"] = session.run(level.STAGE, level.LevelParams(seed=o.seed), {"cloud": out["clean"]},
                                    context=context).outputs["transform"]
-    geo = {"transform": out["transform"]}
-    out["road"] = session.run(road_isolate.STAGE, o.road, {"cloud": out["clean"], **geo}).outputs["cloud"]
+    out["road"] = session.run(road_isolate.STAGE, o.road, {"cloud": out["clean"], "transform": out["transform"]}
+                              ).outputs["cloud"]
+    return out
+
+
+def find_potholes(session: Session, road: dict[str, Artifact], o: PotholeOptions) -> dict[str, Artifact]:
+    """tiles -> plane_fit -> potholes -> heatmap on a prepared road."""
+    geo = {"cloud": road["road"], "transform": road["transform"]}
+    out: dict[str, Artifact] = {}
     tile_params = tiles.TilesParams(mode=o.tiling, length_m=o.tile_length_m, overlap=o.overlap)
-    out["tiles"] = session.run(tiles.STAGE, tile_params, {"cloud": out["road"], **geo}).outputs["tiles"]
+    out["tiles"] = session.run(tiles.STAGE, tile_params, geo).outputs["tiles"]
     fit_params = plane_fit.PlaneFitParams(method=o.method, max_distance_m=o.max_distance_m, seed=o.seed)
-    out["planes"] = session.run(plane_fit.STAGE, fit_params,
-                                {"cloud": out["road"], "tiles": out["tiles"], **geo}).outputs["planes"]
+    out["planes"] = session.run(plane_fit.STAGE, fit_params, {**geo, "tiles": out["tiles"]}).outputs["planes"]
     pparams = pothole_detect.STAGE.make_params({"surface": o.surface, **o.potholes})
-    res = session.run(pothole_detect.STAGE, pparams, {"cloud": out["road"], "tiles": out["tiles"],
-                                                      "planes": out["planes"], **geo})
+    res = session.run(pothole_detect.STAGE, pparams, {**geo, "tiles": out["tiles"], "planes": out["planes"]})
     out["potholes"], out["pothole_cloud"], out["grid"] = (res.outputs[k] for k in ("potholes", "cloud", "grid"))
     out["heatmap"] = session.run(heatmap.STAGE, heatmap.HeatmapParams(),
                                  {"grid": out["grid"], "potholes": out["potholes"]}).outputs["heatmap"]

@@ -1,9 +1,14 @@
 """Clean a metric road cloud: drop duplicates (or thin to a voxel grid) and statistical outliers.
 
-CloudCompare/PDAL-style statistical outlier removal: a point whose mean distance to its k nearest
-neighbours is more than `std_ratio` standard deviations above the cloud's mean is dropped (open3d's
-implementation, which is fast enough for 5 M points). Isolated specks above or below the road would
-otherwise become false "potholes" or bias the plane fits.
+Isolated specks above or below the road would otherwise become false "potholes" or bias the plane fits.
+Two outlier filters:
+
+- ``sor``: CloudCompare/PDAL-style statistical outlier removal: a point whose mean distance to its
+  k nearest neighbours is more than `std_ratio` standard deviations above the cloud's mean is dropped
+  (open3d's implementation). Exact, but a k-NN query per point: ~10 s per million points on 2 cores.
+- ``grid``: the same idea on a dense voxel grid, O(N): voxels are sized so a surface point expects
+  about 4k points in its 3x3x3 voxel block; a point whose block holds fewer than k points (floaters
+  in the air, isolated blunders) is dropped. Used for large clouds (``auto``: above 1 M points).
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ class CleanParams:
     std_ratio: float = 2.0
     voxel_m: float = 0.0  # 0: only exact duplicates (within 0.01 mm) are merged
     min_points: int = 100
+    method: str = "auto"  # auto | sor | grid
+    max_voxels: int = 40_000_000
 
 
 def unique_voxels(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -45,6 +52,23 @@ def statistical_inliers(xyz: np.ndarray, k: int, std_ratio: float) -> np.ndarray
     return np.asarray(kept, dtype=np.int64)
 
 
+def sparse_neighbourhood(xyz: np.ndarray, k: int, max_voxels: int) -> np.ndarray:
+    """Bool mask of points with fewer than k points in their 3x3x3 voxel block (see module doc)."""
+    from scipy import ndimage
+
+    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    ext = np.maximum(hi - lo, 1e-6)
+    footprint = max(float(ext[0] * ext[1]), 1e-6)
+    density = len(xyz) / footprint  # points per m^2 of (mostly horizontal) surface
+    voxel = max(float(np.sqrt(4 * k / (9 * density))), float(np.prod(ext) / max_voxels) ** (1 / 3), 1e-4)
+    idx = ((xyz - lo) / voxel).astype(np.int64)
+    dims = idx.max(axis=0) + 1
+    flat = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    counts = np.bincount(flat, minlength=int(np.prod(dims))).reshape(dims).astype(np.float32)
+    block = ndimage.uniform_filter(counts, size=3, mode="constant") * 27.0
+    return block.ravel()[flat] < k - 0.5
+
+
 def clean(io: StageIO, params: CleanParams) -> None:
     """Remove duplicate points and statistical outliers; counts go into the run record."""
     if params.k_neighbors < 2 or params.std_ratio <= 0:
@@ -60,7 +84,13 @@ def clean(io: StageIO, params: CleanParams) -> None:
     keep = unique_voxels(cloud.xyz, params.voxel_m if params.voxel_m > 0 else 1e-5)
     n_dup = n_in - len(keep)
     cloud = cloud.subset(keep)
-    kept = statistical_inliers(cloud.xyz, params.k_neighbors, params.std_ratio)
+    method = params.method if params.method != "auto" else ("sor" if len(cloud) <= 1_000_000 else "grid")
+    if method == "sor":
+        kept = statistical_inliers(cloud.xyz, params.k_neighbors, params.std_ratio)
+    elif method == "grid":
+        kept = np.flatnonzero(~sparse_neighbourhood(cloud.xyz, params.k_neighbors, params.max_voxels))
+    else:
+        raise StageError(f"clean: unknown method {params.method!r}; use auto, sor or grid")
     n_sor = len(cloud) - len(kept)
     cloud = cloud.subset(kept)
     write_las(io.output("cloud", "clean.laz", kind="pointcloud"), cloud)
@@ -68,6 +98,7 @@ def clean(io: StageIO, params: CleanParams) -> None:
     io.metric("n_duplicates_removed", n_dup)
     io.metric("n_outliers_removed", n_sor)
     io.metric("n_out", len(cloud))
+    io.metric("outlier_method", method)
     io.rec.points("cloud/clean", cloud.xyz, colors=cloud.rgb)
 
 

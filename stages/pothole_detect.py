@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
@@ -52,7 +53,10 @@ class PotholeParams:
     surface: str = "local"
     surface_sigma_m: float = 0.3
     min_depth_m: float = 0.013  # ASTM D6433's shallowest pothole class
-    rim_depth_m: float = 0.004  # outline of a depression
+    rim_depth_m: float = 0.004  # a depression's cells are at least this deep ...
+    edge_depth_m: float = 0.0015  # ... and its outline grows out to where it is this shallow
+    max_growth_m: float = 0.15
+    blunder_m: float = 0.015  # points this far off their cell's mean are ignored
     min_diameter_m: float = 0.10  # ASTM D6433's narrowest pothole class
     ring_m: float = 0.08
     min_coverage: float = 0.85
@@ -73,6 +77,11 @@ class Surface:
     def valid(self) -> np.ndarray:
         return self.counts > 0
 
+    @cached_property
+    def road(self) -> np.ndarray:
+        """Cells on the road: with data, or holes enclosed by data (outside the road is not 'no data')."""
+        return ndimage.binary_fill_holes(ndimage.binary_closing(self.valid, structure=np.ones((3, 3))))
+
     @property
     def depth(self) -> np.ndarray:
         return self.surface - self.height
@@ -89,9 +98,8 @@ def auto_cell(xy: np.ndarray, points_per_cell: float) -> float:
 def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, cell: float) -> Surface:
     grid = Grid.covering(levelled[:, :2], cell, pad=3)
     flat = grid.flat_index(levelled[:, :2])
-    counts = grid.counts(flat)
-    h = grid.mean(flat, height, counts)
-    plane_z = grid.mean(flat, levelled[:, 2] - height, counts)
+    h, counts = grid.robust_mean(flat, height, params.blunder_m)
+    plane_z = grid.mean(flat, levelled[:, 2] - height)
     if params.surface == "plane":
         surface = np.where(counts > 0, 0.0, np.nan)
     else:
@@ -103,15 +111,25 @@ def disk(radius: int) -> np.ndarray:
     return np.hypot(*np.mgrid[-radius:radius + 1, -radius:radius + 1]) <= radius
 
 
-def outline_polygon(mask: np.ndarray) -> np.ndarray:
-    """Outer boundary of a boolean mask as (K, 2) cell coordinates (col, row) at cell centres."""
+def rim_outline(depth: np.ndarray, region: np.ndarray, level: float) -> np.ndarray:
+    """The rim: the `level` contour of the depth field around `region`, as (K, 2) (col, row) cell
+    coordinates, interpolated between cell centres (marching squares), so a cell the rim cuts counts
+    only in part. Falls back to the region's boundary when the field gives no closed contour."""
     import contourpy
 
-    padded = np.pad(mask.astype(np.float64), 1)
-    lines = contourpy.contour_generator(z=padded).lines(0.5)
+    near = ndimage.binary_dilation(region, disk(1))
+    field = np.where(near & np.isfinite(depth), depth, 0.0)
+    field = np.where(region, np.maximum(field, level + 1e-6), field)  # holes inside the region stay inside
+    padded = np.pad(field, 1)
+    lines = [ln for ln in contourpy.contour_generator(z=padded).lines(level) if len(ln) >= 4]
     if not lines:
-        return np.zeros((0, 2))
-    return max(lines, key=len) - 1.0
+        lines = contourpy.contour_generator(z=np.pad(region.astype(np.float64), 1)).lines(0.5)
+    return (max(lines, key=lambda ln: abs(polygon_area(ln))) - 1.0) if lines else np.zeros((0, 2))
+
+
+def polygon_area(xy: np.ndarray) -> float:
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
 
 
 @dataclass
@@ -134,7 +152,7 @@ def candidates(surf: Surface, params: PotholeParams, report_cells: np.ndarray | 
         return []
     peak = ndimage.maximum(np.nan_to_num(smooth, nan=-1.0), labels, index=np.arange(1, n + 1))
     keep = np.flatnonzero(peak >= params.min_depth_m) + 1
-    pad = max(3, int(math.ceil(params.ring_m / surf.grid.cell)) + 2)
+    pad = max(3, int(math.ceil((params.ring_m + params.max_growth_m) / surf.grid.cell)) + 2)
     out = []
     slices = ndimage.find_objects(labels)
     ny, nx = labels.shape
@@ -151,31 +169,35 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     win = cand.window
     valid = surf.valid[win]
     height = surf.height[win]
-    filled = cand.filled
     ring_cells = max(2, int(round(params.ring_m / g.cell)))
-    grown = ndimage.binary_dilation(filled, disk(1))
-    ring = ndimage.binary_dilation(filled, disk(ring_cells + 1)) & ~grown
     X, Y = (a[win] for a in g.centres())
-    footprint = filled | ring
-    coverage = float(valid[footprint].mean())
+    filled = cand.filled
+    growth = disk(max(1, int(round(params.max_growth_m / g.cell))))
+    for _ in range(2):  # rim plane outside the outline, then the outline out to where the depth fades
+        ring = ndimage.binary_dilation(filled, disk(ring_cells + 1)) & ~ndimage.binary_dilation(filled, disk(1))
+        local, rim_rms = rim_surface(X, Y, height, ring & valid, params)
+        depth = np.where(valid, local - height, np.nan)
+        if params.surface == "plane":
+            break
+        core = filled & (np.nan_to_num(depth) > params.rim_depth_m)
+        if not core.any():
+            break
+        edge = ndimage.binary_dilation(core, growth) & valid & (np.nan_to_num(depth) > params.edge_depth_m)
+        grown = ndimage.binary_propagation(core, mask=edge)
+        filled = ndimage.binary_fill_holes(ndimage.binary_opening(grown) | core)
+    ring = ndimage.binary_dilation(filled, disk(ring_cells + 1)) & ~ndimage.binary_dilation(filled, disk(1))
+    footprint = (filled | ring) & surf.road[win]
+    coverage = float(valid[footprint].mean()) if footprint.any() else 0.0
     inside = filled & valid
-    density_ratio = float(surf.counts[win][inside].mean() / median_count) if inside.any() else 0.0
     ring_ok = ring & valid
-    if params.surface == "plane" or ring_ok.sum() < 8:
-        local = np.zeros_like(height)
-        rim_rms = float(np.sqrt(np.nanmean(height[ring_ok] ** 2))) if ring_ok.any() else math.nan
-    else:
-        rim = np.column_stack([X[ring_ok], Y[ring_ok], height[ring_ok]])
-        fit = fit_plane(rim, max(0.004, 3 * float(np.std(rim[:, 2]))) if len(rim) > 3 else 0.004, seed=0)
-        a, b, c = fit.normal
-        local = -(a * X + b * Y + fit.d) / c
-        rim_rms = fit.rms
-    depth = np.where(valid, local - height, np.nan)
+    around = float(surf.counts[win][ring_ok].mean()) if ring_ok.any() else median_count
+    density_ratio = float(surf.counts[win][inside].mean() / around) if inside.any() else 0.0
     smooth = np.where(valid, masked_smooth(depth, valid, 1.0), np.nan)
     cell_area = g.cell**2
-    area = float(filled.sum()) * cell_area
+    outline = rim_outline(depth, filled, params.edge_depth_m)
+    area = abs(polygon_area(outline)) * cell_area if len(outline) else float(filled.sum()) * cell_area
     d_in = np.clip(depth[inside], 0.0, None)
-    max_depth = deepest(depth, smooth, inside, g.cell)
+    max_depth = deepest(depth, smooth, inside)
     volume = float(d_in.sum()) * cell_area * (filled.sum() / max(inside.sum(), 1))
     diameter = math.sqrt(4 * area / math.pi)
     pts = np.column_stack([X[filled], Y[filled]])
@@ -189,7 +211,6 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     z = float(np.nanmean((surf.plane_z[win] + local)[inside])) if inside.any() else 0.0
     snr = max_depth / max(3 * (rim_rms if math.isfinite(rim_rms) else 0.0), 0.002)
     confidence = coverage * min(1.0, density_ratio) * (1 - math.exp(-snr))
-    outline = outline_polygon(filled)
     outline_xy = np.column_stack([X[0, 0] + outline[:, 0] * g.cell, Y[0, 0] + outline[:, 1] * g.cell])
     reasons = []
     if coverage < params.min_coverage:
@@ -205,10 +226,10 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
             "diameter_m": diameter, "length_m": float(length), "width_m": float(width),
             "coverage": coverage, "density_ratio": density_ratio, "rim_rms_m": rim_rms,
             "confidence": float(confidence), "rejected": ",".join(reasons), "outline_level": outline_xy,
-            "local": local}
+            "local": local, "filled": filled}
 
 
-def deepest(depth: np.ndarray, smooth: np.ndarray, inside: np.ndarray, cell: float) -> float:
+def deepest(depth: np.ndarray, smooth: np.ndarray, inside: np.ndarray) -> float:
     """Max depth: a quadratic fitted to the cells around the deepest smoothed cell, at its peak.
 
     Picking the deepest noisy cell biases the depth up; the deepest smoothed cell biases it down.
@@ -234,6 +255,18 @@ def deepest(depth: np.ndarray, smooth: np.ndarray, inside: np.ndarray, cell: flo
             return float(c[0] + c[1] * uv[0] + c[2] * uv[1] + c[3] * uv[0] ** 2 + c[4] * uv[0] * uv[1]
                          + c[5] * uv[1] ** 2)
     return float(c[0])
+
+
+def rim_surface(X: np.ndarray, Y: np.ndarray, height: np.ndarray, ring: np.ndarray, params: PotholeParams
+                ) -> tuple[np.ndarray, float]:
+    """The local road surface around a depression: our MSAC plane through its rim ring (zero in plane mode)."""
+    if params.surface == "plane" or ring.sum() < 8:
+        rms = float(np.sqrt(np.nanmean(height[ring] ** 2))) if ring.any() else math.nan
+        return np.zeros_like(height), rms
+    rim = np.column_stack([X[ring], Y[ring], height[ring]])
+    fit = fit_plane(rim, max(0.004, 3 * float(np.std(rim[:, 2]))), seed=0)
+    a, b, c = fit.normal
+    return -(a * X + b * Y + fit.d) / c, fit.rms
 
 
 def wkt_polygon(xy: np.ndarray) -> str:
@@ -267,8 +300,8 @@ def detect(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, repo
             continue
         c = m["cand"]
         owner2d = cell_owner.reshape(surf.grid.shape)[c.window]
-        owner2d[c.filled] = k
-        cell_local.reshape(surf.grid.shape)[c.window][c.filled] = m["local"][c.filled]
+        owner2d[m["filled"] & (owner2d < 0)] = k
+        cell_local.reshape(surf.grid.shape)[c.window][m["filled"]] = m["local"][m["filled"]]
         m["index"] = k
         k += 1
     point_owner = cell_owner[flat]
@@ -298,11 +331,15 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
     surf, found, point_owner, depth = detect(levelled, height, params, report_points)
     back = invert(matrix)
     units = cloud.meta.get("input_units", "m")
-    rows, rejected = [], {}
+    rows, rejected, rejects = [], {}, []
     for m in found:
         if m["rejected"]:
             for reason in m["rejected"].split(","):
                 rejected[reason] = rejected.get(reason, 0) + 1
+            centre = apply(back, np.array([[m["s_m"], m["t_m"], m["z_level"]]]))[0]
+            rejects.append({"x": round(float(centre[0]), 3), "y": round(float(centre[1]), 3), "why": m["rejected"],
+                            "max_depth_m": round(m["max_depth_m"], 4), "diameter_m": round(m["diameter_m"], 3),
+                            "coverage": round(m["coverage"], 2), "density_ratio": round(m["density_ratio"], 2)})
             continue
         centre = apply(back, np.array([[m["s_m"], m["t_m"], m["z_level"]]]))[0]
         ring = m["outline_level"]
@@ -336,6 +373,7 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
     io.metric("units_assumed", units)
     io.metric("n_potholes", len(rows))
     io.metric("n_rejected", rejected)
+    io.metric("rejected", sorted(rejects, key=lambda r: -r["max_depth_m"])[:50])
     io.metric("cell_m", g.cell)
     io.metric("n_pothole_points", int(sel.sum()))
     for r in rows:

@@ -85,6 +85,17 @@ class Grid:
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(n > 0, s / np.maximum(n, 1), np.nan)
 
+    def robust_mean(self, flat: np.ndarray, values: np.ndarray, clip: float) -> tuple[np.ndarray, np.ndarray]:
+        """(per-cell mean after dropping points more than `clip` from the first mean, counts kept).
+
+        One blunder a few centimetres off the surface would shift a six-point cell mean by millimetres.
+        """
+        counts = self.counts(flat)
+        first = self.mean(flat, values, counts)
+        keep = np.abs(values - first.ravel()[flat]) <= clip
+        kept = np.bincount(flat[keep], minlength=self.nx * self.ny).reshape(self.shape)
+        return self.mean(flat[keep], values[keep], kept), kept
+
     def as_dict(self) -> dict:
         return {"x0": self.x0, "y0": self.y0, "cell": self.cell, "nx": self.nx, "ny": self.ny}
 
@@ -103,15 +114,73 @@ def masked_smooth(values: np.ndarray, weight: np.ndarray, sigma_cells: float) ->
         return np.where(den > 1e-6, num / den, np.nan)
 
 
-def robust_surface(values: np.ndarray, valid: np.ndarray, sigma_cells: float, bands: tuple[float, ...]
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Smooth surface through `values`, re-fitted while excluding cells off it by more than each band.
+def masked_plane_smooth(values: np.ndarray, weight: np.ndarray, sigma_cells: float) -> np.ndarray:
+    """Normalised convolution of order one: a Gaussian-weighted local plane through the masked cells.
 
-    Returns (surface, cells used in the last pass).
+    A local average is biased wherever the support is one-sided (the road's edge, a pothole's rim on
+    a cross slope): it returns the inside's mean height, not the slope's value at the cell. A local
+    plane is not. Falls back to the local average where the support cannot fix a plane.
     """
-    used = valid.copy()
-    surface = masked_smooth(values, used, sigma_cells)
+    w = np.where(weight > 0, weight, 0.0).astype(np.float64)
+    z = np.where(w > 0, np.nan_to_num(values), 0.0)
+    ny, nx = values.shape
+    yy, xx = np.meshgrid(np.arange(ny, dtype=np.float64), np.arange(nx, dtype=np.float64), indexing="ij")
+
+    def g(a):
+        return ndimage.gaussian_filter(a, sigma_cells, mode="constant", truncate=3.0)
+
+    s0, sx, sy = g(w), g(w * xx), g(w * yy)
+    sxx, sxy, syy = g(w * xx * xx), g(w * xx * yy), g(w * yy * yy)
+    sz, sxz, syz = g(w * z), g(w * xx * z), g(w * yy * z)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(s0 > 1e-6, sz / s0, np.nan)
+        # centred moments about each cell
+        ux, uy = sx - xx * s0, sy - yy * s0
+        uxx = sxx - 2 * xx * sx + xx * xx * s0
+        uyy = syy - 2 * yy * sy + yy * yy * s0
+        uxy = sxy - xx * sy - yy * sx + xx * yy * s0
+        uz = sxz - xx * sz
+        vz = syz - yy * sz
+        # Cramer's rule for the intercept of the symmetric 3x3 normal equations, all cells at once
+        det = s0 * (uxx * uyy - uxy * uxy) - ux * (ux * uyy - uxy * uy) + uy * (ux * uxy - uxx * uy)
+        num = sz * (uxx * uyy - uxy * uxy) - ux * (uz * uyy - uxy * vz) + uy * (uz * uxy - uxx * vz)
+        ok = (s0 > 1e-6) & (np.abs(det) > 1e-6 * np.maximum(s0, 1e-12) ** 3)
+        out = np.where(ok, num / np.where(ok, det, 1.0), mean)
+    return out
+
+
+def robust_surface(values: np.ndarray, valid: np.ndarray, sigma_cells: float, bands: tuple[float, ...],
+                   start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth surface (local planes) through `values`, re-fitted on the `valid` cells within each band
+    of it in turn (the first fit uses `start`, default all valid cells). Returns (surface, cells used last)."""
+    factor = max(1, int(sigma_cells // 3))
+    used = valid.copy() if start is None else start
+    surface = _coarse_surface(values, used, sigma_cells, factor)
     for band in bands:
         used = valid & (np.abs(values - surface) <= band)
-        surface = masked_smooth(values, used, sigma_cells)
+        surface = _coarse_surface(values, used, sigma_cells, factor)
     return surface, used
+
+
+def _coarse_surface(values: np.ndarray, used: np.ndarray, sigma_cells: float, factor: int) -> np.ndarray:
+    """masked_plane_smooth computed on blocks of factor x factor cells and interpolated back: the surface
+    is smooth on the scale of sigma, so a grid three times finer than sigma loses nothing."""
+    if factor == 1:
+        return masked_plane_smooth(values, used, sigma_cells)
+    ny, nx = values.shape
+    py, px = -ny % factor, -nx % factor
+    w = np.pad(used.astype(np.float64), ((0, py), (0, px)))
+    v = np.pad(np.where(used, np.nan_to_num(values), 0.0), ((0, py), (0, px)))
+    shape = (w.shape[0] // factor, factor, w.shape[1] // factor, factor)
+    wc = w.reshape(shape).sum(axis=(1, 3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vc = np.where(wc > 0, v.reshape(shape).sum(axis=(1, 3)) / wc, np.nan)
+    sc = masked_plane_smooth(vc, wc, sigma_cells / factor)
+    known = np.isfinite(sc)
+    iy = (np.arange(ny) + 0.5) / factor - 0.5
+    ix = (np.arange(nx) + 0.5) / factor - 0.5
+    coords = np.meshgrid(iy, ix, indexing="ij")
+    num = ndimage.map_coordinates(np.where(known, sc, 0.0), coords, order=1, mode="nearest")
+    den = ndimage.map_coordinates(known.astype(np.float64), coords, order=1, mode="nearest")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 1e-3, num / den, np.nan)

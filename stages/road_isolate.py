@@ -27,7 +27,9 @@ class RoadIsolateParams:
     start_band_m: float = 0.3  # cells this close to the levelled plane seed the ground surface
     height_band_m: float = 0.04  # a road cell's mean is this close to the ground surface
     max_spread_m: float = 0.03  # and its points' height std is below this
-    above_max_m: float = 0.05  # points higher than this above the surface are clutter
+    step_m: float = 0.05  # a height step this big to a neighbouring cell (a curb) is not road
+    above_max_m: float = 0.03  # points higher than this above the surface are clutter
+    edge_cells: int = 1  # cells dropped along the road's outer edge
     below_max_m: float = 0.5  # points deeper than this below the surface are noise, not potholes
     close_m: float = 0.3
     min_area_m2: float = 1.0
@@ -42,11 +44,30 @@ def road_mask(levelled: np.ndarray, params: RoadIsolateParams) -> tuple[Grid, np
     mean = grid.mean(flat, z, counts)
     spread = np.sqrt(np.maximum(grid.mean(flat, z * z, counts) - mean * mean, 0.0))
     valid = counts > 0
-    sigma = params.surface_sigma_m / params.cell_m
-    seed = valid & (np.abs(mean) <= params.start_band_m) & (spread <= 3 * params.max_spread_m)
-    surface, _ = robust_surface(mean, seed, sigma, (0.1, params.height_band_m))
-    road = seed & (np.abs(mean - surface) <= params.height_band_m) & (spread <= params.max_spread_m)
-    labels, n = ndimage.label(road, structure=np.ones((3, 3)))
+    smooth = valid & (spread <= 3 * params.max_spread_m)
+    # a coarse surface first (follows grade changes the single levelled plane does not), then a finer one
+    coarse, _ = robust_surface(mean, smooth, 3.0 / params.cell_m, (0.15, 0.08),
+                               start=smooth & (np.abs(mean) <= params.start_band_m))
+    surface, _ = robust_surface(mean, smooth, params.surface_sigma_m / params.cell_m, (0.1, params.height_band_m),
+                                start=smooth & (np.abs(mean - coarse) <= 0.1))
+    off = mean - surface
+    # a curb is a step between neighbouring cells; it must cut the road off from the verge behind it
+    filled = np.where(valid, mean, np.nan)
+    step = np.zeros(grid.shape)
+    for axis in (0, 1):
+        d = np.abs(np.diff(filled, axis=axis))
+        d = np.nan_to_num(d, nan=0.0)
+        pad = [(0, 0), (0, 0)]
+        pad[axis] = (1, 0)
+        before = np.pad(d, pad)
+        pad[axis] = (0, 1)
+        after = np.pad(d, pad)
+        step = np.maximum(step, np.maximum(before, after))
+    kerb = (step > params.step_m) & (off > -params.height_band_m)
+    # on the road: not above the surface, and smooth unless below it (pothole walls are rough)
+    road = (valid & (off <= params.height_band_m) & (off >= -params.below_max_m)
+            & ((spread <= params.max_spread_m) | (off < -params.height_band_m)) & ~kerb)
+    labels, n = ndimage.label(road)  # 4-connected: a one-cell curb line must not leak diagonally
     if n == 0:
         return grid, np.zeros(grid.shape, bool), surface
     sizes = np.bincount(labels.ravel())[1:]
@@ -55,6 +76,8 @@ def road_mask(levelled: np.ndarray, params: RoadIsolateParams) -> tuple[Grid, np
     disk = np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r
     road = ndimage.binary_closing(np.pad(road, r), structure=disk)[r:-r, r:-r]
     road = ndimage.binary_fill_holes(road)
+    # the outermost ring of cells holds the curb foot and gutter: half road, half curb
+    road = ndimage.binary_erosion(road, structure=np.ones((3, 3)), iterations=params.edge_cells)
     return grid, road, surface
 
 

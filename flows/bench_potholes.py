@@ -1,0 +1,275 @@
+"""Pothole benchmark (issue 4): detection and measurement against generated truth, speed, MSAC vs Open3D,
+and the real semi-synthetic scan. Prints tables of figures; it does not pass or fail.
+
+    .venv/bin/python -m flows.bench_potholes [--seeds 0 1 2] [--points 2000000] [--speed-points 5000000]
+                                             [--skip-speed] [--real PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flows.potholes import PotholeOptions, find_potholes, prepare_road
+from stages import pointcloud_import, road_isolate
+from stages.msac import fit_plane
+from storage.pointcloud import read_cloud, write_las
+from storage.runner import Session
+from storage.tables import read_rows
+
+METHODS = {  # label: (plane fit method, depth reference)
+    "msac": ("msac", "local"),
+    "open3d": ("open3d", "local"),
+    "report": ("report", "plane"),
+    "msac/plane": ("msac", "plane"),
+    "open3d/plane": ("open3d", "plane"),
+}
+REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "pothole_pc_semisynthetic_stagakis" / "final.ply"
+TARGET_DEPTH_M, TARGET_DIAMETER_M = 0.025, 0.15
+
+
+def make_drive(folder: Path, n_points: int, seed: int) -> tuple[Path, list[dict]]:
+    from stages.synth.cloud import CloudParams, sample_cloud
+    from stages.synth.road import RoadParams, make_road
+
+    scene = make_road(RoadParams(seed=seed))
+    cloud = sample_cloud(scene, CloudParams(n_points=n_points, seed=seed))
+    path = write_las(folder / f"drive_{seed}_{n_points}.laz", cloud)
+    return path, scene.truth_table()
+
+
+def truth_class(t: dict) -> str:
+    if t["kind"] != "pothole" or not t["is_pothole"]:
+        return t["kind"]  # dip | patch
+    if t["water_filled"]:
+        return "water"
+    if t["max_depth_m"] >= TARGET_DEPTH_M and t["diameter_m"] >= TARGET_DIAMETER_M:
+        return "target"
+    return "small_or_shallow"
+
+
+def match(found: list[dict], truth: list[dict]) -> list[tuple[dict | None, dict | None]]:
+    """Greedy one-to-one matching by centroid distance, within half the true diameter (at least 0.1 m)."""
+    pairs = sorted(((math.hypot(f["x"] - t["x"], f["y"] - t["y"]), i, j) for i, f in enumerate(found)
+                    for j, t in enumerate(truth)), key=lambda p: p[0])
+    used_f, used_t, out = set(), set(), []
+    for d, i, j in pairs:
+        if i in used_f or j in used_t or d > max(0.5 * truth[j]["diameter_m"], 0.1):
+            continue
+        used_f.add(i)
+        used_t.add(j)
+        out.append((found[i], truth[j]))
+    out += [(f, None) for i, f in enumerate(found) if i not in used_f]
+    out += [(None, t) for j, t in enumerate(truth) if j not in used_t]
+    return out
+
+
+def score(pairs: list[tuple[dict | None, dict | None]]) -> dict:
+    s = {"targets": 0, "targets_found": 0, "detections": 0, "true_detections": 0, "dips_reported": 0,
+         "patches_reported": 0, "water": 0, "water_found": 0, "small_or_shallow": 0, "small_or_shallow_found": 0,
+         "depth_err_mm": [], "area_err": [], "volume_err": []}
+    for f, t in pairs:
+        cls = truth_class(t) if t is not None else None
+        if f is not None:
+            s["detections"] += 1
+            if cls in ("target", "water", "small_or_shallow"):
+                s["true_detections"] += 1
+            elif cls in ("dip", "patch"):
+                s[f"{cls}es_reported" if cls == "patch" else "dips_reported"] += 1
+        if cls in ("target", "water", "small_or_shallow"):
+            key = "targets" if cls == "target" else cls
+            s[key] += 1
+            if f is not None:
+                s[f"{key}_found"] += 1
+        if cls == "target" and f is not None:
+            s["depth_err_mm"].append(1000 * abs(f["max_depth_m"] - t["max_depth_m"]))
+            s["area_err"].append(abs(f["area_m2"] - t["area_m2"]) / t["area_m2"])
+            s["volume_err"].append(abs(f["volume_m3"] - t["volume_m3"]) / t["volume_m3"])
+    return s
+
+
+def describe(f: dict | None, t: dict | None) -> str:
+    found = "-" if f is None else f"{f['pothole_id']} {1000 * f['max_depth_m']:.1f} mm {f['area_m2']:.3f} m2"
+    true = "-" if t is None else (f"{truth_class(t)} {1000 * t['max_depth_m']:.1f} mm {t['area_m2']:.3f} m2 "
+                                  f"d={t['diameter_m']:.2f} at ({t['x']:.2f}, {t['y']:.2f})")
+    return f"{found:<28} <-> {true}"
+
+
+def merge(scores: list[dict]) -> dict:
+    out: dict = {}
+    for s in scores:
+        for k, v in s.items():
+            out[k] = out.get(k, [] if isinstance(v, list) else 0) + v
+    return out
+
+
+def med(values: list[float]) -> float:
+    return float(np.median(values)) if values else float("nan")
+
+
+def bench_detection(seeds: list[int], n_points: int, folder: Path, verbose: bool) -> None:
+    per_method: dict[str, list[dict]] = {m: [] for m in METHODS}
+    for seed in seeds:
+        path, truth = make_drive(folder, n_points, seed)
+        with Session.open(None, survey_id=f"bench{seed}") as session:
+            imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(), {"source": path})
+            road = prepare_road(session, imported.outputs["cloud"], PotholeOptions())
+            for label, (method, surface) in METHODS.items():
+                arts = find_potholes(session, road, PotholeOptions(method=method, surface=surface))
+                rows = read_rows(arts["potholes"].path)
+                pairs = match(rows, truth)
+                per_method[label].append(score(pairs))
+                if verbose:
+                    for f, t in pairs:
+                        print(f"  seed {seed} {label:<12} {describe(f, t)}")
+    print(f"\n## Detection and measurement vs truth ({len(seeds)} generated 60 m drives, {n_points:,} points each, "
+          "3 mm noise, 1% outliers, clutter, crown, grade)")
+    print(f"targets: potholes >= {TARGET_DEPTH_M * 1000:.0f} mm deep and >= {TARGET_DIAMETER_M} m across, not water-filled")
+    head = ("method", "recall", "precision", "depth err mm (med)", "area err (med)", "volume err (med)",
+            "dips rep.", "patches rep.", "water found", "small/shallow found")
+    print(" | ".join(head))
+    print(" | ".join("---" for _ in head))
+    for label, scores in per_method.items():
+        s = merge(scores)
+        recall = s["targets_found"] / max(s["targets"], 1)
+        precision = s["true_detections"] / max(s["detections"], 1)
+        print(f"{label} | {recall:.3f} ({s['targets_found']}/{s['targets']}) | {precision:.3f} "
+              f"({s['true_detections']}/{s['detections']}) | {med(s['depth_err_mm']):.1f} | {med(s['area_err']):.1%} | "
+              f"{med(s['volume_err']):.1%} | {s['dips_reported']} | {s['patches_reported']} | "
+              f"{s['water_found']}/{s['water']} | {s['small_or_shallow_found']}/{s['small_or_shallow']}")
+
+
+def speed_worker(path: Path) -> None:
+    """Child process of bench_speed: the CLI's stages on one cloud; prints per-stage JSON."""
+    with Session.open(None, survey_id="speed") as session:
+        t0 = time.perf_counter()
+        imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(), {"source": path})
+        road = prepare_road(session, imported.outputs["cloud"], PotholeOptions())
+        find_potholes(session, road, PotholeOptions())
+        total = time.perf_counter() - t0
+        stages = [{"stage": r.stage, "seconds": r.seconds, "n_in": r.metrics.get("n_in") or r.metrics.get("n_points")}
+                  for r in session.results]
+    print(json.dumps({"total_s": total, "stages": stages}))
+
+
+def bench_speed(n_points: int, folder: Path) -> Path:
+    path, _ = make_drive(folder, n_points, seed=0)
+    env = {**os.environ, "OMP_NUM_THREADS": "2", "OPENBLAS_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-m", "flows.bench_potholes", "--speed-worker", str(path)], env=env,
+                         capture_output=True, text=True, check=True)
+    wall = time.perf_counter() - t0
+    peak_gib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    n = len(read_cloud(path))
+    print(f"\n## Speed: {n:,}-point 60 m drive through all stages (child process, 2 threads; "
+          f"load average at start {os.getloadavg()[0]:.1f})")
+    print("stage | seconds | points/s")
+    print("--- | --- | ---")
+    for s in report["stages"]:
+        print(f"{s['stage']} | {s['seconds']:.2f} | {n / max(s['seconds'], 1e-9):,.0f}")
+    print(f"all stages | {report['total_s']:.1f} | {n / report['total_s']:,.0f}")
+    print(f"process wall {wall:.1f} s (incl. start-up), peak memory {peak_gib:.2f} GiB")
+    return path
+
+
+def bench_msac_vs_open3d(path: Path, trials: int = 1000) -> None:
+    import open3d as o3d
+
+    xyz = read_cloud(path).xyz
+    sel = (xyz[:, 0] > 20) & (xyz[:, 0] < 25) & (np.abs(xyz[:, 1]) < 3.0)
+    pts = xyz[sel]
+    rows = []
+    for label, kw in (("ours, subsample scoring", {}), ("ours, full scoring", {"score_sample": None})):
+        t0 = time.perf_counter()
+        fit = fit_plane(pts, 0.01, max_trials=trials, adaptive=False, **kw)
+        rows.append((label, time.perf_counter() - t0, int(fit.inliers.sum()), fit.rms))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    t0 = time.perf_counter()
+    model, idx = pcd.segment_plane(0.01, 3, trials, probability=1.0)
+    dt = time.perf_counter() - t0
+    n = np.asarray(model[:3]) / np.linalg.norm(model[:3])
+    r = pts[np.asarray(idx)] @ n + model[3] / np.linalg.norm(model[:3])
+    rows.append(("open3d segment_plane", dt, len(idx), float(np.sqrt(np.mean(r**2)))))
+    print(f"\n## One tile ({len(pts):,} points, 5 m), {trials} trials each, 10 mm threshold")
+    print("fitter | seconds | inliers | inlier RMS mm")
+    print("--- | --- | --- | ---")
+    for label, sec, inl, rms in rows:
+        print(f"{label} | {sec:.3f} | {inl:,} | {1000 * rms:.2f}")
+
+
+def bench_real(path: Path, folder: Path) -> None:
+    """Stagakis' semi-synthetic scan: the first 3121 points of final.ply are the pothole."""
+    if not path.exists():
+        print(f"\n## Real scan: {path} not found, skipped")
+        return
+    options = PotholeOptions(road=road_isolate.RoadIsolateParams(cell_m=0.01, surface_sigma_m=0.1, close_m=0.03,
+                                                                 min_area_m2=0.05),
+                             potholes={"min_diameter_m": 0.02, "ring_m": 0.01, "max_growth_m": 0.02,
+                                       "surface_sigma_m": 0.05})
+    source = read_cloud(path)
+    with Session.open(None, survey_id="stagakis") as session:
+        imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(), {"source": path})
+        arts = {**prepare_road(session, imported.outputs["cloud"], options)}
+        arts.update(find_potholes(session, arts, options))
+        rows = read_rows(arts["potholes"].path)
+        found = read_cloud(arts["pothole_cloud"].path).xyz
+        scale = imported.metrics.get("units_assumed")
+    factor = pointcloud_import.UNIT_TO_M[scale]
+    from scipy.spatial import cKDTree
+
+    truth = np.zeros(len(source), bool)
+    truth[:3121] = True
+    predicted = np.zeros(len(source), bool)
+    if len(found):
+        d, idx = cKDTree(source.xyz * factor).query(found, k=1)
+        predicted[idx[d < 2e-4]] = True
+    tp = int((predicted & truth).sum())
+    true_depth = float((source.xyz[3121:, 2].max() - source.xyz[:3121, 2].min()) * factor)
+    print(f"\n## Real scan: {path.name} ({len(source):,} points; units assumed {scale}; min diameter 20 mm)")
+    print("potholes | point precision | point recall | max depth found mm | true max depth mm | area m2")
+    print("--- | --- | --- | --- | --- | ---")
+    depth = max((r["max_depth_m"] for r in rows), default=float("nan"))
+    area = sum(r["area_m2"] for r in rows)
+    print(f"{len(rows)} | {tp / max(predicted.sum(), 1):.3f} | {tp / truth.sum():.3f} | {1000 * depth:.1f} | "
+          f"{1000 * true_depth:.1f} | {area:.5f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m flows.bench_potholes", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--points", type=int, default=2_000_000)
+    parser.add_argument("--speed-points", type=int, default=5_000_000)
+    parser.add_argument("--skip-speed", action="store_true")
+    parser.add_argument("--skip-detection", action="store_true")
+    parser.add_argument("--real", type=Path, default=REAL.resolve())
+    parser.add_argument("--verbose", action="store_true", help="list every match")
+    parser.add_argument("--speed-worker", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.speed_worker:
+        speed_worker(args.speed_worker)
+        return 0
+    with tempfile.TemporaryDirectory(prefix="bench-potholes-") as tmp:
+        folder = Path(tmp)
+        bench_real(args.real, folder)
+        if not args.skip_detection:
+            bench_detection(args.seeds, args.points, folder, args.verbose)
+        if not args.skip_speed:
+            speed_path = bench_speed(args.speed_points, folder)
+            bench_msac_vs_open3d(speed_path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
