@@ -970,7 +970,7 @@ def make_road(params: RoadParams) -> RoadScene:
         objects.append(SceneObject(len(objects), "tree", "cylinder", x, y, z - 0.1, (0.18, 0.14, h + 0.3), 0.0, (85, 65, 45)))
         cr = float(rng.uniform(1.5, 2.6))
         # crowns overhang the carriageway edge: clutter above the road
-        cx, cy = scene.to_world(np.array([s]), np.array([t - side * 0.6 * cr]))
+        cx, cy = scene.to_world(np.array([s]), np.array([t - side * 0.8 * cr]))
         objects.append(SceneObject(len(objects), "tree", "ellipsoid", float(cx[0]), float(cy[0]), z + h + 0.6 * cr,
                                    (cr, cr, 0.8 * cr), 0.0, (40, int(rng.integers(90, 125)), 38)))
 
