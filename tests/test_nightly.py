@@ -38,6 +38,11 @@ def test_nightly_tracks_growth_and_reruns_from_cache(tmp_path, cli):
     assert len(carried) >= 2 and n_tracked >= 2
     growth = cat.rows("SELECT depth_change_m FROM pothole_growth WHERE depth_change_m IS NOT NULL")
     assert sum(g["depth_change_m"] > 0 for g in growth) >= len(growth) / 2  # the generator deepens potholes
+    rc, out, _ = cli("--store", store, "sql", "SELECT ST_Area(ST_GeomFromText(outline_wkt)) / area_m2 AS ratio, "
+                     "ST_Distance(ST_Point(x, y), ST_Centroid(ST_GeomFromText(outline_wkt))) AS off "
+                     "FROM potholes WHERE survey_id = 's-2026-09-01'", "--json", check=True)
+    shapes = json.loads(out)
+    assert shapes and all(0.5 < r["ratio"] < 2.0 and r["off"] < 0.3 for r in shapes)  # outlines fit the potholes
     pothole = cat.rows("SELECT pothole_id FROM potholes WHERE survey_id = 's-2026-10-13' LIMIT 1")[0]["pothole_id"]
     rc, out, _ = cli("--store", store, "lineage", f"s-2026-10-13:{pothole}", check=True)
     assert "stage=potholes" in out and "stage=pointcloud_import" in out and "source file" in out
