@@ -249,6 +249,9 @@ def test_repeat_survey_growth_factors_hold(scene):
         for b in later.potholes[i + 1:]:
             assert math.hypot(a.x - b.x, a.y - b.y) > a.bound_radius + b.bound_radius
     assert evolve(scene, RepeatParams(n_new=2, n_repaired=1))[1] == links
+    short = evolve(scene, RepeatParams(weeks=2.0, n_new=2, n_repaired=1))[1]
+    grown = [(a, b) for a, b in zip(links, short) if a["status"] == "grown"]
+    assert grown and all(b["depth_factor"] < a["depth_factor"] or a["depth_factor"] == 1.0 for a, b in grown)
     cp = repeat_cloud_params(scene, CloudParams(), RepeatParams())
     assert cp.s_start_m > 0 and cp.n_points < CloudParams().n_points and cp.frame == "local"
 

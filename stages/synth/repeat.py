@@ -1,7 +1,8 @@
 """A repeat survey of the same road some weeks later, with known change, for scoring growth tracking.
 
 Each pothole of the earlier scene either grows (depth x f_depth, rim radius x f_width, so area
-x f_width^2 and volume x f_depth f_width^2 exactly) or is repaired (replaced by a flush or slightly
+x f_width^2 and volume x f_depth f_width^2 exactly; factors drawn per 6 weeks and compounded over
+`weeks`, widening capped by the curb and the neighbours) or is repaired (replaced by a flush or slightly
 raised patch over its footprint); new potholes appear. Dips and old patches stay. Features are
 renumbered along the road, so ids alone link nothing: `links` is the truth that does, one row per
 earlier pothole (grown / repaired) and per new pothole. The drive differs too: another start
@@ -23,8 +24,8 @@ from stages.synth.road import PotholeTruth, RoadScene, _Placer, make_bowl, water
 class RepeatParams:
     weeks: float = 6.0
     seed: int = 1
-    depth_growth: tuple[float, float] = (1.10, 1.60)  # per-pothole factor range for the depth
-    width_growth: tuple[float, float] = (1.05, 1.30)  # per-pothole factor range for the rim radius
+    depth_growth: tuple[float, float] = (1.10, 1.60)  # per-pothole depth factor range over 6 weeks
+    width_growth: tuple[float, float] = (1.05, 1.30)  # per-pothole rim-radius factor range over 6 weeks
     n_new: int = 2
     n_repaired: int = 1
     max_depth_m: float = 0.18  # growth stops here
@@ -40,6 +41,8 @@ class RepeatParams:
                 raise ValueError(f"{name} must be a range (lo, hi) with 1 <= lo <= hi, got {(lo, hi)}")
         if self.n_new < 0 or self.n_repaired < 0:
             raise ValueError("n_new and n_repaired must be >= 0")
+        if self.weeks <= 0:
+            raise ValueError(f"weeks must be > 0, got {self.weeks}")
         if self.speed_ratio <= 0:
             raise ValueError(f"speed_ratio must be > 0, got {self.speed_ratio}")
 
@@ -69,9 +72,10 @@ def evolve(scene: RoadScene, params: RepeatParams | None = None) -> tuple[RoadSc
     for f in potholes:
         if f.pothole_id in repaired_ids:
             continue
-        fd = float(rng.uniform(*params.depth_growth))
+        span = params.weeks / 6.0  # growth compounds: the 6-week factor to the power weeks / 6
+        fd = float(rng.uniform(*params.depth_growth)) ** span
         fd = min(fd, max(params.max_depth_m / f.depth_m, 1.0))
-        fw = float(rng.uniform(*params.width_growth))
+        fw = float(rng.uniform(*params.width_growth)) ** span
         grown.append(f)
         events.append((f, replace(f, depth_m=f.depth_m * fd, radius_m=f.radius_m), "grown", fd, fw))
     # widen in a second pass, so each limit sees every neighbour at its final size
