@@ -5,6 +5,9 @@ photogrammetry or LiDAR cloud; `repeat` ages a scene into a later survey with kn
 Rendered video/MCAP (`render`, `drive`) and stereo sign scenes (`signs`) build on `road`.
 """
 
+from stages.synth.cloud import CloudParams, sample_cloud
+from stages.synth.repeat import RepeatParams, evolve, repeat_cloud_params
 from stages.synth.road import PotholeTruth, RoadParams, RoadScene, SceneObject, make_road
 
-__all__ = ["PotholeTruth", "RoadParams", "RoadScene", "SceneObject", "make_road"]
+__all__ = ["CloudParams", "PotholeTruth", "RepeatParams", "RoadParams", "RoadScene", "SceneObject", "evolve",
+           "make_road", "repeat_cloud_params", "sample_cloud"]
