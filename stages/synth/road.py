@@ -9,7 +9,7 @@ a real road has (longitudinal grade that changes, crown/cross-slope, a slow warp
 macro-texture, curbs, grassy verges), so no single plane fits the whole road. Potholes and dips
 are irregular bowls defined in world x/y around their centre:
 
-    rim radius   R(phi) = r0 * (1 + sum_k a_k cos(k phi + phase_k)),   k = 2..5
+    rim radius   R(phi) = r0 * (1 + sum_k a_k cos(k phi + phase_k)),   k = 2..10
     depth        d(rho, phi) = D * (1 - rho**p)**q * (1 + b rho cos(phi - psi)),  rho = r / R(phi) < 1
 
 so the truth is analytic: area = 1/2 int R^2 dphi, volume = D int R^2 [I1 + b cos(phi-psi) I2] dphi
@@ -162,7 +162,7 @@ class PotholeTruth:
     y: float
     angle: float  # orientation of the feature's local u axis in the world (rad)
     radius_m: float = 0.0  # bowls: mean rim radius r0
-    harmonics: tuple[tuple[int, float, float], ...] = ()  # bowls: (k, a_k, phase_k)
+    harmonics: tuple[tuple[int, float, float], ...] = ()  # bowls: (k, a_k, phase_k), k = 2..10
     depth_m: float = 0.0  # bowls: depth scale D
     wall_p: float = 2.0
     wall_q: float = 1.0
@@ -821,12 +821,14 @@ def _draw_shape(rng: np.random.Generator, params: RoadParams) -> dict:
 
 
 def _harmonics(rng: np.random.Generator, irregularity: float) -> tuple[tuple[int, float, float], ...]:
-    amps = np.array([rng.uniform(0.05, 0.30), rng.uniform(0.0, 0.12), rng.uniform(0.0, 0.08), rng.uniform(0.0, 0.05)])
+    """Rim harmonics k = 2..10: an elongation, lobes, and a ragged edge (sum of |a_k| <= 0.45)."""
+    amps = np.array([rng.uniform(0.05, 0.30), rng.uniform(0.0, 0.12), rng.uniform(0.0, 0.08), rng.uniform(0.0, 0.05)]
+                    + [rng.uniform(0.0, 0.03) * 6.0 / k for k in range(6, 11)])
     amps *= irregularity
     total = float(np.sum(amps))
     if total > 0.45:
         amps *= 0.45 / total
-    return tuple((k, float(a), float(rng.uniform(0, 2 * math.pi))) for k, a in zip(range(2, 6), amps))
+    return tuple((k, float(a), float(rng.uniform(0, 2 * math.pi))) for k, a in zip(range(2, 11), amps))
 
 
 def make_bowl(rng: np.random.Generator, pothole_id: int, kind: str, x: float, y: float, diameter_m: float,
