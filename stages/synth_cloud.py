@@ -60,7 +60,7 @@ def road_params(p: SynthCloudParams) -> RoadParams:
     n = p.n_potholes
     n_low = min(2, n // 3)
     return RoadParams(seed=p.seed, length_m=p.length_m, width_m=p.width_m, lanes=p.lanes, n_potholes=n,
-                      n_low_severity=n_low, n_clustered=3 if n >= 6 else 0, n_edge=1 if n >= 2 else 0,
+                      n_low_severity=n_low, n_clustered=3 if n >= 6 else 0, n_edge=2 if n >= 6 else min(n, 1),
                       n_water=min(p.n_water, n - n_low))
 
 

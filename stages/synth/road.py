@@ -110,7 +110,7 @@ class RoadParams:
     n_potholes: int = 8  # true potholes (max depth >= 13 mm)
     n_low_severity: int = 2  # of those, 13-25 mm deep
     n_clustered: int = 3  # of those, placed as one tight cluster
-    n_edge: int = 1  # of those, with the rim within 0.1-0.3 m of the road edge
+    n_edge: int = 2  # of those, with the rim within 0.1-0.3 m of the road edge
     n_dips: int = 3  # depressions shallower than 13 mm: not potholes
     n_patches: int = 2  # saw-cut patches, raised or flush
     n_water: int = 1  # potholes filled with standing water (flat surface hides the depth)
