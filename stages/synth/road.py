@@ -589,7 +589,16 @@ class RoadScene:
     # --- truth ------------------------------------------------------------------------------------
 
     def truth_table(self) -> list[dict]:
-        """One row per feature with exact (analytic) geometry; see the module docstring."""
+        """One row per feature with exact (analytic) geometry; see the module docstring.
+
+        pothole_id, kind (pothole | dip | patch), is_pothole (max depth >= 13 mm and not a dip/patch),
+        x, y: area centroid of the footprint (world m); z: undamaged surface there; s, t: road coords;
+        max_depth_m, mean_depth_m (= volume / area): vertical, below the undamaged surface (negative
+        for raised patches); area_m2: planimetric, where depth > 0; volume_m3: integral of depth over
+        the area; diameter_m = sqrt(4 area / pi); length_m / width_m: rim extents along / across the
+        road heading at the centroid; deepest_x/y; severity_fhwa, severity_astm ("none" unless a
+        pothole); water_filled, water_z (flat water surface, world z); steep_walls (profile p >= 4).
+        """
         rows = []
         for f in self.potholes:
             g = f.geometry()
@@ -631,7 +640,12 @@ class RoadScene:
         return rows
 
     def heightfield(self, res_m: float = 0.02) -> dict[str, np.ndarray]:
-        """The true ground as a world-aligned raster over the sampled road (s in 0..length)."""
+        """The true ground as a world-aligned raster over the sampled road (s in 0..length).
+
+        Keys: x0, y0, res_m, x (nx,), y (ny,) cell centres; z (ny, nx) ground z, NaN off the road
+        and verges; depth (feature depth below the undamaged surface); feature_id (-1 none);
+        road_mask (carriageway); water_z (NaN where no standing water).
+        """
         if res_m <= 0:
             raise ValueError(f"res_m must be > 0, got {res_m}")
         s_edge = np.linspace(0.0, self.params.length_m, 64)
