@@ -171,22 +171,31 @@ def cmd_train_rln(args) -> int:
     try:
         dirs = [Path(d) for d in args.data] if args.data else generate(
             work, args.scenes, args.frames, args.seed, args.backgrounds, signs_per_frame=args.signs_per_frame)
-        with Session.open(None, survey_id="train-rln", flow="signs-train-rln") as session:
+        with Session.open(_store_given(args), survey_id=args.survey, flow="signs-train-rln",
+                          args={"scenes": args.scenes, "frames": args.frames, "seed": args.seed}) as session:
             samples = [rln_samples(session, d, Path(d) / "label_2" if args.gt_boxes else None,
                                    copies=0 if k < test_groups else args.augment, seed=args.seed + k)
                        for k, d in enumerate(dirs)]
-        t_data = time.perf_counter() - t0
-        figures = rln.train_rln(samples, args.out, epochs=args.epochs, seed=args.seed, test_groups=test_groups)
+            t_data = time.perf_counter() - t0
+            torch.save(samples, work / "samples.pt")
+            res = session.run(rln.TRAIN_STAGE, rln.RlnTrainParams(epochs=args.epochs, seed=args.seed,
+                                                                  test_groups=test_groups),
+                              {"samples": work / "samples.pt"})
+            args.out.mkdir(parents=True, exist_ok=True)
+            for art in res.outputs.values():
+                shutil.copyfile(art.path, args.out / art.path.name)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    figures["data_seconds"] = t_data
-    print(f"RLN trained on {figures['n_train']} signs, tested on {figures['n_test']} from unseen scenes "
+    figures = res.metrics
+    print(f"RLN trained on {figures['n_train']} samples (signs and perturbed copies), tested on {figures['n_test']} "
+          f"signs from unseen scenes "
           f"({figures['device']}, data {t_data:.0f} s, training {figures['train_seconds']:.0f} s)")
     for name in ("train", "test"):
         if f"{name}_reproj_error_init_pct" in figures:
             print(f"{name:>6}: reprojection error {figures[f'{name}_reproj_error_init_pct']:.2f}% -> "
                   f"{figures[f'{name}_reproj_error_rln_pct']:.2f}% after RLN")
-    print(f"wrote {args.out / 'rln.pt'}, {args.out / 'loss_curve.png'}, {args.out / 'rln_metrics.json'}")
+    print(f"wrote {args.out / 'rln.pt'}, {args.out / 'loss_curve.png'}, {args.out / 'rln_metrics.json'}"
+          + (f" (run {res.run_id} in the store)" if res.run_id else ""))
     return 0
 
 
@@ -269,6 +278,9 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--seed", type=int, default=100)
     train.add_argument("--backgrounds", default="", help="KITTI stereo folder as real backgrounds")
     train.add_argument("--gt-boxes", action="store_true", help="train on truth boxes instead of the built-in detector")
+    train.add_argument("--survey", default="signs-rln-training", help="survey id for the store")
+    train.add_argument("--store", dest="signs_store", type=Path, default=None,
+                       help="run through this store: the checkpoint becomes an artifact with provenance")
     train.set_defaults(func=cmd_train_rln)
 
     det = argparse.ArgumentParser(prog="roadhealth signs train-detector", description="train the built-in detector")

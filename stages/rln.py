@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from stages.sign_geometry import BOX_KEYS, box_columns, boxes_of, reproject_box
+from stages.sign_geometry import box_columns, boxes_of, reproject_box
 from stages.stereo_depth import load_depth
 from storage.kitti import KittiStereo
 from storage.stage import Stage, StageError, StageIO, stage_main
@@ -182,8 +182,9 @@ def rln(io: StageIO, params: RlnParams) -> None:
     out = []
     for r, b in zip(rows, new):
         row = dict(r)
-        row.update({k: float(v[0]) for k, v in box_columns("rln_", b[None], ds.calib(r["frame"]).P2).items()})
-        row.update({k: float(b[i]) for i, k in enumerate(BOX_KEYS)})
+        P = ds.calib(r["frame"]).P2
+        row.update({k: float(v[0]) for k, v in box_columns("rln_", b[None], P).items()})
+        row.update({k: float(v[0]) for k, v in box_columns("", b[None], P).items()})
         out.append(row)
     write_table(io.output("boxes", "sign_boxes_rln.parquet", kind="table"), out)
     io.metric("n_boxes", len(out))
@@ -272,6 +273,32 @@ def _plot_curve(curve: dict, path: Path) -> None:
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
+
+@dataclass(frozen=True)
+class RlnTrainParams:
+    epochs: int = 60
+    lr: float = 1e-3
+    test_groups: int = 1
+    seed: int = 100
+    device: str = ""  # empty = CUDA when available, else CPU
+
+
+def rln_train(io: StageIO, params: RlnTrainParams) -> None:
+    """Train the RLN on a samples file (list of per-scene tensor groups); the checkpoint is the artifact."""
+    try:
+        samples = torch.load(io.input("samples"), map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError) as exc:
+        raise StageError(f"{io.input('samples')}: not an RLN samples file ({type(exc).__name__})") from None
+    for name, filename in (("model", "rln.pt"), ("curve", "loss_curve.png"), ("metrics", "rln_metrics.json")):
+        io.output(name, filename, kind="model" if name == "model" else name)
+    figures = train_rln([tuple(g) for g in samples], io.outdir, epochs=params.epochs, lr=params.lr,
+                        test_groups=params.test_groups, seed=params.seed, device=params.device or None)
+    for k, v in figures.items():
+        io.metric(k, v)
+
+
+TRAIN_STAGE = Stage(name="rln_train", fn=rln_train, params=RlnTrainParams, inputs=("samples",),
+                    outputs=("model", "curve", "metrics"))
 
 STAGE = Stage(name="rln", fn=rln, params=RlnParams, inputs=("stereo", "depth", "boxes"), outputs=("boxes",),
               optional_inputs=("model",))

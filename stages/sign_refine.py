@@ -2,12 +2,13 @@
 
 The points (stereo inside the mask, or LiDAR inside the 2D box) get a robust plane: RANSAC keeps
 off the pole and the background, then PCA on the inliers gives the plane from its two largest
-eigenvectors and the normal from the smallest. Stereo points are fitted as (u, v, disparity):
-a 3D plane is a plane there too, and disparity noise is the same at every pixel while depth noise
-grows with z squared, so the fit is far better conditioned; the plane then maps back to 3D. The angle between normal and the camera's
-optical axis (the report's eq. 5, theta = arccos |n . z|) sets the box's yaw; the box is then
-centred on the plane where the ray through the 2D box centre meets it, and its width and height
-shrink to the sign's extent: the rays through the tight 2D box's edges, cut by the plane.
+eigenvectors and the normal from the smallest. Stereo points are fitted as (u, v, disparity): a
+3D plane is a plane there too, and disparity noise is the same at every pixel while depth noise
+grows with z squared, so the fit is far better conditioned; the plane then maps back to 3D. The
+angle between the normal and the camera's optical axis (the report's eq. 5, theta = arccos |n.z|)
+and the normal's direction set the box's yaw; the box is then centred on the plane where the ray
+through the previous step's 2D box centre meets it, and shrunk to the sign's extent: sized and
+slid within the plane until its reprojection spans that 2D box.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.sign_geometry import BOX_KEYS, STEPS, backproject, box_columns, boxes_of
+from stages.sign_geometry import STEPS, backproject, box_columns, boxes_of, project, reproject_box
 from stages.sign_mask import load_masks
 from stages.sign_project import mask_depths
 from stages.stereo_depth import load_depth
@@ -80,9 +81,10 @@ def uvd_plane_to_3d(calib: StereoCalib, centroid: np.ndarray, normal: np.ndarray
     return point, n3 * (1 if n3[2] >= 0 else -1)
 
 
-def refine_box(calib: StereoCalib, box2d, points: np.ndarray, threshold: float, p: SignRefineParams,
-               rng: np.random.Generator, uvd: bool) -> tuple[np.ndarray, dict] | None:
-    """The box rotated, centred and sized on the sign's plane, and fit figures; None if the fit is unusable.
+def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: float, p: SignRefineParams,
+               rng: np.random.Generator, uvd: bool, thickness: float) -> tuple[np.ndarray, dict] | None:
+    """The box rotated to the sign's plane, centred on it and sized so it spans `extent2d` (the previous
+    step's 2D box), and fit figures; None if the fit is unusable.
 
     `points` are 3D (LiDAR) or (u, v, disparity) rows (stereo, `uvd`).
     """
@@ -100,14 +102,31 @@ def refine_box(calib: StereoCalib, box2d, points: np.ndarray, threshold: float, 
     if abs(np.degrees(yaw)) > p.max_abs_yaw_deg or abs(normal[1]) > 0.5:
         return None
     vertical = np.array([normal[0], 0.0, normal[2]]) / np.hypot(normal[0], normal[2])  # signs stand upright
-    u1, v1, u2, v2 = box2d
+    u1, v1, u2, v2 = extent2d
     uc, vc = (u1 + u2) / 2, (v1 + v2) / 2
     pts = ray_plane(calib, np.array([uc, u1, u2, uc, uc]), np.array([vc, vc, vc, v1, v2]), centroid, vertical)
-    centre = pts[0]
     w, h = float(np.linalg.norm(pts[2] - pts[1])), float(np.linalg.norm(pts[4] - pts[3]))
+    box = fit_extent(calib, np.array([*pts[0], w, h, thickness, yaw]), extent2d, centroid, vertical)
     theta = float(np.degrees(np.arccos(min(1.0, abs(normal[2])))))
-    return np.array([*centre, w, h, 0.0, yaw]), {"plane_angle_deg": theta, "n_points": int(len(points)),
-                                                 "n_inliers": int(inl.sum())}
+    return box, {"plane_angle_deg": theta, "n_points": int(len(points)), "n_inliers": int(inl.sum())}
+
+
+def fit_extent(calib: StereoCalib, box: np.ndarray, target, centroid: np.ndarray, normal: np.ndarray,
+               iters: int = 4) -> np.ndarray:
+    """Resize the box and slide it within its plane until its reprojection spans the target 2D box
+    (a turned box's corners project wider and taller than its face, and the face's own 2D box is
+    what the earlier steps measured)."""
+    target = np.asarray(target, dtype=np.float64)
+    for _ in range(iters):
+        rb = reproject_box(calib.P2, box)
+        box[3] *= (target[2] - target[0]) / max(rb[2] - rb[0], 1e-6)
+        box[4] *= (target[3] - target[1]) / max(rb[3] - rb[1], 1e-6)
+        rb = reproject_box(calib.P2, box)
+        c = project(calib.P2, box[:3])
+        u = c[0] + (target[0] + target[2] - rb[0] - rb[2]) / 2
+        v = c[1] + (target[1] + target[3] - rb[1] - rb[3]) / 2
+        box[:3] = ray_plane(calib, np.array([u]), np.array([v]), centroid, normal)[0]
+    return box
 
 
 def lidar_points(calib: StereoCalib, scan: np.ndarray, box2d) -> np.ndarray:
@@ -156,7 +175,9 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
                 raise StageError(f"source=lidar but frame {frame} has no velodyne/{frame}.bin")
             pts = lidar_points(calib, ds.velodyne(frame), box2d)
             threshold = params.lidar_inlier_m
-        refined = refine_box(calib, box2d, pts, threshold, params, rng, uvd=params.source == "stereo")
+        extent2d = [r[f"{prev[0]}_{k}"] for k in ("ru1", "rv1", "ru2", "rv2")]
+        refined = refine_box(calib, extent2d, pts, threshold, params, rng, uvd=params.source == "stereo",
+                             thickness=box[5])
         xyz = backproject(calib, pts[:, 0], pts[:, 1], calib.fx * calib.baseline / pts[:, 2]) \
             if params.source == "stereo" else pts
         io.rec.points(f"/signs/{frame}/points/{r['sign_id']}", xyz)
@@ -165,10 +186,9 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
             new_box, info = box, {"plane_angle_deg": float("nan"), "n_points": int(len(pts)), "n_inliers": 0}
         else:
             (new_box, info), kept = refined, kept + 1
-            new_box[5] = box[5]
         row.update({"refine_source": params.source, "refined_ok": refined is not None, **info})
         row.update({k: float(v[0]) for k, v in box_columns("refined_", new_box[None], calib.P2).items()})
-        row.update({k: float(new_box[i]) for i, k in enumerate(BOX_KEYS)})
+        row.update({k: float(v[0]) for k, v in box_columns("", new_box[None], calib.P2).items()})
         out.append(row)
     write_table(io.output("boxes", "sign_boxes_refined.parquet", kind="sign_boxes"), out)
     io.metric("n_refined", kept)

@@ -214,8 +214,11 @@ def test_bad_input_is_one_line(tmp_path):
 def test_rln_training_lowers_the_reprojection_error_and_its_checkpoint_runs(scenes, tmp_path):
     with Session.open(None, survey_id="t", flow="t") as session:
         group = rln_samples(session, scenes, scenes / "label_2")
-    figures = rln.train_rln([group, group], tmp_path / "rln", epochs=40, seed=0, device="cpu")
-    assert (tmp_path / "rln" / "loss_curve.png").stat().st_size > 1000
+    torch.save([group, group], tmp_path / "samples.pt")
+    trained = run_plain(rln.TRAIN_STAGE, rln.RlnTrainParams(epochs=40, seed=0, device="cpu"),
+                        {"samples": tmp_path / "samples.pt"}, tmp_path / "rln")
+    figures = trained.metrics
+    assert trained.outputs["curve"].stat().st_size > 1000
     assert figures["train_reproj_error_rln_pct"] < figures["train_reproj_error_init_pct"]
 
     truth = read_rows(scenes / "signs_truth.parquet")
