@@ -38,9 +38,12 @@ def unique_voxels(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
     dims = cells.max(axis=0) + 1
     if float(np.prod(dims.astype(np.float64))) < 2**62:
         key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-        _, first = np.unique(key, return_index=True)
-    else:
-        _, first = np.unique(cells, axis=0, return_index=True)
+    else:  # too many voxels for an exact key: a 64-bit hash (a collision is ~N^2 / 2^64 likely)
+        c = cells.astype(np.uint64)
+        with np.errstate(over="ignore"):
+            key = (c[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (c[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)) \
+                ^ (c[:, 2] * np.uint64(0x165667B19E3779F9))
+    _, first = np.unique(key, return_index=True)
     return np.sort(first)
 
 

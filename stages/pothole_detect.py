@@ -119,7 +119,6 @@ def rim_outline(depth: np.ndarray, region: np.ndarray, level: float) -> np.ndarr
 
     near = ndimage.binary_dilation(region, disk(1))
     field = np.where(near & np.isfinite(depth), depth, 0.0)
-    field = np.where(region, np.maximum(field, level + 1e-6), field)  # holes inside the region stay inside
     padded = np.pad(field, 1)
     lines = [ln for ln in contourpy.contour_generator(z=padded).lines(level) if len(ln) >= 4]
     if not lines:
