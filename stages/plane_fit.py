@@ -76,6 +76,14 @@ def fit_tile(xyz: np.ndarray, params: PlaneFitParams) -> list[PlaneFit]:
     return [first, PlaneFit(second.normal, second.d, inliers, second.cost, second.trials, second.rms)]
 
 
+def plane_quad(fit: PlaneFit, pts: np.ndarray) -> np.ndarray:
+    """Four corners of the tile's plane over its points' x/y extent (levelled frame), for the recording."""
+    (x0, y0), (x1, y1) = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
+    xy = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    a, b, c = fit.normal
+    return np.column_stack([xy, -(a * xy[:, 0] + b * xy[:, 1] + fit.d) / c])
+
+
 def plane_in_input_frame(normal: np.ndarray, d: float, input_to_level: np.ndarray) -> list[float]:
     r, t = input_to_level[:3, :3], input_to_level[:3, 3]
     return [*(r.T @ normal).tolist(), float(normal @ t + d)]
@@ -110,7 +118,10 @@ def plane_fit(io: StageIO, params: PlaneFitParams) -> None:
                          "n_points": len(pts), "n_inliers": int(fit.inliers.sum()), "msac_cost": fit.cost,
                          "rms_m": fit.rms, "trials": fit.trials, "max_distance_m": params.max_distance_m,
                          "seconds": dt})
-        io.rec.points(f"tiles/{tile['tile_id']}/points", apply(invert(matrix), pts[fits[0].inliers][::20]))
+        back = invert(matrix)
+        io.rec.points(f"tiles/{tile['tile_id']}/points", apply(back, pts[fits[0].inliers][::20]))
+        io.rec.mesh(f"tiles/{tile['tile_id']}/plane", apply(back, plane_quad(fits[0], pts)),
+                    np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32))
     if not rows:
         raise StageError(f"plane_fit: no tile has the {params.min_points} points a plane fit needs")
     if skipped:

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+import pyarrow as pa
 from scipy import ndimage
 
 from stages.msac import fit_plane
@@ -41,9 +42,12 @@ from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, table_meta, write_table
 
 SURFACES = ("local", "plane")
+_STRINGS = {"pothole_id", "severity_fhwa", "severity_astm", "tile_id", "outline_wkt", "units_assumed"}
 COLUMNS = ("pothole_id", "x", "y", "z", "max_depth_m", "mean_depth_m", "area_m2", "volume_m3", "diameter_m",
            "length_m", "width_m", "severity_fhwa", "severity_astm", "n_points", "tile_id", "confidence",
            "outline_wkt", "s_m", "t_m", "coverage", "density_ratio", "rim_rms_m", "units_assumed")
+SCHEMA = pa.schema([(c, pa.string() if c in _STRINGS else pa.int64() if c == "n_points" else pa.float64())
+                    for c in COLUMNS])
 
 
 @dataclass(frozen=True)
@@ -358,7 +362,7 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
     meta = {"units_assumed": units, "units_source": cloud.meta.get("units_source", "unknown"), "method": method,
             "surface": params.surface, "cell_m": surf.grid.cell, "input_to_level": matrix.tolist()}
     write_table(io.output("potholes", "potholes.parquet", kind="potholes"),
-                rows if rows else {c: [] for c in COLUMNS}, meta=meta)
+                rows, meta=meta, schema=SCHEMA)
     sel = point_owner >= 0
     pts = cloud.subset(sel)
     write_las(io.output("cloud", "potholes.laz", kind="pointcloud"),

@@ -9,7 +9,7 @@ from potholes_fixture import BOWLS, DIP, HOLE, road_patch
 from stages import clean, heatmap, level, plane_fit, pothole_detect, road_isolate, tiles
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import StageError, run_plain
-from storage.tables import read_rows, table_meta
+from storage.tables import read_rows, read_table, table_meta
 
 
 def run_chain(tmp_path, xyz, method="msac", tiling="static", **pothole_overrides):
@@ -129,3 +129,27 @@ def test_bad_inputs_are_one_line_errors(tmp_path):
         run_plain(road_isolate.STAGE, road_isolate.RoadIsolateParams(), {"cloud": noroad, "transform": t}, tmp_path / "r")
     with pytest.raises(StageError, match="unknown mode"):
         tiles.make_tiles(np.arange(10.0), tiles.TilesParams(mode="diagonal"))
+
+
+def test_cli_on_a_millimetre_ply_writes_every_output_in_metres(tmp_path, capsys):
+    from flows.cli import main
+    from storage.pointcloud import write_cloud
+
+    xyz, matrix = road_patch(n=120_000, seed=3)
+    src = write_cloud(tmp_path / "road_mm.ply", Cloud(xyz * 1000.0))
+    out = tmp_path / "out"
+    assert main(["potholes", str(src), "--out", str(out), "--tiling", "sliding"]) == 0
+    for name in ("potholes.parquet", "potholes.laz", "road.laz", "plane_fits.parquet", "heatmap.png"):
+        assert (out / name).stat().st_size > 0
+    assert "units assumed: mm" in capsys.readouterr().out
+    rows = read_rows(out / "potholes.parquet")
+    found = to_level(rows, matrix)  # metres, in the input's axes
+    assert all(min(math.hypot(p[0] - b.x, p[1] - b.y) for p in found) < 0.2 * b.radius for b in BOWLS)
+    assert table_meta(out / "potholes.parquet")["units_assumed"] == "mm"
+
+
+def test_flat_road_gives_an_empty_typed_table(tmp_path):
+    xyz, _ = road_patch(n=40_000, bowls=(), hole=None, seed=5)
+    out = run_chain(tmp_path, xyz)
+    rows = read_rows(out["p_potholes"])
+    assert rows == [] and "max_depth_m" in read_table(out["p_potholes"]).schema.names
