@@ -78,7 +78,7 @@ def evolve(scene: RoadScene, params: RepeatParams | None = None) -> tuple[RoadSc
         fw = float(rng.uniform(*params.width_growth)) ** span
         grown.append(f)
         events.append((f, replace(f, depth_m=f.depth_m * fd, radius_m=f.radius_m), "grown", fd, fw))
-    # widen in a second pass, so each limit sees every neighbour at its final size
+    # widen one at a time, each against its neighbours at their current size: no two can come to overlap
     final: list[PotholeTruth] = []
     for k, (old, new, status, fd, fw) in enumerate(events):
         others = [e[1] for e in events[k + 1:]] + final + features
