@@ -17,6 +17,7 @@ FLOW_MODULES = (
     "flows.nightly",
     "flows.signs",
     "flows.synth",
+    "flows.survey",
 )
 
 

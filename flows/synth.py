@@ -83,9 +83,37 @@ def add_repeat(sub) -> None:
     p.set_defaults(func=cmd_repeat)
 
 
-# `synth drive` (rendered video, MCAP, drive folder from stages.synth.drive) goes here as add_drive(sub),
-# listed in SUBCOMMANDS; it builds its scene with stages.synth.road.make_road like the two above.
-SUBCOMMANDS = (add_road, add_repeat)
+def add_drive(sub) -> None:
+    """`synth drive --out DIR`: a rendered survey drive folder (video, MCAP, GNSS, poses, truth)."""
+    from stages.synth.drive import DriveParams
+    from stages.synth.render import RenderParams
+
+    p = sub.add_parser("drive", help="a rendered survey drive folder: video.mp4, drive.mcap, gnss.csv, truth")
+    p.add_argument("--out", type=Path, required=True, help="drive folder to write")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--survey-id", default=DriveParams.survey_id)
+    for name in ("width", "height", "fps", "duration_s", "speed_mps", "camera_height_m", "pitch_deg",
+                 "lateral_offset_m", "hfov_deg"):
+        default = getattr(RenderParams, name)
+        p.add_argument(f"--{name.replace('_', '-')}", type=type(default), default=default)
+    p.add_argument("--no-mcap", action="store_true", help="skip drive.mcap")
+
+    def cmd_drive(args: argparse.Namespace) -> int:
+        from stages.synth.drive import write_drive
+        from stages.synth.road import RoadParams, make_road
+
+        render = RenderParams(**{k: getattr(args, k) for k in ("width", "height", "fps", "duration_s", "speed_mps",
+                                                                 "camera_height_m", "pitch_deg", "lateral_offset_m",
+                                                                 "hfov_deg")}, seed=args.seed)
+        timings = write_drive(make_road(RoadParams(seed=args.seed)), args.out,
+                              DriveParams(survey_id=args.survey_id, write_mcap=not args.no_mcap, render=render))
+        print(json.dumps({"out": str(args.out), **{k: round(v, 2) for k, v in timings.items()}}))
+        return 0
+
+    p.set_defaults(func=cmd_drive)
+
+
+SUBCOMMANDS = (add_road, add_repeat, add_drive)
 
 
 def register(subparsers) -> None:

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
+import torch.nn.functional as F
 
 from stages.msac import fit_plane
 from stages.sfm import camera_matrices, read_cameras
@@ -34,7 +36,8 @@ class DenseParams:
     depth_width: int = 320  # depth maps at this width (keyframes are downscaled to it, never up)
     source_offsets: tuple[int, ...] = (-2, -1, 1, 2)  # neighbour keyframes (by order) compared with a reference
     best_k: int = 2  # aggregate the best k source costs per pixel (occlusion robust)
-    n_planes: int = 96
+    n_planes: int = 32  # coarse sweep
+    fine_planes: int = 9  # per-pixel refinement around the best coarse plane (spans +-1 coarse step)
     height_min: float = -0.12  # road mode: sweep from this height (fraction of the camera height) ...
     height_max: float = 0.08  # ... to this one, relative to the local road plane
     max_range: float = 12.0  # road mode: keep pixels whose road depth is below this many camera heights
@@ -55,7 +58,7 @@ class View:
     K: np.ndarray
     R: np.ndarray  # x_cam = R @ x_world + t
     t: np.ndarray
-    grey: np.ndarray  # float32 (H, W)
+    grey: np.ndarray  # float32 (H, W), grey level - 128 (zero-centred for exact running sums)
     rgb: np.ndarray  # uint8 (H, W, 3)
 
     @property
@@ -85,7 +88,7 @@ def load_views(frames_path, cameras_path, p: DenseParams) -> list[View]:
         Ks[0] *= size[0] / w
         Ks[1] *= size[1] / h
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        views.append(View(row["keyframe"], Ks, R, t, cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32), rgb))
+        views.append(View(row["keyframe"], Ks, R, t, cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32) - 128, rgb))
     return views
 
 
@@ -139,74 +142,97 @@ def local_road_plane(view: View, sparse_xyz: np.ndarray, up_world: np.ndarray) -
     return n, height
 
 
-def _box(x, r: int):
-    import torch.nn.functional as F
+def _box(x: torch.Tensor, r: int) -> torch.Tensor:
+    """Mean over a (2r+1)^2 window by separable running sums, zero-padded at the borders.
 
-    x = F.avg_pool2d(x, (1, 2 * r + 1), stride=1, padding=(0, r), count_include_pad=False)
-    return F.avg_pool2d(x, (2 * r + 1, 1), stride=1, padding=(r, 0), count_include_pad=False)
+    Several times faster than avg_pool2d on the CPU; float32 is exact enough because the images
+    are centred on zero (View.grey is grey - 128), so the running sums stay small.
+    """
+    k = 2 * r + 1
+    S = F.pad(x, (r + 1, r)).cumsum(-1)
+    x = S[..., k:] - S[..., :-k]
+    S = F.pad(x, (0, 0, r + 1, r)).cumsum(-2)
+    return (S[..., k:, :] - S[..., :-k, :]) / (k * k)
 
 
-def sweep(ref: View, sources: list[View], normal: np.ndarray, offsets: np.ndarray, p: DenseParams, device
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """Depth and confidence maps of `ref` from planes {x : normal.x = offsets[k]} (reference frame)."""
-    import torch
-    import torch.nn.functional as F
+def _plane_costs(I_r, mu_r, sd_r, n_dot_r, src, off, p: DenseParams):
+    """Aggregated matching cost (1 - ZNCC, best k sources) of per-pixel plane offsets off (C, H, W).
 
-    h, w = ref.grey.shape
-    rays = torch.from_numpy(pixel_rays(ref.K, h, w).astype(np.float32)).to(device)
-    n = torch.from_numpy(normal.astype(np.float32)).to(device)
-    n_dot_r = rays @ n  # (H, W)
+    A source pixel is x_s ~ depth * (K_s R_rs ray) + K_s t_rs, so with the per-source rays A
+    precomputed a hypothesis costs one multiply-add per coordinate before the warp.
+    """
     r = p.window // 2
-    I_r = torch.from_numpy(ref.grey).to(device)[None, None]
+    depth = off / n_dot_r  # (C, H, W)
+    per_src = []
+    for I_s, A, Kt, size in src:
+        z = depth * A[..., 2] + Kt[2]
+        zc = z.clamp_min(1e-6)
+        grid = torch.stack([(depth * A[..., 0] + Kt[0]) / zc / size[0], (depth * A[..., 1] + Kt[1]) / zc / size[1]],
+                           -1) * 2 - 1
+        warped = F.grid_sample(I_s.expand(len(off), -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
+                               align_corners=False)
+        inside = (z > 0) & (grid.abs() <= 1).all(-1)
+        mu_w = _box(warped, r)
+        var_w = (_box(warped * warped, r) - mu_w ** 2).clamp_min(0)
+        zncc = ((_box(warped * I_r, r) - mu_w * mu_r) / (var_w.sqrt() * sd_r + 1e-3))[:, 0]
+        per_src.append(torch.where(inside & (var_w[:, 0] > p.min_texture ** 2), 1 - zncc, 2.0))
+    stacked = torch.stack(per_src, 0)
+    return stacked.topk(min(p.best_k, len(src)), dim=0, largest=False).values.mean(0)
+
+
+def _search(cost_fn, off: torch.Tensor, chunk: int = 8) -> torch.Tensor:
+    """Costs of all hypotheses (C, H, W), evaluated in chunks to bound memory."""
+    return torch.cat([cost_fn(off[k:k + chunk]) for k in range(0, len(off), chunk)], 0)
+
+
+def sweep(ref: View, sources: list[View], normal: np.ndarray, offsets: np.ndarray, p: DenseParams, device,
+          rows: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Depth and confidence maps of `ref` from planes {x : normal.x = offset} (reference frame).
+
+    Coarse to fine: the `offsets` are swept for every pixel, then `fine_planes` hypotheses per pixel
+    around its best one, with parabolic refinement. Only image rows in `rows` are computed.
+    """
+    h, w = ref.grey.shape
+    r0, r1 = rows or (0, h)
+    rays_np = pixel_rays(ref.K, h, w)[r0:r1]
+    rays = torch.from_numpy(rays_np.astype(np.float32)).to(device)
+    n_dot_r = rays @ torch.from_numpy(normal.astype(np.float32)).to(device)
+    r = p.window // 2
+    I_r = torch.from_numpy(np.ascontiguousarray(ref.grey[r0:r1])).to(device)[None, None]
     mu_r = _box(I_r, r)
     sd_r = (_box(I_r * I_r, r) - mu_r ** 2).clamp_min(0).sqrt()
-    textured = sd_r[0, 0] > p.min_texture
-    src_t = [torch.from_numpy(s.grey).to(device)[None, None] for s in sources]
-    rel = []
+    src = []
     for s in sources:
         R_rs = s.R @ ref.R.T
-        rel.append((torch.from_numpy((s.K @ R_rs).astype(np.float32)).to(device),
-                    torch.from_numpy((s.K @ (s.t - R_rs @ ref.t)).astype(np.float32)).to(device)))
-    costs = torch.empty((len(offsets), h, w), device=device)
-    chunk = 8
-    for k0 in range(0, len(offsets), chunk):
-        off = torch.tensor(offsets[k0:k0 + chunk], dtype=torch.float32, device=device)
-        depth = off[:, None, None] / n_dot_r  # (C, H, W)
-        pts = rays[None] * depth[..., None]  # (C, H, W, 3)
-        per_src = []
-        for I_s, (KR, Kt), s in zip(src_t, rel, sources):
-            proj = pts @ KR.T + Kt
-            z = proj[..., 2]
-            uv = proj[..., :2] / z.clamp_min(1e-6)[..., None]
-            hs, ws = s.grey.shape
-            grid = torch.stack([uv[..., 0] / ws * 2 - 1, uv[..., 1] / hs * 2 - 1], -1)
-            warped = F.grid_sample(I_s.expand(len(off), -1, -1, -1), grid, mode="bilinear",
-                                   padding_mode="zeros", align_corners=False)
-            inside = (z > 0) & (grid.abs() <= 1).all(-1)
-            mu_w = _box(warped, r)
-            var_w = (_box(warped * warped, r) - mu_w ** 2).clamp_min(0)
-            cov = _box(warped * I_r, r) - mu_w * mu_r
-            zncc = (cov / (var_w.sqrt() * sd_r + 1e-3))[:, 0]
-            per_src.append(torch.where(inside & (var_w[:, 0] > p.min_texture ** 2), 1 - zncc, 2.0))
-        stacked = torch.stack(per_src, 0)
-        k = min(p.best_k, len(sources))
-        costs[k0:k0 + chunk] = stacked.topk(k, dim=0, largest=False).values.mean(0)
+        hs, ws = s.grey.shape
+        src.append((torch.from_numpy(s.grey).to(device)[None, None],
+                    rays @ torch.from_numpy((s.K @ R_rs).astype(np.float32)).to(device).T,
+                    [float(v) for v in s.K @ (s.t - R_rs @ ref.t)], (float(ws), float(hs))))
+
+    def cost_fn(off):
+        return _plane_costs(I_r, mu_r, sd_r, n_dot_r, src, off, p)
+
+    shape = (r1 - r0, w)
+    coarse = torch.from_numpy(offsets.astype(np.float32)).to(device)[:, None, None].expand(-1, *shape)
+    best_coarse = _search(cost_fn, coarse).argmin(0)
+    step = float(offsets[1] - offsets[0]) if len(offsets) > 1 else 0.0
+    rel = torch.linspace(-1.0, 1.0, p.fine_planes, device=device)[:, None, None] * step
+    fine = coarse.gather(0, best_coarse[None])[0][None] + rel  # (F, H, W)
+    costs = _search(cost_fn, fine)
     best_cost, best = costs.min(0)
-    # parabolic sub-plane refinement on the cost curve
-    kc = best.clamp(1, len(offsets) - 2)
-    c0 = costs.gather(0, (kc - 1)[None])[0]
-    c1 = costs.gather(0, kc[None])[0]
-    c2 = costs.gather(0, (kc + 1)[None])[0]
+    kc = best.clamp(1, p.fine_planes - 2)
+    c0, c1, c2 = (costs.gather(0, (kc + d)[None])[0] for d in (-1, 0, 1))
     denom = c0 - 2 * c1 + c2
     frac = torch.where(denom > 1e-6, 0.5 * (c0 - c2) / denom, torch.zeros_like(denom)).clamp(-0.5, 0.5)
-    step = float(offsets[1] - offsets[0]) if len(offsets) > 1 else 0.0
-    off_best = torch.from_numpy(offsets.astype(np.float32)).to(device)[kc] + frac * step
-    interior = (best > 0) & (best < len(offsets) - 1)
+    off_best = fine.gather(0, kc[None])[0] + frac * float(rel[1, 0, 0] - rel[0, 0, 0])
+    interior = (best > 0) & (best < p.fine_planes - 1) & (best_coarse > 0) & (best_coarse < len(offsets) - 1)
     depth = off_best / n_dot_r
     conf = 1 - best_cost
-    valid = interior & textured & (conf >= p.min_zncc) & (depth > 0)
-    return (torch.where(valid, depth, torch.zeros_like(depth)).cpu().numpy(),
-            torch.where(valid, conf, torch.zeros_like(conf)).cpu().numpy())
+    valid = interior & (sd_r[0, 0] > p.min_texture) & (conf >= p.min_zncc) & (depth > 0)
+    out_d, out_c = np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
+    out_d[r0:r1] = torch.where(valid, depth, torch.zeros_like(depth)).cpu().numpy()
+    out_c[r0:r1] = torch.where(valid, conf, torch.zeros_like(conf)).cpu().numpy()
+    return out_d, out_c
 
 
 def hypotheses(views: list[View], i: int, sparse_xyz: np.ndarray, p: DenseParams
@@ -233,7 +259,10 @@ def hypotheses(views: list[View], i: int, sparse_xyz: np.ndarray, p: DenseParams
 
 
 def _road_mask(ref: View, normal: np.ndarray, offset: float, unit: float, p: DenseParams) -> np.ndarray:
+    """Pixels worth matching: in road mode those whose road point is within max_range camera heights."""
     h, w = ref.grey.shape
+    if p.mode != "road":
+        return np.ones((h, w), bool)
     depth = offset / (pixel_rays(ref.K, h, w) @ normal)
     return (depth > 0) & (depth < p.max_range * unit)
 
@@ -283,8 +312,6 @@ def fuse(points: np.ndarray, rgb: np.ndarray, conf: np.ndarray, views_n: np.ndar
 
 def dense(io: StageIO, params: DenseParams) -> None:
     """Depth maps for every reference keyframe, checked against neighbours, fused into dense.laz."""
-    import torch
-
     torch.set_num_threads(max(1, params.threads))
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     frames_path, cameras_path = io.input("frames"), io.input("cameras")
@@ -304,10 +331,13 @@ def dense(io: StageIO, params: DenseParams) -> None:
         if not nb or hyp is None:
             continue
         normal, offsets, unit = hyp
-        depth, conf = sweep(views[i], [views[j] for j in nb], normal, offsets, params, device)
-        if params.mode == "road":
-            keep = _road_mask(views[i], normal, float(offsets[len(offsets) // 2]), unit, params)
-            depth, conf = np.where(keep, depth, 0), np.where(keep, conf, 0)
+        keep = _road_mask(views[i], normal, float(offsets[len(offsets) // 2]), unit, params)
+        rows_used = np.flatnonzero(keep.any(1))
+        if len(rows_used) == 0:
+            continue
+        depth, conf = sweep(views[i], [views[j] for j in nb], normal, offsets, params, device,
+                            rows=(int(rows_used[0]), int(rows_used[-1]) + 1))
+        depth, conf = np.where(keep, depth, 0), np.where(keep, conf, 0)
         depths[i], confs[i], neighbours[i] = depth, conf, nb
         units.append(unit)
         io.rec.set_frame(views[i].keyframe)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import shutil
 import sys
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +25,7 @@ from storage.tables import read_rows, table_meta, write_table
 @dataclass(frozen=True)
 class SfmParams:
     max_features: int = 4096
+    upright_sift: bool = True  # a survey camera does not roll: orientation-free SIFT matches more reliably
     peak_threshold: float = 0.002  # SIFT contrast threshold; COLMAP's 0.0067 finds too little on asphalt
     max_image_size: int = 1600
     overlap: int = 8  # sequential neighbours matched per image
@@ -36,6 +37,22 @@ class SfmParams:
     abs_pose_min_inliers: int = 15
     num_threads: int = 2
     seed: int = 0
+    # a road is nearly a plane: above this homography/essential inlier ratio COLMAP calls a pair planar and
+    # initialises from a homography, whose two-fold ambiguity gave the mirror-image trajectory; 1.0 keeps E
+    max_h_inlier_ratio: float = 1.0
+    mapper_options: dict = field(default_factory=dict)  # extra IncrementalPipelineOptions, dotted keys
+
+
+def _set_option(options, key: str, value) -> None:
+    """Set a (dotted) pycolmap option, with a one-line error for a wrong name."""
+    *parents, name = key.split(".")
+    obj = options
+    try:
+        for part in parents:
+            obj = getattr(obj, part)
+        setattr(obj, name, type(getattr(obj, name))(value))
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise StageError(f"sfm: bad mapper option {key}={value!r} ({exc})") from None
 
 
 def known_intrinsics(meta: dict) -> dict | None:
@@ -49,7 +66,7 @@ def known_intrinsics(meta: dict) -> dict | None:
 def _quiet_colmap() -> None:
     import pycolmap
 
-    pycolmap.logging.minloglevel = int(pycolmap.logging.Level.WARNING)
+    pycolmap.logging.minloglevel = int(pycolmap.logging.Level.ERROR)
     pycolmap.logging.stderrthreshold = int(pycolmap.logging.Level.ERROR)
 
 
@@ -81,6 +98,7 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         extraction.max_image_size = params.max_image_size
         extraction.sift.max_num_features = params.max_features
         extraction.sift.peak_threshold = params.peak_threshold
+        extraction.sift.upright = params.upright_sift
         pycolmap.extract_features(db, image_root, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                                   reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
         matching = pycolmap.FeatureMatchingOptions()
@@ -91,12 +109,18 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         if params.vocab_tree_path:
             pairing.loop_detection = True
             pairing.vocab_tree_path = params.vocab_tree_path
-        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.max_H_inlier_ratio = params.max_h_inlier_ratio
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
+                                  verification_options=verification, device=pycolmap.Device.cpu)
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = params.num_threads
         options.random_seed = params.seed
         options.min_model_size = params.min_model_size
         options.extract_colors = True
+        options.ba_refine_sensor_from_rig = False  # one camera: nothing to refine, and BA turns rank-deficient
+        for key, value in params.mapper_options.items():
+            _set_option(options, key, value)
         options.mapper.init_min_tri_angle = params.init_min_tri_angle
         options.mapper.init_min_num_inliers = params.init_min_inliers
         options.mapper.abs_pose_min_num_inliers = params.abs_pose_min_inliers
@@ -109,11 +133,13 @@ def sfm(io: StageIO, params: SfmParams) -> None:
 
         def progress() -> None:
             done[0] += 1
-            print(f"\rsfm: registered {done[0]}/{len(names)}", end="", file=sys.stderr, flush=True)
+            if sys.stderr.isatty():
+                print(f"\rsfm: registering {done[0]}/{len(names)}", end="", file=sys.stderr, flush=True)
 
         models = pycolmap.incremental_mapping(db, image_root, work / "sparse", options=options,
                                               next_image_callback=progress)
-        print(file=sys.stderr)
+        if sys.stderr.isatty():
+            print(file=sys.stderr)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     if not models:

@@ -63,13 +63,16 @@ def write_drive_mcap(path: str | os.PathLike, frames: Iterable[tuple[float, byte
     return path
 
 
-def _messages(path: Path, topics: list[str] | None) -> Iterator:
-    from mcap_protobuf.reader import read_protobuf_messages
+def _messages(path: Path, topics: list[str] | None) -> Iterator[tuple[str, int, object]]:
+    """(topic, log time ns, decoded protobuf) in log-time order."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
 
     try:
-        yield from read_protobuf_messages(path, topics=topics, log_time_order=True)
-    except McapError:
-        raise
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, channel, message, proto in reader.iter_decoded_messages(topics, log_time_order=True):
+                yield channel.topic, message.log_time, proto
     except Exception as exc:  # mcap raises its own and struct/EOF errors for damaged files
         raise McapError(f"{path}: not a readable MCAP drive ({type(exc).__name__}: {exc})") from None
 
@@ -104,10 +107,10 @@ def read_mcap_images(path: str | os.PathLike, topic: str | None = None) -> Itera
     if topic is None:
         raise McapError(f"{path}: no foxglove.CompressedImage topic (have {', '.join(sorted(topics)) or 'none'})")
     t0 = None
-    for m in _messages(path, [topic]):
-        t = m.proto_msg.timestamp.ToNanoseconds() / 1e9 or m.log_time_ns / 1e9
+    for _, log_ns, msg in _messages(path, [topic]):
+        t = msg.timestamp.ToNanoseconds() / 1e9 or log_ns / 1e9
         t0 = t if t0 is None else t0
-        yield t - t0, bytes(m.proto_msg.data)
+        yield t - t0, bytes(msg.data)
 
 
 def read_mcap_gnss(path: str | os.PathLike, topic: str | None = None) -> list[GnssFix]:
@@ -120,11 +123,10 @@ def read_mcap_gnss(path: str | os.PathLike, topic: str | None = None) -> list[Gn
     image_topic = _pick_topic(topics, "foxglove.CompressedImage", None)
     t_image0 = None
     raw = []
-    for m in _messages(path, [gnss_topic] + ([image_topic] if image_topic else [])):
-        t = m.proto_msg.timestamp.ToNanoseconds() / 1e9
-        if m.topic == gnss_topic:
-            p = m.proto_msg
-            raw.append((t, p.latitude, p.longitude, p.altitude))
+    for topic, _, msg in _messages(path, [gnss_topic] + ([image_topic] if image_topic else [])):
+        t = msg.timestamp.ToNanoseconds() / 1e9
+        if topic == gnss_topic:
+            raw.append((t, msg.latitude, msg.longitude, msg.altitude))
         elif t_image0 is None:
             t_image0 = t
     t0 = t_image0 if t_image0 is not None else (raw[0][0] if raw else 0.0)

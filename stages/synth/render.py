@@ -2,7 +2,7 @@
 
 Each pixel is a ray cast into the scene mesh (open3d RaycastingScene); ground hits take the
 scene's full-detail procedural albedo at the exact hit point (so texture is not limited by the
-mesh resolution), objects (cars, poles, plants) their mesh colour, all with view-independent
+mesh resolution), objects (cars, poles, plants) the scene's albedo too, all with view-independent
 Lambert shading from the mesh normals
 so multi-view photometric consistency holds exactly. Poses and intrinsics are exact: they are
 the truth the SfM, dense and scale stages are measured against.
@@ -90,9 +90,8 @@ class Renderer:
         import open3d as o3d
 
         self.scene, self.p = scene, p
-        verts, tris, colors, owner = scene.mesh_parts(p.mesh_res_m)
+        verts, tris, _, owner = scene.mesh_parts(p.mesh_res_m)
         self.texture = _drive_texture(scene, p)
-        self.tri_colors = np.asarray(colors, np.float32)[np.asarray(tris)[:, 0]]  # objects are one colour each
         self.on_ground = np.asarray(owner) < 0
         self.rc = o3d.t.geometry.RaycastingScene()
         self.rc.add_triangles(o3d.core.Tensor(np.asarray(verts, np.float32)),
@@ -122,8 +121,10 @@ class Renderer:
         normals = ans["primitive_normals"].numpy()[hit]
         prim = ans["primitive_ids"].numpy()[hit].astype(np.int64)
         ground = self.on_ground[prim]
-        col = self.tri_colors[prim]
+        col = np.empty((len(prim), 3), np.float32)
         col[ground] = self._ground_colour(C, dirs, t_hit, hit, ground)
+        if not ground.all():  # objects carry the scene's own surface texture (plain colours give no features)
+            col[~ground] = self.scene.albedo(C + dirs[hit][~ground] * t_hit[hit][~ground, None])
         normals *= np.where(normals[:, 2:3] < 0, -1.0, 1.0)  # orientation-free: light the visible side
         shade = 0.55 + 0.45 * np.clip(normals @ SUN, 0, 1)
         img = self.sky.copy()

@@ -1,0 +1,194 @@
+"""Survey benchmark: rendered drives with exact truth through ingest -> SfM -> dense -> scale -> potholes,
+plus the real samples in ../shared/data. Prints the figures of issue 5's target table (not pass/fail).
+
+    .venv/bin/python -m flows.bench_survey [--sizes 640x360,1280x720] [--duration 10] [--real] [--no-potholes]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from stages.scale import umeyama
+from stages.sfm import camera_matrices
+from storage.pointcloud import read_cloud
+from storage.tables import read_rows
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def _pose_points(rows: list[dict]) -> np.ndarray:
+    """Camera centres plus points 1 m ahead and 1 m up of each: fixes roll about a straight track."""
+    out = []
+    for r in rows:
+        _, R, t = camera_matrices(r)
+        c = -R.T @ t
+        out += [c, c + R[2], c - R[1]]
+    return np.array(out)
+
+
+def align_to_truth(cams: list[dict], truth_by_frame: dict[int, dict], frames: list[dict], with_scale: bool):
+    """Similarity (or rigid) from reconstructed metric cameras to the true poses of the same frames."""
+    frame_of = {f["keyframe"]: f["frame_index"] for f in frames}
+    truth = [truth_by_frame[frame_of[c["keyframe"]]] for c in cams]
+    return umeyama(_pose_points(cams), _pose_points(truth), with_scale=with_scale)
+
+
+def road_height_errors(scene, xyz_world: np.ndarray) -> np.ndarray:
+    """z - true ground height for reconstructed points on the carriageway (not on water)."""
+    on = scene.road_mask(xyz_world[:, 0], xyz_world[:, 1])
+    water = np.isfinite(scene.water_surface(xyz_world[on, 0], xyz_world[on, 1]))
+    pts = xyz_world[on][~water]
+    return pts[:, 2] - scene.height(pts[:, 0], pts[:, 1])
+
+
+def evaluate_drive(drive: Path, results: dict) -> dict:
+    """Figures of one reconstructed synthetic drive against its truth."""
+    from stages.synth.road import RoadParams, make_road
+
+    meta = json.loads((drive / "drive.json").read_text())
+    scene = make_road(RoadParams(**{k: v for k, v in meta["scene"].items() if k in RoadParams.__dataclass_fields__}))
+    truth = {r["frame"]: r for r in read_rows(drive / "poses.parquet")}
+    frames = read_rows(results["ingest"].outputs["frames"].path)
+    cams = read_rows(results["scale"].outputs["cameras"].path)
+    cams = [c for c in cams if c["model"] == 0]
+    s, R, t = align_to_truth(cams, truth, frames, with_scale=True)
+    _, Rr, tr = align_to_truth(cams, truth, frames, with_scale=False)
+    cloud = read_cloud(results["scale"].outputs["cloud"].path)
+    err_rigid = road_height_errors(scene, cloud.xyz @ Rr.T + tr)
+    err_sim = road_height_errors(scene, s * cloud.xyz @ R.T + t)
+    centres = np.array([[c["cx"], c["cy"], c["cz"]] for c in cams])
+    frame_of = {f["keyframe"]: f["frame_index"] for f in frames}
+    true_c = np.array([[truth[frame_of[c["keyframe"]]][k] for k in ("cx", "cy", "cz")] for c in cams])
+    pos_err = np.linalg.norm(s * centres @ R.T + t - true_c, axis=1)
+    sfm_m = results["sfm"].metrics
+    return {
+        "keyframes": sfm_m["keyframes"], "registered_pct": 100 * sfm_m["registered_fraction"],
+        "scale_err_pct": 100 * (1 / s - 1), "scale_unc_pct": 100 * results["scale"].metrics["scale_rel_uncertainty"],
+        "cam_pos_rms_mm": 1000 * float(np.sqrt((pos_err ** 2).mean())),
+        "road_pts": len(err_rigid),
+        "height_rms_mm": _rms_mm(err_rigid), "height_med_abs_mm": 1000 * float(np.median(np.abs(err_rigid))),
+        "height_rms_sim3_mm": _rms_mm(err_sim),
+        "dense_points": results["dense"].metrics["dense_points"],
+    }
+
+
+def _rms_mm(e: np.ndarray) -> float:
+    return 1000 * float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan")
+
+
+def pothole_figures(drive: Path, results: dict) -> dict:
+    """Recall and max-depth error of potholes >= 40 mm deep and >= 0.3 m across, detected from video."""
+    if "potholes" not in results:
+        return {}
+    truth = [r for r in read_rows(drive / "truth_potholes.parquet")
+             if r["is_pothole"] and not r["water_filled"] and r["max_depth_m"] >= 0.04 and r["diameter_m"] >= 0.3]
+    found = read_rows(results["potholes"]["potholes"].path)
+    if not truth:
+        return {"potholes_truth": 0}
+    meta = read_rows(results["scale"].outputs["cameras"].path)
+    frames = read_rows(results["ingest"].outputs["frames"].path)
+    truth_poses = {r["frame"]: r for r in read_rows(drive / "poses.parquet")}
+    _, R, t = align_to_truth([c for c in meta if c["model"] == 0], truth_poses, frames, with_scale=False)
+    hits, depth_err = 0, []
+    for tp in truth:
+        best = None
+        for f in found:
+            xyz = np.array([f.get("x", np.nan), f.get("y", np.nan), f.get("z", 0.0)]) @ R.T + t
+            d = np.hypot(xyz[0] - tp["x"], xyz[1] - tp["y"])
+            if d < max(0.5 * tp["diameter_m"], 0.2) and (best is None or d < best[0]):
+                best = (d, f)
+        if best is not None:
+            hits += 1
+            depth_err.append(abs(best[1].get("max_depth_m", np.nan) - tp["max_depth_m"]))
+    return {"potholes_truth": len(truth), "potholes_found": len(found), "recall": hits / len(truth),
+            "max_depth_err_med_mm": 1000 * float(np.median(depth_err)) if depth_err else float("nan")}
+
+
+def run_synthetic(width: int, height: int, duration: float, potholes: bool, work: Path) -> dict:
+    from flows.survey import SurveyOptions, run_survey
+    from stages.synth.drive import DriveParams, write_drive
+    from stages.synth.render import RenderParams
+    from stages.synth.road import RoadParams, make_road
+    from storage.runner import Session
+
+    drive = work / f"drive_{width}x{height}"
+    render_s = write_drive(make_road(RoadParams(seed=0)), drive,
+                           DriveParams(render=RenderParams(width=width, height=height, duration_s=duration)))
+    row = {"input": f"synthetic {width}x{height} {duration:g}s", "render_s": render_s["render_video_s"]}
+    t0 = time.perf_counter()
+    with Session.open(work / f"store_{width}x{height}", survey_id=f"bench-{width}", flow="bench") as session:
+        results = run_survey(session, drive, SurveyOptions(potholes=potholes))
+    row["total_s"] = time.perf_counter() - t0
+    row.update({f"{k}_s": r.seconds for k, r in results.items() if k != "potholes"})
+    row.update(evaluate_drive(drive, results))
+    row.update(pothole_figures(drive, results))
+    return row
+
+
+def run_real(name: str, source: Path, work: Path, **params) -> dict:
+    """Ingest -> SfM -> dense (no truth) on a real sample: registered frames, dense points."""
+    from flows.survey import SurveyOptions, _apply_overrides, run_survey
+    from storage.runner import Session
+
+    o = _apply_overrides(SurveyOptions(potholes=False), [f"{k}={v}" for k, v in params.items()])
+    t0 = time.perf_counter()
+    row = {"input": name}
+    try:
+        with Session.open(work / f"store_{name}", survey_id=name, flow="bench") as session:
+            results = run_survey(session, source, o, meta={})
+        row.update({f"{k}_s": r.seconds for k, r in results.items()})
+        row.update(registered_pct=100 * results["sfm"].metrics["registered_fraction"],
+                   keyframes=results["sfm"].metrics["keyframes"], dense_points=results["dense"].metrics["dense_points"],
+                   scale_method=results["scale"].metrics.get("scale_method"))
+    except Exception as exc:  # a benchmark reports a failing input and goes on
+        row["error"] = str(exc).splitlines()[0][:120]
+    row["total_s"] = time.perf_counter() - t0
+    return row
+
+
+def _print_table(rows: list[dict]) -> None:
+    keys = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    for r in rows:
+        print("\n" + str(r.get("input")))
+        for k in keys:
+            if k in r and k != "input":
+                v = r[k]
+                print(f"  {k:24s} {v:.2f}" if isinstance(v, float) else f"  {k:24s} {v}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m flows.bench_survey", description=__doc__)
+    ap.add_argument("--sizes", default="640x360", help="comma-separated WxH of rendered drives")
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--real", action="store_true", help="also the real samples in ../shared/data")
+    ap.add_argument("--no-potholes", action="store_true")
+    ap.add_argument("--work", type=Path, default=None, help="keep drives and stores here")
+    args = ap.parse_args(argv)
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench_survey_"))
+    rows = []
+    for size in filter(None, args.sizes.split(",")):
+        w, h = (int(v) for v in size.lower().split("x"))
+        rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work))
+        _print_table(rows[-1:])
+    if args.real:
+        rows.append(run_real("laila_scene2", DATA / "pothole_road_seq_laila" / "Scene2", work,
+                             **{"ingest.target_motion": 0.0, "dense.mode": "road"}))
+        rows.append(run_real("walk_video_20s", DATA / "pothole_videos" / "damaged_road_walk_prabhakarsharma.mp4",
+                             work, **{"ingest.max_keyframes": 60}))
+        rows.append(run_real("fox", DATA / "sfm_fox_instantngp" / "images", work,
+                             **{"ingest.target_motion": 0.0, "dense.mode": "fronto", "scale.method": "gnss"}))
+        _print_table(rows[-3:])
+    print(f"\nwork folder: {work}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,130 @@
+"""Ingest: keyframes from video, frame folders and MCAP; one clear error for each kind of bad input."""
+
+from __future__ import annotations
+
+import csv
+
+import cv2
+import numpy as np
+import pytest
+
+from stages.ingest import STAGE, IngestParams
+from stages.synth.render import write_video
+from storage.mcap_io import GnssFix, read_mcap_gnss, read_mcap_images, write_drive_mcap
+from storage.stage import StageError, run_plain
+from storage.tables import read_rows, table_meta
+
+W, H = 160, 96
+
+
+def _texture(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    base = cv2.resize(rng.integers(0, 255, (H // 4, 3 * W // 4), dtype=np.uint8), (3 * W, H),
+                      interpolation=cv2.INTER_CUBIC)
+    return np.dstack([base] * 3)
+
+
+def _moving(n: int, step_px: float = 3.0) -> list[np.ndarray]:
+    """A camera panning over a texture: frame k shows the texture shifted by k * step_px."""
+    tex = _texture()
+    return [cv2.warpAffine(tex, np.float32([[1, 0, -k * step_px], [0, 1, 0]]), (W, H)) for k in range(n)]
+
+
+def _ingest(tmp_path, drive, **params):
+    return run_plain(STAGE, IngestParams(**params), {"drive": drive}, tmp_path / "out")
+
+
+def test_video_keyframes_follow_motion(tmp_path):
+    write_video(tmp_path / "v.mp4", iter(_moving(40)), fps=20)
+    io = _ingest(tmp_path, tmp_path / "v.mp4", target_motion=0.1)
+    rows = read_rows(io.outputs["frames"])
+    assert io.metrics["frames_read"] == 40 and io.metrics["frames_failed"] == 0
+    # 3 px per frame on a 160 px width: a keyframe every ~6 frames (0.1 * 160 / 3)
+    gaps = np.diff([r["frame_index"] for r in rows])
+    assert 4 <= np.median(gaps) <= 7, gaps
+    assert all((io.outputs["frames"].parent / r["image"]).exists() for r in rows)
+    assert abs(rows[1]["t_s"] - rows[1]["frame_index"] / 20) < 1e-6
+
+
+def test_blurred_frames_are_skipped(tmp_path):
+    frames = _moving(40)
+    blurred = {12, 13, 18, 19, 24, 25}
+    frames = [cv2.GaussianBlur(f, (0, 0), 4) if i in blurred else f for i, f in enumerate(frames)]
+    write_video(tmp_path / "v.mp4", iter(frames), fps=20)
+    rows = read_rows(_ingest(tmp_path, tmp_path / "v.mp4", target_motion=0.1).outputs["frames"])
+    assert not blurred & {r["frame_index"] for r in rows}
+
+
+def test_frame_folder_and_mixed_resolutions(tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, f in enumerate(_moving(12, 6.0)):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), f)
+    io = _ingest(tmp_path, folder, target_motion=0.05)
+    assert io.metrics["frames_read"] == 12 and table_meta(io.outputs["frames"])["source_kind"] == "frames"
+    cv2.imwrite(str(folder / "100.png"), np.zeros((H + 2, W, 3), np.uint8))
+    with pytest.raises(StageError, match="mixed resolutions"):
+        _ingest(tmp_path, folder)
+
+
+def test_still_camera_is_an_error(tmp_path):
+    write_video(tmp_path / "still.mp4", iter([_texture()[:, :W].copy()] * 20), fps=20)
+    with pytest.raises(StageError, match="still camera"):
+        _ingest(tmp_path, tmp_path / "still.mp4")
+
+
+def test_corrupt_and_truncated_video(tmp_path):
+    (tmp_path / "junk.mp4").write_bytes(np.random.default_rng(0).integers(0, 255, 5000, dtype=np.uint8).tobytes())
+    with pytest.raises(StageError, match="corrupt or truncated"):
+        _ingest(tmp_path, tmp_path / "junk.mp4")
+    write_video(tmp_path / "v.mp4", iter(_moving(30)), fps=20)
+    data = (tmp_path / "v.mp4").read_bytes()
+    (tmp_path / "cut.mp4").write_bytes(data[: len(data) // 2])
+    with pytest.raises(StageError, match="corrupt or truncated|zero frames"):
+        _ingest(tmp_path, tmp_path / "cut.mp4")
+
+
+def test_zero_decodable_frames(tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(3):
+        (folder / f"{i}.png").write_bytes(b"not a png")
+    with pytest.raises(StageError, match="zero frames"):
+        _ingest(tmp_path, folder)
+
+
+def test_mcap_drive_roundtrip_with_gnss(tmp_path):
+    frames = _moving(30)
+    jpegs = [(k / 10, cv2.imencode(".jpg", f)[1].tobytes()) for k, f in enumerate(frames)]
+    fixes = [GnssFix(k / 5, 52.0 + k * 1e-6, 5.0, 10.0) for k in range(16)]
+    path = write_drive_mcap(tmp_path / "drive.mcap", jpegs, fixes)
+    assert len(list(read_mcap_images(path))) == 30
+    assert [round(f.t_s, 3) for f in read_mcap_gnss(path)][:3] == [0.0, 0.2, 0.4]
+    io = _ingest(tmp_path, path, target_motion=0.1)
+    rows = read_rows(io.outputs["frames"])
+    assert io.metrics["frames_read"] == 30
+    # north moves 1e-6 deg (0.111 m) per 0.2 s: at t the keyframe is 0.556 m/s * t north of the start
+    for r in rows:
+        assert abs(r["north_m"] - 0.5559 * r["t_s"]) < 0.01
+
+
+def test_unreadable_mcap(tmp_path):
+    (tmp_path / "bad.mcap").write_bytes(b"\x89MCAP0\r\n" + b"garbage" * 50)
+    with pytest.raises(StageError, match="MCAP"):
+        _ingest(tmp_path, tmp_path / "bad.mcap")
+
+
+def test_drive_folder_reads_metadata_and_gnss_csv(tmp_path):
+    drive = tmp_path / "drive"
+    drive.mkdir()
+    write_video(drive / "video.mp4", iter(_moving(30)), fps=10)
+    (drive / "drive.json").write_text('{"survey_id": "s1", "camera_height_m": 1.5, "source": "video.mp4"}')
+    with open(drive / "gnss.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t_s", "lat", "lon", "alt"])
+        w.writerows([[k, 52.0, 5.0 + k * 1e-5, 0] for k in range(4)])
+    io = _ingest(tmp_path, drive, target_motion=0.1)
+    meta = table_meta(io.outputs["frames"])
+    assert meta["drive"]["camera_height_m"] == 1.5
+    east = [r["east_m"] for r in read_rows(io.outputs["frames"])]
+    assert np.all(np.diff(east) > 0)

@@ -1,0 +1,129 @@
+"""A short rendered drive through ingest -> SfM -> dense -> scale, checked against its exact truth."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from flows.bench_survey import align_to_truth, road_height_errors
+from stages import dense, ingest, scale, sfm
+from stages.synth.drive import DriveParams, write_drive
+from stages.synth.render import RenderParams
+from stages.synth.road import RoadParams, make_road
+from storage.pointcloud import read_cloud
+from storage.stage import StageError, run_plain
+from storage.tables import read_rows, table_meta, write_table
+
+SCENE = RoadParams(seed=0)
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    root = tmp_path_factory.mktemp("drive")
+    render = RenderParams(width=320, height=180, fps=15, duration_s=2.0)
+    write_drive(make_road(SCENE), root / "drive", DriveParams(render=render, write_mcap=False))
+    return root
+
+
+@pytest.fixture(scope="module")
+def reconstruction(drive):
+    out = {"ingest": run_plain(ingest.STAGE, ingest.IngestParams(), {"drive": drive / "drive"}, drive / "ingest")}
+    frames = out["ingest"].outputs["frames"]
+    out["sfm"] = run_plain(sfm.STAGE, sfm.SfmParams(), {"frames": frames}, drive / "sfm")
+    return out
+
+
+def test_drive_folder(drive):
+    meta = json.loads((drive / "drive" / "drive.json").read_text())
+    assert meta["camera_height_m"] == 1.5 and meta["intrinsics"]["width"] == 320
+    poses = read_rows(drive / "drive" / "poses.parquet")
+    assert len(poses) == 30
+    scene = make_road(SCENE)
+    c = np.array([[p["cx"], p["cy"], p["cz"]] for p in poses])
+    # the camera rides 1.5 m above the road, 5 m/s
+    assert np.allclose(c[:, 2] - scene.height(c[:, 0], c[:, 1]), 1.5)
+    assert np.allclose(np.linalg.norm(np.diff(c[:, :2], axis=0), axis=1), 5 / 15, rtol=0.02)
+
+
+def test_sfm_registers_keyframes(reconstruction):
+    io = reconstruction["sfm"]
+    assert io.metrics["registered_fraction"] >= 0.95, io.metrics
+    assert io.metrics["n_models"] == 1 and io.metrics["sparse_points"] > 300
+    cams = read_rows(io.outputs["cameras"])
+    assert all(c["camera_model"] == "PINHOLE" and abs(c["fx"] - 228.5) < 0.1 for c in cams)  # known intrinsics held
+
+
+@pytest.mark.xfail(strict=True, reason="known shortfall: pycolmap's trajectory on rendered drives is off by metres "
+                                       "(wrong relative poses on part of the drive); see the survey report")
+def test_sfm_follows_the_true_path(drive, reconstruction):
+    io = reconstruction["sfm"]
+    cams = [r for r in read_rows(io.outputs["cameras"]) if r["model"] == 0]
+    truth = {r["frame"]: r for r in read_rows(drive / "drive" / "poses.parquet")}
+    frames = read_rows(reconstruction["ingest"].outputs["frames"])
+    s, R, t = align_to_truth(cams, truth, frames, with_scale=True)
+    frame_of = {f["keyframe"]: f["frame_index"] for f in frames}
+    est = s * np.array([[c["cx"], c["cy"], c["cz"]] for c in cams]) @ R.T + t
+    true = np.array([[truth[frame_of[c["keyframe"]]][k] for k in ("cx", "cy", "cz")] for c in cams])
+    path = np.linalg.norm(np.diff(true, axis=0), axis=1).sum()
+    assert np.sqrt(np.mean(np.sum((est - true) ** 2, axis=1))) < 0.05 * path
+
+
+@pytest.fixture(scope="module")
+def metric(drive, reconstruction):
+    frames = reconstruction["ingest"].outputs["frames"]
+    cams, sparse = reconstruction["sfm"].outputs["cameras"], reconstruction["sfm"].outputs["sparse"]
+    params = dense.DenseParams(ref_stride=2, n_planes=24, fine_planes=7, threads=1)
+    d = run_plain(dense.STAGE, params, {"frames": frames, "cameras": cams, "sparse": sparse}, drive / "dense")
+    m = run_plain(scale.STAGE, scale.ScaleParams(), {"cloud": d.outputs["cloud"], "cameras": cams, "frames": frames},
+                  drive / "scale")
+    return d, m
+
+
+def test_dense_cloud_and_metric_frame(metric):
+    d, m = metric
+    assert d.metrics["dense_points"] > 2000 and d.metrics["consistent_fraction"] > 0.15, d.metrics
+    cloud = read_cloud(d.outputs["cloud"])
+    assert "confidence" in cloud.extra and cloud.rgb is not None
+    assert m.metrics["scale_method"] == "camera_height"
+    metric_cloud = read_cloud(m.outputs["cloud"])
+    assert metric_cloud.meta["units"] == "m"
+    # in the levelled metric frame every camera rides ~1.5 m above the reconstructed road below it
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(metric_cloud.xyz[:, :2])
+    heights = []
+    for c in read_rows(m.outputs["cameras"]):
+        idx = tree.query_ball_point([c["cx"], c["cy"]], 0.75)
+        if len(idx) > 50:
+            heights.append(c["cz"] - np.median(metric_cloud.xyz[idx, 2]))
+    assert len(heights) >= 5 and abs(np.median(heights) - 1.5) < 0.05, heights
+
+
+@pytest.mark.xfail(strict=True, reason="known shortfall: follows from the SfM trajectory error above")
+def test_metric_road_matches_truth(drive, reconstruction, metric):
+    _, m = metric
+    frames = read_rows(reconstruction["ingest"].outputs["frames"])
+    metric_cams = [r for r in read_rows(m.outputs["cameras"]) if r["model"] == 0]
+    truth = {r["frame"]: r for r in read_rows(drive / "drive" / "poses.parquet")}
+    s, _, _ = align_to_truth(metric_cams, truth, frames, with_scale=True)
+    _, R, t = align_to_truth(metric_cams, truth, frames, with_scale=False)
+    err = road_height_errors(make_road(SCENE), read_cloud(m.outputs["cloud"]).xyz @ R.T + t)
+    assert abs(s - 1) < 0.05 and np.median(np.abs(err)) < 0.05
+
+
+def test_scale_without_height_or_gnss_is_an_error(tmp_path, reconstruction, metric):
+    d, _ = metric
+    cams = reconstruction["sfm"].outputs["cameras"]
+    with pytest.raises(StageError, match="metric scale cannot be set"):
+        run_plain(scale.STAGE, scale.ScaleParams(method="gnss"), {"cloud": d.outputs["cloud"], "cameras": cams},
+                  tmp_path / "out")
+
+
+def test_sfm_needs_two_keyframes(tmp_path, reconstruction):
+    rows = read_rows(reconstruction["ingest"].outputs["frames"])[:1]
+    one = write_table(tmp_path / "frames.parquet", rows,
+                      meta=table_meta(reconstruction["ingest"].outputs["frames"]))
+    with pytest.raises(StageError, match="at least 2 keyframes"):
+        run_plain(sfm.STAGE, sfm.SfmParams(), {"frames": one}, tmp_path / "out")
