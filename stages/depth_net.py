@@ -89,7 +89,7 @@ def read_depth_truth(root: Path, frame: str) -> np.ndarray:
     return raw.astype(np.float32) / 256.0
 
 
-def train_depth_net(scene_dirs: list[Path], out: Path, epochs: int = 20, lr: float = 1e-3, seed: int = 0,
+def train_depth_net(scene_dirs: list[Path], out: Path, epochs: int = 20, lr: float = 3e-3, seed: int = 0,
                     crop: tuple[int, int] = (128, 320)) -> dict:
     """Train on random crops of generated stereo frames; smooth-L1 depth loss on pixels with truth."""
     torch.manual_seed(seed)

@@ -241,7 +241,7 @@ def test_learned_depth_net_trains_and_replaces_sgbm(scenes, tmp_path):
     from stages.depth_net import train_depth_net
 
     torch.manual_seed(0)
-    figures = train_depth_net([scenes], tmp_path / "depth.pt", epochs=6, crop=(96, 256))
+    figures = train_depth_net([scenes], tmp_path / "depth.pt", epochs=8, crop=(64, 160))
     assert figures["loss_last"] < figures["loss_first"]
     io = run_plain(stereo_depth.STAGE, StereoDepthParams(frames="000000"),
                    {"stereo": scenes, "model": tmp_path / "depth.pt"}, tmp_path / "out")

@@ -147,9 +147,19 @@ def _shade(patch: Patch, a: np.ndarray, b: np.ndarray, noise: _Noise) -> np.ndar
         dark = np.array((30, 30, 30) if patch.shape != "octagon" and patch.shape != "rectangle" else (240, 240, 240))
         out = np.where((glyph & inside_shape(patch.shape, an / 0.6, bn / 0.6))[:, None], dark, out)
         return out * (0.92 + 0.16 * noise(a * 40, b * 40))[:, None]
-    scale = {"ground": 12.0, "wall": 6.0, "far": 2.0, "pole": 30.0}[patch.kind]
+    scale = {"ground": 12.0, "wall": 6.0, "far": 2.0, "pole": 30.0, "car": 8.0, "post": 30.0}[patch.kind]
     tex = noise(a * scale, b * scale)
     out = col * (0.55 + 0.9 * tex)[:, None]
+    an, bn = a / patch.half_u, b / patch.half_v
+    if patch.kind == "far":  # foliage with sky showing through: blue blobs that are not signs
+        out[noise(a * 1.2 + 50, b * 1.2) > 0.7] = (235, 200, 160)
+    elif patch.kind == "car":  # rear of a car: window band, red tail lights, dark bumper
+        out[bn > 0.3] = out[bn > 0.3] * 0.35
+        out[(np.abs(an) > 0.7) & (np.abs(bn) < 0.2)] = (40, 40, 210)
+        out[bn < -0.75] = 35
+    elif patch.kind == "post":  # roadside delineator: white with a red reflector band
+        out[:] = 230
+        out[(bn > 0.5) & (bn < 0.8)] = (30, 40, 220)
     if patch.kind == "ground":  # dashed lane markings at +-1.75 m
         mark = (np.abs(np.abs(a) - 1.75) < 0.07) & ((b % 6.0) < 3.0)
         out[mark] = 225
@@ -241,7 +251,26 @@ def _background_patches(rng: np.random.Generator, cam_h: float) -> list[Patch]:
         Patch(np.array([-left, cam_h - 5, 80.0]), ez, -ey, 80.0, 5.0, "rectangle", "wall", colour=wall_l),
         Patch(np.array([right, cam_h - 5, 80.0]), -ez, -ey, 80.0, 5.0, "rectangle", "wall", colour=wall_r),
         Patch(np.array([0, cam_h - 15, 150.0]), ex, -ey, 200.0, 15.0, "rectangle", "far", colour=(60, 110, 80)),
+        *_clutter(rng, cam_h),
     ]
+
+
+def _clutter(rng: np.random.Generator, cam_h: float) -> list[Patch]:
+    """Cars ahead and roadside posts: sign-coloured things below the horizon that are not signs
+    (signs hang at least 1.8 m up, above the camera's horizon, so these never hide one)."""
+    ex, ey = np.eye(3)[0], np.eye(3)[1]
+    out = []
+    for z in np.sort(rng.uniform(8, 70, int(rng.integers(1, 4)))):
+        body = tuple(int(c) for c in rng.choice([(40, 40, 170), (150, 60, 20), (200, 200, 200), (50, 50, 50),
+                                                  (30, 160, 220)]))
+        half_h = rng.uniform(0.6, 0.75)
+        out.append(Patch(np.array([rng.uniform(-3.5, 3.5), cam_h - half_h - 0.15, z]), ex, -ey, rng.uniform(0.8, 0.95),
+                         half_h, "rectangle", "car", colour=body))
+    for side in (-1.0, 1.0):
+        for z in np.arange(rng.uniform(5, 20), 80, rng.uniform(15, 30)):
+            out.append(Patch(np.array([side * rng.uniform(4.2, 5.0), cam_h - 0.5, z]), ex, -ey, 0.06, 0.5,
+                             "rectangle", "post", colour=(230, 230, 230)))
+    return out
 
 
 def _sign_patches(rng: np.random.Generator, p: SignSceneParams, calib: StereoCalib, cam_h: float,
