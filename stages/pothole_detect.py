@@ -53,12 +53,12 @@ SCHEMA = pa.schema([(c, pa.string() if c in _STRINGS else pa.int64() if c == "n_
 @dataclass(frozen=True)
 class PotholeParams:
     cell_m: float = 0.0  # 0: from the point density (about `points_per_cell` points a cell)
-    points_per_cell: float = 6.0
+    points_per_cell: float = 4.0
     surface: str = "local"
     surface_sigma_m: float = 0.3
     min_depth_m: float = 0.013  # ASTM D6433's shallowest pothole class
     rim_depth_m: float = 0.004  # a depression's cells are at least this deep ...
-    edge_depth_m: float = 0.0015  # ... and its outline grows out to where it is this shallow
+    edge_depth_m: float = 0.0025  # ... and its outline grows out to where it is this shallow
     max_growth_m: float = 0.15
     blunder_m: float = 0.015  # points this far off their cell's mean are ignored
     min_diameter_m: float = 0.10  # ASTM D6433's narrowest pothole class
@@ -76,6 +76,8 @@ class Surface:
     height: np.ndarray  # mean height above the tile plane per cell (NaN: no data)
     surface: np.ndarray  # smooth road surface, same reference
     plane_z: np.ndarray  # levelled z of the tile plane at each cell
+    point_cell: np.ndarray  # flat cell index of every point, sorted
+    point_height: np.ndarray  # the points' heights in that order
 
     @property
     def valid(self) -> np.ndarray:
@@ -108,11 +110,34 @@ def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParam
         surface = np.where(counts > 0, 0.0, np.nan)
     else:
         surface, _ = robust_surface(h, counts > 0, params.surface_sigma_m / cell, (0.03, 0.01, 0.006))
-    return Surface(grid, counts, h, surface, plane_z)
+    order = np.argsort(flat, kind="stable")
+    return Surface(grid, counts, h, surface, plane_z, flat[order], height[order])
 
 
 def disk(radius: int) -> np.ndarray:
     return np.hypot(*np.mgrid[-radius:radius + 1, -radius:radius + 1]) <= radius
+
+
+def deep_fraction(surf: Surface, win: tuple[slice, slice], local: np.ndarray, level: float) -> np.ndarray:
+    """Per cell of the window: the fraction of its points deeper than `level` below the local surface.
+
+    Its 0.5 contour is the `level` iso-line of the true surface, free of the cell-mean blur that pushes
+    a low contour of mean depths outward by up to half a cell at a steep wall (and median-unbiased
+    under symmetric noise). NaN where a cell has no points.
+    """
+    nx = surf.grid.nx
+    sy, sx = win
+    lo, hi = np.searchsorted(surf.point_cell, [sy.start * nx, sy.stop * nx])
+    cells, heights = surf.point_cell[lo:hi], surf.point_height[lo:hi]
+    iy, ix = cells // nx - sy.start, cells % nx - sx.start
+    keep = (ix >= 0) & (ix < sx.stop - sx.start)
+    shape = local.shape
+    lc = iy[keep] * shape[1] + ix[keep]
+    deeper = (local.ravel()[lc] - heights[keep]) > level
+    n = np.bincount(lc, minlength=local.size)
+    k = np.bincount(lc, weights=deeper.astype(np.float64), minlength=local.size)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, k / np.maximum(n, 1), np.nan).reshape(shape)
 
 
 def rim_outline(depth: np.ndarray, region: np.ndarray, level: float) -> np.ndarray:
@@ -197,7 +222,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     density_ratio = float(surf.counts[win][inside].mean() / around) if inside.any() else 0.0
     smooth = np.where(valid, masked_smooth(depth, valid, 1.0), np.nan)
     cell_area = g.cell**2
-    outline = rim_outline(depth, filled, params.edge_depth_m)
+    outline = rim_outline(deep_fraction(surf, win, local, params.edge_depth_m), filled, 0.5)
     area = abs(polygon_area(outline)) * cell_area if len(outline) else float(filled.sum()) * cell_area
     d_in = np.clip(depth[inside], 0.0, None)
     max_depth = deepest(depth, smooth, inside)
