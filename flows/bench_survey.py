@@ -110,8 +110,8 @@ def pothole_figures(drive: Path, results: dict) -> dict:
             "max_depth_err_med_mm": 1000 * float(np.median(depth_err)) if depth_err else float("nan")}
 
 
-def run_synthetic(width: int, height: int, duration: float, potholes: bool, work: Path) -> dict:
-    from flows.survey import SurveyOptions, run_survey
+def run_synthetic(width: int, height: int, duration: float, potholes: bool, work: Path, overrides: list[str]) -> dict:
+    from flows.survey import SurveyOptions, _apply_overrides, run_survey
     from stages.synth.drive import DriveParams, write_drive
     from stages.synth.render import RenderParams
     from stages.synth.road import RoadParams, make_road
@@ -123,7 +123,7 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
     row = {"input": f"synthetic {width}x{height} {duration:g}s", "render_s": render_s["render_video_s"]}
     t0 = time.perf_counter()
     with Session.open(work / f"store_{width}x{height}", survey_id=f"bench-{width}", flow="bench") as session:
-        results = run_survey(session, drive, SurveyOptions(potholes=potholes))
+        results = run_survey(session, drive, _apply_overrides(SurveyOptions(potholes=potholes), overrides))
     row["total_s"] = time.perf_counter() - t0
     row.update({f"{k}_s": r.seconds for k, r in results.items() if k != "potholes"})
     row.update(evaluate_drive(drive, results))
@@ -131,12 +131,12 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
     return row
 
 
-def run_real(name: str, source: Path, work: Path, **params) -> dict:
+def run_real(name: str, source: Path, work: Path, overrides: list[str], **params) -> dict:
     """Ingest -> SfM -> dense (no truth) on a real sample: registered frames, dense points."""
     from flows.survey import SurveyOptions, _apply_overrides, run_survey
     from storage.runner import Session
 
-    o = _apply_overrides(SurveyOptions(potholes=False), [f"{k}={v}" for k, v in params.items()])
+    o = _apply_overrides(SurveyOptions(metric=False, potholes=False), [f"{k}={v}" for k, v in params.items()] + overrides)
     t0 = time.perf_counter()
     row = {"input": name}
     try:
@@ -144,8 +144,8 @@ def run_real(name: str, source: Path, work: Path, **params) -> dict:
             results = run_survey(session, source, o, meta={})
         row.update({f"{k}_s": r.seconds for k, r in results.items()})
         row.update(registered_pct=100 * results["sfm"].metrics["registered_fraction"],
-                   keyframes=results["sfm"].metrics["keyframes"], dense_points=results["dense"].metrics["dense_points"],
-                   scale_method=results["scale"].metrics.get("scale_method"))
+                   keyframes=results["sfm"].metrics["keyframes"], n_models=results["sfm"].metrics["n_models"],
+                   dense_points=results["dense"].metrics["dense_points"])
     except Exception as exc:  # a benchmark reports a failing input and goes on
         row["error"] = str(exc).splitlines()[0][:120]
     row["total_s"] = time.perf_counter() - t0
@@ -171,20 +171,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--real", action="store_true", help="also the real samples in ../shared/data")
     ap.add_argument("--no-potholes", action="store_true")
     ap.add_argument("--work", type=Path, default=None, help="keep drives and stores here")
+    ap.add_argument("--param", "-p", action="append", default=[], metavar="STAGE.KEY=VALUE",
+                    help="stage parameter overrides for every run, e.g. -p dense.threads=1")
     args = ap.parse_args(argv)
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_survey_"))
     rows = []
     for size in filter(None, args.sizes.split(",")):
         w, h = (int(v) for v in size.lower().split("x"))
-        rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work))
+        rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work, args.param))
         _print_table(rows[-1:])
     if args.real:
-        rows.append(run_real("laila_scene2", DATA / "pothole_road_seq_laila" / "Scene2", work,
+        rows.append(run_real("laila_scene2", DATA / "pothole_road_seq_laila" / "Scene2", work, args.param,
                              **{"ingest.target_motion": 0.0, "dense.mode": "road"}))
         rows.append(run_real("walk_video_20s", DATA / "pothole_videos" / "damaged_road_walk_prabhakarsharma.mp4",
-                             work, **{"ingest.max_keyframes": 60}))
-        rows.append(run_real("fox", DATA / "sfm_fox_instantngp" / "images", work,
-                             **{"ingest.target_motion": 0.0, "dense.mode": "fronto", "scale.method": "gnss"}))
+                             work, args.param, **{"ingest.max_keyframes": 60}))
+        rows.append(run_real("fox", DATA / "sfm_fox_instantngp" / "images", work, args.param,
+                             **{"ingest.target_motion": 0.0, "dense.mode": "fronto"}))
         _print_table(rows[-3:])
     print(f"\nwork folder: {work}")
     return 0

@@ -22,6 +22,7 @@ class SurveyOptions:
     sfm: sfm.SfmParams = field(default_factory=sfm.SfmParams)
     dense: dense.DenseParams = field(default_factory=dense.DenseParams)
     scale: scale.ScaleParams = field(default_factory=scale.ScaleParams)
+    metric: bool = True  # False: stop after the dense cloud (no camera height, no GNSS)
     potholes: bool = True
 
 
@@ -46,6 +47,8 @@ def run_survey(session: Session, drive: Path, o: SurveyOptions, meta: dict | Non
     results["sfm"] = session.run(sfm.STAGE, o.sfm, {"frames": frames})
     cameras, sparse = results["sfm"].outputs["cameras"], results["sfm"].outputs["sparse"]
     results["dense"] = session.run(dense.STAGE, o.dense, {"frames": frames, "cameras": cameras, "sparse": sparse})
+    if not o.metric:
+        return results
     context = {"camera_height_m": meta["camera_height_m"]} if meta.get("camera_height_m") else None
     results["scale"] = session.run(scale.STAGE, o.scale, {"cloud": results["dense"].outputs["cloud"],
                                                           "cameras": cameras, "frames": frames}, context=context)

@@ -47,7 +47,7 @@ class DenseParams:
     consistency_tol: float = 0.01  # relative depth disagreement allowed between views
     min_consistent: int = 1  # neighbour depth maps that must agree
     voxel: float = 0.008  # fusion voxel, fraction of the median camera height (road) / median depth (fronto)
-    ref_stride: int = 1
+    ref_stride: int = 2  # every other keyframe is a reference; its neighbours still check its depths
     threads: int = 2
     model: int = 0  # SfM model to densify
 

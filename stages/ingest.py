@@ -29,7 +29,7 @@ DRIVE_SOURCES = ("video.mp4", "drive.mcap", "frames")
 
 @dataclass(frozen=True)
 class IngestParams:
-    target_motion: float = 0.03  # median feature displacement between keyframes, fraction of image width
+    target_motion: float = 0.05  # median feature displacement between keyframes, fraction of image width
     blur_ratio: float = 0.6  # reject a frame sharper than this fraction of its neighbours' median
     max_wait: int = 4  # frames to wait past the target for a sharp one
     max_keyframes: int = 0  # 0 = no limit
@@ -212,17 +212,18 @@ def _analysis_grey(rgb: np.ndarray, width: int) -> np.ndarray:
     return grey
 
 
-def read_gnss(src: DriveSource) -> list[tuple[float, float, float]]:
-    """(t_s, lat, lon) fixes from gnss.csv beside the drive or the MCAP's LocationFix topic."""
+def read_gnss(src: DriveSource) -> list[tuple[float, float, float, float]]:
+    """(t_s, lat, lon, alt) fixes from gnss.csv beside the drive or the MCAP's LocationFix topic."""
     if src.gnss_csv is not None:
         with open(src.gnss_csv, newline="") as f:
             try:
-                return [(float(r["t_s"]), float(r["lat"]), float(r["lon"])) for r in csv.DictReader(f)]
+                return [(float(r["t_s"]), float(r["lat"]), float(r["lon"]), float(r.get("alt") or 0.0))
+                        for r in csv.DictReader(f)]
             except (KeyError, ValueError) as exc:
                 raise StageError(f"{src.gnss_csv}: needs numeric columns t_s, lat, lon ({exc})") from None
     if src.kind == "mcap":
         try:
-            return [(fx.t_s, fx.lat, fx.lon) for fx in read_mcap_gnss(src.path)]
+            return [(fx.t_s, fx.lat, fx.lon, fx.alt) for fx in read_mcap_gnss(src.path)]
         except McapError as exc:
             raise StageError(str(exc)) from None
     return []
@@ -274,16 +275,16 @@ def ingest(io: StageIO, params: IngestParams) -> None:
         io.warn(f"{n_failed} frame(s) failed to decode and were skipped")
 
 
-def _add_gnss(rows: list[dict], fixes: list[tuple[float, float, float]]) -> None:
-    """Interpolate fixes at keyframe times; east/north metres from the first fix."""
+def _add_gnss(rows: list[dict], fixes: list[tuple[float, float, float, float]]) -> None:
+    """Interpolate fixes at keyframe times; east/north/up metres from the first fix."""
     if len(fixes) < 2:
         return
-    t, lat, lon = (np.array(c, dtype=float) for c in zip(*sorted(fixes)))
+    t, lat, lon, alt = (np.array(c, dtype=float) for c in zip(*sorted(fixes)))
     east, north = gnss_to_local(lat, lon, lat[0], lon[0])
     kt = np.array([r["t_s"] for r in rows])
-    for r, la, lo, e, n in zip(rows, np.interp(kt, t, lat), np.interp(kt, t, lon),
-                               np.interp(kt, t, east), np.interp(kt, t, north)):
-        r.update(lat=float(la), lon=float(lo), east_m=float(e), north_m=float(n))
+    for r, la, lo, e, n, u in zip(rows, np.interp(kt, t, lat), np.interp(kt, t, lon), np.interp(kt, t, east),
+                                  np.interp(kt, t, north), np.interp(kt, t, alt - alt[0])):
+        r.update(lat=float(la), lon=float(lo), east_m=float(e), north_m=float(n), up_m=float(u))
 
 
 STAGE = Stage(name="ingest", fn=ingest, params=IngestParams, inputs=("drive",), outputs=("frames",))

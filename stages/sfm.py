@@ -40,6 +40,9 @@ class SfmParams:
     # a road is nearly a plane: above this homography/essential inlier ratio COLMAP calls a pair planar and
     # initialises from a homography, whose two-fold ambiguity gave the mirror-image trajectory; 1.0 keeps E
     max_h_inlier_ratio: float = 1.0
+    # GNSS fixes as position priors (metres, 1 sigma horizontal; 0 = off); with them the SfM frame is local
+    # ENU metres. Off by default: on rendered drives they did not remove the planar-ambiguity error.
+    gnss_prior_sigma_m: float = 0.0
     mapper_options: dict = field(default_factory=dict)  # extra IncrementalPipelineOptions, dotted keys
 
 
@@ -53,6 +56,32 @@ def _set_option(options, key: str, value) -> None:
         setattr(obj, name, type(getattr(obj, name))(value))
     except (AttributeError, TypeError, ValueError) as exc:
         raise StageError(f"sfm: bad mapper option {key}={value!r} ({exc})") from None
+
+
+def _write_gnss_priors(db: Path, rows: list[dict], sigma_m: float) -> int:
+    """Keyframe GNSS positions (east, north, up) as COLMAP pose priors; returns how many were written."""
+    import pycolmap
+
+    located = {r["image"]: r for r in rows if r.get("east_m") is not None}
+    if len(located) < 3:
+        return 0
+    database = pycolmap.Database.open(str(db))
+    n = 0
+    try:
+        for image in database.read_all_images():
+            r = located.get(image.name)
+            if r is None:
+                continue
+            prior = pycolmap.PosePrior()
+            prior.corr_data_id = image.data_id
+            prior.position = np.array([r["east_m"], r["north_m"], r.get("up_m") or 0.0])
+            prior.position_covariance = np.diag([sigma_m ** 2, sigma_m ** 2, (2 * sigma_m) ** 2])
+            prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+            database.write_pose_prior(prior)
+            n += 1
+    finally:
+        database.close()
+    return n
 
 
 def known_intrinsics(meta: dict) -> dict | None:
@@ -101,6 +130,7 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         extraction.sift.upright = params.upright_sift
         pycolmap.extract_features(db, image_root, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                                   reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+        n_priors = _write_gnss_priors(db, rows, params.gnss_prior_sigma_m) if params.gnss_prior_sigma_m > 0 else 0
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = params.num_threads
         pairing = pycolmap.SequentialPairingOptions()
@@ -118,6 +148,9 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         options.random_seed = params.seed
         options.min_model_size = params.min_model_size
         options.extract_colors = True
+        if n_priors >= 3:
+            options.use_prior_position = True
+            options.use_robust_loss_on_prior_position = True
         options.ba_refine_sensor_from_rig = False  # one camera: nothing to refine, and BA turns rank-deficient
         for key, value in params.mapper_options.items():
             _set_option(options, key, value)
