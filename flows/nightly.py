@@ -45,36 +45,37 @@ def discover(inbox: Path) -> list[Path]:
     return [d for *_, d in sorted(dated)]
 
 
-def run_cloud_drive(store: Store, drive_dir: Path, meta: dict) -> dict:
+def run_cloud_drive(session, drive_dir: Path, meta: dict) -> None:
     from flows.potholes import detect_potholes
     from stages import pointcloud_import
-    from storage.runner import Session
 
-    cloud = drive_dir / meta["cloud"]
-    survey_meta = {k: meta[k] for k in ("route_id", "survey_date") if k in meta}
-    survey_meta["source_path"] = str(cloud)
-    with Session.open(store, survey_id=meta["survey_id"], survey_meta=survey_meta, flow="nightly-cloud",
-                      args={"drive": str(drive_dir)}) as session:
-        imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(units=meta.get("units", "auto")),
-                               {"source": cloud})
-        detect_potholes(session, imported.outputs["cloud"])
-    return {"results": session.results, "recording": session.recording_path}
+    imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(units=meta.get("units", "auto")),
+                           {"source": drive_dir / meta["cloud"]})
+    detect_potholes(session, imported.outputs["cloud"])
 
 
-def run_camera_drive(store: Store, drive_dir: Path, meta: dict) -> dict:
-    from flows.survey import run_survey
+def run_camera_drive(session, drive_dir: Path, meta: dict) -> None:
+    from flows.survey import SurveyOptions, run_survey
 
-    return run_survey(store, drive_dir)
+    run_survey(session, drive_dir, SurveyOptions(), meta)
 
 
 def process_drive(store: Store, drive_dir: Path) -> dict:
+    """The drive's job in one Session (one recording), then the comparison with the route's last survey."""
     from flows.compare import compare_surveys, previous_survey
+    from storage.runner import Session
 
     meta = read_drive(drive_dir)
-    job = run_cloud_drive if meta.get("cloud") else run_camera_drive
-    out = job(store, drive_dir, meta)
     survey_id = meta["survey_id"]
-    out["previous"] = previous_survey(store, survey_id)
+    survey_meta = {k: meta[k] for k in ("route_id", "survey_date", "camera_height_m") if k in meta}
+    if meta.get("cloud"):
+        survey_meta["source_path"] = str(drive_dir / meta["cloud"])
+    job = run_cloud_drive if meta.get("cloud") else run_camera_drive
+    with Session.open(store, survey_id=survey_id, survey_meta=survey_meta, flow="nightly",
+                      args={"drive": str(drive_dir)}) as session:
+        job(session, drive_dir, meta)
+    out = {"results": session.results, "recording": session.recording_path,
+           "previous": previous_survey(store, survey_id)}
     if out["previous"]:
         out["comparison"] = compare_surveys(store, survey_id, out["previous"])
     return out
