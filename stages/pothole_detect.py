@@ -56,6 +56,7 @@ class PotholeParams:
     points_per_cell: float = 4.0
     surface: str = "local"
     surface_sigma_m: float = 0.3
+    coarse_sigma_m: float = 1.0
     min_depth_m: float = 0.013  # ASTM D6433's shallowest pothole class
     rim_depth_m: float = 0.004  # a depression's cells are at least this deep ...
     edge_depth_m: float = 0.0025  # ... and its outline grows out to where it is this shallow
@@ -109,7 +110,12 @@ def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParam
     if params.surface == "plane":
         surface = np.where(counts > 0, 0.0, np.nan)
     else:
-        surface, _ = robust_surface(h, counts > 0, params.surface_sigma_m / cell, (0.03, 0.01, 0.006))
+        # a coarse surface first, so a pothole wider than the fine smoothing cannot drag the surface into
+        # itself; cells below it start out excluded from the fine fit (cells above, e.g. the crown, stay)
+        valid = counts > 0
+        coarse, _ = robust_surface(h, valid, params.coarse_sigma_m / cell, (0.03, 0.01))
+        start = valid & (h >= coarse - 0.006)
+        surface, _ = robust_surface(h, valid, params.surface_sigma_m / cell, (0.01, 0.006), start=start)
     order = np.argsort(flat, kind="stable")
     return Surface(grid, counts, h, surface, plane_z, flat[order], height[order])
 
