@@ -146,24 +146,26 @@ def bench_kitti(data: Path, out: Path) -> dict:
         T = poses[int(r["frame"])]
         world.append(T[:, :3] @ np.array([r["x"], r["y"], r["z"]]) + T[:, 3])
     world = np.array(world).reshape(-1, 3)
-    tracks: list[list[int]] = []
+    tracks: list[list[int]] = []  # same class, near in the world (stereo depth error grows with range)
     for i in np.argsort([r["z"] for r in rows]):
         for tr in tracks:
-            if np.linalg.norm(world[tr].mean(0) - world[i]) < 2.0 and rows[i]["frame"] not in {rows[j]["frame"] for j in tr}:
+            near = np.linalg.norm(world[tr].mean(0) - world[i]) < max(2.0, 0.06 * rows[i]["z"])
+            if near and rows[i]["cls"] == rows[tr[0]]["cls"] and rows[i]["frame"] not in {rows[j]["frame"] for j in tr}:
                 tr.append(int(i))
                 break
         else:
             tracks.append([int(i)])
-    tracks.sort(key=len, reverse=True)
+    tracks.sort(key=lambda tr: (len(tr), np.mean([rows[j]["score"] for j in tr])), reverse=True)
     stable = []
-    for tr in tracks[:3]:
-        if len(tr) < 3:
-            continue
+    for tr in [t for t in tracks if len(t) >= 3][:5]:
         pts = world[tr]
         ranges = [rows[j]["z"] for j in tr]
+        uv = np.mean([[(rows[j]["u1"] + rows[j]["u2"]) / 2, (rows[j]["v1"] + rows[j]["v2"]) / 2] for j in tr], 0)
         stable.append({"n_frames": len(tr), "cls": rows[tr[0]]["cls"], "world_xyz": pts.mean(0).round(2).tolist(),
                        "std_m": pts.std(0).round(3).tolist(), "max_dev_m": float(np.linalg.norm(pts - pts.mean(0), axis=1).max()),
-                       "range_m": f"{min(ranges):.1f}-{max(ranges):.1f}"})
+                       "range_m": f"{min(ranges):.1f}-{max(ranges):.1f}", "frames": ",".join(rows[j]["frame"] for j in tr),
+                       "mean_uv": uv.round().astype(int).tolist(),
+                       "score": float(np.mean([rows[j]["score"] for j in tr]))})
     return {"n_frames": len({r["frame"] for r in rows}), "n_boxes": len(rows), "wall_s": wall, "stage_s": stage_s,
             "tracks": stable}
 
@@ -207,9 +209,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"whole flow {k['wall_s']:.1f} s (target <= 120 s on 2 cores); stages: "
               + ", ".join(f"{s} {v:.1f}s" for s, v in k["stage_s"].items()))
         print(f"{k['n_boxes']} sign boxes; pictures in {args.out / 'kitti_images'}")
+        print("objects detected in >= 3 frames, in the world frame of the GT poses (check the pictures for which are signs):")
         for t in k["tracks"]:
-            print(f"  sign seen in {t['n_frames']} frames ({t['cls']}, range {t['range_m']} m): world {t['world_xyz']} "
-                  f"std {t['std_m']} m, max deviation {t['max_dev_m']:.2f} m")
+            print(f"  {t['cls']} in frames {t['frames']} (mean score {t['score']:.2f}, image centre ~{t['mean_uv']}, "
+                  f"range {t['range_m']} m): world {t['world_xyz']} std {t['std_m']} m, max deviation {t['max_dev_m']:.2f} m")
     return 0
 
 
