@@ -46,8 +46,9 @@ def render(elevation: np.ndarray, origin: tuple[float, float, float], potholes: 
     deepest = max([p["max_depth_m"] * 1000 for p in potholes], default=0.0)
     vmax = params.range_mm if params.range_mm > 0 else max(20.0, min(deepest, 150.0))
     width = ny * cell
-    fig, axes = plt.subplots(n_panels, 1, figsize=(12, max(2.5, n_panels * (1.0 + 12 * width / span * 0.8))),
-                             squeeze=False)
+    panel_in = 0.6 + 10.5 * width / span  # the panels keep the map's aspect on a 12-inch-wide page
+    fig, axes = plt.subplots(n_panels, 1, figsize=(12, max(2.5, 0.6 + n_panels * panel_in)), squeeze=False,
+                             constrained_layout=True)
     image = None
     for i, ax in enumerate(axes[:, 0]):
         c0, c1 = int(i * span / cell), int(min(nx, (i + 1) * span / cell + 1))
@@ -62,7 +63,7 @@ def render(elevation: np.ndarray, origin: tuple[float, float, float], potholes: 
                             arrowprops={"arrowstyle": "-", "lw": 0.5})
     axes[-1, 0].set_xlabel("s along the road (m)")
     axes[0, 0].set_title("elevation relative to the fitted road surface (grey: no data)")
-    bar = fig.colorbar(image, ax=axes[:, 0].tolist(), shrink=0.9, pad=0.01)
+    bar = fig.colorbar(image, ax=axes[:, 0].tolist(), shrink=min(0.9, 3.0 / n_panels + 0.2), pad=0.01)
     bar.set_label("mm")
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=params.dpi)

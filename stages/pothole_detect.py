@@ -146,15 +146,14 @@ def deep_fraction(surf: Surface, win: tuple[slice, slice], local: np.ndarray, le
         return np.where(n > 0, k / np.maximum(n, 1), np.nan).reshape(shape)
 
 
-def rim_outline(depth: np.ndarray, region: np.ndarray, level: float) -> np.ndarray:
-    """The rim: the `level` contour of the depth field around `region`, as (K, 2) (col, row) cell
-    coordinates, interpolated between cell centres (marching squares), so a cell the rim cuts counts
-    only in part. Falls back to the region's boundary when the field gives no closed contour."""
+def rim_outline(field: np.ndarray, region: np.ndarray, level: float) -> np.ndarray:
+    """The rim: the `level` contour of `field` around `region`, as (K, 2) (col, row) cell coordinates,
+    interpolated between cell centres (marching squares), so a cell the rim cuts counts only in part.
+    Falls back to the region's boundary when the field gives no closed contour."""
     import contourpy
 
     near = ndimage.binary_dilation(region, disk(1))
-    field = np.where(near & np.isfinite(depth), depth, 0.0)
-    padded = np.pad(field, 1)
+    padded = np.pad(np.where(near & np.isfinite(field), field, 0.0), 1)
     lines = [ln for ln in contourpy.contour_generator(z=padded).lines(level) if len(ln) >= 4]
     if not lines:
         lines = contourpy.contour_generator(z=np.pad(region.astype(np.float64), 1)).lines(0.5)
