@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from stages.msac import fit_plane
-from stages.sfm import camera_matrices, read_cameras
+from stages.sfm import camera_matrices, read_cameras, road_up_vectors
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows
@@ -96,19 +96,6 @@ def pixel_rays(K: np.ndarray, h: int, w: int) -> np.ndarray:
     """(H, W, 3) camera rays with z = 1 through pixel centres (COLMAP convention)."""
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-
-
-def road_normal_prior(views: list[View], i: int) -> np.ndarray:
-    """Road 'up' in world coordinates at view i: the image-up axis made orthogonal to the travel direction.
-
-    A survey camera does not roll and moves along the road, so the road normal lies in the camera's
-    y-z plane and is perpendicular to the direction of travel; this holds whatever the pitch.
-    """
-    a, b = views[max(i - 1, 0)].centre, views[min(i + 1, len(views) - 1)].centre
-    travel = (b - a) / max(np.linalg.norm(b - a), 1e-12)
-    up = -views[i].R[1]  # camera -y axis in world coordinates
-    n = up - (up @ travel) * travel
-    return n / np.linalg.norm(n)
 
 
 def local_road_plane(view: View, sparse_xyz: np.ndarray, up_world: np.ndarray) -> tuple[np.ndarray, float] | None:
@@ -235,12 +222,11 @@ def sweep(ref: View, sources: list[View], normal: np.ndarray, offsets: np.ndarra
     return out_d, out_c
 
 
-def hypotheses(views: list[View], i: int, sparse_xyz: np.ndarray, p: DenseParams
+def hypotheses(ref: View, up_world: np.ndarray, sparse_xyz: np.ndarray, p: DenseParams
                ) -> tuple[np.ndarray, np.ndarray, float] | None:
     """(plane normal in ref frame, plane offsets, scene unit) for the sweep, or None if unsupported."""
-    ref = views[i]
     if p.mode == "road":
-        plane = local_road_plane(ref, sparse_xyz, road_normal_prior(views, i))
+        plane = local_road_plane(ref, sparse_xyz, up_world)
         if plane is None:
             return None
         n, height = plane
@@ -321,13 +307,14 @@ def dense(io: StageIO, params: DenseParams) -> None:
     sparse = read_cloud(io.input("sparse"))
     sparse_xyz = sparse.xyz[sparse.extra["model"] == params.model] if "model" in sparse.extra else sparse.xyz
     refs = list(range(0, len(views), max(1, params.ref_stride)))
+    ups = road_up_vectors([v.R for v in views], np.array([v.centre for v in views]))
     depths: dict[int, np.ndarray] = {}
     confs: dict[int, np.ndarray] = {}
     units: list[float] = []
     neighbours: dict[int, list[int]] = {}
     for i in refs:
         nb = [i + o for o in params.source_offsets if 0 <= i + o < len(views)]
-        hyp = hypotheses(views, i, sparse_xyz, params)
+        hyp = hypotheses(views[i], ups[i], sparse_xyz, params)
         if not nb or hyp is None:
             continue
         normal, offsets, unit = hyp

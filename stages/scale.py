@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.msac import fit_plane
-from stages.sfm import camera_matrices, read_cameras
+from stages.sfm import camera_matrices, read_cameras, road_up_vectors
 from storage.pointcloud import read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, table_meta, write_table
@@ -116,7 +116,7 @@ def scale(io: StageIO, params: ScaleParams) -> None:
     height_m = params.camera_height_m or float(io.context.get("camera_height_m") or drive.get("camera_height_m") or 0)
     mats = [camera_matrices(r) for r in cams]
     centres = np.array([-R.T @ t for _, R, t in mats])
-    ups = _road_ups(mats, centres)
+    ups = road_up_vectors([R for _, R, _ in mats], centres)
     unit = float(cloud.meta.get("scene_unit") or np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1)))
     h_sfm, normals = camera_heights(cloud.xyz, centres, ups, unit, params)
     ok = np.isfinite(h_sfm) & (h_sfm > 0)
@@ -157,18 +157,6 @@ def scale(io: StageIO, params: ScaleParams) -> None:
     io.metric("scale_rel_uncertainty", rel_unc)
     io.metric("cameras_with_plane", int(ok.sum()))
     io.rec.points("cloud/metric", metric.xyz, metric.rgb)
-
-
-def _road_ups(mats, centres: np.ndarray) -> np.ndarray:
-    """Per camera the image-up axis made orthogonal to the travel direction (no-roll survey camera)."""
-    ups = []
-    for i, (_, R, _) in enumerate(mats):
-        a, b = centres[max(i - 1, 0)], centres[min(i + 1, len(centres) - 1)]
-        travel = (b - a) / max(np.linalg.norm(b - a), 1e-12)
-        up = -R[1]
-        up = up - (up @ travel) * travel
-        ups.append(up / np.linalg.norm(up))
-    return np.array(ups)
 
 
 def _transform_cameras(cams: list[dict], mats, T: np.ndarray, s: float) -> list[dict]:
