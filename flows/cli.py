@@ -25,6 +25,16 @@ def default_store() -> Path:
     return Path(os.environ.get("ROADHEALTH_STORE", "store"))
 
 
+def requested_store(args, local: Path | None = None) -> Path | None:
+    """The store a user asked for (a sub-command's own --store, the global one, or $ROADHEALTH_STORE).
+
+    Jobs that can also run without a catalog (potholes, signs) use None to mean a throwaway workspace.
+    """
+    if local is not None:
+        return local
+    return args.store if getattr(args, "store_given", False) else None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="roadhealth", description="Camera survey drives in; a queryable, auditable history of road damage out.",
@@ -42,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    if getattr(args, "store", None) is None:
+    args.store_given = args.store is not None or bool(os.environ.get("ROADHEALTH_STORE"))
+    if args.store is None:
         args.store = default_store()
     with user_errors() as status:
         code = args.func(args)

@@ -7,11 +7,11 @@ stage run through a Session (cached, recorded and indexed with --store; a throwa
 from __future__ import annotations
 
 import dataclasses
-import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from flows.cli import requested_store
 from stages import clean, heatmap, level, plane_fit, pointcloud_import, pothole_detect, road_isolate, tiles
 from storage.runner import Artifact, Session
 from storage.stage import StageError
@@ -83,17 +83,6 @@ def find_potholes(session: Session, road: dict[str, Artifact], o: PotholeOptions
     return out
 
 
-def _store_given(args) -> Path | None:
-    """The store only when the user asked for one (--store or $ROADHEALTH_STORE), else a throwaway run."""
-    from flows.cli import default_store
-
-    if getattr(args, "pothole_store", None) is not None:
-        return args.pothole_store
-    if args.store is not None and (os.environ.get("ROADHEALTH_STORE") or Path(args.store) != default_store()):
-        return args.store
-    return None
-
-
 def cmd_potholes(args) -> int:
     options = PotholeOptions(method=args.method, tiling=args.tiling, tile_length_m=args.tile_length,
                              overlap=args.overlap, max_distance_m=args.max_distance, seed=args.seed,
@@ -102,7 +91,7 @@ def cmd_potholes(args) -> int:
     if not Path(args.input).exists():
         raise StageError(f"{args.input}: no such file")
     survey = args.survey or Path(args.input).stem
-    store = _store_given(args)
+    store = requested_store(args, args.pothole_store)
     with Session.open(store, survey_id=survey, flow="potholes", survey_meta={"source_path": str(args.input)},
                       args={"input": str(args.input), **dataclasses.asdict(options)}) as session:
         imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(units=args.units),

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 import torch
 
+from flows.cli import requested_store
 from stages import rln, sign_detect, sign_eval, sign_mask, sign_project, sign_refine, stereo_depth
 from stages.sign_geometry import STEPS, boxes_of
 from stages.synth.signs import SignSceneParams, make_sign_scenes
@@ -90,26 +91,13 @@ def draw_boxes(ds: KittiStereo, rows: list[dict], out_dir: Path) -> list[Path]:
     return paths
 
 
-def _store_given(args) -> Path | None:
-    """The store only when the user asked for one (--store here or globally, or $ROADHEALTH_STORE)."""
-    import os
-
-    from flows.cli import default_store
-
-    if args.signs_store is not None:
-        return args.signs_store
-    if args.store is not None and (os.environ.get("ROADHEALTH_STORE") or Path(args.store) != default_store()):
-        return args.store
-    return None
-
-
 def cmd_run(args) -> int:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     data = Path(args.data_dir)
     ds = KittiStereo.open(data)
     survey = args.survey or f"signs-{data.resolve().name}"
-    store = _store_given(args)
+    store = requested_store(args, args.signs_store)
     with Session.open(store, survey_id=survey, flow="signs", survey_meta={"source_path": str(data)},
                       args={"data": str(data), "detections": str(args.detections), "gt": str(args.gt),
                             "lidar": args.lidar}) as session:
@@ -171,7 +159,7 @@ def cmd_train_rln(args) -> int:
     try:
         dirs = [Path(d) for d in args.data] if args.data else generate(
             work, args.scenes, args.frames, args.seed, args.backgrounds, signs_per_frame=args.signs_per_frame)
-        with Session.open(_store_given(args), survey_id=args.survey, flow="signs-train-rln",
+        with Session.open(requested_store(args, args.signs_store), survey_id=args.survey, flow="signs-train-rln",
                           args={"scenes": args.scenes, "frames": args.frames, "seed": args.seed}) as session:
             samples = [rln_samples(session, d, Path(d) / "label_2" if args.gt_boxes else None,
                                    copies=0 if k < test_groups else args.augment, seed=args.seed + k)
@@ -307,7 +295,7 @@ def cmd_signs(args) -> int:
     argv = list(args.signs_args)
     name = argv[0] if argv and argv[0] in parsers else "run"
     sub = parsers[name].parse_args(argv[1:] if name != "run" else argv)
-    sub.store = args.store
+    sub.store, sub.store_given = args.store, args.store_given
     if not hasattr(sub, "signs_store"):
         sub.signs_store = None
     if name == "run" and not sub.data_dir.is_dir():
