@@ -16,6 +16,7 @@ BENCHES = {
     "potholes": "flows.bench_potholes",
     "signs": "flows.bench_signs",
     "compare": "flows.bench_compare",
+    "survey": "flows.bench_survey",
 }
 
 
