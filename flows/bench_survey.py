@@ -131,7 +131,7 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
     return row
 
 
-def run_real(name: str, source: Path, work: Path, overrides: list[str], **params) -> dict:
+def run_real(name: str, source: Path, work: Path, overrides: list[str], compare=None, **params) -> dict:
     """Ingest -> SfM -> dense (no truth) on a real sample: registered frames, dense points."""
     from flows.survey import SurveyOptions, _apply_overrides, run_survey
     from storage.runner import Session
@@ -146,10 +146,33 @@ def run_real(name: str, source: Path, work: Path, overrides: list[str], **params
         row.update(registered_pct=100 * results["sfm"].metrics["registered_fraction"],
                    keyframes=results["sfm"].metrics["keyframes"], n_models=results["sfm"].metrics["n_models"],
                    dense_points=results["dense"].metrics["dense_points"])
+        if compare is not None:
+            row.update(compare(results, source))
     except Exception as exc:  # a benchmark reports a failing input and goes on
         row["error"] = str(exc).splitlines()[0][:120]
     row["total_s"] = time.perf_counter() - t0
     return row
+
+
+def fox_pose_figures(results: dict, folder: Path) -> dict:
+    """Our camera centres vs the COLMAP-derived ones in instant-ngp's transforms.json (after a similarity)."""
+    meta = json.loads((folder.parent / "transforms.json").read_text())
+    theirs = {Path(f["file_path"]).name: np.array(f["transform_matrix"])[:3, 3] for f in meta["frames"]}
+    files = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".png"))
+    frame_of = {f["keyframe"]: f["frame_index"] for f in read_rows(results["ingest"].outputs["frames"].path)}
+    ours, ref = [], []
+    for c in read_rows(results["sfm"].outputs["cameras"].path):
+        name = files[frame_of[c["keyframe"]]]
+        if c["model"] == 0 and name in theirs:
+            ours.append([c["cx"], c["cy"], c["cz"]])
+            ref.append(theirs[name])
+    if len(ours) < 3:
+        return {"fox_matched_cameras": len(ours)}
+    ours, ref = np.array(ours), np.array(ref)
+    s, R, t = umeyama(ours, ref)
+    err = np.linalg.norm(s * ours @ R.T + t - ref, axis=1)
+    extent = float(np.linalg.norm(ref - ref.mean(0), axis=1).mean())
+    return {"fox_matched_cameras": len(ours), "fox_centre_rms_pct_of_radius": 100 * float(np.sqrt((err ** 2).mean())) / extent}
 
 
 def _print_table(rows: list[dict]) -> None:
@@ -185,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
                              **{"ingest.target_motion": 0.0, "dense.mode": "road"}))
         rows.append(run_real("walk_video_20s", DATA / "pothole_videos" / "damaged_road_walk_prabhakarsharma.mp4",
                              work, args.param, **{"ingest.max_keyframes": 60}))
-        rows.append(run_real("fox", DATA / "sfm_fox_instantngp" / "images", work, args.param,
+        rows.append(run_real("fox", DATA / "sfm_fox_instantngp" / "images", work, args.param, fox_pose_figures,
                              **{"ingest.target_motion": 0.0, "dense.mode": "fronto"}))
         _print_table(rows[-3:])
     print(f"\nwork folder: {work}")
