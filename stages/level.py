@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.msac import fit_plane
-from stages.road_grid import apply, write_transform
+from stages.road_grid import write_transform
+from stages.transform import apply
 from storage.pointcloud import read_cloud
 from storage.stage import Stage, StageError, StageIO, stage_main
 

@@ -18,8 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.msac import PlaneFit, fit_plane
-from stages.road_grid import apply, invert, read_transform
+from stages.road_grid import read_transform
 from stages.tiles import owner_index
+from stages.transform import apply, invert
 from storage.pointcloud import read_cloud
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, write_table

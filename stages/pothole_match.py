@@ -16,6 +16,7 @@ from itertools import combinations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from stages.transform import apply
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, write_table
 
@@ -40,10 +41,6 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = cd - R @ cs
     return T
-
-
-def apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    return pts @ T[:3, :3].T + T[:3, 3]
 
 
 def _inliers(T: np.ndarray, cur: np.ndarray, prev: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:

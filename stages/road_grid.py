@@ -30,17 +30,6 @@ def read_transform(path: Path) -> np.ndarray:
     return matrix
 
 
-def apply(matrix: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-    return xyz @ matrix[:3, :3].T + matrix[:3, 3]
-
-
-def invert(matrix: np.ndarray) -> np.ndarray:
-    inv = np.eye(4)
-    inv[:3, :3] = matrix[:3, :3].T
-    inv[:3, 3] = -matrix[:3, :3].T @ matrix[:3, 3]
-    return inv
-
-
 @dataclass(frozen=True)
 class Grid:
     """Square cells of `cell` metres covering [x0, x0 + nx*cell) x [y0, y0 + ny*cell); arrays are (ny, nx)."""

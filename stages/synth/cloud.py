@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from stages.synth.road import RoadScene, SceneObject
+from stages.transform import apply
 from storage.pointcloud import Cloud
 
 LABELS = {0: "road", 1: "curb", 2: "verge", 3: "pothole", 4: "dip", 5: "patch", 6: "water", 7: "car",
@@ -461,12 +462,6 @@ def cloud_from_world(params: CloudParams) -> np.ndarray:
                               z_up=params.frame == "local")
     U = np.diag([unit, unit, unit, 1.0])
     return U @ T
-
-
-def apply(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-    """T (4x4, affine) applied to (N, 3) points; column-wise, which beats a BLAS call on thin arrays."""
-    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    return np.column_stack([T[i, 0] * x + T[i, 1] * y + T[i, 2] * z + T[i, 3] for i in range(3)])
 
 
 def sample_cloud(scene: RoadScene, params: CloudParams | None = None) -> Cloud:
