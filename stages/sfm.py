@@ -9,6 +9,8 @@ largest.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import shutil
 import sys
 import tempfile
@@ -31,6 +33,13 @@ class SfmParams:
     overlap: int = 8  # sequential neighbours matched per image
     vocab_tree_path: str = ""  # a COLMAP vocabulary tree file enables loop closure
     use_known_intrinsics: bool = True
+    # auto: GNSS + mounting pitch initial poses refined by bundle adjustment when the drive has both (survey
+    # vehicles do), else COLMAP's incremental mapper. On road drives the mapper falls into the planar
+    # two-fold ambiguity (a 'diving' camera) on part of the drive; GNSS-initialised BA does not.
+    pose_init: str = "auto"  # auto | gnss | mapper
+    camera_pitch_deg: float | None = None  # mounting pitch (negative looks down); None: from drive.json
+    gnss_window: int = 6  # keyframes each side for the local line fit that smooths GNSS positions and heading
+    ba_rounds: int = 4
     min_model_size: int = 3
     init_min_tri_angle: float = 4.0  # degrees; COLMAP's 16 rejects most forward-driving pairs
     init_min_inliers: int = 30
@@ -82,6 +91,90 @@ def _write_gnss_priors(db: Path, rows: list[dict], sigma_m: float) -> int:
     finally:
         database.close()
     return n
+
+
+@contextlib.contextmanager
+def _silenced_stderr():
+    """pycolmap.triangulate_points logs at INFO whatever minloglevel says: drop its stderr (fd 2) meanwhile."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def _mount_pitch(meta: dict, params: SfmParams) -> float | None:
+    if params.camera_pitch_deg is not None:
+        return float(params.camera_pitch_deg)
+    pitch = (meta.get("drive") or {}).get("camera_pitch_deg")
+    return None if pitch is None else float(pitch)
+
+
+def initial_poses(rows: list[dict], pitch_deg: float, window: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Image name -> (R_cw, t_cw) from GNSS (east, north, up) and the mounting pitch, no roll.
+
+    Positions and heading come from a local straight-line fit over +-window keyframes, so metre-level
+    GNSS noise does not turn into heading errors of tens of degrees between close keyframes.
+    """
+    located = [r for r in rows if r.get("east_m") is not None]
+    P = np.array([[r["east_m"], r["north_m"], r.get("up_m") or 0.0] for r in located])
+    pitch = np.radians(pitch_deg)
+    out = {}
+    for i, r in enumerate(located):
+        lo, hi = max(i - window, 0), min(i + window + 1, len(P))
+        k = np.arange(lo, hi) - i
+        (pos, vel), *_ = np.linalg.lstsq(np.column_stack([np.ones(len(k)), k]), P[lo:hi], rcond=None)
+        heading = np.arctan2(vel[1], vel[0])
+        f = np.array([np.cos(heading), np.sin(heading), 0.0])
+        up = np.array([0.0, 0.0, 1.0])
+        z = np.cos(pitch) * f + np.sin(pitch) * up
+        y = np.sin(pitch) * f - np.cos(pitch) * up
+        R_cw = np.vstack([np.cross(y, z), y, z])
+        out[r["image"]] = (R_cw, -R_cw @ pos)
+    return out
+
+
+def gnss_initialised_model(db: Path, image_root: Path, rows: list[dict], pitch_deg: float, work: Path,
+                           params: SfmParams):
+    """Triangulate the matches from GNSS/mount initial poses, then alternate robust BA, pruning, re-triangulation."""
+    import pycolmap
+    from scipy.spatial.transform import Rotation
+
+    poses = initial_poses(rows, pitch_deg, params.gnss_window)
+    rec = pycolmap.Reconstruction()
+    database = pycolmap.Database.open(str(db))
+    try:
+        for cam in database.read_all_cameras():
+            rec.add_camera_with_trivial_rig(cam)
+        for image in database.read_all_images():
+            if image.name in poses:
+                R, t = poses[image.name]
+                rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(
+                    pycolmap.Rotation3d(Rotation.from_matrix(R).as_quat()), t))
+    finally:
+        database.close()
+    work.mkdir(parents=True, exist_ok=True)
+    with _silenced_stderr():
+        rec = pycolmap.triangulate_points(rec, db, image_root, work)
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = ba.refine_extra_params = ba.refine_sensor_from_rig = False
+    ba.print_summary = False
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    for round_ in range(params.ba_rounds):
+        rec.update_point_3d_errors()
+        limit = 8.0 if round_ == 0 else 4.0
+        for pid in [pid for pid, p in rec.points3D.items() if not 0 <= p.error <= limit or p.track.length() < 2]:
+            rec.delete_point3D(pid)
+        with _silenced_stderr():
+            pycolmap.bundle_adjustment(rec, ba)
+            if round_ < params.ba_rounds - 1:
+                rec = pycolmap.triangulate_points(rec, db, image_root, work)
+    rec.extract_colors_for_all_images(str(image_root))
+    return rec
 
 
 def known_intrinsics(meta: dict) -> dict | None:
@@ -169,9 +262,21 @@ def sfm(io: StageIO, params: SfmParams) -> None:
             if sys.stderr.isatty():
                 print(f"\rsfm: registering {done[0]}/{len(names)}", end="", file=sys.stderr, flush=True)
 
-        models = pycolmap.incremental_mapping(db, image_root, work / "sparse", options=options,
-                                              next_image_callback=progress)
-        if sys.stderr.isatty():
+        pitch = _mount_pitch(meta, params)
+        pose_init = params.pose_init
+        if pose_init == "auto":
+            pose_init = "gnss" if intr and pitch is not None and sum(r.get("east_m") is not None for r in rows) >= 3 \
+                else "mapper"
+        if pose_init == "gnss":
+            if pitch is None or not intr:
+                raise StageError("sfm: pose_init=gnss needs known intrinsics and camera_pitch_deg (drive.json or params)")
+            models = {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params)}
+        elif pose_init == "mapper":
+            models = pycolmap.incremental_mapping(db, image_root, work / "sparse", options=options,
+                                                  next_image_callback=progress)
+        else:
+            raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss or mapper")
+        if sys.stderr.isatty() and pose_init == "mapper":
             print(file=sys.stderr)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -182,7 +287,7 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     keyframe_of = {r["image"]: r["keyframe"] for r in rows}
     cam_rows = [row for i, model in enumerate(ordered) for row in _camera_rows(i, model, keyframe_of)]
     registered = [m.num_reg_images() for m in ordered]
-    out_meta = {"n_models": len(ordered), "registered_per_model": registered, "keyframes": len(names),
+    out_meta = {"n_models": len(ordered), "pose_init": pose_init, "registered_per_model": registered, "keyframes": len(names),
                 "intrinsics": "known" if intr else "estimated",
                 "mean_reprojection_error_px": float(ordered[0].compute_mean_reprojection_error()),
                 "width": meta.get("width"), "height": meta.get("height"), "frames": str(frames_path)}
@@ -193,6 +298,7 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     io.metric("registered", registered[0])
     io.metric("registered_fraction", registered[0] / len(names))
     io.metric("n_models", len(ordered))
+    io.metric("pose_init", pose_init)
     io.metric("sparse_points", len(sparse))
     io.metric("mean_reprojection_error_px", out_meta["mean_reprojection_error_px"])
     if len(ordered) > 1:

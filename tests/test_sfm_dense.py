@@ -50,13 +50,12 @@ def test_drive_folder(drive):
 def test_sfm_registers_keyframes(reconstruction):
     io = reconstruction["sfm"]
     assert io.metrics["registered_fraction"] >= 0.95, io.metrics
-    assert io.metrics["n_models"] == 1 and io.metrics["sparse_points"] > 300
+    assert io.metrics["n_models"] == 1 and io.metrics["sparse_points"] > 150
+    assert io.metrics["pose_init"] == "gnss"  # the drive has GNSS (0.3 m noise) and the mounting pitch
     cams = read_rows(io.outputs["cameras"])
     assert all(c["camera_model"] == "PINHOLE" and abs(c["fx"] - 228.5) < 0.1 for c in cams)  # known intrinsics held
 
 
-@pytest.mark.xfail(strict=True, reason="known shortfall: pycolmap's trajectory on rendered drives is off by metres "
-                                       "(wrong relative poses on part of the drive); see the survey report")
 def test_sfm_follows_the_true_path(drive, reconstruction):
     io = reconstruction["sfm"]
     cams = [r for r in read_rows(io.outputs["cameras"]) if r["model"] == 0]
@@ -101,7 +100,6 @@ def test_dense_cloud_and_metric_frame(metric):
     assert len(heights) >= 3 and abs(np.median(heights) - 1.5) < 0.05, heights
 
 
-@pytest.mark.xfail(strict=True, reason="known shortfall: follows from the SfM trajectory error above")
 def test_metric_road_matches_truth(drive, reconstruction, metric):
     _, m = metric
     frames = read_rows(reconstruction["ingest"].outputs["frames"])

@@ -1,6 +1,6 @@
 """A complete synthetic survey drive folder, the format `roadhealth survey DRIVE_DIR` reads.
 
-    drive.json      survey_id, route_id, survey_date, camera_height_m, intrinsics, fps, file names
+    drive.json      survey_id, route_id, survey_date, camera_height_m, camera_pitch_deg, intrinsics, fps, files
     video.mp4       H.264 rendered video
     drive.mcap      the same frames as foxglove CompressedImage (JPEG) + LocationFix GNSS
     gnss.csv        t_s, lat, lon, alt of the camera (antenna at the camera), from a lat/lon origin
@@ -34,7 +34,7 @@ class DriveParams:
     origin_lon: float = 5.0
     origin_alt: float = 10.0
     gnss_rate_hz: float = 10.0
-    gnss_sigma_m: float = 0.0  # horizontal noise on the fixes
+    gnss_sigma_m: float = 0.3  # noise on the fixes (horizontal; 1.5x vertical), metres
     write_mcap: bool = True
     jpeg_quality: int = 92
     render: RenderParams = field(default_factory=RenderParams)
@@ -50,6 +50,7 @@ def gnss_fixes(poses: list[dict], p: DriveParams) -> list[GnssFix]:
         rng = np.random.default_rng(p.render.seed + 7)
         x = x + rng.normal(0, p.gnss_sigma_m, len(x))
         y = y + rng.normal(0, p.gnss_sigma_m, len(y))
+        z = z + rng.normal(0, 1.5 * p.gnss_sigma_m, len(z))
     lat, lon = local_to_gnss(x, y, p.origin_lat, p.origin_lon)
     return [GnssFix(float(a), float(b), float(c), float(d + p.origin_alt)) for a, b, c, d in zip(ts, lat, lon, z)]
 
@@ -87,7 +88,8 @@ def write_drive(scene, out_dir: str | Path, p: DriveParams | None = None) -> dic
         timings["mcap_s"] = time.perf_counter() - t1
     write_table(out / "truth_potholes.parquet", scene.truth_table())
     drive = {"survey_id": p.survey_id, "route_id": p.route_id, "survey_date": p.survey_date,
-             "camera_height_m": p.render.camera_height_m, "intrinsics": intrinsics(p.render),
+             "camera_height_m": p.render.camera_height_m, "camera_pitch_deg": p.render.pitch_deg,
+             "intrinsics": intrinsics(p.render),
              "fps": p.render.fps, "source": "video.mp4", "mcap": "drive.mcap" if p.write_mcap else None,
              "gnss": "gnss.csv", "gnss_origin": {"lat": p.origin_lat, "lon": p.origin_lon, "alt": p.origin_alt},
              "truth": {"poses": "poses.parquet", "potholes": "truth_potholes.parquet"},
