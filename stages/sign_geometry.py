@@ -13,6 +13,64 @@ from storage.kitti import StereoCalib
 
 BOX_KEYS = ("x", "y", "z", "w", "h", "t", "yaw")
 STEPS = ("init", "rln", "refined")
+# Width / height of the sign shapes with a fixed aspect (rectangles vary): an upright sign turned by
+# yaw foreshortens only its width, so its outline's aspect tells how far it is turned.
+SHAPE_ASPECT = {"circle": 1.0, "octagon": 1.0, "diamond": 1.0, "triangle": 2 / np.sqrt(3)}
+
+
+def shape_outline(shape: str, n_circle: int = 256) -> np.ndarray:
+    """Boundary of a sign shape in normalised plate coordinates (k, 2), a right and b up in [-1, 1]."""
+    if shape == "rectangle":
+        return np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
+    if shape == "diamond":
+        return np.array([[0, -1], [1, 0], [0, 1], [-1, 0]], float)
+    if shape == "triangle":
+        return np.array([[-1, -1], [1, -1], [0, 1]], float)
+    if shape == "octagon":
+        k = np.sqrt(2) - 1
+        return np.array([[-k, -1], [k, -1], [1, -k], [1, k], [k, 1], [-k, 1], [-1, k], [-1, -k]], float)
+    ang = np.linspace(0, 2 * np.pi, n_circle, endpoint=False)
+    return np.stack([np.cos(ang), np.sin(ang)], -1)
+
+
+def polygon_shape(poly: np.ndarray, box) -> str:
+    """The sign shape a mask's convex outline polygon (k, 2) suggests: "triangle" (3 vertices), "diamond"
+    (4 near the middles of its box's sides), "rectangle" (4 near the corners), "circle" (5 or more:
+    circles and octagons share the aspect), "" when unclear."""
+    poly = np.asarray(poly, dtype=np.float64).reshape(-1, 2)
+    u1, v1, u2, v2 = box
+    if len(poly) == 3:
+        return "triangle"
+    if len(poly) >= 5:
+        return "circle"
+    if len(poly) != 4 or u2 - u1 <= 0 or v2 - v1 <= 0:
+        return ""
+    a = (poly[:, 0] - (u1 + u2) / 2) / (u2 - u1) * 2  # box-normalised, corners at (+-1, +-1)
+    b = (poly[:, 1] - (v1 + v2) / 2) / (v2 - v1) * 2
+    corner = np.mean(np.minimum(np.abs(np.abs(a) - 1), 1) + np.minimum(np.abs(np.abs(b) - 1), 1))
+    return "rectangle" if corner < 0.5 else "diamond" if corner > 0.8 else ""
+
+
+def sign_shape(cls: str, poly: np.ndarray | None, box) -> str:
+    """A sign's shape from the detector's class where it names one, checked against the mask outline
+    (a class whose aspect family the outline contradicts gives ""); from the outline alone otherwise."""
+    seen = polygon_shape(poly, box) if poly is not None and len(poly) else ""
+    if cls not in SHAPE_ASPECT and cls != "rectangle":
+        return seen
+    if seen and (seen in SHAPE_ASPECT) != (cls in SHAPE_ASPECT):
+        return ""
+    return cls
+
+
+def outline_aspect(P: np.ndarray, centre: np.ndarray, yaw, shape: str, height: float) -> np.ndarray:
+    """Width / height of the 2D extent of an upright sign outline of the given shape and height centred
+    at `centre`, for each yaw (perspective and the sign's bearing included)."""
+    ax, ay, _ = box_axes(np.atleast_1d(yaw))
+    o = shape_outline(shape, 64)
+    pts = (centre + o[:, None, :1] * ax[None] * SHAPE_ASPECT[shape] * height / 2
+           - o[:, None, 1:] * ay[None] * height / 2)  # (k, n_yaw, 3); plate up is -y
+    uv = project(P, pts)
+    return np.ptp(uv[..., 0], axis=0) / np.maximum(np.ptp(uv[..., 1], axis=0), 1e-9)
 
 
 def box_axes(yaw) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

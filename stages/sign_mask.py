@@ -175,6 +175,12 @@ def load_masks(path: Path) -> tuple[dict[str, np.ndarray], list[tuple[np.ndarray
     return table, masks
 
 
+def load_polygons(path: Path) -> list[np.ndarray]:
+    """The outline polygon (k, 2), image pixels, of each detection from a sign_mask artifact."""
+    with np.load(path) as z:
+        return [z[f"poly_{i}"] for i in range(len(z["frame"]))]
+
+
 STAGE = Stage(name="sign_mask", fn=sign_mask, params=SignMaskParams, inputs=("stereo", "detections"),
               outputs=("masks",))
 

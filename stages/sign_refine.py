@@ -9,6 +9,15 @@ angle between the normal and the camera's optical axis (the report's eq. 5, thet
 and the normal's direction set the box's yaw; the box is then centred on the plane where the ray
 through the previous step's 2D box centre meets it, and shrunk to the sign's extent: sized and
 slid within the plane until its reprojection spans that 2D box.
+
+Stereo yaw also has a shape cue: disparity changes little across a far sign, so the plane's turn is
+weak beyond ~15 m, but circles, octagons, diamonds and equilateral triangles have a known aspect and
+an upright sign turned by yaw foreshortens only its width (|yaw| about arccos(aspect seen / aspect
+true), relative to the sign's bearing). The shape comes from the detector's class checked against the
+mask's outline polygon (or from the outline alone). The two cues are combined on a grid of yaws by
+their uncertainties: the outline's aspect (from the mask's edge precision) gives two mirror-image
+solutions, and the stereo plane (its slope's least-squares error) picks the side, and carries the
+estimate alone for rectangles and near-frontal signs, where the aspect says little.
 """
 
 from __future__ import annotations
@@ -17,8 +26,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.sign_geometry import STEPS, backproject, box_columns, boxes_of, project, reproject_box
-from stages.sign_mask import load_masks
+from stages.sign_geometry import (
+    SHAPE_ASPECT,
+    STEPS,
+    backproject,
+    box_columns,
+    boxes_of,
+    outline_aspect,
+    project,
+    reproject_box,
+    sign_shape,
+)
+from stages.sign_mask import load_masks, load_polygons
 from stages.sign_project import mask_depths
 from stages.stereo_depth import load_depth
 from storage.kitti import KittiStereo, StereoCalib
@@ -34,6 +53,12 @@ class SignRefineParams:
     stereo_inlier_px: float = 0.5  # stereo plane inlier threshold in disparity
     min_points: int = 8
     max_abs_yaw_deg: float = 50.0  # planes turned further than this from the camera are not trusted
+    upright_stereo: bool = True  # stereo yaw from an upright plane (disparity linear in u), not the free plane
+    shape_yaw: bool = True  # stereo: combine the plane's yaw with the outline's aspect (known shapes)
+    mask_edge_px: float = 0.3  # precision of each edge of the mask's tight box (aspect uncertainty)
+    aspect_rel_floor: float = 0.005  # ... plus this fraction of the aspect (mask and shape biases)
+    stereo_slope_px: float = 0.2  # error of the disparity difference across a sign (correlated errors)
+    stereo_yaw_floor_deg: float = 2.0
     seed: int = 0
 
 
@@ -81,34 +106,114 @@ def uvd_plane_to_3d(calib: StereoCalib, centroid: np.ndarray, normal: np.ndarray
     return point, n3 * (1 if n3[2] >= 0 else -1)
 
 
+def upright_uvd_fit(calib: StereoCalib, points: np.ndarray, threshold: float, iters: int, rng: np.random.Generator,
+                    slope_px: float = 0.0) -> tuple[np.ndarray, float, float, np.ndarray] | None:
+    """An upright plane through stereo (u, v, disparity) points: (point in the reference frame, yaw, the
+    yaw's standard error, inlier mask), or None.
+
+    An upright plane's disparity is linear in u alone (n_x X + n_z Z = k gives d = a u + c), so the fit
+    is a robust line d(u): RANSAC over pairs, then least squares on the inliers, whose slope error
+    gives the yaw's. A free 3D plane also fits the disparity's noise along v, which tilts it. Disparity
+    errors are correlated over the matching block, so the slope's error is at least `slope_px` (the
+    error of the disparity difference across the sign) over the sign's width in pixels.
+    """
+    u, v, d = points[:, 0], points[:, 1], points[:, 2]
+    if len(points) < 3 or np.ptp(u) < 2:
+        return None
+    best = None
+    for _ in range(iters):
+        i, j = rng.choice(len(points), 2, replace=False)
+        if abs(u[j] - u[i]) < 1:
+            continue
+        a = (d[j] - d[i]) / (u[j] - u[i])
+        inl = np.abs(d - d[i] - a * (u - u[i])) <= threshold
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    if best is None or best.sum() < 3 or np.ptp(u[best]) < 2:
+        return None
+    uc, vc = u[best].mean(), v[best].mean()
+    A = np.column_stack([u[best] - uc, np.ones(int(best.sum()))])
+    (a, dc), *_ = np.linalg.lstsq(A, d[best], rcond=None)
+    res = d[best] - A @ np.array([a, dc])
+    sigma_a = float(np.hypot(np.sqrt((res @ res) / max(len(res) - 2, 1) / max(((u[best] - uc) ** 2).sum(), 1e-9)),
+                             slope_px / np.ptp(u[best])))
+    yaws = []
+    for slope in (a, a - sigma_a, a + sigma_a):
+        n = np.array([-slope, 0.0, 1.0])
+        point, n3 = uvd_plane_to_3d(calib, np.array([uc, vc, dc]), n / np.linalg.norm(n))
+        yaws.append(float(np.arctan2(n3[0], n3[2])))
+    return point, yaws[0], abs(yaws[2] - yaws[1]) / 2, best
+
+
+def combine_yaw(calib: StereoCalib, box2d, centre: np.ndarray, shape: str, yaw_plane: float, sigma_plane: float,
+                p: SignRefineParams) -> tuple[float, float]:
+    """The yaw that best agrees with the outline's aspect (the tight 2D box `box2d`, a sign of `shape`
+    at `centre`) and the plane's yaw, each weighted by its uncertainty, and the aspect-only |yaw|
+    relative to the frontal pose (radians; nan where the aspect is uninformative)."""
+    u1, v1, u2, v2 = box2d
+    W, H = u2 - u1, v2 - v1
+    seen = W / H
+    sigma = seen * (np.hypot(p.mask_edge_px * np.sqrt(2) / W, p.mask_edge_px * np.sqrt(2) / H) + p.aspect_rel_floor)
+    grid = np.radians(np.arange(-75.0, 75.01, 0.25))
+    model = outline_aspect(calib.P2, centre, grid, shape, H * centre[2] / calib.fy)
+    cost = ((model - seen) / sigma) ** 2 + ((grid - yaw_plane) / sigma_plane) ** 2
+    best = float(grid[np.argmin(cost)])
+    frontal = grid[np.argmax(model)]
+    below = model <= seen
+    shape_only = float(np.min(np.abs(grid[below] - frontal))) if below.any() else float("nan")
+    return best, shape_only
+
+
 def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: float, p: SignRefineParams,
-               rng: np.random.Generator, uvd: bool, thickness: float) -> tuple[np.ndarray, dict] | None:
+               rng: np.random.Generator, uvd: bool, thickness: float, shape: str = "",
+               tight2d=None) -> tuple[np.ndarray, dict] | None:
     """The box rotated to the sign's plane, centred on it and sized so it spans `extent2d` (the previous
     step's 2D box), and fit figures; None if the fit is unusable.
 
-    `points` are 3D (LiDAR) or (u, v, disparity) rows (stereo, `uvd`).
+    `points` are 3D (LiDAR) or (u, v, disparity) rows (stereo, `uvd`). With a `shape` of known aspect
+    and the mask's `tight2d` box, the stereo plane's yaw is combined with the outline's aspect.
     """
     if len(points) < p.min_points:
         return None
     fit = fit_plane(points, threshold, p.ransac_iters, rng)
-    if fit is None:
-        return None
-    centroid, normal, inl = fit
-    if uvd:
-        if abs(normal[2]) < 1e-6:
+    info: dict = {}
+    if uvd and p.upright_stereo:
+        up = upright_uvd_fit(calib, points, threshold, p.ransac_iters, rng, p.stereo_slope_px)
+        if up is None:
             return None
-        centroid, normal = uvd_plane_to_3d(calib, centroid, normal)
-    yaw = float(np.arctan2(normal[0], normal[2]))
-    if abs(np.degrees(yaw)) > p.max_abs_yaw_deg or abs(normal[1]) > 0.5:
+        point, yaw, sigma, inl = up
+        info = {"plane_yaw_deg": float(np.degrees(yaw)), "plane_yaw_sigma_deg": float(np.degrees(sigma))}
+        centroid, normal = uvd_plane_to_3d(calib, *fit[:2]) if fit is not None and abs(fit[1][2]) > 1e-6 \
+            else (point, np.array([np.sin(yaw), 0.0, np.cos(yaw)]))
+    else:
+        if fit is None:
+            return None
+        centroid, normal, inl = fit
+        if uvd:
+            if abs(normal[2]) < 1e-6:
+                return None
+            centroid, normal = uvd_plane_to_3d(calib, centroid, normal)
+        yaw = float(np.arctan2(normal[0], normal[2]))
+        if abs(normal[1]) > 0.5:
+            return None
+    if abs(np.degrees(yaw)) > p.max_abs_yaw_deg and not (uvd and shape in SHAPE_ASPECT):
         return None
-    vertical = np.array([normal[0], 0.0, normal[2]]) / np.hypot(normal[0], normal[2])  # signs stand upright
+    vertical = np.array([np.sin(yaw), 0.0, np.cos(yaw)])  # signs stand upright
+    if uvd and p.shape_yaw and shape in SHAPE_ASPECT and tight2d is not None:
+        sigma = max(info.get("plane_yaw_sigma_deg", 0.0), p.stereo_yaw_floor_deg)
+        tc = ray_plane(calib, np.array([(tight2d[0] + tight2d[2]) / 2]), np.array([(tight2d[1] + tight2d[3]) / 2]),
+                       centroid, vertical)[0]
+        yaw, shape_only = combine_yaw(calib, tight2d, tc, shape, yaw, np.radians(sigma), p)
+        info["shape_abs_yaw_deg"] = float(np.degrees(shape_only))
+        vertical = np.array([np.sin(yaw), 0.0, np.cos(yaw)])
     u1, v1, u2, v2 = extent2d
     uc, vc = (u1 + u2) / 2, (v1 + v2) / 2
     pts = ray_plane(calib, np.array([uc, u1, u2, uc, uc]), np.array([vc, vc, vc, v1, v2]), centroid, vertical)
     w, h = float(np.linalg.norm(pts[2] - pts[1])), float(np.linalg.norm(pts[4] - pts[3]))
     box = fit_extent(calib, np.array([*pts[0], w, h, thickness, yaw]), extent2d, centroid, vertical)
     theta = float(np.degrees(np.arccos(min(1.0, abs(normal[2])))))
-    return box, {"plane_angle_deg": theta, "n_points": int(len(points)), "n_inliers": int(inl.sum())}
+    return box, {"plane_angle_deg": theta, "n_points": int(len(points)), "n_inliers": int(inl.sum()),
+                 "shape": shape, **info}
 
 
 def fit_extent(calib: StereoCalib, box: np.ndarray, target, centroid: np.ndarray, normal: np.ndarray,
@@ -156,6 +261,7 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
     prev = [s for s in STEPS[:-1] if rows and f"{s}_x" in rows[0]][-1:] or ["init"]
     boxes_in = boxes_of(rows, f"{prev[0]}_") if rows else np.zeros((0, 7))
     masks = load_masks(io.input("masks"))[1] if params.source == "stereo" else None
+    polys = load_polygons(io.input("masks")) if params.source == "stereo" else None
     rng = np.random.default_rng(params.seed)
     kept, out = 0, []
     cache: dict = {}
@@ -176,17 +282,20 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
             pts = lidar_points(calib, ds.velodyne(frame), box2d)
             threshold = params.lidar_inlier_m
         extent2d = [r[f"{prev[0]}_{k}"] for k in ("ru1", "rv1", "ru2", "rv2")]
+        shape = sign_shape(r["cls"], polys[r["det_index"]], box2d) if polys is not None else ""
         refined = refine_box(calib, extent2d, pts, threshold, params, rng, uvd=params.source == "stereo",
-                             thickness=box[5])
+                             thickness=box[5], shape=shape, tight2d=box2d)
         xyz = backproject(calib, pts[:, 0], pts[:, 1], calib.fx * calib.baseline / pts[:, 2]) \
             if params.source == "stereo" else pts
         io.rec.points(f"/signs/{frame}/points/{r['sign_id']}", xyz)
         row = dict(r)
         if refined is None:
-            new_box, info = box, {"plane_angle_deg": float("nan"), "n_points": int(len(pts)), "n_inliers": 0}
+            new_box, info = box, {"plane_angle_deg": float("nan"), "n_points": int(len(pts)), "n_inliers": 0,
+                                  "shape": shape}
         else:
             (new_box, info), kept = refined, kept + 1
-        row.update({"refine_source": params.source, "refined_ok": refined is not None, **info})
+        row.update({"refine_source": params.source, "refined_ok": refined is not None, "plane_yaw_deg": float("nan"),
+                    "plane_yaw_sigma_deg": float("nan"), "shape_abs_yaw_deg": float("nan"), **info})
         row.update({k: float(v[0]) for k, v in box_columns("refined_", new_box[None], calib.P2).items()})
         row.update({k: float(v[0]) for k, v in box_columns("", new_box[None], calib.P2).items()})
         out.append(row)

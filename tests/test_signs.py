@@ -14,7 +14,15 @@ import torch
 from flows.signs import rln_samples
 from stages import rln, sign_eval, sign_refine, stereo_depth
 from stages.sign_detect import box_iou
-from stages.sign_geometry import box_columns, box_corners, boxes_of, project, reproject_box
+from stages.sign_geometry import (
+    box_columns,
+    box_corners,
+    boxes_of,
+    polygon_shape,
+    project,
+    reproject_box,
+    sign_shape,
+)
 from stages.stereo_depth import StereoDepthParams, disparity_to_depth, fill_holes, sgbm_disparity
 from stages.synth.signs import SignSceneParams, make_sign_scenes
 from storage.kitti import (
@@ -248,3 +256,36 @@ def test_learned_depth_net_trains_and_replaces_sgbm(scenes, tmp_path):
     with np.load(io.outputs["depth"]) as z:
         disp = z["disp_000000"]
     assert disp.shape == (188, 621) and np.isfinite(disp).all() and (disp > 0).all()
+
+
+@pytest.mark.parametrize("yaw_deg", [30.0, -30.0])
+def test_shape_yaw_from_a_rendered_circle_sign(yaw_deg):
+    """A circle sign turned 30 deg at 20 m: its mask's aspect gives |yaw| where disparity is weak, and a
+    loose stereo guess (right side, wrong size) only picks the side."""
+    from stages.sign_mask import SignMaskParams, clean_mask, grabcut_mask, outline
+    from stages.synth.signs import Patch, _background_patches, _Noise, render, stereo_calib
+
+    rng = np.random.default_rng(1)
+    calib = stereo_calib(SignSceneParams(width=320, height=160))
+    yaw = np.radians(yaw_deg)
+    centre = np.array([1.5, -1.2, 20.0])
+    plate = Patch(centre, np.array([np.cos(yaw), 0, -np.sin(yaw)]), np.array([0.0, -1.0, 0.0]), 0.4, 0.4, "circle",
+                  "sign", sign=0, colour=(245, 245, 245), border=(30, 30, 200), seed=3)
+    img, labels, _ = render(_background_patches(rng, 1.65)[:4] + [plate], calib.P2, 320, 160, 2, _Noise(rng))
+    ys, xs = np.nonzero(labels == 1)
+    truth = np.array([xs.min() - 3, ys.min() - 3, xs.max() + 3, ys.max() + 3], float)
+    mask, (x0, y0), s = grabcut_mask(img, truth, SignMaskParams())
+    fine = clean_mask(mask)
+    ys, xs = np.nonzero(fine)
+    tight = (x0 - 0.5 + xs.min() / s, y0 - 0.5 + ys.min() / s, x0 - 0.5 + (xs.max() + 1) / s,
+             y0 - 0.5 + (ys.max() + 1) / s)
+    poly = (outline(fine, 0.02) + 0.5) / s - 0.5 + np.array([x0, y0])
+    assert sign_shape("circle", poly, tight) == "circle" and polygon_shape(poly, tight) == "circle"
+    p = sign_refine.SignRefineParams()
+    guess = np.radians(np.sign(yaw_deg) * 10.0)  # stereo at 20 m: the side, not the size
+    got, shape_only = sign_refine.combine_yaw(calib, tight, centre, "circle", guess, np.radians(20.0), p)
+    assert abs(np.degrees(got) - yaw_deg) < 4.0
+    bearing = np.degrees(np.arctan2(centre[0], centre[2]))  # foreshortening is relative to the line of sight
+    assert abs(np.degrees(shape_only) - abs(yaw_deg - bearing)) < 4.0
+    rect, _ = sign_refine.combine_yaw(calib, tight, centre, "circle", guess, np.radians(0.5), p)
+    assert abs(np.degrees(rect) - np.degrees(guess)) < 1.0  # a confident plane fit outweighs the aspect

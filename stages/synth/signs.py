@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-from stages.sign_geometry import project
+from stages.sign_geometry import project, shape_outline
 from storage.kitti import KittiStereo, StereoCalib, write_calib, write_labels, write_velodyne
 from storage.stage import StageError
 from storage.tables import write_table
@@ -91,21 +91,6 @@ def inside_shape(shape: str, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if shape == "triangle":
         return (b >= -1) & (b <= 1 - 2 * np.abs(a))
     raise ValueError(f"unknown sign shape {shape!r}; known: {', '.join(SHAPES)}")
-
-
-def outline(shape: str, n_circle: int = 256) -> np.ndarray:
-    """Boundary of a shape in normalised plate coordinates (k, 2): its 2D box comes from these."""
-    if shape == "rectangle":
-        return np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
-    if shape == "diamond":
-        return np.array([[0, -1], [1, 0], [0, 1], [-1, 0]], float)
-    if shape == "triangle":
-        return np.array([[-1, -1], [1, -1], [0, 1]], float)
-    if shape == "octagon":
-        k = np.sqrt(2) - 1
-        return np.array([[-k, -1], [k, -1], [1, -k], [1, k], [k, 1], [-k, 1], [-1, k], [-1, -k]], float)
-    ang = np.linspace(0, 2 * np.pi, n_circle, endpoint=False)
-    return np.stack([np.cos(ang), np.sin(ang)], -1)
 
 
 def stereo_calib(p: SignSceneParams) -> StereoCalib:
@@ -289,7 +274,7 @@ def _sign_patches(rng: np.random.Generator, p: SignSceneParams, calib: StereoCal
     ax_u = np.array([np.cos(yaw), 0, -np.sin(yaw)])
     ax_v = np.array([0.0, -1.0, 0.0])  # plate "up" is -y in the camera frame
     centre = np.array([x, y, z])
-    pts = centre + outline(shape)[:, :1] * ax_u * w / 2 + outline(shape)[:, 1:] * ax_v * h / 2
+    pts = centre + shape_outline(shape)[:, :1] * ax_u * w / 2 + shape_outline(shape)[:, 1:] * ax_v * h / 2
     uv = np.concatenate([project(calib.P2, pts), project(calib.P3, pts)])
     if uv[:, 0].min() < 2 or uv[:, 0].max() > p.width - 3 or uv[:, 1].min() < 2 or uv[:, 1].max() > p.height - 3:
         return None
