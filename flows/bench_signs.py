@@ -117,9 +117,13 @@ def by_range(rows: list[dict]) -> list[str]:
         sel = [r for r in rows if r.get("gt_index", -1) >= 0 and lo <= r["gt_range_m"] < hi]
         if sel:
             ce = [100 * r["centre_err_refined"] / r["gt_range_m"] for r in sel]
+            rect = [r["yaw_err_refined"] for r in sel if r["cls"] == "rectangle"]
+            known = [r["yaw_err_refined"] for r in sel if r["cls"] != "rectangle"]
             lines.append(f"  {lo:>2}-{hi:<2} m: {len(sel):3d} signs  centre err {np.mean(ce):5.2f}% of range "
                          f"(median {np.median(ce):5.2f}%)  yaw init {np.mean([r['yaw_err_init'] for r in sel]):5.1f} "
-                         f"-> refined {np.mean([r['yaw_err_refined'] for r in sel]):5.1f} deg  reproj "
+                         f"-> refined {np.mean([r['yaw_err_refined'] for r in sel]):5.1f} deg "
+                         f"(known-aspect shapes {np.mean(known) if known else np.nan:4.1f}, rectangles "
+                         f"{np.mean(rect) if rect else np.nan:4.1f})  reproj "
                          f"{np.mean([r['reproj_error_init'] for r in sel]):5.2f}% -> "
                          f"{np.mean([r['reproj_error_rln'] for r in sel]):5.2f}%")
     return lines

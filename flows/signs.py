@@ -158,7 +158,8 @@ def cmd_train_rln(args) -> int:
     work = Path(tempfile.mkdtemp(prefix="rln-scenes-"))
     try:
         dirs = [Path(d) for d in args.data] if args.data else generate(
-            work, args.scenes, args.frames, args.seed, args.backgrounds, signs_per_frame=args.signs_per_frame)
+            work, args.scenes, args.frames, args.seed, args.backgrounds, signs_per_frame=args.signs_per_frame,
+            supersample=args.supersample)
         with Session.open(requested_store(args, args.signs_store), survey_id=args.survey, flow="signs-train-rln",
                           args={"scenes": args.scenes, "frames": args.frames, "seed": args.seed}) as session:
             samples = [rln_samples(session, d, Path(d) / "label_2" if args.gt_boxes else None,
@@ -263,6 +264,8 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--signs-per-frame", type=int, default=5)
     train.add_argument("--epochs", type=int, default=60)
     train.add_argument("--augment", type=int, default=6, help="perturbed copies of each training box")
+    train.add_argument("--supersample", type=int, default=1,
+                       help="generator anti-aliasing (rays per pixel side); the benchmark's scenes use 2")
     train.add_argument("--seed", type=int, default=100)
     train.add_argument("--backgrounds", default="", help="KITTI stereo folder as real backgrounds")
     train.add_argument("--gt-boxes", action="store_true", help="train on truth boxes instead of the built-in detector")

@@ -10,13 +10,17 @@ and the normal's direction set the box's yaw; the box is then centred on the pla
 through the previous step's 2D box centre meets it, and shrunk to the sign's extent: sized and
 slid within the plane until its reprojection spans that 2D box.
 
-Stereo yaw also has a shape cue: disparity changes little across a far sign, so the plane's turn is
-weak beyond ~15 m, but circles, octagons, diamonds and equilateral triangles have a known aspect and
-an upright sign turned by yaw foreshortens only its width (|yaw| about arccos(aspect seen / aspect
-true), relative to the sign's bearing). The shape comes from the detector's class checked against the
-mask's outline polygon (or from the outline alone). The two cues are combined on a grid of yaws by
-their uncertainties: the outline's aspect (from the mask's edge precision) gives two mirror-image
-solutions, and the stereo plane (its slope's least-squares error) picks the side, and carries the
+Stereo yaw comes from an upright plane instead (`upright_stereo`): signs stand upright, and an
+upright plane's disparity is linear in u alone, so a robust line d(u) gives the yaw without the
+vertical tilt a free plane picks up from disparity noise (the free PCA plane still gives the centre,
+and stays the whole method for LiDAR). Disparity changes little across a far sign, so this yaw is
+weak beyond ~15 m; the shape cue helps there: circles, octagons, diamonds and equilateral triangles
+have a known aspect, and an upright sign turned by yaw foreshortens only its width (|yaw| about
+arccos(aspect seen / aspect true), relative to the sign's bearing). The shape comes from the
+detector's class checked against the mask's outline polygon (or from the outline alone). The two
+cues are combined on a grid of yaws by their uncertainties: the mask's aspect (its edge precision)
+against the projected outline gives two mirror-image solutions, the stereo slope (least-squares
+error, floored by correlated disparity error across the sign) picks the side, and carries the
 estimate alone for rectangles and near-frontal signs, where the aspect says little.
 """
 
