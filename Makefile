@@ -6,7 +6,7 @@ STORE ?= $(or $(ROADHEALTH_STORE),store)
 SURVEY ?= demo
 RH := $(PY) -m flows.cli --store $(STORE)
 
-.PHONY: setup test lint demo bench clean-store potholes FORCE
+.PHONY: setup test lint demo bench clean-store potholes survey FORCE
 
 setup: $(VENV_STAMP)
 
@@ -40,10 +40,14 @@ clean-store:
 
 # --- per-stage file targets for one survey ------------------------------------------------------
 # make potholes INPUT=road.laz SURVEY=s1 STORE=store [PARAMS_clean="-p std_ratio=2.5" ...]
+# make survey DRIVE=drive_dir SURVEY=s1 STORE=store    (ingest -> sfm -> dense -> scale -> the pothole stages)
 # Each stage's .out file lists its output artifacts; Make reruns a stage when its inputs' .out files
 # or its PARAMS_<stage> change, and the runner itself skips any stage whose cache key is unchanged.
 MK := $(STORE)/make/$(SURVEY)
 INPUT ?=
+DRIVE ?=
+# the stage whose "cloud" output the pothole stages start from
+SOURCE_STAGE ?= pointcloud_import
 out_of = $$(awk -F'\t' '$$1=="$(2)"{print $$2}' $(MK)/$(1).out)
 
 define run_stage
@@ -58,8 +62,18 @@ $(MK)/params.%: FORCE
 $(MK)/pointcloud_import.out: $(INPUT) $(MK)/params.pointcloud_import | setup
 	@test -n "$(INPUT)" || (echo "usage: make potholes INPUT=cloud.laz SURVEY=id STORE=dir" >&2; exit 2)
 	$(call run_stage,pointcloud_import,--source $(INPUT))
-$(MK)/clean.out: $(MK)/pointcloud_import.out $(MK)/params.clean
-	$(call run_stage,clean,--cloud $(call out_of,pointcloud_import,cloud))
+$(MK)/ingest.out: $(DRIVE) $(MK)/params.ingest | setup
+	@test -n "$(DRIVE)" || (echo "usage: make survey DRIVE=drive_dir SURVEY=id STORE=dir" >&2; exit 2)
+	$(call run_stage,ingest,--drive $(DRIVE))
+$(MK)/sfm.out: $(MK)/ingest.out $(MK)/params.sfm
+	$(call run_stage,sfm,--frames $(call out_of,ingest,frames))
+$(MK)/dense.out: $(MK)/sfm.out $(MK)/params.dense
+	$(call run_stage,dense,--frames $(call out_of,ingest,frames) --cameras $(call out_of,sfm,cameras) --sparse $(call out_of,sfm,sparse))
+$(MK)/scale.out: $(MK)/dense.out $(MK)/params.scale
+	$(call run_stage,scale,--cloud $(call out_of,dense,cloud) --cameras $(call out_of,sfm,cameras) --frames $(call out_of,ingest,frames))
+
+$(MK)/clean.out: $(MK)/$(SOURCE_STAGE).out $(MK)/params.clean
+	$(call run_stage,clean,--cloud $(call out_of,$(SOURCE_STAGE),cloud))
 $(MK)/level.out: $(MK)/clean.out $(MK)/params.level
 	$(call run_stage,level,--cloud $(call out_of,clean,cloud))
 $(MK)/road_isolate.out: $(MK)/clean.out $(MK)/level.out $(MK)/params.road_isolate
@@ -76,5 +90,8 @@ $(MK)/heatmap.out: $(MK)/pothole_detect.out $(MK)/params.heatmap
 
 potholes: $(MK)/heatmap.out
 	@echo "potholes: $$(awk -F'\t' '$$1=="potholes"{print $$2}' $(MK)/pothole_detect.out)"
+
+survey:
+	$(MAKE) potholes SOURCE_STAGE=scale DRIVE=$(DRIVE) SURVEY=$(SURVEY) STORE=$(STORE)
 
 FORCE:

@@ -2,9 +2,9 @@
 the previous survey of its route. Rerunning is cheap (finished stages are cache hits) and one bad
 drive does not stop the others; the exit status says whether all of them went through.
 
-A drive folder has a `drive.json` (survey_id, route_id, survey_date, camera_height_m, ...) and
-either a camera source (video / frames / MCAP: the survey job) or `"cloud": "<file>"` naming a
-point cloud that was reconstructed elsewhere (the pothole job).
+A drive folder has a `drive.json` (survey_id, route_id, survey_date, camera_height_m, camera_pitch_deg,
+intrinsics, ...) and either a camera source (video / frames / MCAP: the survey job) or
+`"cloud": "<file>"` naming a point cloud that was reconstructed elsewhere (the pothole job).
 """
 
 from __future__ import annotations
