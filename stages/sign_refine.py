@@ -111,9 +111,9 @@ def uvd_plane_to_3d(calib: StereoCalib, centroid: np.ndarray, normal: np.ndarray
 
 
 def upright_uvd_fit(calib: StereoCalib, points: np.ndarray, threshold: float, iters: int, rng: np.random.Generator,
-                    slope_px: float = 0.0) -> tuple[np.ndarray, float, float, np.ndarray] | None:
+                    slope_px: float = 0.0) -> tuple[np.ndarray, float, float, np.ndarray, float, float] | None:
     """An upright plane through stereo (u, v, disparity) points: (point in the reference frame, yaw, the
-    yaw's standard error, inlier mask), or None.
+    yaw's standard error, inlier mask, disparity slope dd/du, its standard error), or None.
 
     An upright plane's disparity is linear in u alone (n_x X + n_z Z = k gives d = a u + c), so the fit
     is a robust line d(u): RANSAC over pairs, then least squares on the inliers, whose slope error
@@ -146,11 +146,18 @@ def upright_uvd_fit(calib: StereoCalib, points: np.ndarray, threshold: float, it
         n = np.array([-slope, 0.0, 1.0])
         point, n3 = uvd_plane_to_3d(calib, np.array([uc, vc, dc]), n / np.linalg.norm(n))
         yaws.append(float(np.arctan2(n3[0], n3[2])))
-    return point, yaws[0], abs(yaws[2] - yaws[1]) / 2, best
+    return point, yaws[0], abs(yaws[2] - yaws[1]) / 2, best, float(a), sigma_a
+
+
+def upright_slope(calib: StereoCalib, centre: np.ndarray, yaw) -> np.ndarray:
+    """Disparity slope dd/du of an upright plane through `centre` (reference frame) at each yaw."""
+    x, _, z = np.asarray(centre, dtype=np.float64) + calib.t2
+    yaw = np.asarray(yaw, dtype=np.float64)
+    return calib.baseline * np.sin(yaw) / (x * np.sin(yaw) + z * np.cos(yaw))
 
 
 def combine_yaw(calib: StereoCalib, box2d, centre: np.ndarray, shape: str, yaw_plane: float, sigma_plane: float,
-                p: SignRefineParams) -> tuple[float, float]:
+                p: SignRefineParams, slope: tuple[float, float] | None = None) -> tuple[float, float]:
     """The yaw that best agrees with the outline's aspect (the tight 2D box `box2d`, a sign of `shape`
     at `centre`) and the plane's yaw, each weighted by its uncertainty, and the aspect-only |yaw|
     relative to the frontal pose (radians; nan where the aspect is uninformative)."""
@@ -160,7 +167,11 @@ def combine_yaw(calib: StereoCalib, box2d, centre: np.ndarray, shape: str, yaw_p
     sigma = seen * (np.hypot(p.mask_edge_px * np.sqrt(2) / W, p.mask_edge_px * np.sqrt(2) / H) + p.aspect_rel_floor)
     grid = np.radians(np.arange(-75.0, 75.01, 0.25))
     model = outline_aspect(calib.P2, centre, grid, shape, H * centre[2] / calib.fy)
-    cost = ((model - seen) / sigma) ** 2 + ((grid - yaw_plane) / sigma_plane) ** 2
+    if slope is not None:  # the stereo term where its error is Gaussian: in disparity slope, not yaw
+        stereo = ((upright_slope(calib, centre, grid) - slope[0]) / slope[1]) ** 2
+    else:
+        stereo = ((grid - yaw_plane) / sigma_plane) ** 2
+    cost = ((model - seen) / sigma) ** 2 + stereo
     best = float(grid[np.argmin(cost)])
     frontal = grid[np.argmax(model)]
     below = model <= seen
@@ -185,7 +196,7 @@ def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: floa
         up = upright_uvd_fit(calib, points, threshold, p.ransac_iters, rng, p.stereo_slope_px)
         if up is None:
             return None
-        point, yaw, sigma, inl = up
+        point, yaw, sigma, inl, slope, sigma_slope = up
         info = {"plane_yaw_deg": float(np.degrees(yaw)), "plane_yaw_sigma_deg": float(np.degrees(sigma))}
         centroid, normal = uvd_plane_to_3d(calib, *fit[:2]) if fit is not None and abs(fit[1][2]) > 1e-6 \
             else (point, np.array([np.sin(yaw), 0.0, np.cos(yaw)]))
@@ -206,8 +217,9 @@ def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: floa
     if uvd and p.shape_yaw and shape in SHAPE_ASPECT and tight2d is not None:
         sigma = max(info.get("plane_yaw_sigma_deg", 0.0), p.stereo_yaw_floor_deg)
         tc = ray_plane(calib, np.array([(tight2d[0] + tight2d[2]) / 2]), np.array([(tight2d[1] + tight2d[3]) / 2]),
-                       centroid, vertical)[0]
-        yaw, shape_only = combine_yaw(calib, tight2d, tc, shape, yaw, np.radians(sigma), p)
+                       centroid, np.array([0.0, 0.0, 1.0]))[0]  # the sign's centre at the plane's depth
+        yaw, shape_only = combine_yaw(calib, tight2d, tc, shape, yaw, np.radians(sigma), p,
+                                      slope=(slope, sigma_slope) if p.upright_stereo else None)
         info["shape_abs_yaw_deg"] = float(np.degrees(shape_only))
         vertical = np.array([np.sin(yaw), 0.0, np.cos(yaw)])
     u1, v1, u2, v2 = extent2d
