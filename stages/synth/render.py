@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 SUN = np.array([0.35, -0.25, 0.90]) / np.linalg.norm([0.35, -0.25, 0.90])
@@ -93,13 +94,18 @@ class Renderer:
         verts, tris, _, owner = scene.mesh_parts(p.mesh_res_m)
         self.texture = _drive_texture(scene, p)
         self.on_ground = np.asarray(owner) < 0
+        # road coordinates of every vertex: a ground hit's (s, t) is the barycentric blend of its
+        # triangle's (the map is affine to ~1e-5 m over a mesh cell), no per-hit Newton solve
+        self.tris = np.asarray(tris, np.int64)
+        self.vert_st = np.column_stack(scene.to_road(verts[:, 0], verts[:, 1]))
         self.rc = o3d.t.geometry.RaycastingScene()
         self.rc.add_triangles(o3d.core.Tensor(np.asarray(verts, np.float32)),
                               o3d.core.Tensor(np.asarray(tris, np.uint32)))
         intr = intrinsics(p)
         u, v = np.meshgrid(np.arange(p.width) + 0.5, np.arange(p.height) + 0.5)
         self.rays_cam = np.stack([(u - intr["cx"]) / intr["fx"], (v - intr["cy"]) / intr["fy"],
-                                  np.ones_like(u)], -1).reshape(-1, 3)
+                                  np.ones_like(u)], -1).reshape(-1, 3).astype(np.float32)
+        self._rays = np.empty((len(self.rays_cam), 6), np.float32)
         rows = np.arange(p.height)[:, None] / max(p.height - 1, 1)
         sky = (SKY_HORIZON + (SKY_TOP - SKY_HORIZON) * (1 - rows)).astype(np.float32)
         self.sky = np.broadcast_to(sky[:, None, :], (p.height, p.width, 3)).reshape(-1, 3)
@@ -113,37 +119,47 @@ class Renderer:
         p = self.p
         R_wc = Rotation.from_quat([pose["qx"], pose["qy"], pose["qz"], pose["qw"]]).as_matrix().T
         C = np.array([pose["cx"], pose["cy"], pose["cz"]])
-        dirs = self.rays_cam @ R_wc.T
-        rays = np.concatenate([np.broadcast_to(C, dirs.shape), dirs], 1).astype(np.float32)
-        ans = self.rc.cast_rays(o3d.core.Tensor(rays))
+        rays = self._rays
+        rays[:, :3] = C
+        R = R_wc.astype(np.float32)  # broadcast products: a (N,3)x(3,3) BLAS call is slow under load
+        rc = self.rays_cam
+        rays[:, 3:] = rc[:, :1] * R[:, 0] + rc[:, 1:2] * R[:, 1] + R[:, 2]
+        ans = self.rc.cast_rays(o3d.core.Tensor.from_numpy(rays))
         t_hit = ans["t_hit"].numpy()
-        hit = np.isfinite(t_hit)
+        hit = np.flatnonzero(np.isfinite(t_hit))
         normals = ans["primitive_normals"].numpy()[hit]
-        prim = ans["primitive_ids"].numpy()[hit].astype(np.int64)
+        prim = ans["primitive_ids"].numpy()[hit]
         ground = self.on_ground[prim]
-        col = np.empty((len(prim), 3), np.float32)
-        col[ground] = self._ground_colour(C, dirs, t_hit, hit, ground)
-        if not ground.all():  # objects carry the scene's own surface texture (plain colours give no features)
-            col[~ground] = self.scene.albedo(C + dirs[hit][~ground] * t_hit[hit][~ground, None])
-        normals *= np.where(normals[:, 2:3] < 0, -1.0, 1.0)  # orientation-free: light the visible side
-        shade = 0.55 + 0.45 * np.clip(normals @ SUN, 0, 1)
+        obj = np.flatnonzero(~ground)
+        st = np.empty((len(hit), 2))
+        tv = self.tris[prim[ground]]
+        uv = ans["primitive_uvs"].numpy()[hit[ground]].astype(np.float64)
+        st[ground] = ((1 - uv[:, :1] - uv[:, 1:]) * self.vert_st[tv[:, 0]] + uv[:, :1] * self.vert_st[tv[:, 1]]
+                      + uv[:, 1:] * self.vert_st[tv[:, 2]])
+        col = np.empty((len(hit), 3), np.float32)
+        if len(obj):  # objects carry the scene's own surface texture (plain colours give no features)
+            xyz = C + rays[hit[obj], 3:] * t_hit[hit[obj], None].astype(np.float64)
+            st[obj] = np.column_stack(self.scene.to_road(xyz[:, 0], xyz[:, 1]))
+            col[obj] = self.scene.albedo(xyz)
+        col[ground] = self._ground_colour(st, hit, ground)
+        normals *= np.where(normals[:, 2:3] < 0, -1.0, 1.0).astype(np.float32)  # light the visible side
+        lit = normals[:, 0] * SUN[0] + normals[:, 1] * SUN[1] + normals[:, 2] * SUN[2]
+        shade = 0.55 + 0.45 * np.clip(lit, 0, 1)
         img = self.sky.copy()
         img[hit] = col * shade[:, None]
         if p.noise_sigma > 0:
             img += p.noise_sigma * self.rng.standard_normal(img.shape, dtype=np.float32)
         return np.clip(img, 0, 255).astype(np.uint8).reshape(p.height, p.width, 3)
 
-
-    def _ground_colour(self, C, dirs, t_hit, hit, ground) -> np.ndarray:
+    def _ground_colour(self, st_hit, hit, ground) -> np.ndarray:
         """Ground albedo filtered over each pixel's footprint, taken from neighbouring rays' hits."""
         p = self.p
-        xyz = C + dirs[hit] * t_hit[hit, None]
         st = np.zeros((p.height * p.width, 2))
-        st[hit] = np.column_stack(self.scene.to_road(xyz[:, 0], xyz[:, 1]))
+        st[hit] = st_hit
         st = st.reshape(p.height, p.width, 2)
         gx, gy = np.gradient(st, axis=1), np.gradient(st, axis=0)
-        sel = hit.reshape(p.height, p.width)
-        return self.texture.sample(st[sel][ground], gx[sel][ground], gy[sel][ground])
+        sel = hit[ground]
+        return self.texture.sample(st.reshape(-1, 2)[sel], gx.reshape(-1, 2)[sel], gy.reshape(-1, 2)[sel])
 
 
 def _drive_texture(scene, p: RenderParams) -> GroundTexture:
@@ -179,34 +195,49 @@ class GroundTexture:
             a = a[:h, :w]
             self.levels.append(0.25 * (a[0::2, 0::2] + a[1::2, 0::2] + a[0::2, 1::2] + a[1::2, 1::2]))
 
-    def _bilinear(self, level: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
-        out = np.empty((len(s), 3), np.float32)
-        for lv in np.unique(level):
-            m = level == lv
-            img = self.levels[lv]
-            cell = self.res * 2 ** lv
-            u = np.clip((s[m] - self.s0) / cell - 0.5, 0, img.shape[1] - 1.001)
-            v = np.clip((t[m] - self.t0) / cell - 0.5, 0, img.shape[0] - 1.001)
-            i, j = v.astype(np.int64), u.astype(np.int64)
-            fu, fv = (u - j)[:, None], (v - i)[:, None]
-            out[m] = ((img[i, j] * (1 - fu) + img[i, j + 1] * fu) * (1 - fv)
-                      + (img[i + 1, j] * (1 - fu) + img[i + 1, j + 1] * fu) * fv)
-        return out
+    def _bilinear(self, lv: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Bilinear lookups in level lv at (u, v), in units of the full-resolution texel from (s0, t0)."""
+        img = self.levels[lv]
+        scale = np.float32(2.0 ** -lv)
+        u = np.clip(u * scale - 0.5, 0, img.shape[1] - 1.001)
+        v = np.clip(v * scale - 0.5, 0, img.shape[0] - 1.001)
+        if max(img.shape[:2]) < 32000:  # cv2.remap's size limit (SHRT_MAX)
+            n, w = len(u), 4096
+            rows = -(-n // w)
+            mu, mv = np.zeros(rows * w, np.float32), np.zeros(rows * w, np.float32)
+            mu[:n], mv[:n] = u, v
+            out = cv2.remap(img, mu.reshape(rows, w), mv.reshape(rows, w), cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_REPLICATE)
+            return out.reshape(-1, 3)[:n]
+        i, j = v.astype(np.int64), u.astype(np.int64)
+        fu, fv = (u - j)[:, None], (v - i)[:, None]
+        return ((img[i, j] * (1 - fu) + img[i, j + 1] * fu) * (1 - fv)
+                + (img[i + 1, j] * (1 - fu) + img[i + 1, j + 1] * fu) * fv)
 
     def sample(self, st: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
         """Colour at road coordinates st whose pixel footprints span gx, gy (metres per pixel)."""
-        lx, ly = np.linalg.norm(gx, axis=1), np.linalg.norm(gy, axis=1)
+        n_lv = len(self.levels)
+        # texel units from the raster origin, float32 (sub-micrometre at these extents)
+        st = ((st - (self.s0, self.t0)) / self.res).astype(np.float32)
+        gx = (gx / self.res).astype(np.float32)
+        gy = (gy / self.res).astype(np.float32)
+        lx, ly = np.hypot(gx[:, 0], gx[:, 1]), np.hypot(gy[:, 0], gy[:, 1])
         major = np.where((lx >= ly)[:, None], gx, gy)
         size = np.maximum(np.maximum(lx, ly) / self.TAPS, np.minimum(lx, ly))
-        lod = np.clip(np.log2(np.maximum(size, 1e-9) / self.res), 0, len(self.levels) - 1.001)
-        lo = np.floor(lod).astype(np.int64)
-        hi = np.minimum(lo + 1, len(self.levels) - 1)
-        frac = (lod - lo)[:, None].astype(np.float32)
-        out = np.zeros((len(st), 3), np.float32)
-        for k in range(self.TAPS):
-            pts = st + ((k + 0.5) / self.TAPS - 0.5) * major
-            out += (1 - frac) * self._bilinear(lo, pts[:, 0], pts[:, 1]) + frac * self._bilinear(hi, pts[:, 0], pts[:, 1])
-        return out / self.TAPS
+        lod = np.clip(np.log2(np.maximum(size, 1e-9)), 0, n_lv - 1.001)
+        lo = lod.astype(np.int64)
+        frac = (lod - lo)[:, None]
+        out = np.empty((len(st), 3), np.float32)
+        offsets = ((np.arange(self.TAPS, dtype=np.float32) + 0.5) / self.TAPS - 0.5)
+        for lv in np.flatnonzero(np.bincount(lo, minlength=n_lv)):
+            idx = np.flatnonzero(lo == lv)
+            pts = st[idx][None] + offsets[:, None, None] * major[idx][None]  # (taps, n, 2)
+            u, v = pts[..., 0].ravel(), pts[..., 1].ravel()
+            a = self._bilinear(lv, u, v).reshape(self.TAPS, len(idx), 3).sum(0)
+            b = self._bilinear(min(lv + 1, n_lv - 1), u, v).reshape(self.TAPS, len(idx), 3).sum(0)
+            f = frac[idx]
+            out[idx] = ((1 - f) * a + f * b) / self.TAPS
+        return out
 
 
 def render_frames(scene, p: RenderParams, poses: list[dict] | None = None) -> Iterator[tuple[float, np.ndarray]]:
