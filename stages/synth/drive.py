@@ -55,6 +55,41 @@ def gnss_fixes(poses: list[dict], p: DriveParams) -> list[GnssFix]:
     return [GnssFix(float(a), float(b), float(c), float(d + p.origin_alt)) for a, b, c, d in zip(ts, lat, lon, z)]
 
 
+def _prefetch(items, depth: int):
+    """Iterate `items` in a background thread, up to `depth` ahead; its exceptions re-raise here."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+    stop = threading.Event()
+
+    def work():
+        try:
+            for item in items:
+                if stop.is_set():
+                    return
+                q.put(item)
+            q.put(done)
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            q.put(e)
+
+    th = threading.Thread(target=work, daemon=True)
+    th.start()
+    try:
+        while (item := q.get()) is not done:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while th.is_alive():  # unblock a producer waiting on a full queue
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                th.join(0.05)
+
+
 def write_drive(scene, out_dir: str | Path, p: DriveParams | None = None) -> dict:
     """Render the drive and write the folder; returns timings in seconds per output."""
     p = p or DriveParams()
@@ -65,15 +100,19 @@ def write_drive(scene, out_dir: str | Path, p: DriveParams | None = None) -> dic
     poses = camera_poses(scene, p.render)
     jpegs: list[tuple[float, bytes]] = []
 
-    def frames():
-        for t_s, rgb in render_frames(scene, p.render, poses):
+    timings["jpeg_s"] = 0.0
+
+    def frames():  # rendering runs in a thread ahead of the encoders (both cores busy)
+        for t_s, rgb in _prefetch(render_frames(scene, p.render, poses, timings), depth=4):
             if p.write_mcap:
+                t1 = time.perf_counter()
                 ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                                        [cv2.IMWRITE_JPEG_QUALITY, p.jpeg_quality])
                 jpegs.append((t_s, buf.tobytes()))
+                timings["jpeg_s"] += time.perf_counter() - t1
             yield rgb
 
-    write_video(out / "video.mp4", frames(), p.render.fps, p.render.crf)
+    write_video(out / "video.mp4", frames(), p.render.fps, p.render.crf, timings)
     timings["render_video_s"] = time.perf_counter() - t0
     write_table(out / "poses.parquet", poses, meta={"intrinsics": intrinsics(p.render), "frame": "world",
                                                     "units": "m", "render": asdict(p.render)})

@@ -11,6 +11,7 @@ the truth the SfM, dense and scale stages are measured against.
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,6 +111,7 @@ class Renderer:
         sky = (SKY_HORIZON + (SKY_TOP - SKY_HORIZON) * (1 - rows)).astype(np.float32)
         self.sky = np.broadcast_to(sky[:, None, :], (p.height, p.width, 3)).reshape(-1, 3)
         self.rng = np.random.default_rng(p.seed)
+        self.timings = {"raycast_s": 0.0, "shade_s": 0.0}  # summed over frames
 
     def render(self, pose: dict) -> np.ndarray:
         """One RGB uint8 frame for a pose row from `camera_poses`."""
@@ -124,7 +126,9 @@ class Renderer:
         R = R_wc.astype(np.float32)  # broadcast products: a (N,3)x(3,3) BLAS call is slow under load
         rc = self.rays_cam
         rays[:, 3:] = rc[:, :1] * R[:, 0] + rc[:, 1:2] * R[:, 1] + R[:, 2]
+        t0 = time.perf_counter()
         ans = self.rc.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t1 = time.perf_counter()
         t_hit = ans["t_hit"].numpy()
         hit = np.flatnonzero(np.isfinite(t_hit))
         normals = ans["primitive_normals"].numpy()[hit]
@@ -149,7 +153,10 @@ class Renderer:
         img[hit] = col * shade[:, None]
         if p.noise_sigma > 0:
             img += p.noise_sigma * self.rng.standard_normal(img.shape, dtype=np.float32)
-        return np.clip(img, 0, 255).astype(np.uint8).reshape(p.height, p.width, 3)
+        img = np.clip(img, 0, 255).astype(np.uint8).reshape(p.height, p.width, 3)
+        self.timings["raycast_s"] += t1 - t0
+        self.timings["shade_s"] += time.perf_counter() - t1
+        return img
 
     def _ground_colour(self, st_hit, hit, ground) -> np.ndarray:
         """Ground albedo filtered over each pixel's footprint, taken from neighbouring rays' hits."""
@@ -240,14 +247,22 @@ class GroundTexture:
         return out
 
 
-def render_frames(scene, p: RenderParams, poses: list[dict] | None = None) -> Iterator[tuple[float, np.ndarray]]:
+def render_frames(scene, p: RenderParams, poses: list[dict] | None = None,
+                  timings: dict | None = None) -> Iterator[tuple[float, np.ndarray]]:
+    """(t_s, RGB frame) per pose; `timings`, when given, is updated with the renderer's parts."""
+    t0 = time.perf_counter()
     renderer = Renderer(scene, p)
+    if timings is not None:
+        timings["render_setup_s"] = time.perf_counter() - t0
+        renderer.timings = timings
+        timings.update(raycast_s=0.0, shade_s=0.0)
     for pose in poses or camera_poses(scene, p):
         yield pose["t_s"], renderer.render(pose)
 
 
-def write_video(path: str | os.PathLike, frames: Iterator[np.ndarray], fps: float, crf: int = 16) -> Path:
-    """H.264 MP4 through PyAV, atomically; frames are RGB uint8 of equal size."""
+def write_video(path: str | os.PathLike, frames: Iterator[np.ndarray], fps: float, crf: int = 16,
+                timings: dict | None = None) -> Path:
+    """H.264 MP4 through PyAV, atomically; frames are RGB uint8 of equal size (`timings`: encode_s)."""
     from fractions import Fraction
 
     import av
@@ -257,16 +272,22 @@ def write_video(path: str | os.PathLike, frames: Iterator[np.ndarray], fps: floa
     path = Path(path)
     with atomic_path(path) as tmp:
         with av.open(str(tmp), mode="w", format="mp4") as out:
-            stream = None
+            stream, encode_s = None, 0.0
             for rgb in frames:
                 if stream is None:
                     stream = out.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
                     stream.width, stream.height = rgb.shape[1], rgb.shape[0]
                     stream.pix_fmt = "yuv420p"
                     stream.options = {"crf": str(crf), "preset": "veryfast"}
+                t0 = time.perf_counter()
                 for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
                     out.mux(packet)
+                encode_s += time.perf_counter() - t0
+            t0 = time.perf_counter()
             if stream is not None:
                 for packet in stream.encode():
                     out.mux(packet)
+            encode_s += time.perf_counter() - t0
+    if timings is not None:
+        timings["encode_s"] = encode_s
     return path

@@ -737,7 +737,8 @@ class RoadScene:
         """(N, 3) uint8 deterministic colour of scene points (ground texture, markings, objects)."""
         xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
         s, t = self.to_road(xyz[:, 0], xyz[:, 1])
-        rgb = self.ground_albedo_st(s, t, xyz[:, 0], xyz[:, 1], xyz[:, 2])
+        rgb = np.empty((len(xyz), 3), np.uint8)
+        on_object = np.zeros(len(xyz), bool)
         if self.objects:
             near = np.flatnonzero(self._near_objects(s, t))
             ground = self.height_st(s[near], t[near], xyz[near, 0], xyz[near, 1])
@@ -745,11 +746,18 @@ class RoadScene:
             if len(above):
                 pts = xyz[above]
                 shade = value_noise(pts[:, 0] + pts[:, 2], pts[:, 1] - pts[:, 2], 0.05, self.shape["salt"] + 200)
-                for obj in self.objects:
-                    hit = obj.contains(pts, pad=0.03)
-                    if np.any(hit):
+                pad = 0.03
+                for obj in self.objects:  # later objects win where solids overlap
+                    r = obj.footprint_radius + 2 * pad  # contains() is inside this square
+                    cand = np.flatnonzero((np.abs(pts[:, 0] - obj.x) <= r) & (np.abs(pts[:, 1] - obj.y) <= r))
+                    hit = cand[obj.contains(pts[cand], pad=pad)] if len(cand) else cand
+                    if len(hit):
                         col = np.array(obj.color, dtype=np.float64) * (1.0 + 0.12 * shade[hit, None])
                         rgb[above[hit]] = np.clip(col, 0, 255).astype(np.uint8)
+                        on_object[above[hit]] = True
+        rest = np.flatnonzero(~on_object)  # ground colour only where no object claimed the point
+        if len(rest):
+            rgb[rest] = self.ground_albedo_st(s[rest], t[rest], xyz[rest, 0], xyz[rest, 1], xyz[rest, 2])
         return rgb
 
     OBJECT_CELL_M = 0.25
