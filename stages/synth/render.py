@@ -97,8 +97,11 @@ class Renderer:
         self.on_ground = np.asarray(owner) < 0
         # road coordinates of every vertex: a ground hit's (s, t) is the barycentric blend of its
         # triangle's (the map is affine to ~1e-5 m over a mesh cell), no per-hit Newton solve
-        self.tris = np.asarray(tris, np.int64)
-        self.vert_st = np.column_stack(scene.to_road(verts[:, 0], verts[:, 1]))
+        tex, tris = self.texture, np.asarray(tris, np.int64)
+        vuv = (np.column_stack(scene.to_road(verts[:, 0], verts[:, 1])) - (tex.s0, tex.t0)) / tex.res
+        o = vuv[tris[:, 0]]  # per triangle: texel coords of corner 0 and the two edges, one gather per hit
+        self.tri_uv = np.concatenate([o, vuv[tris[:, 1]] - o, vuv[tris[:, 2]] - o], 1).astype(np.float32)
+        self.uv_zero = ((0.0 - tex.s0) / tex.res, (0.0 - tex.t0) / tex.res)  # road (0, 0): off-scene pixels
         self.rc = o3d.t.geometry.RaycastingScene()
         self.rc.add_triangles(o3d.core.Tensor(np.asarray(verts, np.float32)),
                               o3d.core.Tensor(np.asarray(tris, np.uint32)))
@@ -135,15 +138,15 @@ class Renderer:
         prim = ans["primitive_ids"].numpy()[hit]
         ground = self.on_ground[prim]
         obj = np.flatnonzero(~ground)
-        st = np.empty((len(hit), 2))
-        tv = self.tris[prim[ground]]
-        uv = ans["primitive_uvs"].numpy()[hit[ground]].astype(np.float64)
-        st[ground] = ((1 - uv[:, :1] - uv[:, 1:]) * self.vert_st[tv[:, 0]] + uv[:, :1] * self.vert_st[tv[:, 1]]
-                      + uv[:, 1:] * self.vert_st[tv[:, 2]])
+        st = np.empty((len(hit), 2), np.float32)  # texel coordinates in the ground raster
+        T = self.tri_uv[prim[ground]]
+        uv = ans["primitive_uvs"].numpy()[hit[ground]]
+        st[ground] = T[:, :2] + uv[:, :1] * T[:, 2:4] + uv[:, 1:] * T[:, 4:]
         col = np.empty((len(hit), 3), np.float32)
         if len(obj):  # objects carry the scene's own surface texture (plain colours give no features)
             xyz = C + rays[hit[obj], 3:] * t_hit[hit[obj], None].astype(np.float64)
-            st[obj] = np.column_stack(self.scene.to_road(xyz[:, 0], xyz[:, 1]))
+            tex = self.texture
+            st[obj] = (np.column_stack(self.scene.to_road(xyz[:, 0], xyz[:, 1])) - (tex.s0, tex.t0)) / tex.res
             col[obj] = self.scene.albedo(xyz)
         col[ground] = self._ground_colour(st, hit, ground)
         normals *= np.where(normals[:, 2:3] < 0, -1.0, 1.0).astype(np.float32)  # light the visible side
@@ -161,12 +164,13 @@ class Renderer:
     def _ground_colour(self, st_hit, hit, ground) -> np.ndarray:
         """Ground albedo filtered over each pixel's footprint, taken from neighbouring rays' hits."""
         p = self.p
-        st = np.zeros((p.height * p.width, 2))
+        st = np.empty((p.height * p.width, 2), np.float32)
+        st[:] = self.uv_zero
         st[hit] = st_hit
         st = st.reshape(p.height, p.width, 2)
         gx, gy = np.gradient(st, axis=1), np.gradient(st, axis=0)
         sel = hit[ground]
-        return self.texture.sample(st.reshape(-1, 2)[sel], gx.reshape(-1, 2)[sel], gy.reshape(-1, 2)[sel])
+        return self.texture.sample_texels(st.reshape(-1, 2)[sel], gx.reshape(-1, 2)[sel], gy.reshape(-1, 2)[sel])
 
 
 def _drive_texture(scene, p: RenderParams) -> GroundTexture:
@@ -223,11 +227,12 @@ class GroundTexture:
 
     def sample(self, st: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
         """Colour at road coordinates st whose pixel footprints span gx, gy (metres per pixel)."""
+        return self.sample_texels(((st - (self.s0, self.t0)) / self.res).astype(np.float32),
+                                  (gx / self.res).astype(np.float32), (gy / self.res).astype(np.float32))
+
+    def sample_texels(self, st: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """`sample` in float32 texel units: st from the raster origin (s0, t0), footprints in texels."""
         n_lv = len(self.levels)
-        # texel units from the raster origin, float32 (sub-micrometre at these extents)
-        st = ((st - (self.s0, self.t0)) / self.res).astype(np.float32)
-        gx = (gx / self.res).astype(np.float32)
-        gy = (gy / self.res).astype(np.float32)
         lx, ly = np.hypot(gx[:, 0], gx[:, 1]), np.hypot(gy[:, 0], gy[:, 1])
         major = np.where((lx >= ly)[:, None], gx, gy)
         size = np.maximum(np.maximum(lx, ly) / self.TAPS, np.minimum(lx, ly))
