@@ -11,6 +11,7 @@ the truth the SfM, dense and scale stages are measured against.
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ import numpy as np
 SUN = np.array([0.35, -0.25, 0.90]) / np.linalg.norm([0.35, -0.25, 0.90])
 SKY_TOP = np.array([120.0, 160.0, 215.0])
 SKY_HORIZON = np.array([200.0, 215.0, 230.0])
+RENDER_THREADS = 2
 
 
 @dataclass(frozen=True)
@@ -109,12 +111,11 @@ class Renderer:
         u, v = np.meshgrid(np.arange(p.width) + 0.5, np.arange(p.height) + 0.5)
         self.rays_cam = np.stack([(u - intr["cx"]) / intr["fx"], (v - intr["cy"]) / intr["fy"],
                                   np.ones_like(u)], -1).reshape(-1, 3).astype(np.float32)
-        self._rays = np.empty((len(self.rays_cam), 6), np.float32)
         rows = np.arange(p.height)[:, None] / max(p.height - 1, 1)
         sky = (SKY_HORIZON + (SKY_TOP - SKY_HORIZON) * (1 - rows)).astype(np.float32)
         self.sky = np.broadcast_to(sky[:, None, :], (p.height, p.width, 3)).reshape(-1, 3)
-        self.rng = np.random.default_rng(p.seed)
-        self.timings = {"raycast_s": 0.0, "shade_s": 0.0}  # summed over frames
+        self.timings = {"raycast_s": 0.0, "shade_s": 0.0}  # summed over frames (and threads)
+        self._lock = threading.Lock()
 
     def render(self, pose: dict) -> np.ndarray:
         """One RGB uint8 frame for a pose row from `camera_poses`."""
@@ -124,7 +125,7 @@ class Renderer:
         p = self.p
         R_wc = Rotation.from_quat([pose["qx"], pose["qy"], pose["qz"], pose["qw"]]).as_matrix().T
         C = np.array([pose["cx"], pose["cy"], pose["cz"]])
-        rays = self._rays
+        rays = np.empty((len(self.rays_cam), 6), np.float32)  # per call: frames render on two threads
         rays[:, :3] = C
         R = R_wc.astype(np.float32)  # broadcast products: a (N,3)x(3,3) BLAS call is slow under load
         rc = self.rays_cam
@@ -155,10 +156,12 @@ class Renderer:
         img = self.sky.copy()
         img[hit] = col * shade[:, None]
         if p.noise_sigma > 0:
-            img += p.noise_sigma * self.rng.standard_normal(img.shape, dtype=np.float32)
+            rng = np.random.default_rng([p.seed, int(pose.get("frame", 0))])  # per frame: order-free
+            img += p.noise_sigma * rng.standard_normal(img.shape, dtype=np.float32)
         img = np.clip(img, 0, 255).astype(np.uint8).reshape(p.height, p.width, 3)
-        self.timings["raycast_s"] += t1 - t0
-        self.timings["shade_s"] += time.perf_counter() - t1
+        with self._lock:
+            self.timings["raycast_s"] += t1 - t0
+            self.timings["shade_s"] += time.perf_counter() - t1
         return img
 
     def _ground_colour(self, st_hit, hit, ground) -> np.ndarray:
@@ -261,8 +264,20 @@ def render_frames(scene, p: RenderParams, poses: list[dict] | None = None,
         timings["render_setup_s"] = time.perf_counter() - t0
         renderer.timings = timings
         timings.update(raycast_s=0.0, shade_s=0.0)
-    for pose in poses or camera_poses(scene, p):
-        yield pose["t_s"], renderer.render(pose)
+    # two frames in flight: numpy, cv2 and open3d release the GIL, so shading uses both cores
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=RENDER_THREADS) as pool:
+        pending: deque = deque()
+        for pose in poses or camera_poses(scene, p):
+            pending.append((pose["t_s"], pool.submit(renderer.render, pose)))
+            if len(pending) > RENDER_THREADS:
+                t_s, fut = pending.popleft()
+                yield t_s, fut.result()
+        while pending:
+            t_s, fut = pending.popleft()
+            yield t_s, fut.result()
 
 
 def write_video(path: str | os.PathLike, frames: Iterator[np.ndarray], fps: float, crf: int = 16,
