@@ -1,11 +1,12 @@
 """Render a survey drive through a RoadScene: a pinhole camera moving along the road centreline.
 
-Each pixel is a ray cast into the scene mesh (open3d RaycastingScene); ground hits take the
-scene's full-detail procedural albedo at the exact hit point (so texture is not limited by the
-mesh resolution), objects (cars, poles, plants) the scene's albedo too, all with view-independent
-Lambert shading from the mesh normals
-so multi-view photometric consistency holds exactly. Poses and intrinsics are exact: they are
-the truth the SfM, dense and scale stages are measured against.
+Each pixel is one ray cast into the scene mesh (open3d RaycastingScene, built once per drive);
+ground hits take the scene's albedo baked into a 2 cm road-coordinate raster and filtered over
+the pixel's footprint (GroundTexture: mip-mapped, a few taps along the long axis), with the hit's
+(s, t) blended from its triangle's corners; objects (cars, poles, plants) take the scene's albedo
+at the hit point. Lambert shading from the mesh normals is view-independent, so multi-view
+photometric consistency holds. Two frames render at once on a thread pool. Poses and intrinsics
+are exact: they are the truth the SfM, dense and scale stages are measured against.
 """
 
 from __future__ import annotations
