@@ -58,14 +58,18 @@ def cmd_demo(args) -> int:
            FROM pothole_growth WHERE survey_id = ? ORDER BY depth_change_m DESC NULLS LAST""", [cmp["current"]])
     print(format_table(cols, rows))
     rh = f"roadhealth --store {args.store}"
+    sample = store.catalog.rows("SELECT pothole_id FROM potholes WHERE survey_id = ? ORDER BY max_depth_m DESC LIMIT 1",
+                                [SURVEYS[-1][0]])
+    pothole = sample[0]["pothole_id"] if sample else "<pothole_id>"
     print(f"""
 store    : {store.root}
 catalog  : {store.catalog.path}
 query    : {rh} sql "SELECT survey_id, pothole_id, max_depth_m, area_m2, severity_astm FROM potholes"
            {rh} sql "SELECT * FROM pothole_growth ORDER BY depth_change_m DESC"
            {rh} sql "SELECT stage, status, seconds FROM runs ORDER BY started_at"
-lineage  : {rh} lineage {SURVEYS[-1][0]}:<pothole_id>
-recording: {rh} open {SURVEYS[-1][0]}""")
+lineage  : {rh} lineage {SURVEYS[-1][0]}:{pothole}
+recording: {rh} open {SURVEYS[-1][0]}
+(roadhealth is .venv/bin/roadhealth; `source .venv/bin/activate` puts it on PATH)""")
     return 0
 
 
