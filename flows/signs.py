@@ -190,12 +190,9 @@ def cmd_train_rln(args) -> int:
 
 def cmd_train_detector(args) -> int:
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
-    work = Path(tempfile.mkdtemp(prefix="det-scenes-"))
-    try:
-        dirs = generate(work, args.scenes, args.frames, args.seed, args.backgrounds)
+    with tempfile.TemporaryDirectory(prefix="det-scenes-") as work:
+        dirs = generate(Path(work), args.scenes, args.frames, args.seed, args.backgrounds)
         figures = sign_detect.train_detector(dirs, args.out, epochs=args.epochs, seed=args.seed)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
     print(f"detector classifier: {figures['n_samples']} crops, held-out accuracy {figures['test_accuracy']:.3f}; "
           f"wrote {figures['weights']} ({figures['bytes']} bytes)")
     return 0
@@ -205,12 +202,9 @@ def cmd_train_depth(args) -> int:
     from stages.depth_net import train_depth_net
 
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
-    work = Path(tempfile.mkdtemp(prefix="depth-scenes-"))
-    try:
-        dirs = generate(work, args.scenes, args.frames, args.seed)
+    with tempfile.TemporaryDirectory(prefix="depth-scenes-") as work:
+        dirs = generate(Path(work), args.scenes, args.frames, args.seed)
         figures = train_depth_net(dirs, args.out, epochs=args.epochs, seed=args.seed)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
     print(f"depth net: {figures['n_frames']} frames, {figures['epochs']} epochs in {figures['seconds']:.0f} s, "
           f"smooth-L1 {figures['loss_first']:.3f} -> {figures['loss_last']:.3f}; wrote {args.out}")
     return 0
