@@ -8,31 +8,25 @@ from storage.stage import StageError
 from storage.store import Store, record_pothole_tracks
 from storage.tables import read_rows
 
+_POTHOLE_RESULTS = """SELECT a.artifact_id, a.path, r.survey_id, r.finished_at FROM artifacts a
+    JOIN run_outputs o ON o.artifact_id = a.artifact_id JOIN runs r ON r.run_id = o.run_id
+    WHERE a.kind = 'potholes' AND r.status IN ('ok', 'cached')"""
+
 
 def previous_survey(store: Store, survey_id: str) -> str | None:
-    """The latest earlier survey of the same route that has potholes indexed."""
+    """The latest earlier survey of the same route that has a pothole result (even an empty one)."""
     rows = store.catalog.rows(
-        """SELECT p.survey_id FROM surveys p JOIN surveys c ON p.route_id = c.route_id
-           WHERE c.survey_id = ? AND p.survey_id <> c.survey_id AND p.survey_date < c.survey_date
-             AND EXISTS (SELECT 1 FROM potholes x WHERE x.survey_id = p.survey_id)
-           ORDER BY p.survey_date DESC LIMIT 1""", [survey_id])
-    if not rows:
-        rows = store.catalog.rows(
-            """SELECT p.survey_id FROM surveys p JOIN surveys c ON p.route_id = c.route_id
-               WHERE c.survey_id = ? AND p.survey_id <> c.survey_id AND p.survey_date < c.survey_date
-               ORDER BY p.survey_date DESC LIMIT 1""", [survey_id])
+        f"""SELECT p.survey_id FROM surveys p JOIN surveys c ON p.route_id = c.route_id
+            WHERE c.survey_id = ? AND p.survey_id <> c.survey_id AND p.survey_date < c.survey_date
+              AND p.survey_id IN (SELECT survey_id FROM ({_POTHOLE_RESULTS}))
+            ORDER BY p.survey_date DESC LIMIT 1""", [survey_id])
     return rows[0]["survey_id"] if rows else None
 
 
 def potholes_artifact(store: Store, survey_id: str) -> Artifact:
-    rows = store.catalog.rows(
-        """SELECT a.artifact_id, a.path FROM artifacts a
-           WHERE a.artifact_id = (SELECT any_value(artifact_id) FROM potholes WHERE survey_id = ?)""", [survey_id])
-    if not rows:
-        rows = store.catalog.rows(
-            """SELECT a.artifact_id, a.path FROM artifacts a JOIN run_outputs o USING (artifact_id)
-               JOIN runs r USING (run_id) WHERE r.survey_id = ? AND a.kind = 'potholes' AND r.status IN ('ok','cached')
-               ORDER BY r.finished_at DESC LIMIT 1""", [survey_id])
+    """The survey's latest pothole table: the one the catalog's `potholes` rows were indexed from."""
+    rows = store.catalog.rows(f"SELECT * FROM ({_POTHOLE_RESULTS}) WHERE survey_id = ? ORDER BY finished_at DESC LIMIT 1",
+                              [survey_id])
     if not rows:
         raise StageError(f"survey {survey_id!r} has no pothole results in {store.root}; run the survey first")
     return Artifact(rows[0]["artifact_id"], store.resolve(rows[0]["path"]), "potholes", "potholes")
