@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import os
@@ -10,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import storage.gc
 from storage.catalog import Catalog
 from storage.runner import Session
 from storage.stage import StageError
@@ -116,7 +118,7 @@ def cmd_lineage(args) -> int:
 def cmd_open(args) -> int:
     rows = _catalog(args.store).rows(
         """SELECT recording_path FROM flow_runs WHERE survey_id = ? AND recording_path IS NOT NULL
-           ORDER BY finished_at DESC LIMIT ?""", [args.survey, 1 if not args.all else 1000])
+           AND recording_collected_at IS NULL ORDER BY finished_at DESC LIMIT ?""", [args.survey, 1 if not args.all else 1000])
     if not rows:
         raise StageError(f"no recording for survey {args.survey!r} in {args.store}")
     paths = [str(Store(args.store).resolve(r["recording_path"])) for r in rows]
@@ -129,6 +131,29 @@ def cmd_open(args) -> int:
         subprocess.Popen([viewer, *paths])
     else:
         print(f"(no screen or no viewer here; on a machine with one: rerun {' '.join(paths)})")
+    return 0
+
+
+def _megabytes(n: int) -> str:
+    return f"{n / 1e6:.1f} MB"
+
+
+def cmd_gc(args) -> int:
+    from storage.store import StoreBusy
+
+    _catalog(args.store)
+    policy = storage.gc.GcPolicy(keep_runs=args.keep_runs, intermediates_days=args.intermediates_days)
+    try:
+        done = storage.gc.collect(Store(args.store), policy, dry_run=args.dry_run)
+    except StoreBusy as exc:
+        raise StageError(str(exc)) from None
+    verb = "would free" if args.dry_run else "freed"
+    print(f"{verb} {_megabytes(done.bytes)}: {len(done.folders)} stage folders ({len(done.artifacts)} artifacts), "
+          f"{len(done.recordings)} recordings, {len(done.leftovers)} leftovers of killed runs; "
+          f"{done.kept_artifacts} artifacts kept")
+    if args.dry_run:
+        for path in [*done.folders, *(p for _, p in done.recordings), *done.leftovers]:
+            print(f"  {path}")
     return 0
 
 
@@ -156,3 +181,13 @@ def register(sub) -> None:
     p.add_argument("--all", action="store_true", help="all recordings of the survey")
     p.add_argument("--no-viewer", action="store_true")
     p.set_defaults(func=cmd_open)
+
+    p = sub.add_parser("gc", help="delete superseded artifacts and recordings; results and their lineage stay",
+                       description=storage.gc.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--keep-runs", type=int, default=1, metavar="N",
+                   help="keep the outputs of each survey's latest N successful runs of every flow (default 1)")
+    p.add_argument("--intermediates-days", type=int, default=None, metavar="D",
+                   help="surveys older than D days keep only their results and recordings")
+    p.add_argument("--dry-run", action="store_true", help="list what would go; delete nothing")
+    p.set_defaults(func=cmd_gc)
+

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import duckdb
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -77,6 +77,10 @@ MIGRATIONS: list[list[str]] = [
                    date_diff('day', lag(survey_date) OVER w, survey_date) AS days_between
             FROM pothole_history WHERE track_id IS NOT NULL
             WINDOW w AS (PARTITION BY track_id ORDER BY survey_date)""",
+    ],
+    [  # 2 -> 3: garbage collection keeps the rows and says when the bytes went
+        "ALTER TABLE artifacts ADD COLUMN collected_at TIMESTAMP",
+        "ALTER TABLE flow_runs ADD COLUMN recording_collected_at TIMESTAMP",
     ],
 ]
 

@@ -97,9 +97,12 @@ class Session:
             self._tmp = Path(tempfile.mkdtemp(prefix="roadhealth-"))
             return
         self.catalog = store.catalog
+        self._flows_lock = store.flows_lock(exclusive=False)
+        self._flows_lock.__enter__()
         self._mark_dead_runs()
         with self.catalog.write() as con:
-            con.execute("INSERT INTO flow_runs VALUES (?, ?, ?, ?, ?, NULL, 'running', NULL, NULL)",
+            con.execute("INSERT INTO flow_runs (flow_run_id, flow, survey_id, args, started_at, status) "
+                        "VALUES (?, ?, ?, ?, ?, 'running')",
                         [self.flow_run_id, flow, survey_id, to_json(args or {}), _now()])
         if recording:
             from storage.recording import RerunRecorder
@@ -190,7 +193,8 @@ class Session:
                 con.execute(
                     """INSERT INTO artifacts (artifact_id, run_id, survey_id, stage, name, kind, path, format,
                        bytes, n_rows, n_points, external) VALUES (?,?,?,?,?,?,?,?,?,?,?, false)
-                       ON CONFLICT DO NOTHING""",
+                       ON CONFLICT DO UPDATE SET path = excluded.path, collected_at = NULL
+                       WHERE artifacts.collected_at IS NOT NULL""",
                     [art.artifact_id, run_id, self.survey_id, stage.name, name, art.kind,
                      self.store.relative(art.path), fmt, nbytes, n_rows, n_points])
                 con.execute("INSERT INTO run_outputs VALUES (?, ?, ?)", [run_id, name, art.artifact_id])
@@ -286,9 +290,12 @@ class Session:
             self.recorder.close()
             os.replace(self._recording_part, self.recording_path)
             rec_rel = self.store.relative(self.recording_path)
-        with self.catalog.write() as con:
-            con.execute("UPDATE flow_runs SET status=?, error=?, finished_at=?, recording_path=? WHERE flow_run_id=?",
-                        [status, error, _now(), rec_rel, self.flow_run_id])
+        try:
+            with self.catalog.write() as con:
+                con.execute("UPDATE flow_runs SET status=?, error=?, finished_at=?, recording_path=? "
+                            "WHERE flow_run_id=?", [status, error, _now(), rec_rel, self.flow_run_id])
+        finally:
+            self._flows_lock.__exit__(None, None, None)
 
     def summary(self) -> str:
         lines = [f"{'stage':<20} {'status':<7} {'seconds':>8}  run_id"]

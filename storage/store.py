@@ -7,14 +7,21 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import re
+from collections.abc import Iterator
 from pathlib import Path
 
 from storage.atomic import sha256_file, sha256_path
 from storage.catalog import Catalog, to_json
 
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+class StoreBusy(RuntimeError):
+    """The store is locked by another process for something that needs it alone."""
 
 
 def check_id(kind: str, value: str) -> str:
@@ -48,6 +55,19 @@ class Store:
             raise ValueError(f"store {self.root} exists and is not a directory")
         self.root.mkdir(parents=True, exist_ok=True)
         self.catalog = Catalog(self.root / "catalog.duckdb")
+
+    @contextlib.contextmanager
+    def flows_lock(self, exclusive: bool) -> Iterator[None]:
+        """Flows share the store; garbage collection needs it alone (and says so rather than waiting)."""
+        with open(self.root / ".flows.lock", "a+") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB if exclusive else fcntl.LOCK_SH)
+            except BlockingIOError:
+                raise StoreBusy(f"store {self.root} is in use by a running flow; try again when it finishes") from None
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
 
     def stage_dir(self, survey_id: str, stage: str, cache_key: str) -> Path:
         return self.root / "surveys" / check_id("survey id", survey_id) / stage / cache_key[:16]
