@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import storage.gc
 from storage.stage import StageError
 from storage.store import Store
 
@@ -102,10 +103,17 @@ def cmd_nightly(args) -> int:
             line += f"; vs {out['previous']}: {m['n_matched']} tracked, {m['n_new']} new, {m['n_gone']} gone"
         print(line, flush=True)
     print(f"{len(drives) - failures} of {len(drives)} drive(s) processed into {store.root}")
+    if args.gc:
+        from flows.store_cmds import collect_garbage
+
+        collect_garbage(store, storage.gc.GcPolicy(intermediates_days=args.gc_intermediates_days))
     return 1 if failures else 0
 
 
 def register(sub) -> None:
     p = sub.add_parser("nightly", help="process every drive folder in an inbox and track potholes per route")
     p.add_argument("inbox", type=Path, help="folder of drive folders (each with drive.json)")
+    p.add_argument("--gc", action="store_true", help="then collect superseded outputs (as `roadhealth gc`)")
+    p.add_argument("--gc-intermediates-days", type=int, default=None, metavar="D",
+                   help="with --gc: surveys older than D days keep only their results and recordings")
     p.set_defaults(func=cmd_nightly)

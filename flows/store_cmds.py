@@ -138,22 +138,28 @@ def _megabytes(n: int) -> str:
     return f"{n / 1e6:.1f} MB"
 
 
-def cmd_gc(args) -> int:
+def collect_garbage(store: Store, policy: storage.gc.GcPolicy, dry_run: bool = False) -> storage.gc.GcPlan:
+    """`roadhealth gc`, printing one summary line (and with `dry_run` what would go)."""
     from storage.store import StoreBusy
 
-    _catalog(args.store)
-    policy = storage.gc.GcPolicy(keep_runs=args.keep_runs, intermediates_days=args.intermediates_days)
     try:
-        done = storage.gc.collect(Store(args.store), policy, dry_run=args.dry_run)
+        done = storage.gc.collect(store, policy, dry_run=dry_run)
     except StoreBusy as exc:
         raise StageError(str(exc)) from None
-    verb = "would free" if args.dry_run else "freed"
-    print(f"{verb} {_megabytes(done.bytes)}: {len(done.folders)} stage folders ({len(done.artifacts)} artifacts), "
+    verb = "would free" if dry_run else "freed"
+    print(f"gc: {verb} {_megabytes(done.bytes)}: {len(done.folders)} stage folders ({len(done.artifacts)} artifacts), "
           f"{len(done.recordings)} recordings, {len(done.leftovers)} leftovers of killed runs; "
           f"{done.kept_artifacts} artifacts kept")
-    if args.dry_run:
+    if dry_run:
         for path in [*done.folders, *(p for _, p in done.recordings), *done.leftovers]:
             print(f"  {path}")
+    return done
+
+
+def cmd_gc(args) -> int:
+    _catalog(args.store)
+    policy = storage.gc.GcPolicy(keep_runs=args.keep_runs, intermediates_days=args.intermediates_days)
+    collect_garbage(Store(args.store), policy, dry_run=args.dry_run)
     return 0
 
 

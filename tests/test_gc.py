@@ -107,4 +107,4 @@ def test_gc_refuses_while_a_flow_runs(tmp_path, cloud_file, cli):
         rc, _, err = cli("--store", store, "gc")
         assert rc == 1 and err.strip().startswith("error: store") and len(err.strip().splitlines()) == 1
     rc, out, _ = cli("--store", store, "gc", "--dry-run")
-    assert rc == 0 and out.startswith("would free")
+    assert rc == 0 and out.startswith("gc: would free")

@@ -55,3 +55,11 @@ def test_nightly_tracks_growth_and_reruns_from_cache(tmp_path, cli):
     first_run = max((entity_summary(p) for p in recordings), key=len)  # the run that computed everything
     assert any(e.startswith("/world/s-2026-10-13/potholes/") for e in first_run)
     assert any("/tiles/" in e for e in first_run)
+
+    n_growth = len(growth)
+    rc, out, _ = cli("--store", store, "nightly", inbox, "--gc")
+    assert "gc: freed" in out and out.count("cached)") == 2
+    assert first_run == max((entity_summary(p) for p in recordings if p.exists()), key=len)  # the audit trail stays
+    assert len(cat.rows("SELECT * FROM pothole_growth WHERE depth_change_m IS NOT NULL")) == n_growth
+    rc, out, _ = cli("--store", store, "lineage", f"s-2026-10-13:{pothole}", check=True)
+    assert "stage=pointcloud_import" in out and "source file" in out
