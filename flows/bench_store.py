@@ -53,8 +53,28 @@ def main(argv: list[str] | None = None) -> None:
                  for i, p in enumerate(srcs)]
         codes = [p.wait() for p in procs]
         writers = time.perf_counter() - t0
+        gc_row = _bench_gc(tmp / "store_gc", [_cloud(tmp / f"gc{i}.laz", 2_000 + i) for i in range(20)])
     print(format_table(["case", "plain_s", "through_store_s", "overhead_s", "cache_hit_s", "second_run"], rows))
     print(f"\n4 concurrent CLI writers into one store: {writers:.1f} s wall, exit codes {codes}")
+    print("\n" + format_table(["gc: surveys", "stage runs", "plan_s", "collect_s", "folders freed", "kept"], [gc_row]))
+
+
+def _bench_gc(store: Path, sources: list[Path]) -> tuple:
+    """A store where every survey was imported twice with different units: half of it is superseded."""
+    from storage.gc import collect, plan
+    from storage.store import Store
+
+    for i, src in enumerate(sources):
+        for units in ("cm", "m"):
+            with Session.open(store, survey_id=f"g{i}") as s:
+                s.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(units=units), {"source": src})
+    t0 = time.perf_counter()
+    todo = plan(Store(store))
+    planned = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    done = collect(Store(store))
+    return (len(sources), 2 * len(sources), f"{planned:.2f}", f"{time.perf_counter() - t0:.2f}", len(done.folders),
+            todo.kept_artifacts)
 
 
 if __name__ == "__main__":
