@@ -17,6 +17,7 @@ BENCHES = {
     "signs": "flows.bench_signs",
     "compare": "flows.bench_compare",
     "survey": "flows.bench_survey",
+    "real": "flows.bench_real",
 }
 
 

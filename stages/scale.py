@@ -2,9 +2,14 @@
 
 Monocular SfM is defined up to a similarity. The camera's mounting height above the road (from
 drive.json) fixes it: around each camera's foot point the dense road surface gives a local plane,
-and the camera-to-plane distance is that height in SfM units. GNSS distance travelled is the
-fallback. The cloud is then rotated so the mean road normal is +z, x points along the drive and
-the origin is the first camera's foot point; the method, scale and its uncertainty are recorded.
+and the camera-to-plane distance is that height in SfM units. A calibrated stereo rig fixes it too:
+when both cameras of a pair are in one reconstruction (shared intrinsics), the distance between
+their centres is the calibrated baseline (drive.json `stereo_baseline_m` and `stereo_pairs`, input
+frame indices left/right). GNSS distance travelled is the last resort. The cloud is then rotated so
+the mean road normal is +z, x points along the drive and the origin is the first camera's foot
+point; the method, scale and its uncertainty are recorded. Close-range views whose foot points
+see no road (a camera looking steeply down at a pothole) take the normal of the cloud's dominant
+plane instead.
 """
 
 from __future__ import annotations
@@ -19,13 +24,15 @@ from storage.pointcloud import read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, table_meta, write_table
 
-METHODS = ("auto", "camera_height", "gnss")
+METHODS = ("auto", "camera_height", "stereo_baseline", "gnss")
 
 
 @dataclass(frozen=True)
 class ScaleParams:
-    method: str = "auto"  # auto: camera height when known, else GNSS
+    method: str = "auto"  # auto: camera height when known, else a stereo baseline when known, else GNSS
     camera_height_m: float = 0.0  # 0 = from the drive metadata
+    baseline_m: float = 0.0  # stereo rig baseline; 0 = drive.json stereo_baseline_m
+    stereo_pairs: tuple[tuple[int, int], ...] = ()  # (left, right) input frame indices; () = drive.json stereo_pairs
     foot_radius: float = 1.0  # road disk around each camera's foot point, in camera heights
     min_points: int = 50
     model: int = 0
@@ -88,6 +95,29 @@ def _gnss_scale(frames: list[dict], centres_by_kf: dict[int, np.ndarray]) -> tup
     return s, float(np.sqrt((resid ** 2).sum(1).mean()) / length)
 
 
+def _stereo_scale(frames: list[dict], centres_by_kf: dict[int, np.ndarray], baseline_m: float,
+                  pairs) -> tuple[float, float | None, int] | None:
+    """Scale from calibrated stereo pairs: baseline / centre distance, pairs used, and the relative
+    uncertainty from the spread between pairs (None from one pair: nothing to compare it with)."""
+    kf_of = {r["frame_index"]: r["keyframe"] for r in frames}
+    dist = [float(np.linalg.norm(centres_by_kf[kf_of[a]] - centres_by_kf[kf_of[b]])) for a, b in pairs
+            if kf_of.get(a) in centres_by_kf and kf_of.get(b) in centres_by_kf]
+    dist = np.array([d for d in dist if d > 0])
+    if baseline_m <= 0 or len(dist) == 0:
+        return None
+    per_pair = baseline_m / dist
+    s = float(np.median(per_pair))
+    rel_unc = float(per_pair.std(ddof=1) / s / np.sqrt(len(dist))) if len(dist) > 1 else None
+    return s, rel_unc, len(dist)
+
+
+def _cloud_up(cloud_xyz: np.ndarray, centres: np.ndarray, unit: float) -> tuple[np.ndarray, np.ndarray]:
+    """Normal of the cloud's dominant plane, pointing to the cameras, and each camera's height above it."""
+    fit = fit_plane(cloud_xyz, max_distance=0.01 * unit, seed=0)
+    sign = 1.0 if float(np.median(centres @ fit.normal + fit.d)) > 0 else -1.0
+    return sign * fit.normal, sign * (centres @ fit.normal + fit.d)
+
+
 def levelled_frame(centres: np.ndarray, up: np.ndarray, foot0: np.ndarray) -> np.ndarray:
     """4x4 rotation+translation (metric units already applied) that puts the road normal on +z."""
     z = up / np.linalg.norm(up)
@@ -120,9 +150,13 @@ def scale(io: StageIO, params: ScaleParams) -> None:
     unit = float(cloud.meta.get("scene_unit") or np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1)))
     h_sfm, normals = camera_heights(cloud.xyz, centres, ups, unit, params)
     ok = np.isfinite(h_sfm) & (h_sfm > 0)
+    baseline_m = params.baseline_m or float(drive.get("stereo_baseline_m") or 0)
+    pairs = params.stereo_pairs or tuple(tuple(p) for p in drive.get("stereo_pairs") or ())
+    centres_by_kf = {r["keyframe"]: c for r, c in zip(cams, centres)}
     method = params.method
     if method == "auto":
-        method = "camera_height" if height_m > 0 and ok.sum() >= 3 else "gnss"
+        method = "camera_height" if height_m > 0 and ok.sum() >= 3 else \
+            "stereo_baseline" if baseline_m > 0 and pairs else "gnss"
     if method == "camera_height":
         if height_m <= 0:
             raise StageError("scale: camera height unknown: give camera_height_m or camera_height_m in drive.json")
@@ -133,14 +167,25 @@ def scale(io: StageIO, params: ScaleParams) -> None:
         mad = 1.4826 * float(np.median(np.abs(per_cam - s)))
         rel_unc = mad / s / np.sqrt(ok.sum())
         io.metric("camera_height_sfm_units", float(np.median(h_sfm[ok])))
+    elif method == "stereo_baseline":
+        found = _stereo_scale(frames, centres_by_kf, baseline_m, pairs)
+        if found is None:
+            raise StageError(f"scale: stereo_baseline needs baseline_m > 0 (got {baseline_m}) and a stereo pair "
+                             f"with both cameras registered (pairs {list(pairs)})")
+        s, rel_unc, n_pairs = found
+        io.metric("stereo_pairs_used", n_pairs)
     else:
-        found = _gnss_scale(frames, {r["keyframe"]: c for r, c in zip(cams, centres)})
+        found = _gnss_scale(frames, centres_by_kf)
         if found is None:
             raise StageError("scale: no camera height and no GNSS track: metric scale cannot be set")
         s, rel_unc = found
-    up = np.median(normals[ok], axis=0) if ok.any() else ups.mean(0)
-    up /= np.linalg.norm(up)
-    foot0 = centres[0] - (h_sfm[0] if ok[0] else unit) * up
+    if ok.any():
+        up = np.median(normals[ok], axis=0)
+        up /= np.linalg.norm(up)
+        foot0 = centres[0] - (h_sfm[0] if ok[0] else float(np.median(h_sfm[ok]))) * up
+    else:
+        up, above = _cloud_up(cloud.xyz, centres, unit)
+        foot0 = centres[0] - above[0] * up
     T = levelled_frame(centres, up, foot0)
     T[:3, :] *= s  # rotate, then scale: x_m = s * (R x + t)
     metric = cloud.subset(np.arange(len(cloud)))

@@ -1,0 +1,83 @@
+"""The stereo-baseline scale: a synthetic two-pair rig in an arbitrary SfM similarity frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from stages import scale
+from stages.msac import fit_plane
+from storage.pointcloud import Cloud, read_cloud, write_las
+from storage.stage import StageError, run_plain
+from storage.tables import read_rows, write_table
+
+BASELINE_M = 0.12
+SFM_PER_M = 37.0  # the unknown SfM scale the stage has to recover
+WORLD_TO_SFM = Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()
+SFM_OFFSET = np.array([3.0, -1.0, 7.0])
+
+
+def to_sfm(x_m: np.ndarray) -> np.ndarray:
+    return SFM_PER_M * x_m @ WORLD_TO_SFM.T + SFM_OFFSET
+
+
+def camera_row(keyframe: int, centre_m: np.ndarray, R_cw_world: np.ndarray) -> dict:
+    """A cameras.parquet row for a camera at centre_m (metres, world frame), in the SfM frame."""
+    R = R_cw_world @ WORLD_TO_SFM.T
+    c = to_sfm(centre_m)
+    t = -R @ c
+    qx, qy, qz, qw = Rotation.from_matrix(R).as_quat()
+    return {"model": 0, "keyframe": keyframe, "image": f"kf_{keyframe:05d}.jpg", "qw": qw, "qx": qx, "qy": qy,
+            "qz": qz, "tx": t[0], "ty": t[1], "tz": t[2], "cx": c[0], "cy": c[1], "cz": c[2],
+            "camera_model": "PINHOLE", "width": 640, "height": 320, "fx": 430.0, "fy": 430.0, "ppx": 320.0,
+            "ppy": 160.0, "k1": 0.0, "n_points": 100}
+
+
+@pytest.fixture
+def rig(tmp_path):
+    """Two captures of a stereo rig 0.6 m above a road, looking 50 degrees down (frames L0 R0 L1 R1)."""
+    a = np.radians(50)
+    z = np.array([0.0, np.cos(a), -np.sin(a)])  # looking along +y, 50 degrees down
+    right = np.array([1.0, 0.0, 0.0])  # rig baseline along the camera x axis
+    look = np.vstack([right, np.cross(z, right), z])  # rows: camera x, y (image down), z in the world
+    centres = []
+    for shot in range(2):
+        left = np.array([0.0, 0.02 * shot, 0.6])
+        centres += [left, left + BASELINE_M * right]
+    cams = [camera_row(k, c, look) for k, c in enumerate(centres)]
+    rng = np.random.default_rng(0)
+    road = np.c_[rng.uniform(-0.6, 0.6, 20_000), rng.uniform(0.2, 1.2, 20_000), rng.normal(0, 0.001, 20_000)]
+    cloud = Cloud(xyz=to_sfm(road), rgb=rng.integers(0, 255, (len(road), 3)),
+                  meta={"units": "sfm", "scene_unit": SFM_PER_M * 0.8})
+    frames = [{"keyframe": k, "frame_index": k, "t_s": float(k), "image": c["image"]} for k, c in enumerate(cams)]
+    paths = {"cloud": write_las(tmp_path / "dense.laz", cloud), "cameras": write_table(tmp_path / "cameras.parquet", cams)}
+    drive = {"stereo_baseline_m": BASELINE_M, "stereo_pairs": [[0, 1], [2, 3]]}
+    paths["frames"] = write_table(tmp_path / "frames.parquet", frames, meta={"drive": drive})
+    return paths
+
+
+def test_stereo_baseline_sets_metric_scale(tmp_path, rig):
+    io = run_plain(scale.STAGE, scale.ScaleParams(), rig, tmp_path / "out")
+    assert io.metrics["scale_method"] == "stereo_baseline"  # auto: no camera height, a calibrated rig
+    assert io.metrics["stereo_pairs_used"] == 2
+    assert io.metrics["scale"] == pytest.approx(1 / SFM_PER_M, rel=1e-6)
+    cams = read_rows(io.outputs["cameras"])
+    c = np.array([[r["cx"], r["cy"], r["cz"]] for r in cams])
+    assert np.linalg.norm(c[1] - c[0]) == pytest.approx(BASELINE_M, rel=1e-6)
+    assert np.linalg.norm(c[2] - c[0]) == pytest.approx(0.02, rel=1e-6)
+    # levelled: the road is z = 0 with +z towards the cameras, which ride 0.6 m above it
+    xyz = read_cloud(io.outputs["cloud"]).xyz
+    fit = fit_plane(xyz, max_distance=0.003, seed=0)
+    assert abs(fit.normal[2]) > 0.9999
+    assert np.median(xyz[:, 2]) == pytest.approx(0.0, abs=0.002)
+    assert c[:, 2] == pytest.approx(0.6, abs=0.002)
+
+
+def test_stereo_baseline_from_params_and_missing_pair(tmp_path, rig):
+    p = scale.ScaleParams(method="stereo_baseline", baseline_m=2 * BASELINE_M, stereo_pairs=((0, 1),))
+    io = run_plain(scale.STAGE, p, rig, tmp_path / "a")
+    assert io.metrics["scale"] == pytest.approx(2 / SFM_PER_M, rel=1e-6)
+    assert io.metrics["scale_rel_uncertainty"] is None  # one pair: no spread to estimate it from
+    with pytest.raises(StageError, match="stereo pair"):
+        run_plain(scale.STAGE, scale.ScaleParams(method="stereo_baseline", stereo_pairs=((0, 9),)), rig, tmp_path / "b")
