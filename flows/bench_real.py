@@ -37,10 +37,12 @@ import numpy as np
 
 from flows.bench_survey import DATA, _print_table
 from flows.potholes import PotholeOptions, detect_potholes
-from flows.survey import SurveyOptions, run_survey
+from flows.survey import SurveyOptions, _apply_overrides, run_survey
 from stages import dense, ingest, road_isolate
+from stages.heatmap import load_grid
 from stages.msac import fit_plane
 from stages.road_grid import read_transform
+from stages.scale import umeyama
 from stages.transform import apply
 from storage.pointcloud import read_cloud
 from storage.runner import Session
@@ -48,9 +50,12 @@ from storage.tables import read_rows
 
 MODEL3 = "pothole_stereo_fan_gtmold/model3"
 MODEL3_FRAMES = ("left/L3.png", "right/R3.png", "left/L4.png", "right/R4.png")  # left, right of each capture
-# close range: every keyframe is a reference checked against the other camera of its rig; fine voxels
+# close range: every keyframe is a reference matched and checked against the other camera of its rig (the
+# two captures of one camera are ~0 baseline apart); fine voxels; matching and consistency thresholds loosened
+# until the dark pothole floor stops losing most of its pixels (coverage, not the mould, chose them)
 MODEL3_DENSE = {"mode": "fronto", "depth_width": 1040, "ref_stride": 1, "source_offsets": (-1, 1), "n_planes": 64,
-                "fine_planes": 13, "window": 9, "voxel": 0.0025, "min_texture": 1.0, "min_zncc": 0.5}
+                "fine_planes": 13, "window": 9, "voxel": 0.0025, "min_texture": 1.0, "min_zncc": 0.4,
+                "consistency_tol": 0.02}
 # the pothole stages' road-scale defaults (5 m tiles, 0.1 m road cells, >= 0.1 m potholes) scaled to a 1 m patch
 MODEL3_POTHOLES = PotholeOptions(
     tile_length_m=0.5, max_distance_m=0.003,
@@ -173,10 +178,11 @@ def register_mould(mould: np.ndarray, ours: np.ndarray, max_corr_m: float = 0.00
             "matched_fraction": float(near.mean()), "yaw_deg": float(np.degrees(np.arctan2(T[1, 0], T[0, 0])))}
 
 
-def run_model3(data: Path, work: Path, figures: Path | None) -> dict:
+def run_model3(data: Path, work: Path, figures: Path | None, dense_overrides: dict | None = None) -> dict:
     """model3 through the survey path and the pothole stages, compared with the four mould scans."""
     drive = model3_drive(data / MODEL3, work)
-    o = SurveyOptions(potholes=False, ingest=ingest.IngestParams(target_motion=0.0), dense=dense.DenseParams(**MODEL3_DENSE))
+    o = SurveyOptions(potholes=False, ingest=ingest.IngestParams(target_motion=0.0),
+                      dense=dense.STAGE.make_params({**MODEL3_DENSE, **(dense_overrides or {})}))
     row: dict = {"input": "model3 (stereo + mould)"}
     t0 = time.perf_counter()
     with Session.open(work / "store_model3", survey_id="model3", flow="bench") as session:
@@ -267,10 +273,12 @@ def model3_figure(path: Path, ours: np.ndarray, best, pothole: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m flows.bench_real", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--samples", default="model3", help="comma-separated: model3, laila, walk, fox")
+    ap.add_argument("--samples", default="model3", help="comma-separated: model3, " + ", ".join(SURVEYS))
     ap.add_argument("--figures", type=Path, default=None, help="write the PNG figures here (e.g. docs/figures)")
     ap.add_argument("--work", type=Path, default=None, help="keep stores here (reruns are cached)")
     ap.add_argument("--data", type=Path, default=DATA, help=f"the real samples (default {DATA})")
+    ap.add_argument("--dense", action="append", default=[], metavar="KEY=VALUE",
+                    help="dense parameter overrides for model3, e.g. --dense depth_width=520")
     args = ap.parse_args(argv)
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_real_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -278,14 +286,148 @@ def main(argv: list[str] | None = None) -> int:
         print(f"real samples not found at {args.data}: skipped (give --data)")
         return 0
     rows = []
-    for name in filter(None, args.samples.split(",")):
-        rows.append(RUNNERS[name](args.data, work, args.figures))
+    names = [n for n in args.samples.split(",") if n]
+    unknown = [n for n in names if n != "model3" and n not in SURVEYS]
+    if unknown:
+        ap.error(f"unknown sample(s) {', '.join(unknown)}; have model3, {', '.join(SURVEYS)}")
+    for name in names:
+        if name == "model3":
+            rows.append(run_model3(args.data, work, args.figures, dict(kv.split("=", 1) for kv in args.dense)))
+        else:
+            rows.append(run_sample(name, args.data, work, args.figures))
         _print_table(rows[-1:])
     print(f"\nwork folder: {work}")
     return 0
 
 
-RUNNERS = {"model3": run_model3}
+# (source under the data root, survey options as in bench_survey --real, assumed camera height m or None)
+SURVEYS = {
+    "laila": ("pothole_road_seq_laila/Scene2", ["ingest.target_motion=0.0", "dense.mode=road"], 1.0),
+    "walk": ("pothole_videos/damaged_road_walk_prabhakarsharma.mp4", ["ingest.max_keyframes=60"], 1.2),
+    "fox": ("sfm_fox_instantngp/images", ["ingest.target_motion=0.0", "dense.mode=fronto"], None),
+}
+
+
+def run_sample(name: str, data: Path, work: Path, figures: Path | None) -> dict:
+    """A real sample through the survey path; laila and walk on to potholes with an assumed camera height."""
+    source, overrides, height_m = SURVEYS[name]
+    source = data / source
+    metric = height_m is not None
+    if metric:
+        overrides = [*overrides, f"scale.camera_height_m={height_m}", "scale.method=camera_height"]
+    o = _apply_overrides(SurveyOptions(metric=metric, potholes=False), overrides)
+    row: dict = {"input": name, "camera_height_assumed_m": height_m}
+    t0 = time.perf_counter()
+    with Session.open(work / f"store_{name}", survey_id=name, flow="bench") as session:
+        results = run_survey(session, source, o, meta={})
+        arts = None
+        if metric:
+            cams = read_rows(results["scale"].outputs["cameras"].path)
+            arts = detect_potholes(session, results["scale"].outputs["cloud"],
+                                   context={"trajectory_xy": [[r["cx"], r["cy"]] for r in cams]})
+            row["candidates_rejected"] = {r.stage: r for r in session.results}["potholes"].metrics["n_rejected"]
+    row["total_s"] = time.perf_counter() - t0
+    row.update({f"{k}_s": r.seconds for k, r in results.items()})
+    sm = results["sfm"].metrics
+    row.update(registered=f"{sm['registered']}/{sm['keyframes']}", n_models=sm["n_models"],
+               dense_points=results["dense"].metrics["dense_points"])
+    if metric:
+        found = read_rows(arts["potholes"].path)
+        row.update(scale_rel_unc_pct=100 * results["scale"].metrics["scale_rel_uncertainty"], potholes_found=len(found),
+                   pothole_depths_mm=" ".join(f"{1000 * p['max_depth_m']:.0f}" for p in found))
+        if figures is not None:
+            survey_figure(figures / f"{name}_top_view.png", name, height_m, results["scale"].outputs["cloud"].path, arts)
+    if name == "fox":
+        ours, ref = fox_centres(results, source)
+        row.update(fox_matched_cameras=len(ours))
+        if len(ours) >= 3:
+            s, R, t = umeyama(ours, ref)
+            aligned = s * ours @ R.T + t
+            err = np.linalg.norm(aligned - ref, axis=1)
+            radius = float(np.linalg.norm(ref - ref.mean(0), axis=1).mean())
+            row["fox_centre_rms_pct_of_radius"] = 100 * float(np.sqrt((err ** 2).mean())) / radius
+            if figures is not None:
+                fox_figure(figures / "fox_poses.png", aligned, ref, row["fox_centre_rms_pct_of_radius"])
+    return row
+
+
+def fox_centres(results: dict, folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Our registered camera centres and transforms.json's for the same images (matched by file name)."""
+    meta = json.loads((folder.parent / "transforms.json").read_text())
+    theirs = {Path(f["file_path"]).name: np.array(f["transform_matrix"])[:3, 3] for f in meta["frames"]}
+    files = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".png"))
+    frame_of = {f["keyframe"]: f["frame_index"] for f in read_rows(results["ingest"].outputs["frames"].path)}
+    pairs = [([c["cx"], c["cy"], c["cz"]], theirs[files[frame_of[c["keyframe"]]]])
+             for c in read_rows(results["sfm"].outputs["cameras"].path)
+             if c["model"] == 0 and files[frame_of[c["keyframe"]]] in theirs]
+    return np.array([a for a, _ in pairs]).reshape(-1, 3), np.array([b for _, b in pairs]).reshape(-1, 3)
+
+
+def survey_figure(path: Path, name: str, height_m: float, cloud_path: Path, arts: dict) -> None:
+    """Top view of a metric survey cloud (colour) over the pothole stage's elevation grid, potholes outlined."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    T = read_transform(arts["transform"].path)
+    cloud = read_cloud(cloud_path)
+    xyz = apply(T, cloud.xyz)
+    elevation, _, (x0, y0, cell) = load_grid(arts["grid"].path)
+    found = read_rows(arts["potholes"].path)
+    ny, nx = elevation.shape
+    ext = (x0, x0 + nx * cell, y0, y0 + ny * cell)
+    fig, ax = plt.subplots(2, 1, figsize=(10, 1.2 + 17 * ny / max(nx, 1)), constrained_layout=True)
+    keep = np.random.default_rng(0).permutation(len(xyz))[:150_000]
+    ax[0].scatter(xyz[keep, 0], xyz[keep, 1], c=cloud.rgb[keep] / 255.0, s=0.3, linewidths=0)
+    ax[0].set_title(f"{name}: dense cloud, top view ({len(xyz)} points; scale from an ASSUMED camera height "
+                    f"of {height_m} m)", fontsize=9)
+    im = ax[1].imshow(1000 * elevation, origin="lower", extent=ext, cmap="RdBu", vmin=-40, vmax=40,
+                      interpolation="nearest")
+    ax[1].set_facecolor("0.85")
+    ax[1].set_title(f"elevation relative to the fitted road surface; {len(found)} pothole(s) found", fontsize=9)
+    fig.colorbar(im, ax=list(ax), label="elevation (mm)", shrink=0.6)
+    for p in found:
+        ring = np.array([[float(v) for v in pt.split()] for pt in p["outline_wkt"][10:-2].split(",")])
+        ring = apply(T, np.column_stack([ring, np.full(len(ring), p["z"])]))
+        for a in ax:
+            a.plot(ring[:, 0], ring[:, 1], "k-", lw=0.8)
+        ax[1].annotate(f"{p['pothole_id']} {1000 * p['max_depth_m']:.0f} mm", (p["s_m"], p["t_m"]), fontsize=7,
+                       xytext=(0, 8), textcoords="offset points", ha="center")
+    for a in ax:
+        a.set_xlim(ext[0], ext[1])
+        a.set_ylim(ext[2], ext[3])
+        a.set_aspect("equal")
+        a.set_ylabel("m")
+    ax[1].set_xlabel("m (levelled road frame)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def fox_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rms_pct: float) -> None:
+    """Our camera centres (similarity-aligned) against the COLMAP centres of transforms.json: top and side views."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4.5), constrained_layout=True)
+    for a, (i, j) in zip(ax, ((0, 1), (0, 2))):
+        a.plot(ref[:, i], ref[:, j], "o", ms=6, mfc="none", mec="k", label="transforms.json (COLMAP)")
+        a.plot(ours[:, i], ours[:, j], ".", ms=5, color="tab:red", label="ours, after a similarity")
+        for p, q in zip(ours, ref):
+            a.plot([p[i], q[i]], [p[j], q[j]], "-", color="tab:red", lw=0.6)
+        a.set_aspect("equal")
+        a.set_xlabel("xyz"[i])
+        a.set_ylabel("xyz"[j])
+    ax[0].legend(fontsize=8)
+    fig.suptitle(f"fox: {len(ours)} camera centres, RMS {rms_pct:.2f}% of the ring radius", fontsize=10)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
 
 if __name__ == "__main__":
     raise SystemExit(main())
