@@ -4,11 +4,13 @@ pictures of the real samples in ../shared/data (not pass/fail).
     .venv/bin/python -m flows.bench_real [--samples model3,laila,walk,fox] [--figures docs/figures] [--work DIR]
 
 model3 (pothole_stereo_fan_gtmold): two rectified stereo captures (L3/R3, L4/R4) of one pothole go
-through the survey path (ingest -> SfM -> dense -> scale -> pothole stages). SfM holds the
-rectified camera fixed (focal = the smaller calibrated fy, principal point at the image centre:
-MATLAB's rectification convention, the .mat file's rectified camera is not readable here) and
-the calibrated baseline between the two cameras of a pair fixes the metric scale
-(scale.method=stereo_baseline). The pothole stages then run with parameters scaled to a ~0.1 m
+through the survey path (ingest -> SfM -> dense -> scale -> pothole stages). The rectified camera
+is not readable from the .mat file, so SfM holds an assumed one fixed: focal = the smaller
+calibrated fy (the Bouguet/MATLAB rectification convention), principal point at the image centre.
+The calibrated baseline between the two cameras of a pair fixes the metric scale
+(scale.method=stereo_baseline). SfM puts L3 and L4 (and R3, R4) at the same place, so this is in
+effect one stereo pair seen twice; in a rectified pair the focal length scales depth (Z = f B / d)
+but not the lateral size (X = x B / d), so an error in the assumed focal shows in depth only. The pothole stages then run with parameters scaled to a ~0.1 m
 hole. The mould is a cast of the hole lying flat side (the road level) down on the scanner's
 turntable, so its top surface, turned back over (a 180 degree rotation about x, not a mirror),
 is the pothole's surface below the rim plane z = 0. It is registered to our levelled cloud by a
@@ -279,6 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=DATA, help=f"the real samples (default {DATA})")
     ap.add_argument("--dense", action="append", default=[], metavar="KEY=VALUE",
                     help="dense parameter overrides for model3, e.g. --dense depth_width=520")
+    ap.add_argument("--param", "-p", action="append", default=[], metavar="STAGE.KEY=VALUE",
+                    help="stage parameter overrides for laila/walk/fox, e.g. -p dense.depth_width=640")
     args = ap.parse_args(argv)
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_real_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -294,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         if name == "model3":
             rows.append(run_model3(args.data, work, args.figures, dict(kv.split("=", 1) for kv in args.dense)))
         else:
-            rows.append(run_sample(name, args.data, work, args.figures))
+            rows.append(run_sample(name, args.data, work, args.figures, args.param))
         _print_table(rows[-1:])
     print(f"\nwork folder: {work}")
     return 0
@@ -308,10 +312,11 @@ SURVEYS = {
 }
 
 
-def run_sample(name: str, data: Path, work: Path, figures: Path | None) -> dict:
+def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: list[str] = ()) -> dict:
     """A real sample through the survey path; laila and walk on to potholes with an assumed camera height."""
     source, overrides, height_m = SURVEYS[name]
     source = data / source
+    overrides = [*overrides, *extra]
     metric = height_m is not None
     if metric:
         overrides = [*overrides, f"scale.camera_height_m={height_m}", "scale.method=camera_height"]
