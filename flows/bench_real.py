@@ -45,8 +45,9 @@ from stages.heatmap import load_grid
 from stages.msac import fit_plane
 from stages.road_grid import read_transform
 from stages.scale import umeyama
+from stages.stereo_depth import StereoDepthParams, sgbm_disparity
 from stages.transform import apply
-from storage.pointcloud import read_cloud
+from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.runner import Session
 from storage.tables import read_rows
 
@@ -177,49 +178,86 @@ def register_mould(mould: np.ndarray, ours: np.ndarray, max_corr_m: float = 0.00
     dist, _ = tree.query(moved)
     near = dist <= max_corr_m
     return {"T": T, "moved": moved, "rms_m": float(np.sqrt(np.mean(dist[near] ** 2))),
+            "dz_m": float(moved[:, 2].mean() - mould[:, 2].mean()),  # how far ICP moved the mould off the rim plane
             "matched_fraction": float(near.mean()), "yaw_deg": float(np.degrees(np.arctan2(T[1, 0], T[0, 0])))}
 
 
+def sgbm_cloud(model3: Path, width: int, num_disparities: int = 256) -> Cloud:
+    """The check that skips SfM: L3/R3 through our SGBM (stages.stereo_depth) at `width` pixels, with the same
+    assumed rectified camera; points in metres, x right, y forward, z up (the left camera's frame turned)."""
+    import cv2
+
+    left, right = (cv2.imread(str(model3 / name)) for name in MODEL3_FRAMES[:2])
+    full_width = left.shape[1]
+    h = round(left.shape[0] * width / full_width)
+    left, right = (cv2.resize(im, (width, h), interpolation=cv2.INTER_AREA) for im in (left, right))
+    cal = stereo_calibration(model3 / "stereoParams_extracted.txt")
+    disp, valid = sgbm_disparity(left, right, StereoDepthParams(num_disparities=num_disparities))
+    f, B = cal["f_px"] * width / full_width, cal["baseline_m"]
+    v, u = np.nonzero(valid)
+    d = disp[v, u]
+    x, y, z = (u + 0.5 - width / 2) * B / d, (v + 0.5 - h / 2) * B / d, f * B / d
+    return Cloud(xyz=np.column_stack([x, z, -y]), rgb=left[v, u, ::-1].copy(),
+                 meta={"units": "m", "frame": "model3 left camera, turned z up"})
+
+
+def mould_comparison(data: Path, cloud_xyz: np.ndarray, transform: Path, pothole: dict, prefix: str, row: dict):
+    """Register each mould scan to the reconstructed pothole; add the figures to `row`; return the closest scan."""
+    row.update({f"{prefix}_max_depth_mm": 1000 * pothole["max_depth_m"], f"{prefix}_area_cm2": 1e4 * pothole["area_m2"],
+                f"{prefix}_volume_cm3": 1e6 * pothole["volume_m3"], f"{prefix}_diameter_mm": 1000 * pothole["diameter_m"]})
+    levelled = apply(read_transform(transform), cloud_xyz)
+    ours = pothole_patch(levelled, np.array([pothole["s_m"], pothole["t_m"]]), 0.09, (0.06, 0.09))
+    best = None
+    for scan in sorted((data / MODEL3 / "gt").glob("model_*.ply")):
+        mould = mould_surface(scan)
+        reg = register_mould(mould, ours)
+        _, height_rms, overlap = height_difference(ours, reg["moved"])
+        key = f"{prefix}_vs_{scan.stem}"
+        row.update({f"{key}_icp_rms_mm": 1000 * reg["rms_m"], f"{key}_icp_matched_pct": 100 * reg["matched_fraction"],
+                    f"{key}_height_rms_mm": 1000 * height_rms, f"{key}_overlap_pct": 100 * overlap,
+                    f"{key}_icp_dz_mm": 1000 * reg["dz_m"]})
+        if best is None or reg["rms_m"] < best[1]["rms_m"]:
+            best = (scan.stem, reg)
+    return ours, best
+
+
 def run_model3(data: Path, work: Path, figures: Path | None, dense_overrides: dict | None = None) -> dict:
-    """model3 through the survey path and the pothole stages, compared with the four mould scans."""
+    """model3 through the survey path and the pothole stages, compared with the four mould scans; the same
+    pothole stages on a direct SGBM cloud of one pair as a check."""
     drive = model3_drive(data / MODEL3, work)
     o = SurveyOptions(potholes=False, ingest=ingest.IngestParams(target_motion=0.0),
                       dense=dense.STAGE.make_params({**MODEL3_DENSE, **(dense_overrides or {})}))
     row: dict = {"input": "model3 (stereo + mould)"}
+    edge = MODEL3_POTHOLES.potholes["edge_depth_m"]
+    mould_stats = {}
+    for scan in sorted((data / MODEL3 / "gt").glob("model_*.ply")):
+        gt = mould_stats[scan.stem] = depth_figures(mould_surface(scan), edge)
+        row.update({f"{scan.stem}_max_depth_mm": 1000 * gt["max_depth_m"], f"{scan.stem}_area_cm2": 1e4 * gt["area_m2"],
+                    f"{scan.stem}_volume_cm3": 1e6 * gt["volume_m3"]})
     t0 = time.perf_counter()
     with Session.open(work / "store_model3", survey_id="model3", flow="bench") as session:
         results = run_survey(session, drive, o, meta={})
         arts = detect_potholes(session, results["scale"].outputs["cloud"], MODEL3_POTHOLES)
-    row["total_s"] = time.perf_counter() - t0
+        row["total_s"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        sgbm_path = write_las(work / "model3_sgbm.laz", sgbm_cloud(data / MODEL3, MODEL3_DENSE["depth_width"]))
+        sgbm_arts = detect_potholes(session, sgbm_path, MODEL3_POTHOLES)
+        row["sgbm_check_s"] = time.perf_counter() - t1
     row.update({f"{k}_s": r.seconds for k, r in results.items()})
     sm, scm = results["sfm"].metrics, results["scale"].metrics
     row.update(registered=f"{sm['registered']}/{sm['keyframes']}", dense_points=results["dense"].metrics["dense_points"],
                scale_method=scm["scale_method"], scale_rel_unc=scm["scale_rel_uncertainty"])
-    found = read_rows(arts["potholes"].path)
-    row["potholes_found"] = len(found)
-    if not found:
-        return row
-    p = max(found, key=lambda r: r["volume_m3"])
-    row.update(ours_max_depth_mm=1000 * p["max_depth_m"], ours_area_cm2=1e4 * p["area_m2"],
-               ours_volume_cm3=1e6 * p["volume_m3"], ours_diameter_mm=1000 * p["diameter_m"])
-    levelled = apply(read_transform(arts["transform"].path), read_cloud(results["scale"].outputs["cloud"].path).xyz)
-    ours = pothole_patch(levelled, np.array([p["s_m"], p["t_m"]]), 0.09, (0.06, 0.09))
-    edge = MODEL3_POTHOLES.potholes["edge_depth_m"]
-    best = None
-    for scan in sorted((data / MODEL3 / "gt").glob("model_*.ply")):
-        mould = mould_surface(scan)
-        gt = depth_figures(mould, edge)
-        reg = register_mould(mould, ours)
-        _, height_rms, overlap = height_difference(ours, reg["moved"])
-        key = scan.stem
-        row.update({f"{key}_max_depth_mm": 1000 * gt["max_depth_m"], f"{key}_area_cm2": 1e4 * gt["area_m2"],
-                    f"{key}_volume_cm3": 1e6 * gt["volume_m3"], f"{key}_icp_rms_mm": 1000 * reg["rms_m"],
-                    f"{key}_icp_matched_pct": 100 * reg["matched_fraction"], f"{key}_height_rms_mm": 1000 * height_rms,
-                    f"{key}_overlap_pct": 100 * overlap})
-        if best is None or reg["rms_m"] < best[1]["rms_m"]:
-            best = (key, reg)
-    if figures is not None:
-        model3_figure(figures / "model3_vs_mould.png", ours, best, p)
+    panels = []
+    for prefix, a, cloud_path in (("ours", arts, results["scale"].outputs["cloud"].path), ("sgbm", sgbm_arts, sgbm_path)):
+        found = read_rows(a["potholes"].path)
+        row[f"{prefix}_potholes_found"] = len(found)
+        if not found:
+            continue
+        p = max(found, key=lambda r: r["volume_m3"])
+        patch, best = mould_comparison(data, read_cloud(cloud_path).xyz, a["transform"].path, p, prefix, row)
+        panels.append((prefix, patch, best, p))
+    if figures is not None and panels:
+        model3_figure(figures / "model3_vs_mould.png", panels, mould_stats)
     return row
 
 
@@ -243,32 +281,40 @@ def height_difference(ours: np.ndarray, mould: np.ndarray) -> tuple[np.ndarray, 
     return diff, float(np.sqrt(np.nanmean(diff ** 2))), float(both.sum() / np.isfinite(b).sum())
 
 
-def model3_figure(path: Path, ours: np.ndarray, best, pothole: dict) -> None:
-    """Our depth map around the pothole, the registered mould's, and their difference (2 mm cells, blank = no data)."""
+MODEL3_LABELS = {"ours": "ours: SfM + dense, stereo-baseline scale", "sgbm": "check: SGBM on L3/R3, no SfM"}
+
+
+def model3_figure(path: Path, panels: list[tuple[str, np.ndarray, tuple, dict]], mould_stats: dict) -> None:
+    """Per reconstruction (ours, the SGBM check): its depth map around the pothole, the registered mould's, and
+    their difference (2 mm cells, blank = no data)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    key, reg = best
-    diff, rms, _ = height_difference(ours, reg["moved"])
-    ours_z, mould_z = height_grid(ours), height_grid(reg["moved"])
-    vmax = 1000 * max(float(np.nanmax(-mould_z)), pothole["max_depth_m"])
-    fig, ax = plt.subplots(1, 3, figsize=(12, 4), constrained_layout=True)
+    fig, ax = plt.subplots(len(panels), 3, figsize=(12, 0.4 + 3.6 * len(panels)), constrained_layout=True, squeeze=False)
     ext = [-70, 70, -70, 70]
-    for a, z, title in ((ax[0], ours_z, "ours: SfM + dense, stereo-baseline scale"),
-                        (ax[1], mould_z, f"laser-scanned mould {key}, registered")):
-        im = a.imshow(-1000 * z, origin="lower", extent=ext, cmap="viridis", vmin=0, vmax=vmax)
-        a.set_title(title, fontsize=9)
+    for row, (prefix, patch, (key, reg), pothole) in zip(ax, panels):
+        diff, rms, _ = height_difference(patch, reg["moved"])
+        vmax = 1000 * max(float(-reg["moved"][:, 2].min()), pothole["max_depth_m"])
+        gt = mould_stats[key]
+        for a, z, title in ((row[0], height_grid(patch), f"{MODEL3_LABELS[prefix]}\nmax depth "
+                             f"{1000 * pothole['max_depth_m']:.1f} mm, area {1e4 * pothole['area_m2']:.1f} cm2, "
+                             f"volume {1e6 * pothole['volume_m3']:.1f} cm3"),
+                            (row[1], height_grid(reg["moved"]), f"laser-scanned mould {key}, registered\nmax depth "
+                             f"{1000 * gt['max_depth_m']:.1f} mm, area {1e4 * gt['area_m2']:.1f} cm2, "
+                             f"volume {1e6 * gt['volume_m3']:.1f} cm3")):
+            im = a.imshow(-1000 * z, origin="lower", extent=ext, cmap="viridis", vmin=0, vmax=vmax)
+            a.set_title(title, fontsize=8)
+        fig.colorbar(im, ax=row[:2].tolist(), label="depth below rim plane (mm)", shrink=0.8)
+        im = row[2].imshow(1000 * diff, origin="lower", extent=ext, cmap="RdBu_r", vmin=-8, vmax=8)
+        row[2].set_title(f"{prefix} - mould height: RMS {1000 * rms:.1f} mm\n"
+                         f"(ICP closest-point RMS {1000 * reg['rms_m']:.1f} mm)", fontsize=8)
+        fig.colorbar(im, ax=row[2], label="mm", shrink=0.8)
+    for a in ax[-1]:
         a.set_xlabel("mm (levelled road frame)")
-    fig.colorbar(im, ax=ax[:2], label="depth below the rim plane (mm)", shrink=0.8)
-    im = ax[2].imshow(1000 * diff, origin="lower", extent=ext, cmap="RdBu_r", vmin=-8, vmax=8)
-    ax[2].set_title(f"ours - mould height: RMS {1000 * rms:.1f} mm", fontsize=9)
-    fig.colorbar(im, ax=ax[2], label="mm", shrink=0.8)
-    fig.suptitle(f"model3 pothole: ours max depth {1000 * pothole['max_depth_m']:.1f} mm, "
-                 f"area {1e4 * pothole['area_m2']:.1f} cm2, volume {1e6 * pothole['volume_m3']:.1f} cm3", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
+    fig.savefig(path, dpi=72)
     plt.close(fig)
 
 
@@ -383,8 +429,8 @@ def survey_figure(path: Path, name: str, height_m: float, cloud_path: Path, arts
     ny, nx = elevation.shape
     ext = (x0, x0 + nx * cell, y0, y0 + ny * cell)
     fig, ax = plt.subplots(2, 1, figsize=(10, 1.2 + 17 * ny / max(nx, 1)), constrained_layout=True)
-    keep = np.random.default_rng(0).permutation(len(xyz))[:150_000]
-    ax[0].scatter(xyz[keep, 0], xyz[keep, 1], c=cloud.rgb[keep] / 255.0, s=0.3, linewidths=0)
+    keep = np.random.default_rng(0).permutation(len(xyz))[:60_000]  # keeps the PNG small
+    ax[0].scatter(xyz[keep, 0], xyz[keep, 1], c=cloud.rgb[keep] / 255.0, s=0.5, linewidths=0)
     ax[0].set_title(f"{name}: dense cloud, top view ({len(xyz)} points; scale from an ASSUMED camera height "
                     f"of {height_m} m)", fontsize=9)
     im = ax[1].imshow(1000 * elevation, origin="lower", extent=ext, cmap="RdBu", vmin=-40, vmax=40,
@@ -406,7 +452,7 @@ def survey_figure(path: Path, name: str, height_m: float, cloud_path: Path, arts
         a.set_ylabel("m")
     ax[1].set_xlabel("m (levelled road frame)")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
+    fig.savefig(path, dpi=64)
     plt.close(fig)
 
 
