@@ -352,7 +352,8 @@ def main(argv: list[str] | None = None) -> int:
 
 # (source under the data root, survey options as in bench_survey --real, assumed camera height m or None)
 SURVEYS = {
-    "laila": ("pothole_road_seq_laila/Scene2", ["ingest.target_motion=0.0", "dense.mode=road"], 1.0),
+    "laila": ("pothole_road_seq_laila/Scene2", ["ingest.target_motion=0.0", "dense.mode=road",
+                                                "dense.depth_width=640"], 1.0),
     "walk": ("pothole_videos/damaged_road_walk_prabhakarsharma.mp4", ["ingest.max_keyframes=60"], 1.2),
     "fox": ("sfm_fox_instantngp/images", ["ingest.target_motion=0.0", "dense.mode=fronto"], None),
 }
@@ -428,9 +429,15 @@ def survey_figure(path: Path, name: str, height_m: float, cloud_path: Path, arts
     found = read_rows(arts["potholes"].path)
     ny, nx = elevation.shape
     ext = (x0, x0 + nx * cell, y0, y0 + ny * cell)
-    fig, ax = plt.subplots(2, 1, figsize=(10, 1.2 + 17 * ny / max(nx, 1)), constrained_layout=True)
-    keep = np.random.default_rng(0).permutation(len(xyz))[:60_000]  # keeps the PNG small
-    ax[0].scatter(xyz[keep, 0], xyz[keep, 1], c=cloud.rgb[keep] / 255.0, s=0.5, linewidths=0)
+    fig, ax = plt.subplots(2, 1, figsize=(8, 1.2 + 13 * ny / max(nx, 1)), constrained_layout=True)
+    # the cloud's colours averaged on the elevation grid's cells (a raster: small PNG, same cells as below)
+    ij = np.floor((xyz[:, :2] - [x0, y0]) / cell).astype(int)
+    ok = (ij[:, 0] >= 0) & (ij[:, 0] < nx) & (ij[:, 1] >= 0) & (ij[:, 1] < ny)
+    flat = ij[ok, 1] * nx + ij[ok, 0]
+    n = np.bincount(flat, minlength=nx * ny)
+    rgb = np.stack([np.bincount(flat, weights=cloud.rgb[ok, k].astype(float), minlength=nx * ny) for k in range(3)], -1)
+    colour = np.where(n[:, None] > 0, rgb / np.maximum(n, 1)[:, None] / 255.0, 1.0).reshape(ny, nx, 3)
+    ax[0].imshow(colour, origin="lower", extent=ext, interpolation="nearest")
     ax[0].set_title(f"{name}: dense cloud, top view ({len(xyz)} points; scale from an ASSUMED camera height "
                     f"of {height_m} m)", fontsize=9)
     im = ax[1].imshow(1000 * elevation, origin="lower", extent=ext, cmap="RdBu", vmin=-40, vmax=40,
