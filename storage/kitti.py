@@ -213,8 +213,8 @@ def read_detections(path: str | os.PathLike) -> list[dict]:
     if path.suffix.lower() == ".parquet":
         rows = read_rows(path)
     elif path.suffix.lower() in (".csv", ".txt"):
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
+        with open(path, newline="") as f:  # lines starting with # are comments (a labeller's notes)
+            rows = list(csv.DictReader(line for line in f if not line.startswith("#")))
     else:
         raise KittiError(f"{path}: detections must be .csv, .parquet or a label_2 folder")
     missing = [c for c in ("frame", "u1", "v1", "u2", "v2") if rows and c not in rows[0]]
