@@ -18,13 +18,14 @@ import torch
 
 from flows.signs import draw_boxes, generate, run_signs
 from stages import rln
-from stages.sign_eval import format_summary
+from stages.sign_eval import detection_figures, format_summary, match
 from stages.stereo_depth import StereoDepthParams, fill_holes, sgbm_disparity
-from storage.kitti import KittiStereo
+from storage.kitti import KittiStereo, read_detections
 from storage.runner import Session
 from storage.tables import read_rows
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+LABELS = Path(__file__).parent / "labels" / "kitti_odom02_signs.csv"  # our own 2D sign boxes for those frames
 
 
 def read_pfm(path: Path) -> np.ndarray:
@@ -86,7 +87,12 @@ def bench_generated(out: Path, n_sets: int, frames: int, lidar: bool) -> list[tu
             for source in ("stereo", "lidar") if lidar else ("stereo",):
                 arts = run_signs(session, d, gt=d / "signs_truth.parquet", lidar=source == "lidar")
                 summaries.setdefault(source, []).append(read_rows(arts["boxes"].path))
-    return [(source, sum(per, [])) for source, per in summaries.items()]
+            dets = [{**r, "frame": f"{d.name}/{r['frame']}"} for r in read_detections(arts["detections"].path)]
+            truth = [{**r, "frame": f"{d.name}/{r['frame']}"} for r in read_detections(d / "signs_truth.parquet")]
+            summaries.setdefault("detections", []).append((dets, truth))
+    detections = summaries.pop("detections")
+    return [(source, sum(per, [])) for source, per in summaries.items()], \
+        detection_figures(sum((a for a, _ in detections), []), sum((b for _, b in detections), []))
 
 
 def summarise(rows: list[dict], truth_total: int) -> list[dict]:
@@ -129,21 +135,54 @@ def by_range(rows: list[dict]) -> list[str]:
     return lines
 
 
+def format_detection(f: dict) -> str:
+    return (f"precision {f['precision']:.2f} recall {f['recall']:.2f} at IoU >= 0.5 ({f['tp']} hits of {f['n_labels']} "
+            f"signs, {f['fp']} false positives, {f['ignored']} on dontcare regions)")
+
+
 def read_poses(path: Path) -> np.ndarray:
     vals = np.loadtxt(path)
     return vals[:, 1:13].reshape(-1, 3, 4)
 
 
+def draw_detections(ds: KittiStereo, dets: list[dict], labels: list[dict], out_dir: Path, min_iou: float = 0.5
+                    ) -> list[Path]:
+    """Left images with our labels (white; dontcare grey) and the detections: green where they hit a
+    label, red where they are false positives (IoU >= min_iou one to one, as in detection_figures)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    care = [g for g in labels if g["cls"] != "dontcare"]
+    hits = {i for i, _ in match(dets, care, min_iou)}
+    paths = []
+    for frame in sorted({g["frame"] for g in labels}):
+        img = ds.image(frame, 2)
+        for g in (g for g in labels if g["frame"] == frame):
+            colour = (150, 150, 150) if g["cls"] == "dontcare" else (255, 255, 255)
+            cv2.rectangle(img, (round(g["u1"]), round(g["v1"])), (round(g["u2"]), round(g["v2"])), colour, 1)
+        for i, r in enumerate(dets):
+            if r["frame"] == frame:
+                colour = (0, 220, 0) if i in hits else (0, 0, 255)
+                cv2.rectangle(img, (round(r["u1"]) - 1, round(r["v1"]) - 1), (round(r["u2"]) + 1, round(r["v2"]) + 1),
+                              colour, 1)
+        paths.append(out_dir / f"{frame}.png")
+        cv2.imwrite(str(paths[-1]), img)
+    return paths
+
+
 def bench_kitti(data: Path, out: Path) -> dict:
-    """Built-in detector end to end on the KITTI odometry frames; world positions of signs seen repeatedly."""
+    """Built-in detector end to end on the KITTI odometry frames; its precision and recall against our
+    labels (flows/labels); world positions of signs seen repeatedly."""
     root = data / "kitti_odom02_stereo"
     t0 = time.perf_counter()
     with Session.open(None, survey_id="bench-kitti-signs", flow="bench-signs") as session:
         arts = run_signs(session, root)
         rows = read_rows(arts["boxes"].path)
+        dets = read_detections(arts["detections"].path)
         stage_s = {r.stage: r.seconds for r in session.results}
     wall = time.perf_counter() - t0
     draw_boxes(KittiStereo.open(root), rows, out / "kitti_images")
+    labels = read_detections(LABELS)
+    draw_detections(KittiStereo.open(root), dets, labels, out / "kitti_detections")
+    detector = detection_figures(dets, labels)
     poses = read_poses(root / "poses_02_first20_with_time.txt")
     world = []
     for r in rows:
@@ -171,7 +210,7 @@ def bench_kitti(data: Path, out: Path) -> dict:
                        "mean_uv": uv.round().astype(int).tolist(),
                        "score": float(np.mean([rows[j]["score"] for j in tr]))})
     return {"n_frames": len({r["frame"] for r in rows}), "n_boxes": len(rows), "wall_s": wall, "stage_s": stage_s,
-            "tracks": stable}
+            "tracks": stable, "detector": detector}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -198,11 +237,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{name:>6}: {fig[f'{name}_reproj_error_init_pct']:.2f}% -> {fig[f'{name}_reproj_error_rln_pct']:.2f}%"
                       f"  ({fig[f'n_{name}']} {'samples: signs + perturbed copies' if name == 'train' else 'signs'})")
         t0 = time.perf_counter()
-        results = bench_generated(args.out, args.sets, args.frames, lidar=True)
+        results, detector = bench_generated(args.out, args.sets, args.frames, lidar=True)
         n_truth = sum(len(read_rows(d)) for d in sorted((args.out / "scenes").glob("scenes_*/signs_truth.parquet")))
         print(f"\n## Held-out generated scenes ({args.sets}x{args.frames} frames, seeds 900+, built-in detector), "
               f"{time.perf_counter() - t0:.0f} s")
         print("targets: reprojection after RLN <= 0.5%; centre <= 3% of range within 30 m; yaw <= 5 deg (>= 0.5 m, <= 30 m)")
+        print(f"built-in detector: {format_detection(detector)}")
         for source, rows in results:
             print(f"\n# refinement on {source} points")
             print(format_summary(summarise(rows, n_truth)))
@@ -212,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n## Real KITTI odometry 02, {k['n_frames']} frames with detections, built-in detector, no GT boxes")
         print(f"whole flow {k['wall_s']:.1f} s (target <= 120 s on 2 cores); stages: "
               + ", ".join(f"{s} {v:.1f}s" for s, v in k["stage_s"].items()))
+        print(f"built-in detector against our labels ({LABELS.name}): {format_detection(k['detector'])}; "
+              f"pictures in {args.out / 'kitti_detections'}")
         print(f"{k['n_boxes']} sign boxes; pictures in {args.out / 'kitti_images'}")
         print("objects detected in >= 3 frames, in the world frame of the GT poses (check the pictures for which are signs):")
         for t in k["tracks"]:

@@ -123,13 +123,14 @@ def cmd_run(args) -> int:
 
 
 def generate(out: Path, n_sets: int, frames: int, seed: int, backgrounds: str = "", lidar: bool = False,
-             supersample: int = 1, signs_per_frame: int = 3) -> list[Path]:
+             supersample: int = 1, signs_per_frame: int = 3, inverted_faces: float = 0.0) -> list[Path]:
     """`n_sets` scene folders under out (seeds seed, seed+1, ...)."""
     dirs = []
     for k in range(n_sets):
         d = out / f"scenes_{seed + k:04d}"
         make_sign_scenes(SignSceneParams(n_frames=frames, seed=seed + k, backgrounds=backgrounds, lidar=lidar,
-                                         supersample=supersample, signs_per_frame=signs_per_frame), d)
+                                         supersample=supersample, signs_per_frame=signs_per_frame,
+                                         inverted_faces=inverted_faces), d)
         dirs.append(d)
     return dirs
 
@@ -191,9 +192,12 @@ def cmd_train_rln(args) -> int:
 def cmd_train_detector(args) -> int:
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     with tempfile.TemporaryDirectory(prefix="det-scenes-") as work:
-        dirs = generate(Path(work), args.scenes, args.frames, args.seed, args.backgrounds)
-        figures = sign_detect.train_detector(dirs, args.out, epochs=args.epochs, seed=args.seed)
-    print(f"detector classifier: {figures['n_samples']} crops, held-out accuracy {figures['test_accuracy']:.3f}; "
+        dirs = generate(Path(work), args.scenes, args.frames, args.seed, args.backgrounds,
+                        inverted_faces=args.inverted_faces)
+        negatives = [p for n in args.negatives for p in (sorted(Path(n).glob("*.png")) if Path(n).is_dir() else [Path(n)])]
+        figures = sign_detect.train_detector(dirs, args.out, epochs=args.epochs, seed=args.seed, negatives=negatives)
+    print(f"detector classifier: {figures['n_samples']} crops ({figures['n_negatives']} from sign-free photos), "
+          f"held-out accuracy {figures['test_accuracy']:.3f}; "
           f"wrote {figures['weights']} ({figures['bytes']} bytes)")
     return 0
 
@@ -275,6 +279,10 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     det.add_argument("--epochs", type=int, default=12)
     det.add_argument("--seed", type=int, default=500)
     det.add_argument("--backgrounds", default="")
+    det.add_argument("--negatives", nargs="*", default=[], metavar="IMAGE_OR_DIR",
+                     help="real photos without any traffic sign (PNG files or folders): their proposals are background")
+    det.add_argument("--inverted-faces", type=float, default=0.0,
+                     help="fraction of generated signs drawn as white plates with a coloured border")
     det.set_defaults(func=cmd_train_detector)
     depth = argparse.ArgumentParser(prog="roadhealth signs train-depth",
                                     description="train the learned stereo depth net (stereo_depth checkpoint=...)")

@@ -30,10 +30,12 @@ _HSV_RANGES = (  # (h_lo, h_hi, s_min, v_min) for the sign colour families in Op
 
 @dataclass(frozen=True)
 class SignDetectParams:
-    min_score: float = 0.5
+    min_score: float = 0.9  # best F1 on generated validation scenes (seeds 950-952): 0.91 at 0.5, 0.93 at 0.7, 0.94 at 0.9
     min_side_px: int = 5
     max_side_frac: float = 0.5  # proposals larger than this fraction of the image height are dropped
     nms_iou: float = 0.3
+    white_max_sat: int = 45  # white plate pixels: saturation at most this (OpenCV 0..255) ...
+    white_min_val: int = 180  # ... and value at least this
     frames: str = ""
     checkpoint: str = ""  # our classifier's weights or a TorchScript detector; empty = shipped weights
 
@@ -54,21 +56,39 @@ class SignClassifier(nn.Module):
 
 
 def colour_proposals(img: np.ndarray, p: SignDetectParams) -> np.ndarray:
-    """Boxes (n, 4) [u1 v1 u2 v2] of connected regions in sign colours."""
+    """Boxes (n, 4) [u1 v1 u2 v2] of connected regions in sign colours, and of touching pairs of them.
+
+    White counts as a sign colour (direction, street and bus-stop plates are white faces with a coloured
+    strip, disc or border): only unsaturated and bright, so a blue sky (saturated) stays out. A face of
+    two colours is two regions, hence the unions of regions whose boxes touch."""
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
     h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-    boxes = []
     masks = [(h >= lo) & (h < hi) & (s >= smin) & (v >= vmin) for lo, hi, smin, vmin in _HSV_RANGES]
-    for m in (masks[0] | masks[1], masks[2], masks[3]):
+    white = (s <= p.white_max_sat) & (v >= p.white_min_val)
+    regions = []
+    for m in (masks[0] | masks[1], masks[2], masks[3], white):
         m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
         n, _, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-        for x, y, w, hh, area in stats[1:]:
-            if min(w, hh) < p.min_side_px or max(w, hh) > p.max_side_frac * img.shape[0]:
-                continue
-            if not 0.33 <= w / hh <= 3.0 or area < 0.2 * w * hh:
-                continue
-            boxes.append([x - 0.5, y - 0.5, x + w - 0.5, y + hh - 0.5])
-    return np.array(boxes, dtype=np.float64).reshape(-1, 4)
+        regions.extend([x - 0.5, y - 0.5, x + w - 0.5, y + hh - 0.5, area] for x, y, w, hh, area in stats[1:]
+                       if max(w, hh) >= 3 and max(w, hh) <= p.max_side_frac * img.shape[0])
+    reg = np.array(regions, dtype=np.float64).reshape(-1, 5)
+    boxes = [r for r in reg if _plausible(r[:4], r[4], p, img.shape[0])]
+    gap = 1.5
+    for i in range(len(reg)):
+        for j in range(i + 1, len(reg)):
+            a, b = reg[i], reg[j]
+            if a[0] - gap <= b[2] and b[0] - gap <= a[2] and a[1] - gap <= b[3] and b[1] - gap <= a[3]:
+                union = np.r_[np.minimum(a[:2], b[:2]), np.maximum(a[2:4], b[2:4])]
+                if _plausible(union, a[4] + b[4], p, img.shape[0]):
+                    boxes.append(np.r_[union, a[4] + b[4]])
+    return np.array([b[:4] for b in boxes], dtype=np.float64).reshape(-1, 4)
+
+
+def _plausible(box: np.ndarray, area: float, p: SignDetectParams, img_h: int) -> bool:
+    """A sign-sized, sign-shaped region: sides within limits, aspect 1:3 to 3:1, and not too hollow."""
+    w, h = box[2] - box[0], box[3] - box[1]
+    return bool(min(w, h) >= p.min_side_px and max(w, h) <= p.max_side_frac * img_h and 0.33 <= w / h <= 3.0
+                and area >= 0.2 * w * h)
 
 
 def crops(img: np.ndarray, boxes: np.ndarray, pad: float = 0.15) -> torch.Tensor:
@@ -101,6 +121,14 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> list[int]:
     return keep
 
 
+def _inside(inner: np.ndarray, outer: np.ndarray, frac: float = 0.7) -> bool:
+    """Whether most of `inner` lies within a larger `outer` box: a sign's own symbol or coloured disc,
+    found as a region of its own inside the plate."""
+    lt, rb = np.maximum(inner[:2], outer[:2]), np.minimum(inner[2:], outer[2:])
+    area = lambda b: max((b[2] - b[0]) * (b[3] - b[1]), 1e-9)  # noqa: E731
+    return area(outer) > area(inner) and np.prod(np.clip(rb - lt, 0, None)) >= frac * area(inner)
+
+
 def load_classifier(path: Path) -> SignClassifier:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
@@ -120,6 +148,7 @@ def detect_builtin(model: SignClassifier, img: np.ndarray, p: SignDetectParams) 
     score = 1.0 - prob[:, 0]
     ok = np.flatnonzero(score >= p.min_score)
     keep = [ok[i] for i in nms(boxes[ok], score[ok], p.nms_iou)]
+    keep = [i for i in keep if not any(j != i and _inside(boxes[i], boxes[j]) for j in keep)]
     return [{"u1": boxes[i, 0], "v1": boxes[i, 1], "u2": boxes[i, 2], "v2": boxes[i, 3],
              "cls": CLASSES[1 + int(np.argmax(prob[i, 1:]))], "score": float(score[i])} for i in keep]
 
@@ -202,12 +231,32 @@ def detector_samples(scene_dir: Path, rng: np.random.Generator, p: SignDetectPar
     return torch.cat(xs), np.concatenate(ys)
 
 
-def train_detector(scene_dirs: list[Path], out: Path, epochs: int = 12, seed: int = 0) -> dict:
-    """Train the built-in detector's classifier on generated scenes; writes weights and returns figures."""
+def negative_samples(images: list[Path], rng: np.random.Generator, p: SignDetectParams, n_random: int = 40
+                     ) -> tuple[torch.Tensor, np.ndarray]:
+    """Background crops from real photos that hold no signs: every colour proposal (the hard negatives:
+    blue walls, sky between leaves, white markings and cars) and random boxes."""
+    xs = []
+    for path in images:
+        img = cv2.imread(str(path))
+        if img is None:
+            raise StageError(f"{path}: not an image")
+        hgt, wid = img.shape[:2]
+        sides = rng.uniform(8, 60, (n_random, 1))
+        corner = rng.uniform([0, 0], [wid - 60, hgt - 60], (n_random, 2))
+        xs.append(crops(img, np.concatenate([colour_proposals(img, p), np.hstack([corner, corner + sides])])))
+    x = torch.cat(xs) if xs else torch.zeros((0, 3, CROP, CROP))
+    return x, np.zeros(len(x), dtype=int)
+
+
+def train_detector(scene_dirs: list[Path], out: Path, epochs: int = 12, seed: int = 0,
+                   negatives: list[Path] = ()) -> dict:
+    """Train the built-in detector's classifier on generated scenes (and background crops of sign-free
+    real photos, `negatives`); writes weights and returns figures."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     p = SignDetectParams()
-    parts = [detector_samples(d, rng, p) for d in scene_dirs]
+    parts = [detector_samples(d, rng, p) for d in scene_dirs] + ([negative_samples(list(negatives), rng, p)]
+                                                                 if negatives else [])
     x, y = torch.cat([a for a, _ in parts]), torch.from_numpy(np.concatenate([b for _, b in parts]))
     perm = torch.randperm(len(x))
     n_test = max(1, len(x) // 5)
@@ -231,8 +280,10 @@ def train_detector(scene_dirs: list[Path], out: Path, epochs: int = 12, seed: in
         pred = model(x[test]).argmax(1)
     acc = float((pred == y[test]).float().mean())
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"model": model.state_dict(), "classes": CLASSES, "seed": seed, "epochs": epochs}, out)
-    return {"n_samples": len(x), "test_accuracy": acc, "weights": str(out), "bytes": out.stat().st_size}
+    torch.save({"model": model.state_dict(), "classes": CLASSES, "seed": seed, "epochs": epochs,
+                "negatives": [Path(n).name for n in negatives]}, out)
+    return {"n_samples": len(x), "n_negatives": int(len(parts[-1][1])) if negatives else 0, "test_accuracy": acc,
+            "weights": str(out), "bytes": out.stat().st_size}
 
 
 STAGE = Stage(name="sign_detect", fn=sign_detect, params=SignDetectParams, inputs=("stereo",),

@@ -100,6 +100,32 @@ def evaluate(rows: list[dict], gt: list[dict], p: SignEvalParams) -> tuple[list[
     return out, summary
 
 
+def detection_figures(pred: list[dict], labels: list[dict], min_iou: float = 0.5, min_score: float = 0.0) -> dict:
+    """2D detector precision and recall against labelled boxes (one-to-one matches at IoU >= `min_iou`).
+
+    Labels of class `dontcare` mark signs too small to label and sign-like clutter (bollards): an unmatched
+    detection lying mostly (>= half its area) inside one is neither a hit nor a false positive."""
+    pred = [r for r in pred if r.get("score", 1.0) >= min_score]
+    care = [g for g in labels if g["cls"] != "dontcare"]
+    ignore = [g for g in labels if g["cls"] == "dontcare"]
+    hit = {i for i, _ in match(pred, care, min_iou)}
+    n_ignored = 0
+    for i, r in enumerate(pred):
+        if i in hit:
+            continue
+        box = np.array([r["u1"], r["v1"], r["u2"], r["v2"]], float)
+        area = max((box[2] - box[0]) * (box[3] - box[1]), 1e-9)
+        for g in (g for g in ignore if g["frame"] == r["frame"]):
+            lt = np.maximum(box[:2], [g["u1"], g["v1"]])
+            rb = np.minimum(box[2:], [g["u2"], g["v2"]])
+            if np.prod(np.clip(rb - lt, 0, None)) >= 0.5 * area:
+                n_ignored += 1
+                break
+    tp, fp = len(hit), len(pred) - len(hit) - n_ignored
+    return {"n_labels": len(care), "n_detections": len(pred), "tp": tp, "fp": fp, "fn": len(care) - tp,
+            "ignored": n_ignored, "precision": tp / max(tp + fp, 1), "recall": tp / max(len(care), 1)}
+
+
 def _mean(values) -> float:
     v = list(values)
     return float(np.mean(v)) if v else float("nan")

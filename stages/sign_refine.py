@@ -22,12 +22,26 @@ cues are combined on a grid of yaws by their uncertainties: the mask's aspect (i
 against the projected outline gives two mirror-image solutions, the stereo slope (least-squares
 error, floored by correlated disparity error across the sign) picks the side, and carries the
 estimate alone for rectangles and near-frontal signs, where the aspect says little.
+
+SGBM's disparities are integer-ish and noisy at the 0.1-0.3 px level, while a sign turned 25 deg at
+20-30 m changes its disparity by about 0.2 px across its width. So the slope is refined on the image
+pair itself (`photometric`): the disparity line d = a u + c that best matches the right image to the
+left inside the mask (stereo_depth.fit_disparity_plane, all the plate's pixels at once), combined
+with SGBM's slope by their variances. A rectangle's top edge adds a monocular cue: an upright plate's
+horizontal edges point at their vanishing point on the horizon, cx - fx cot(yaw), so the edge's image
+slope, measured to sub-pixel rows per column, gives the yaw (`edge_yaw`; an edge slope no yaw within
+`max_abs_yaw_deg` can give is taken for a mask that missed the plate's edge and left out).
+
+Far-range guard: the combined cost's 1-sigma span (the yaws within 1 of its minimum) is the yaw's
+own uncertainty; wider than `guard_sigma_deg`, or an implausible yaw, and the box keeps yaw 0
+(facing along the road, as signs are set up for the traffic) instead of a fit that cannot tell.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from stages.sign_geometry import (
@@ -43,7 +57,7 @@ from stages.sign_geometry import (
 )
 from stages.sign_mask import load_masks, load_polygons
 from stages.sign_project import mask_depths
-from stages.stereo_depth import load_depth
+from stages.stereo_depth import fit_disparity_plane, load_depth
 from storage.kitti import KittiStereo, StereoCalib
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, write_table
@@ -62,7 +76,12 @@ class SignRefineParams:
     mask_edge_px: float = 0.3  # precision of each edge of the mask's tight box (aspect uncertainty)
     aspect_rel_floor: float = 0.005  # ... plus this fraction of the aspect (mask and shape biases)
     stereo_slope_px: float = 0.2  # error of the disparity difference across a sign (correlated errors)
-    stereo_yaw_floor_deg: float = 2.0
+    edge_yaw: bool = True  # stereo: a rectangle's top edge slope (its vanishing point) as a yaw cue
+    edge_px: float = 0.3  # error of the top edge's height difference across the sign
+    guard_sigma_deg: float = 15.0  # stereo: a yaw less certain than this (1 sigma) falls back to 0
+    photometric: bool = True  # stereo: refine the disparity plane on the image pair inside the mask
+    photo_blur_px: float = 0.8
+    photo_slope_px: float = 0.1  # error of the photometric disparity difference across a sign (render/optics bias)
     seed: int = 0
 
 
@@ -110,10 +129,10 @@ def uvd_plane_to_3d(calib: StereoCalib, centroid: np.ndarray, normal: np.ndarray
     return point, n3 * (1 if n3[2] >= 0 else -1)
 
 
-def upright_uvd_fit(calib: StereoCalib, points: np.ndarray, threshold: float, iters: int, rng: np.random.Generator,
-                    slope_px: float = 0.0) -> tuple[np.ndarray, float, float, np.ndarray, float, float] | None:
-    """An upright plane through stereo (u, v, disparity) points: (point in the reference frame, yaw, the
-    yaw's standard error, inlier mask, disparity slope dd/du, its standard error), or None.
+def upright_uvd_fit(points: np.ndarray, threshold: float, iters: int, rng: np.random.Generator,
+                    slope_px: float = 0.0) -> tuple[float, float, float, float, float, np.ndarray] | None:
+    """An upright plane through stereo (u, v, disparity) points: (uc, vc, disparity there, slope dd/du,
+    its standard error, inlier mask), or None.
 
     An upright plane's disparity is linear in u alone (n_x X + n_z Z = k gives d = a u + c), so the fit
     is a robust line d(u): RANSAC over pairs, then least squares on the inliers, whose slope error
@@ -141,12 +160,62 @@ def upright_uvd_fit(calib: StereoCalib, points: np.ndarray, threshold: float, it
     res = d[best] - A @ np.array([a, dc])
     sigma_a = float(np.hypot(np.sqrt((res @ res) / max(len(res) - 2, 1) / max(((u[best] - uc) ** 2).sum(), 1e-9)),
                              slope_px / np.ptp(u[best])))
+    return float(uc), float(vc), float(dc), float(a), sigma_a, best
+
+
+def upright_yaw(calib: StereoCalib, uc: float, vc: float, dc: float, slope: float, sigma_slope: float
+                ) -> tuple[np.ndarray, float, float]:
+    """The upright plane with disparity dc at pixel (uc, vc) and slope dd/du: (its point there in the
+    reference frame, yaw, the yaw's standard error from the slope's)."""
     yaws = []
-    for slope in (a, a - sigma_a, a + sigma_a):
-        n = np.array([-slope, 0.0, 1.0])
+    for a in (slope, slope - sigma_slope, slope + sigma_slope):
+        n = np.array([-a, 0.0, 1.0])
         point, n3 = uvd_plane_to_3d(calib, np.array([uc, vc, dc]), n / np.linalg.norm(n))
         yaws.append(float(np.arctan2(n3[0], n3[2])))
-    return point, yaws[0], abs(yaws[2] - yaws[1]) / 2, best, float(a), sigma_a
+    return backproject(calib, uc, vc, calib.fx * calib.baseline / dc), yaws[0], abs(yaws[2] - yaws[1]) / 2
+
+
+def top_edge(img: np.ndarray, mask: np.ndarray, origin: tuple[int, int], floor_px: float, trim: float = 0.15
+             ) -> tuple[float, float, float, float] | None:
+    """The top silhouette edge of a plate as an image line: (slope dv/du, u and v of a point on it, the
+    slope's standard error), or None.
+
+    Per column (the outer `trim` of the width left out: corners), the edge row is found to sub-pixel
+    precision from the coverage of the two boundary rows, between the background two rows above the
+    mask's top and the plate one row inside; a robust line through those rows. The error is floored by
+    `floor_px` over the width (the rows' errors are not independent)."""
+    x0, y0 = origin
+    cols = np.flatnonzero(mask.any(0))
+    if len(cols) < 6:
+        return None
+    lo, hi = cols.min() + trim * np.ptp(cols), cols.max() - trim * np.ptp(cols)
+    im = img.astype(np.float64)
+    pts = []
+    for c in cols[(cols >= lo) & (cols <= hi)]:
+        top = int(np.argmax(mask[:, c])) + y0
+        u = c + x0
+        if top - 2 < 0 or top + 1 >= im.shape[0]:
+            continue
+        out, inside = im[top - 2, u], im[top + 1, u]
+        step = inside - out
+        n2 = float(step @ step)
+        if n2 < 400:  # no contrast between plate and background here
+            continue
+        cover = [float(np.clip((im[v, u] - out) @ step / n2, 0, 1)) for v in (top - 1, top)]
+        pts.append((u, top - 1.5 + (1 - cover[0]) + (1 - cover[1])))
+    if len(pts) < 5:
+        return None
+    pts = np.array(pts)
+    um = pts[:, 0].mean()
+    A = np.column_stack([pts[:, 0] - um, np.ones(len(pts))])
+    w = np.ones(len(pts))
+    for _ in range(5):  # Huber-reweighted least squares
+        sol = np.linalg.lstsq(A * w[:, None], pts[:, 1] * w, rcond=None)[0]
+        r = pts[:, 1] - A @ sol
+        k = 1.5 * (1.4826 * np.median(np.abs(r)) + 0.02)
+        w = np.sqrt(np.where(np.abs(r) <= k, 1.0, k / np.maximum(np.abs(r), 1e-9)))
+    sigma = np.sqrt((w * r) @ (w * r) / max(len(pts) - 2, 1) / ((w * A[:, 0]) @ (w * A[:, 0])))
+    return float(sol[0]), float(um), float(sol[1]), float(np.hypot(sigma, floor_px / np.ptp(pts[:, 0])))
 
 
 def upright_slope(calib: StereoCalib, centre: np.ndarray, yaw) -> np.ndarray:
@@ -157,47 +226,82 @@ def upright_slope(calib: StereoCalib, centre: np.ndarray, yaw) -> np.ndarray:
 
 
 def combine_yaw(calib: StereoCalib, box2d, centre: np.ndarray, shape: str, yaw_plane: float, sigma_plane: float,
-                p: SignRefineParams, slope: tuple[float, float] | None = None) -> tuple[float, float]:
+                p: SignRefineParams, slope: tuple[float, float] | None = None,
+                edge: tuple[float, float, float, float] | None = None) -> tuple[float, float, float]:
     """The yaw that best agrees with the outline's aspect (the tight 2D box `box2d`, a sign of `shape`
-    at `centre`) and the plane's yaw, each weighted by its uncertainty, and the aspect-only |yaw|
-    relative to the frontal pose (radians; nan where the aspect is uninformative)."""
-    u1, v1, u2, v2 = box2d
-    W, H = u2 - u1, v2 - v1
-    seen = W / H
-    sigma = seen * (np.hypot(p.mask_edge_px * np.sqrt(2) / W, p.mask_edge_px * np.sqrt(2) / H) + p.aspect_rel_floor)
+    at `centre`; None or a shape of unknown aspect leaves this cue out), the plane's yaw and a rectangle's
+    top `edge` (slope, point u, v, slope error), each weighted by its uncertainty: (yaw, the aspect-only
+    |yaw| relative to the frontal pose or nan where the aspect is uninformative, the yaw's 1-sigma
+    half-width), radians.
+
+    The half-width is that of the yaws whose cost is within 1 of the best (a chi-square of one degree of
+    freedom): wide where the cues are weak, and spanning both mirror solutions when only the aspect
+    speaks; that is what the far-range guard reads."""
     grid = np.radians(np.arange(-75.0, 75.01, 0.25))
-    model = outline_aspect(calib.P2, centre, grid, shape, H * centre[2] / calib.fy)
     if slope is not None:  # the stereo term where its error is Gaussian: in disparity slope, not yaw
-        stereo = ((upright_slope(calib, centre, grid) - slope[0]) / slope[1]) ** 2
+        cost = ((upright_slope(calib, centre, grid) - slope[0]) / slope[1]) ** 2
     else:
-        stereo = ((grid - yaw_plane) / sigma_plane) ** 2
-    cost = ((model - seen) / sigma) ** 2 + stereo
+        cost = ((grid - yaw_plane) / sigma_plane) ** 2
+    if edge is not None:  # a horizontal plate edge (slope s through (um, vm)) points at its vanishing point
+        s, um, vm, sigma_s = edge
+        sn, cs = np.sin(grid), np.cos(grid)
+        model = (vm - calib.cy) * sn / ((um - calib.cx) * sn + calib.fx * cs)
+        plausible = model[np.abs(grid) <= np.radians(p.max_abs_yaw_deg)]
+        if plausible.min() - 2 * sigma_s <= s <= plausible.max() + 2 * sigma_s:  # else not the plate's edge
+            cost = cost + ((model - s) / sigma_s) ** 2
+    shape_only = float("nan")
+    if box2d is not None and shape in SHAPE_ASPECT:
+        u1, v1, u2, v2 = box2d
+        W, H = u2 - u1, v2 - v1
+        seen = W / H
+        sigma = seen * (np.hypot(p.mask_edge_px * np.sqrt(2) / W, p.mask_edge_px * np.sqrt(2) / H) + p.aspect_rel_floor)
+        model = outline_aspect(calib.P2, centre, grid, shape, H * centre[2] / calib.fy)
+        cost = cost + ((model - seen) / sigma) ** 2
+        frontal = grid[np.argmax(model)]
+        below = model <= seen
+        shape_only = float(np.min(np.abs(grid[below] - frontal))) if below.any() else float("nan")
     best = float(grid[np.argmin(cost)])
-    frontal = grid[np.argmax(model)]
-    below = model <= seen
-    shape_only = float(np.min(np.abs(grid[below] - frontal))) if below.any() else float("nan")
-    return best, shape_only
+    within = grid[cost <= cost.min() + 1.0]
+    return best, shape_only, float(np.ptp(within) / 2 + np.radians(0.125))
 
 
 def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: float, p: SignRefineParams,
                rng: np.random.Generator, uvd: bool, thickness: float, shape: str = "",
-               tight2d=None) -> tuple[np.ndarray, dict] | None:
+               tight2d=None, pair: tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]] | None = None
+               ) -> tuple[np.ndarray, dict] | None:
     """The box rotated to the sign's plane, centred on it and sized so it spans `extent2d` (the previous
     step's 2D box), and fit figures; None if the fit is unusable.
 
     `points` are 3D (LiDAR) or (u, v, disparity) rows (stereo, `uvd`). With a `shape` of known aspect
-    and the mask's `tight2d` box, the stereo plane's yaw is combined with the outline's aspect.
+    and the mask's `tight2d` box, the stereo plane's yaw is combined with the outline's aspect. With the
+    rectified `pair` (left, right, the sign's mask and its origin), the stereo slope is refined on the images
+    and a rectangle's top edge gives its vanishing point.
     """
     if len(points) < p.min_points:
         return None
     fit = fit_plane(points, threshold, p.ransac_iters, rng)
     info: dict = {}
     if uvd and p.upright_stereo:
-        up = upright_uvd_fit(calib, points, threshold, p.ransac_iters, rng, p.stereo_slope_px)
+        up = upright_uvd_fit(points, threshold, p.ransac_iters, rng, p.stereo_slope_px)
         if up is None:
             return None
-        point, yaw, sigma, inl, slope, sigma_slope = up
-        info = {"plane_yaw_deg": float(np.degrees(yaw)), "plane_yaw_sigma_deg": float(np.degrees(sigma))}
+        uc, vc, dc, slope, sigma_slope, inl = up
+        plane = None
+        if pair is not None and p.photometric:
+            left, right, mask, (x0, y0) = pair
+            mv, mu = np.nonzero(cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)))
+            mu, mv = mu + x0, mv + y0
+            start = slope * (mu.mean() - uc) + dc  # the SGBM line's disparity at the mask's centre
+            plane = fit_disparity_plane(left, right, mu, mv, (slope, 0.0, start), blur_px=p.photo_blur_px)
+        if plane is not None:  # both slopes, weighted by their variances (SGBM's is independent of the images')
+            sigma_photo = float(np.hypot(plane.sigma[0], p.photo_slope_px / max(np.ptp(mu), 1.0)))
+            w_photo, w_sgbm = sigma_photo ** -2, sigma_slope ** -2
+            slope = (w_photo * plane.a + w_sgbm * slope) / (w_photo + w_sgbm)
+            sigma_slope = float((w_photo + w_sgbm) ** -0.5)
+            uc, vc, dc = plane.uc, plane.vc, plane.c
+        point, yaw, sigma = upright_yaw(calib, uc, vc, dc, slope, sigma_slope)
+        info = {"plane_yaw_deg": float(np.degrees(yaw)), "plane_yaw_sigma_deg": float(np.degrees(sigma)),
+                "photometric": plane is not None}
         centroid, normal = uvd_plane_to_3d(calib, *fit[:2]) if fit is not None and abs(fit[1][2]) > 1e-6 \
             else (point, np.array([np.sin(yaw), 0.0, np.cos(yaw)]))
     else:
@@ -211,17 +315,24 @@ def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: floa
         yaw = float(np.arctan2(normal[0], normal[2]))
         if abs(normal[1]) > 0.5:
             return None
-    if abs(np.degrees(yaw)) > p.max_abs_yaw_deg and not (uvd and shape in SHAPE_ASPECT):
+    if uvd and p.upright_stereo:
+        known = p.shape_yaw and shape in SHAPE_ASPECT and tight2d is not None
+        tc = point if tight2d is None else ray_plane(
+            calib, np.array([(tight2d[0] + tight2d[2]) / 2]), np.array([(tight2d[1] + tight2d[3]) / 2]),
+            centroid, np.array([0.0, 0.0, 1.0]))[0]  # the sign's centre at the plane's depth
+        edge = top_edge(pair[0], pair[2], pair[3], p.edge_px) if pair is not None and p.edge_yaw \
+            and shape == "rectangle" else None
+        yaw, shape_only, sigma = combine_yaw(calib, tight2d if known else None, tc, shape, yaw, sigma, p,
+                                             slope=(slope, sigma_slope), edge=edge)
+        info["edge_slope"] = float("nan") if edge is None else edge[0]
+        guarded = bool(np.degrees(sigma) > p.guard_sigma_deg or abs(np.degrees(yaw)) > p.max_abs_yaw_deg)
+        if guarded:  # the cues cannot tell the yaw (or tell an implausible one): the default pose, facing along the road
+            yaw = 0.0
+        info.update({"shape_abs_yaw_deg": float(np.degrees(shape_only)), "yaw_sigma_deg": float(np.degrees(sigma)),
+                     "yaw_guarded": guarded})
+    elif abs(np.degrees(yaw)) > p.max_abs_yaw_deg:
         return None
     vertical = np.array([np.sin(yaw), 0.0, np.cos(yaw)])  # signs stand upright
-    if uvd and p.shape_yaw and shape in SHAPE_ASPECT and tight2d is not None:
-        sigma = max(info.get("plane_yaw_sigma_deg", 0.0), p.stereo_yaw_floor_deg)
-        tc = ray_plane(calib, np.array([(tight2d[0] + tight2d[2]) / 2]), np.array([(tight2d[1] + tight2d[3]) / 2]),
-                       centroid, np.array([0.0, 0.0, 1.0]))[0]  # the sign's centre at the plane's depth
-        yaw, shape_only = combine_yaw(calib, tight2d, tc, shape, yaw, np.radians(sigma), p,
-                                      slope=(slope, sigma_slope) if p.upright_stereo else None)
-        info["shape_abs_yaw_deg"] = float(np.degrees(shape_only))
-        vertical = np.array([np.sin(yaw), 0.0, np.cos(yaw)])
     u1, v1, u2, v2 = extent2d
     uc, vc = (u1 + u2) / 2, (v1 + v2) / 2
     pts = ray_plane(calib, np.array([uc, u1, u2, uc, uc]), np.array([vc, vc, vc, v1, v2]), centroid, vertical)
@@ -287,20 +398,22 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
         box2d = (r["u1"], r["v1"], r["u2"], r["v2"])
         if params.source == "stereo":
             if frame not in cache:
-                cache = {frame: load_depth(io.input("depth"), frame, calib)}
-            depth, valid = cache[frame]
+                cache = {frame: (*load_depth(io.input("depth"), frame, calib), ds.image(frame, 2), ds.image(frame, 3))}
+            depth, valid, left, right = cache[frame]
             z, uv, _ = mask_depths(depth, valid, *masks[r["det_index"]], 1, 200.0)
             pts = np.column_stack([uv, calib.fx * calib.baseline / z]) if z.size else np.zeros((0, 3))
             threshold = params.stereo_inlier_px
+            pair = (left, right, *masks[r["det_index"]])
         else:
             if not ds.has_velodyne(frame):
                 raise StageError(f"source=lidar but frame {frame} has no velodyne/{frame}.bin")
             pts = lidar_points(calib, ds.velodyne(frame), box2d)
             threshold = params.lidar_inlier_m
+            pair = None
         extent2d = [r[f"{prev[0]}_{k}"] for k in ("ru1", "rv1", "ru2", "rv2")]
         shape = sign_shape(r["cls"], polys[r["det_index"]], box2d) if polys is not None else ""
         refined = refine_box(calib, extent2d, pts, threshold, params, rng, uvd=params.source == "stereo",
-                             thickness=box[5], shape=shape, tight2d=box2d)
+                             thickness=box[5], shape=shape, tight2d=box2d, pair=pair)
         xyz = backproject(calib, pts[:, 0], pts[:, 1], calib.fx * calib.baseline / pts[:, 2]) \
             if params.source == "stereo" else pts
         io.rec.points(f"/signs/{frame}/points/{r['sign_id']}", xyz)
@@ -311,7 +424,8 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
         else:
             (new_box, info), kept = refined, kept + 1
         row.update({"refine_source": params.source, "refined_ok": refined is not None, "plane_yaw_deg": float("nan"),
-                    "plane_yaw_sigma_deg": float("nan"), "shape_abs_yaw_deg": float("nan"), **info})
+                    "plane_yaw_sigma_deg": float("nan"), "shape_abs_yaw_deg": float("nan"), "photometric": False,
+                    "yaw_sigma_deg": float("nan"), "yaw_guarded": False, "edge_slope": float("nan"), **info})
         row.update({k: float(v[0]) for k, v in box_columns("refined_", new_box[None], calib.P2).items()})
         row.update({k: float(v[0]) for k, v in box_columns("", new_box[None], calib.P2).items()})
         out.append(row)

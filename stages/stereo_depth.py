@@ -78,6 +78,94 @@ def fill_holes(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
+@dataclass(frozen=True)
+class DisparityPlane:
+    """d(u, v) = a (u - uc) + b (v - vc) + c over a patch, with the standard errors of a, b, c."""
+
+    a: float
+    b: float
+    c: float
+    uc: float
+    vc: float
+    sigma: tuple[float, float, float]
+    n_pixels: int
+
+
+def fit_disparity_plane(left: np.ndarray, right: np.ndarray, u: np.ndarray, v: np.ndarray,
+                        init: tuple[float, float, float], iters: int = 15, blur_px: float = 0.8,
+                        max_step_px: float = 1.0, fit_b: bool = True) -> DisparityPlane | None:
+    """The disparity plane over pixels (u, v) of the left image that best matches the right image.
+
+    A planar patch (a sign plate) has disparity a u + b v + c exactly, so instead of per-pixel matches
+    (SGBM's disparities are noisy at the 0.1-0.3 px level, and a far sign's slope is a fraction of a
+    pixel) the three parameters are fitted to all the patch's pixels at once: Gauss-Newton on the
+    photometric error left(u, v) - (g right(u - d(u, v), v) + o) with a gain g and per-channel offsets o
+    for exposure, Huber-weighted so pixels of another surface inside the patch count little. Both images
+    are blurred a little, which widens the convergence basin around `init` (a, b, c about the patch's
+    centre). Standard errors come from the normal equations with the residuals' spread, inflated for
+    the blur's correlation between neighbouring pixels. None when the fit leaves the image or diverges.
+    """
+    from scipy.ndimage import map_coordinates, spline_filter
+
+    u, v = np.asarray(u, np.float64), np.asarray(v, np.float64)
+    if u.size < 8:
+        return None
+    L, R = (cv2.GaussianBlur(np.atleast_3d(im).astype(np.float32), (0, 0), blur_px).reshape(im.shape[0], im.shape[1], -1)
+            for im in (left, right))
+    nc = L.shape[2]
+    ui, vi = np.round(u).astype(int), np.round(v).astype(int)
+    il = L[vi, ui].astype(np.float64)  # (n, nc)
+    uc, vc = float(u.mean()), float(v.mean())
+    du, dv = u - uc, v - vc
+    # cubic splines of the right image's crop: linear interpolation's error is periodic in the sub-pixel
+    # position, which drifts across a slanted patch, and biases the slope by tens of percent
+    span = abs(init[0]) * np.ptp(u) + abs(init[1]) * np.ptp(v) + 8
+    x0, x1 = int(np.floor(u.min() - init[2] - span)), int(np.ceil(u.max() - init[2] + span))
+    y0, y1 = int(v.min()) - 2, int(v.max()) + 3
+    if x0 < 0 or x1 > R.shape[1] or y0 < 0 or y1 > R.shape[0]:
+        return None
+    coeffs = [spline_filter(R[y0:y1, x0:x1, k].astype(np.float64), order=3) for k in range(nc)]
+
+    def sample(x: np.ndarray) -> np.ndarray:
+        return np.stack([map_coordinates(ck, [v - y0, x - x0], order=3, prefilter=False, mode="nearest")
+                         for ck in coeffs], -1)
+
+    theta = np.array([*init, 1.0, *np.zeros(nc)])  # a, b, c, gain, offsets
+    for _ in range(iters):
+        x = u - (theta[0] * du + theta[1] * dv + theta[2])
+        if x.min() < x0 + 1 or x.max() > x1 - 2:
+            return None
+        ir = sample(x)
+        g = (sample(x + 0.5) - sample(x - 0.5))
+        res = il - (theta[3] * ir + theta[4:])
+        scale = 1.4826 * np.median(np.abs(res - np.median(res))) + 1e-6
+        k_huber = 1.5 * scale
+        w = np.where(np.abs(res) <= k_huber, 1.0, k_huber / np.maximum(np.abs(res), 1e-9))
+        gg = theta[3] * g
+        J = np.concatenate([np.stack([gg * du[:, None], gg * dv[:, None], gg, -ir], -1),
+                            -np.broadcast_to(np.eye(nc), (len(u), nc, nc))], -1).reshape(-1, 4 + nc)
+        wr, r = w.reshape(-1), res.reshape(-1)
+        if not fit_b:  # b stays at its start (an upright plane seen by a level camera: b = 0)
+            J[:, 1] = 0.0
+        H = J.T @ (J * wr[:, None]) + np.diag(np.r_[0.0, 0.0 if fit_b else 1.0, np.zeros(len(theta) - 2)])
+        try:
+            step = -np.linalg.solve(H, J.T @ (wr * r))
+        except np.linalg.LinAlgError:
+            return None
+        step *= min(1.0, max_step_px / max(abs(step[2]), 1e-12))
+        theta = theta + step
+        if abs(step[2]) < 1e-4 and abs(step[0]) * np.ptp(u) < 1e-4:
+            break
+    if not np.all(np.isfinite(theta)) or abs(theta[2] - init[2]) > 3.0:
+        return None
+    dof = max(wr.sum() - len(theta), 1.0)
+    sigma2 = float((wr * r * r).sum() / dof)
+    cov = np.linalg.inv(H) * sigma2 * (4 * np.pi * blur_px ** 2 + 1)  # blurred residuals: ~that many pixels per sample
+    sig = np.sqrt(np.abs(np.diag(cov)[:3]))
+    return DisparityPlane(float(theta[0]), float(theta[1]), float(theta[2]), uc, vc,
+                          (float(sig[0]), float(sig[1]), float(sig[2])), int(u.size))
+
+
 def disparity_to_depth(disp: np.ndarray, calib: StereoCalib) -> np.ndarray:
     """Depth (m) of the left colour camera; 0 where there is no disparity."""
     with np.errstate(divide="ignore"):

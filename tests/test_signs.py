@@ -24,7 +24,7 @@ from stages.sign_geometry import (
     sign_shape,
 )
 from stages.stereo_depth import StereoDepthParams, disparity_to_depth, fill_holes, sgbm_disparity
-from stages.synth.signs import SignSceneParams, make_sign_scenes
+from stages.synth.signs import SignSceneParams, make_sign_scenes, stereo_calib
 from storage.kitti import (
     KittiError,
     KittiStereo,
@@ -283,9 +283,101 @@ def test_shape_yaw_from_a_rendered_circle_sign(yaw_deg):
     assert sign_shape("circle", poly, tight) == "circle" and polygon_shape(poly, tight) == "circle"
     p = sign_refine.SignRefineParams()
     guess = np.radians(np.sign(yaw_deg) * 10.0)  # stereo at 20 m: the side, not the size
-    got, shape_only = sign_refine.combine_yaw(calib, tight, centre, "circle", guess, np.radians(20.0), p)
-    assert abs(np.degrees(got) - yaw_deg) < 4.0
+    got, shape_only, sigma = sign_refine.combine_yaw(calib, tight, centre, "circle", guess, np.radians(20.0), p)
+    assert abs(np.degrees(got) - yaw_deg) < 4.0 and np.degrees(sigma) < p.guard_sigma_deg
     bearing = np.degrees(np.arctan2(centre[0], centre[2]))  # foreshortening is relative to the line of sight
     assert abs(np.degrees(shape_only) - abs(yaw_deg - bearing)) < 4.0
-    rect, _ = sign_refine.combine_yaw(calib, tight, centre, "circle", guess, np.radians(0.5), p)
+    rect, _, _ = sign_refine.combine_yaw(calib, tight, centre, "circle", guess, np.radians(0.5), p)
     assert abs(np.degrees(rect) - np.degrees(guess)) < 1.0  # a confident plane fit outweighs the aspect
+    # without a stereo side the aspect's two mirror solutions are equally good: the 1-sigma span covers
+    # both, which is what trips the far-range guard
+    _, _, both = sign_refine.combine_yaw(calib, tight, centre, "circle", 0.0, np.radians(1000.0), p)
+    assert np.degrees(both) > abs(yaw_deg - bearing) > 20
+
+
+def test_far_range_guard_reads_the_fits_own_uncertainty():
+    """Two upright planes at 25 deg: near, the disparity slope fixes the yaw; at 55 m a slope error of
+    0.2 px across a 0.6 m sign leaves the yaw open, and the refined box falls back to facing the road."""
+    calib = stereo_calib(SignSceneParams())
+    p = sign_refine.SignRefineParams()
+    yaw = np.radians(25.0)
+    for z, guarded in ((10.0, False), (55.0, True)):
+        centre = np.array([2.0, -1.0, z])
+        u = np.arange(-0.3, 0.3, 0.01) * np.cos(yaw)
+        pts = centre + np.stack([u, 0 * u, -u * np.tan(yaw)], -1)  # the plate's horizontal line
+        uv = project(calib.P2, pts)
+        d = calib.fx * calib.baseline / (pts[:, 2] + calib.t2[2])
+        rows = np.arange(-8, 9)
+        uvd = np.array([[a, b + r, dd] for (a, b), dd in zip(uv, d) for r in rows])
+        uvd[:, 2] += np.random.default_rng(0).normal(0, 0.1, len(uvd))
+        box2d = (uvd[:, 0].min(), uvd[:, 1].min(), uvd[:, 0].max(), uvd[:, 1].max())
+        box, info = sign_refine.refine_box(calib, box2d, uvd, 0.5, p, np.random.default_rng(0), uvd=True,
+                                           thickness=0.02, shape="rectangle", tight2d=box2d)
+        assert info["yaw_guarded"] == guarded
+        assert abs(np.degrees(box[6]) - (0.0 if guarded else 25.0)) < 5.0
+
+
+def test_disparity_plane_fit_recovers_a_known_slope():
+    """Photometric plane fit on an exactly warped pair (a smooth texture, d = a u + c): the slope to
+    1e-4 from a start 0.5 px off; and on a rendered circle sign turned 30 deg at 10 m, SGBM-free."""
+    rng = np.random.default_rng(0)
+    k = 40
+    freq, phase, amp = rng.uniform(0.05, 0.6, (k, 2)) * rng.choice([-1, 1], (k, 2)), rng.uniform(0, 6.3, k), \
+        rng.uniform(5, 20, k)
+
+    def texture(x, y):
+        return 128 + sum(amp[i] * np.sin(freq[i, 0] * x + freq[i, 1] * y + phase[i]) for i in range(k))
+
+    ys, xs = np.mgrid[0:120, 0:240].astype(float)
+    a, c, uc = 0.01, 15.0, 119.5
+    left = texture(xs, ys)
+    right = texture((xs + c - a * uc) / (1 - a), ys)  # right(u - d(u)) = left(u)
+    vv, uu = np.mgrid[40:80, 100:140]
+    fit = stereo_depth.fit_disparity_plane(left, right, uu.ravel(), vv.ravel(), (0.0, 0.0, 14.5), blur_px=0.3)
+    assert abs(fit.a - a) < 1e-4 and abs(fit.c - (c + a * (fit.uc - uc))) < 1e-3 and fit.sigma[0] < 1e-4
+
+    from stages.sign_refine import upright_slope
+    from stages.synth.signs import Patch, _background_patches, _Noise, render, stereo_calib
+
+    calib = stereo_calib(SignSceneParams(width=400, height=200))
+    yaw, centre = np.radians(30.0), np.array([0.5, -0.4, 10.0])
+    plate = Patch(centre, np.array([np.cos(yaw), 0, -np.sin(yaw)]), np.array([0.0, -1.0, 0.0]), 0.35, 0.35,
+                  "circle", "sign", sign=0, colour=(245, 245, 245), border=(30, 30, 200), seed=3)
+    scene = _background_patches(rng, 1.65)[:4] + [plate]
+    noise = _Noise(rng)
+    left, labels, depth = render(scene, calib.P2, 400, 200, 2, noise)
+    right, _, _ = render(scene, calib.P3, 400, 200, 2, noise)
+    vs, us = np.nonzero(cv2.erode((labels == 1).astype(np.uint8), np.ones((3, 3), np.uint8)))
+    truth = float(upright_slope(calib, centre, yaw))
+    start = calib.fx * calib.baseline / depth[int(vs.mean()), int(us.mean())] + 0.3
+    fit = stereo_depth.fit_disparity_plane(left, right, us, vs, (0.0, 0.0, start), fit_b=False)
+    assert abs(fit.a - truth) < 0.15 * truth  # the slope across the 50 px sign to a few hundredths of a pixel
+
+
+def test_detection_figures_count_dontcare_regions_as_neither():
+    labels = [{"frame": "0", "u1": 10, "v1": 10, "u2": 30, "v2": 40, "cls": "rectangle"},
+              {"frame": "0", "u1": 100, "v1": 10, "u2": 140, "v2": 40, "cls": "dontcare"},
+              {"frame": "1", "u1": 10, "v1": 10, "u2": 30, "v2": 40, "cls": "circle"}]
+    pred = [{"frame": "0", "u1": 11, "v1": 10, "u2": 30, "v2": 41, "score": 0.9},  # hit
+            {"frame": "0", "u1": 105, "v1": 15, "u2": 115, "v2": 25, "score": 0.9},  # inside dontcare
+            {"frame": "0", "u1": 200, "v1": 15, "u2": 215, "v2": 25, "score": 0.9},  # false positive
+            {"frame": "1", "u1": 25, "v1": 10, "u2": 45, "v2": 40, "score": 0.9}]  # IoU 0.14: FP, and a miss
+    fig = sign_eval.detection_figures(pred, labels, 0.5)
+    assert (fig["tp"], fig["fp"], fig["fn"], fig["ignored"]) == (1, 2, 1, 1)
+    assert fig["precision"] == 1 / 3 and fig["recall"] == 0.5
+    assert sign_eval.detection_figures(pred, labels, 0.5, min_score=0.95)["n_detections"] == 0
+
+
+def test_colour_proposals_take_white_plates_with_a_coloured_strip_and_leave_the_sky():
+    """A white direction plate with a blue strip under it, in front of trees below a blue sky."""
+    from stages.sign_detect import SignDetectParams, colour_proposals
+
+    img = np.zeros((120, 200, 3), np.uint8)
+    img[:50] = (235, 160, 90)  # saturated light-blue sky (BGR)
+    img[50:] = (40, 90, 50)  # dark foliage
+    img[60:90, 80:100] = 250  # white face
+    img[90:95, 80:100] = (200, 60, 10)  # blue strip
+    boxes = colour_proposals(img, SignDetectParams())
+    best = box_iou(boxes, [[79.5, 59.5, 99.5, 94.5]]).max()
+    assert best > 0.9
+    assert not any(b[1] < 45 and b[3] - b[1] > 20 for b in boxes)  # no sky-sized proposal

@@ -53,6 +53,7 @@ class SignSceneParams:
     supersample: int = 2
     lidar: bool = False
     backgrounds: str = ""  # KITTI stereo folder whose frames serve as real backgrounds
+    inverted_faces: float = 0.0  # fraction of signs with fill and border colours swapped (detector training)
 
 
 @dataclass
@@ -285,6 +286,8 @@ def _sign_patches(rng: np.random.Generator, p: SignSceneParams, calib: StereoCal
             return None
     normal = np.array([np.sin(yaw), 0, np.cos(yaw)])
     fill, border = _FACE[shape]
+    if p.inverted_faces > 0 and rng.random() < p.inverted_faces:  # white plates with a coloured border
+        fill, border = border, fill
     plate = Patch(centre, ax_u, ax_v, w / 2, h / 2, shape, "sign", sign=k, colour=fill, border=border,
                   seed=int(rng.integers(1 << 30)))
     pole_top = centre + normal * (p.thickness_m + 0.03)
