@@ -1,5 +1,7 @@
 """Study 2 figures: stereo depth on real GT pairs, the report's table on held-out generated scenes,
-stereo and LiDAR refinement, and real KITTI odometry frames end to end (timing, sign position stability).
+stereo and LiDAR refinement, the built-in detector's precision and recall (held-out generated frames, and
+the real KITTI odometry frames against our own labels in flows/labels), and those real frames end to end
+(timing, sign position stability).
 
     python -m flows.bench_signs [--data ../shared/data] [--out bench_out/signs] [--frames N]
 
