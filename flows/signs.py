@@ -13,6 +13,7 @@ a stage run through a Session (cached, recorded and indexed with --store; a thro
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import tempfile
 import time
@@ -24,7 +25,7 @@ import torch
 
 from flows.cli import requested_store
 from stages import rln, sign_detect, sign_eval, sign_mask, sign_project, sign_refine, stereo_depth
-from stages.sign_geometry import STEPS, boxes_of
+from stages.sign_geometry import STEPS, boxes_of, reproject_box
 from stages.synth.signs import SignSceneParams, make_sign_scenes
 from storage.kitti import KittiStereo
 from storage.runner import Artifact, Session
@@ -134,21 +135,34 @@ def generate(out: Path, n_sets: int, frames: int, seed: int, backgrounds: str = 
     return dirs
 
 
-def rln_samples(session: Session, data: Path, detections: Path | None = None, copies: int = 0, seed: int = 0
-                ) -> tuple:
-    """Training tensors of one scene folder: the pipeline's initial boxes matched to the truth,
-    plus `copies` perturbed variants of each (augmentation)."""
+def rln_matched(session: Session, data: Path, detections: Path | None = None) -> tuple:
+    """The pipeline's initial boxes of one scene folder matched to the truth: rows, their 2D truth (n, 4)
+    and the depth artifact."""
     arts = init_boxes(session, data, detections)
     rows = read_rows(arts["init"].path)
     truth = sign_eval.read_truth(data / "signs_truth.parquet")
     pairs = sign_eval.match(rows, truth, 0.3)
-    rows = [rows[i] for i, _ in pairs]
-    boxes = rln.perturb(boxes_of(rows, "init_"), np.random.default_rng(seed), copies)
+    gt = np.array([[truth[j][k] for k in ("u1", "v1", "u2", "v2")] for _, j in pairs], np.float64).reshape(-1, 4)
+    return [rows[i] for i, _ in pairs], gt, arts["depth"].path
+
+
+def rln_samples(session: Session, data: Path, detections: Path | None = None, copies: int = 0, seed: int = 0,
+                near_copies: int = 0, near_scale: float = 0.015, crop: int = rln.CROP) -> tuple:
+    """Training tensors of one scene folder: the pipeline's initial boxes matched to the truth, plus
+    `copies` perturbed variants of each (augmentation), plus `near_copies` slight perturbations of the
+    boxes fitted to the truth (what a later refinement pass starts from)."""
+    rows, gt, depth = rln_matched(session, data, detections)
+    rng = np.random.default_rng(seed)
+    init = boxes_of(rows, "init_")
+    boxes = rln.perturb(init, rng, copies)
     ds = KittiStereo.open(data)
-    crops, feats, boxes, P = rln.build_inputs(ds, arts["depth"].path, rows * (copies + 1), boxes)
-    gt = torch.tensor([[truth[j][k] for k in ("u1", "v1", "u2", "v2")] for _, j in pairs] * (copies + 1),
-                      dtype=torch.float64).reshape(-1, 4)
-    return crops, feats, boxes, P, gt
+    if near_copies and rows:
+        P = torch.from_numpy(np.array([ds.calib(r["frame"]).P2 for r in rows]))
+        fitted = rln.fit_to_truth(P, torch.from_numpy(init), torch.from_numpy(gt))
+        boxes = np.concatenate([boxes, rln.perturb(fitted, rng, near_copies, near_scale)[len(rows):]])
+    reps = len(boxes) // max(len(rows), 1)
+    crops, feats, boxes, P = rln.build_inputs(ds, depth, rows * reps, boxes, crop)
+    return crops, feats, boxes, P, torch.from_numpy(np.tile(gt, (reps, 1)))
 
 
 def cmd_train_rln(args) -> int:
@@ -162,30 +176,51 @@ def cmd_train_rln(args) -> int:
             supersample=args.supersample)
         with Session.open(requested_store(args, args.signs_store), survey_id=args.survey, flow="signs-train-rln",
                           args={"scenes": args.scenes, "frames": args.frames, "seed": args.seed}) as session:
-            samples = [rln_samples(session, d, Path(d) / "label_2" if args.gt_boxes else None,
-                                   copies=0 if k < test_groups else args.augment, seed=args.seed + k)
-                       for k, d in enumerate(dirs)]
+            detections = [Path(d) / "label_2" if args.gt_boxes else None for d in dirs]
+            samples = [rln_samples(session, d, det, copies=0 if k < test_groups else args.augment, seed=args.seed + k,
+                                   near_copies=0 if k < test_groups else args.near_copies, crop=args.crop)
+                       for k, (d, det) in enumerate(zip(dirs, detections))]
             t_data = time.perf_counter() - t0
             torch.save(samples, work / "samples.pt")
             res = session.run(rln.TRAIN_STAGE, rln.RlnTrainParams(epochs=args.epochs, seed=args.seed,
-                                                                  test_groups=test_groups),
+                                                                  test_groups=test_groups, passes=args.passes),
                               {"samples": work / "samples.pt"})
+            figures = dict(res.metrics)
+            figures.update(split_test_passes(session, res.outputs["model"].path, dirs[:test_groups],
+                                             detections[:test_groups]))
             args.out.mkdir(parents=True, exist_ok=True)
             for art in res.outputs.values():
                 shutil.copyfile(art.path, args.out / art.path.name)
+            (args.out / "rln_metrics.json").write_text(json.dumps(figures, indent=2))
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    figures = res.metrics
     print(f"RLN trained on {figures['n_train']} samples (signs and perturbed copies), tested on {figures['n_test']} "
           f"signs from unseen scenes "
           f"({figures['device']}, data {t_data:.0f} s, training {figures['train_seconds']:.0f} s)")
     for name in ("train", "test"):
         if f"{name}_reproj_error_init_pct" in figures:
             print(f"{name:>6}: reprojection error {figures[f'{name}_reproj_error_init_pct']:.2f}% -> "
-                  f"{figures[f'{name}_reproj_error_rln_pct']:.2f}% after RLN")
+                  f"{figures[f'{name}_reproj_error_rln_pct']:.2f}% after one RLN pass")
+    if "test_reproj_error_rln_passes_pct" in figures:
+        print(f"  test: {figures['test_reproj_error_rln_passes_pct']:.2f}% after {args.passes} passes (re-cropped)")
     print(f"wrote {args.out / 'rln.pt'}, {args.out / 'loss_curve.png'}, {args.out / 'rln_metrics.json'}"
           + (f" (run {res.run_id} in the store)" if res.run_id else ""))
     return 0
+
+
+def split_test_passes(session: Session, model_path: Path, dirs: list[Path], detections: list) -> dict:
+    """The split test's reprojection error after all of the checkpoint's passes, each re-cropping its
+    scene's images around the previous pass's boxes (the training figures see one pass only)."""
+    model, passes = rln.load_rln(model_path)
+    errors = []
+    for d, det in zip(dirs, detections):
+        rows, gt, depth = rln_matched(session, d, det)
+        if rows:
+            ds = KittiStereo.open(d)
+            boxes = rln.refine_boxes(model, ds, depth, rows, boxes_of(rows, "init_"), passes)
+            errors.append(sign_eval.reprojection_error(
+                np.array([reproject_box(ds.calib(r["frame"]).P2, b) for r, b in zip(rows, boxes)]), gt))
+    return {"test_reproj_error_rln_passes_pct": float(np.concatenate(errors).mean()), "passes": passes} if errors else {}
 
 
 def cmd_train_detector(args) -> int:
@@ -258,6 +293,10 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--signs-per-frame", type=int, default=5)
     train.add_argument("--epochs", type=int, default=60)
     train.add_argument("--augment", type=int, default=6, help="perturbed copies of each training box")
+    train.add_argument("--near-copies", type=int, default=0,
+                       help="slightly perturbed copies of each box fitted to the truth (for later passes)")
+    train.add_argument("--passes", type=int, default=1, help="refinement passes at inference")
+    train.add_argument("--crop", type=int, default=rln.CROP, help="crop side in pixels (a multiple of 8)")
     train.add_argument("--supersample", type=int, default=1,
                        help="generator anti-aliasing (rays per pixel side); the benchmark's scenes use 2")
     train.add_argument("--seed", type=int, default=100)

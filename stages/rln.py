@@ -24,8 +24,8 @@ from storage.kitti import KittiStereo
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, write_table
 
-CROP = 40
-INNER = 24  # the box spans the central INNER pixels of the crop
+CROP = 40  # default crop side in pixels; the box spans its central INNER_FRACTION
+INNER_FRACTION = 0.6
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "rln.pt"
 _LIMITS = torch.tensor([0.25, 0.25, 0.2, 0.2, 0.6])  # max |dx/w|, |dy/h|, |dlog w|, |dlog h|, |dyaw| (rad)
 
@@ -33,19 +33,21 @@ _LIMITS = torch.tensor([0.25, 0.25, 0.2, 0.2, 0.6])  # max |dx/w|, |dy/h|, |dlog
 @dataclass(frozen=True)
 class RlnParams:
     frames: str = ""
+    passes: int = 0  # refinement passes; 0 = as many as the checkpoint was trained for
 
 
 class ReprojectionLossNet(nn.Module):
-    """Crops (5, 40, 40) + box features (6) -> bounded corrections (dx/w, dy/h, dlog w, dlog h, dyaw)."""
+    """Crops (5, crop, crop) + box features (6) -> bounded corrections (dx/w, dy/h, dlog w, dlog h, dyaw)."""
 
-    def __init__(self, width: int = 16):
+    def __init__(self, width: int = 16, crop: int = CROP):
         super().__init__()
+        self.crop = crop
         self.conv = nn.Sequential(
             nn.Conv2d(5, width, 3, padding=1), nn.ReLU(),
             nn.Conv2d(width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
             nn.Conv2d(2 * width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
             nn.Conv2d(2 * width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
-            nn.Flatten(), nn.Linear(2 * width * 5 * 5, 128), nn.ReLU())
+            nn.Flatten(), nn.Linear(2 * width * (crop // 8) ** 2, 128), nn.ReLU())
         self.head = nn.Sequential(nn.Linear(128 + 6, 64), nn.ReLU(), nn.Linear(64, 5))
         nn.init.zeros_(self.head[-1].weight)
         nn.init.zeros_(self.head[-1].bias)
@@ -95,15 +97,16 @@ def edge_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return ((pred - gt).abs() / torch.stack([w, h, w, h], 1)).mean(1)
 
 
-def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rbox: np.ndarray, z: float
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """The crop (5, 40, 40) around a reprojected box and its feature vector (6)."""
+def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rbox: np.ndarray, z: float,
+                crop: int = CROP) -> tuple[np.ndarray, np.ndarray]:
+    """The crop (5, crop, crop) around a reprojected box and its feature vector (6)."""
     u1, v1, u2, v2 = rbox
-    sx, sy = max(u2 - u1, 1.0) / INNER, max(v2 - v1, 1.0) / INNER
-    off = (CROP - INNER) / 2
+    inner = INNER_FRACTION * crop
+    sx, sy = max(u2 - u1, 1.0) / inner, max(v2 - v1, 1.0) / inner
+    off = (crop - inner) / 2
     src = np.float32([[u1 - off * sx, v1 - off * sy], [u2 + off * sx, v1 - off * sy], [u1 - off * sx, v2 + off * sy]])
-    M = cv2.getAffineTransform(src, np.float32([[0, 0], [CROP, 0], [0, CROP]]))
-    warp = lambda a, flags: cv2.warpAffine(a, M, (CROP, CROP), flags=flags, borderMode=cv2.BORDER_REPLICATE)  # noqa: E731
+    M = cv2.getAffineTransform(src, np.float32([[0, 0], [crop, 0], [0, crop]]))
+    warp = lambda a, flags: cv2.warpAffine(a, M, (crop, crop), flags=flags, borderMode=cv2.BORDER_REPLICATE)  # noqa: E731
     rgb = warp(img, cv2.INTER_LINEAR).astype(np.float32) / 255.0 - 0.5
     d = warp(depth, cv2.INTER_NEAREST)
     rel = np.clip(np.where(d > 0, d / max(z, 1e-3) - 1.0, 1.0), -1, 1).astype(np.float32)
@@ -115,7 +118,7 @@ def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rbox: np.
     return crop, feats
 
 
-def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray
+def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray, crop: int = CROP
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Crops, features, boxes (n, 7) and projection matrices (n, 3, 4) for 3D boxes of table rows' frames."""
     crops, feats, mats = [], [], []
@@ -126,11 +129,11 @@ def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.
             calib = ds.calib(frame)
             cache = {frame: (ds.image(frame, 2), *load_depth(depth_path, frame, calib), calib)}
         img, depth, valid, calib = cache[frame]
-        c, f = make_inputs(img, depth, valid, reproject_box(calib.P2, box), box[2])
+        c, f = make_inputs(img, depth, valid, reproject_box(calib.P2, box), box[2], crop)
         crops.append(c)
         feats.append(f)
         mats.append(calib.P2)
-    return (torch.from_numpy(np.array(crops, np.float32).reshape(-1, 5, CROP, CROP)),
+    return (torch.from_numpy(np.array(crops, np.float32).reshape(-1, 5, crop, crop)),
             torch.from_numpy(np.array(feats, np.float32).reshape(-1, 6)),
             torch.from_numpy(np.asarray(boxes, np.float64).reshape(-1, 7)),
             torch.from_numpy(np.array(mats, np.float64).reshape(-1, 3, 4)))
@@ -150,19 +153,41 @@ def perturb(boxes: np.ndarray, rng: np.random.Generator, copies: int, scale: flo
     return np.concatenate(out)
 
 
-def load_rln(path: Path) -> ReprojectionLossNet:
+def fit_to_truth(P: torch.Tensor, boxes: torch.Tensor, gt: torch.Tensor, steps: int = 400) -> np.ndarray:
+    """The corrections of boxes (n, 7) whose reprojection best fits the 2D truth (n, 4), by Adam on the edge
+    error (depth kept): the boxes a converged refinement would reach, around which later passes start."""
+    delta = torch.zeros(len(boxes), 5, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([delta], lr=0.01)
+    for _ in range(steps):
+        opt.zero_grad()
+        edge_error(reproject_torch(P, apply_corrections(boxes, delta)), gt).sum().backward()
+        opt.step()
+    return apply_corrections(boxes, delta.detach()).numpy()
+
+
+def load_rln(path: Path) -> tuple[ReprojectionLossNet, int]:
+    """The net and the number of refinement passes it was trained for."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-        model = ReprojectionLossNet(state["width"])
+        model = ReprojectionLossNet(state["width"], state.get("crop", CROP))
         model.load_state_dict(state["model"])
     except (OSError, RuntimeError, KeyError, TypeError, AttributeError) as exc:
         raise StageError(f"{path}: not a ReprojectionLossNet checkpoint ({type(exc).__name__})") from None
-    return model.eval()
+    return model.eval(), int(state.get("passes", 1))
 
 
 def correct(model: ReprojectionLossNet, crops, feats, boxes) -> np.ndarray:
     with torch.no_grad():
         return apply_corrections(boxes, model(crops, feats).double()).numpy()
+
+
+def refine_boxes(model: ReprojectionLossNet, ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray,
+                 passes: int) -> np.ndarray:
+    """`passes` corrections in turn, each on crops taken around the previous pass's reprojection."""
+    for _ in range(passes):
+        crops, feats, b, _ = build_inputs(ds, depth_path, rows, boxes, model.crop)
+        boxes = correct(model, crops, feats, b)
+    return boxes
 
 
 def rln(io: StageIO, params: RlnParams) -> None:
@@ -173,8 +198,8 @@ def rln(io: StageIO, params: RlnParams) -> None:
         wanted = set(params.frames.split(","))
         rows = [r for r in rows if r["frame"] in wanted]
     if "model" in io.inputs and rows:
-        crops, feats, boxes, _ = build_inputs(ds, io.input("depth"), rows, boxes_of(rows, "init_"))
-        new = correct(load_rln(io.input("model")), crops, feats, boxes)
+        model, passes = load_rln(io.input("model"))
+        new = refine_boxes(model, ds, io.input("depth"), rows, boxes_of(rows, "init_"), params.passes or passes)
     else:
         new = boxes_of(rows, "init_")
         if rows:
@@ -191,8 +216,9 @@ def rln(io: StageIO, params: RlnParams) -> None:
 
 
 def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float = 1e-3, test_groups: int = 1,
-              seed: int = 0, device: str | None = None) -> dict:
+              seed: int = 0, device: str | None = None, passes: int = 1) -> dict:
     """Train on (crops, feats, boxes, P, gt_boxes) sample tensors; writes rln.pt, loss_curve.png, metrics.
+    `passes` goes into the checkpoint: how many refinement passes inference runs.
 
     The split is by sample groups (one per scene folder): the first `test_groups` are held out, so
     test signs come from unseen scenes.
@@ -205,7 +231,7 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
         raise StageError("train-rln: no training signs (did the detector find any matched to the truth?)")
     tr = [cat(train_g, k).to(dev) for k in range(5)]
     te = [cat(test_g, k).to(dev) for k in range(5)] if test_g else None
-    model = ReprojectionLossNet().to(dev)
+    model = ReprojectionLossNet(crop=tr[0].shape[-1]).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     curve = {"train": [], "test": []}
@@ -248,7 +274,8 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
             figures[f"{name}_reproj_error_init_pct"] = float(edge_error(before, data[4]).mean() * 100)
             figures[f"{name}_reproj_error_rln_pct"] = float(edge_error(after, data[4]).mean() * 100)
     out_dir.mkdir(parents=True, exist_ok=True)
-    torch.save({"model": model.cpu().state_dict(), "width": model.conv[0].out_channels, "figures": figures},
+    torch.save({"model": model.cpu().state_dict(), "width": model.conv[0].out_channels, "crop": model.crop,
+                "passes": passes, "figures": figures},
                out_dir / "rln.pt")
     _plot_curve(curve, out_dir / "loss_curve.png")
     (out_dir / "rln_metrics.json").write_text(json.dumps(figures, indent=2))
@@ -281,6 +308,7 @@ class RlnTrainParams:
     test_groups: int = 1
     seed: int = 100
     device: str = ""  # empty = CUDA when available, else CPU
+    passes: int = 1  # refinement passes inference runs (stored in the checkpoint)
 
 
 def rln_train(io: StageIO, params: RlnTrainParams) -> None:
@@ -292,7 +320,8 @@ def rln_train(io: StageIO, params: RlnTrainParams) -> None:
     for name, filename in (("model", "rln.pt"), ("curve", "loss_curve.png"), ("metrics", "rln_metrics.json")):
         io.output(name, filename, kind="model" if name == "model" else name)
     figures = train_rln([tuple(g) for g in samples], io.outdir, epochs=params.epochs, lr=params.lr,
-                        test_groups=params.test_groups, seed=params.seed, device=params.device or None)
+                        test_groups=params.test_groups, seed=params.seed, device=params.device or None,
+                        passes=params.passes)
     for k, v in figures.items():
         io.metric(k, v)
 
