@@ -147,10 +147,12 @@ def rln_matched(session: Session, data: Path, detections: Path | None = None) ->
 
 
 def rln_samples(session: Session, data: Path, detections: Path | None = None, copies: int = 0, seed: int = 0,
-                near_copies: int = 0, near_scale: float = 0.015, crop: int = rln.CROP) -> tuple:
+                near_copies: int = 0, near_scale: float = 0.015, crop: int = rln.CROP, mirror: bool = False
+                ) -> tuple:
     """Training tensors of one scene folder: the pipeline's initial boxes matched to the truth, plus
     `copies` perturbed variants of each (augmentation), plus `near_copies` slight perturbations of the
-    boxes fitted to the truth (what a later refinement pass starts from)."""
+    boxes fitted to the truth (what a later refinement pass starts from); with `mirror`, all of them
+    also in the horizontally flipped images."""
     rows, gt, depth = rln_matched(session, data, detections)
     rng = np.random.default_rng(seed)
     init = boxes_of(rows, "init_")
@@ -161,8 +163,13 @@ def rln_samples(session: Session, data: Path, detections: Path | None = None, co
         fitted = rln.fit_to_truth(P, torch.from_numpy(init), torch.from_numpy(gt))
         boxes = np.concatenate([boxes, rln.perturb(fitted, rng, near_copies, near_scale)[len(rows):]])
     reps = len(boxes) // max(len(rows), 1)
-    crops, feats, boxes, P = rln.build_inputs(ds, depth, rows * reps, boxes, crop)
-    return crops, feats, boxes, P, torch.from_numpy(np.tile(gt, (reps, 1)))
+    parts = [(*rln.build_inputs(ds, depth, rows * reps, boxes, crop), torch.from_numpy(np.tile(gt, (reps, 1))))]
+    if mirror:
+        width = ds.image(rows[0]["frame"], 2).shape[1] if rows else 0
+        flipped = np.stack([width - 1 - gt[:, 2], gt[:, 1], width - 1 - gt[:, 0], gt[:, 3]], 1)
+        parts.append((*rln.build_inputs(ds, depth, rows * reps, rln.mirror_boxes(boxes), crop, mirror=True),
+                      torch.from_numpy(np.tile(flipped, (reps, 1)))))
+    return tuple(torch.cat(t) for t in zip(*parts))
 
 
 def cmd_train_rln(args) -> int:

@@ -118,21 +118,40 @@ def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rbox: np.
     return crop, feats
 
 
-def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray, crop: int = CROP
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Crops, features, boxes (n, 7) and projection matrices (n, 3, 4) for 3D boxes of table rows' frames."""
+def mirror_camera(P: np.ndarray, width: int) -> np.ndarray:
+    """The projection matrix of the horizontally flipped image (u -> width - 1 - u) of the scene mirrored
+    in x: a box with x and yaw negated projects under it to the flipped image of the box."""
+    return np.array([[-1.0, 0, width - 1], [0, 1, 0], [0, 0, 1]]) @ P @ np.diag([-1.0, 1, 1, 1])
+
+
+def mirror_boxes(boxes: np.ndarray) -> np.ndarray:
+    """Boxes (n, 7) of the x-mirrored scene (see mirror_camera)."""
+    out = np.array(boxes, np.float64).reshape(-1, 7)
+    out[:, 0] *= -1
+    out[:, 6] *= -1
+    return out
+
+
+def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray, crop: int = CROP,
+                 mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Crops, features, boxes (n, 7) and projection matrices (n, 3, 4) for 3D boxes of table rows' frames;
+    with `mirror`, of the flipped images, boxes given in the mirrored scene (training augmentation)."""
     crops, feats, mats = [], [], []
     cache: dict = {}
     for r, box in zip(rows, boxes):
         frame = r["frame"]
         if frame not in cache:
             calib = ds.calib(frame)
-            cache = {frame: (ds.image(frame, 2), *load_depth(depth_path, frame, calib), calib)}
-        img, depth, valid, calib = cache[frame]
-        c, f = make_inputs(img, depth, valid, reproject_box(calib.P2, box), box[2], crop)
+            img, depth, valid, P = ds.image(frame, 2), *load_depth(depth_path, frame, calib), calib.P2
+            if mirror:
+                img, depth, valid = (np.ascontiguousarray(a[:, ::-1]) for a in (img, depth, valid))
+                P = mirror_camera(P, img.shape[1])
+            cache = {frame: (img, depth, valid, P)}
+        img, depth, valid, P = cache[frame]
+        c, f = make_inputs(img, depth, valid, reproject_box(P, box), box[2], crop)
         crops.append(c)
         feats.append(f)
-        mats.append(calib.P2)
+        mats.append(P)
     return (torch.from_numpy(np.array(crops, np.float32).reshape(-1, 5, crop, crop)),
             torch.from_numpy(np.array(feats, np.float32).reshape(-1, 6)),
             torch.from_numpy(np.asarray(boxes, np.float64).reshape(-1, 7)),

@@ -15,9 +15,9 @@ from flows.signs import rln_samples
 from stages import rln, sign_eval, sign_refine, stereo_depth
 from stages.sign_detect import box_iou
 from stages.sign_geometry import (
-    box_from_2d,
     box_columns,
     box_corners,
+    box_from_2d,
     boxes_of,
     polygon_shape,
     project,
@@ -159,6 +159,15 @@ def test_fit_to_truth_reaches_a_turned_signs_2d_box(scenes):
     after = sign_eval.reprojection_error(reproject_box(calib.P2, fitted), gt)
     assert before.mean() > 2.0 and after.mean() < 0.3
     assert np.allclose(fitted[:, 2], init[:, 2])  # depth is kept
+
+
+def test_mirrored_training_samples_are_the_flipped_scene():
+    """Flip augmentation: the x-mirrored box under the mirrored camera projects to the flipped image of the box."""
+    P = np.array([[700.0, 0, 580, 30], [0, 700, 180, 2], [0, 0, 1, 0.01]])
+    box = np.array([[1.5, -1.2, 12.0, 0.8, 0.6, 0.02, 0.4]])
+    u1, v1, u2, v2 = reproject_box(P, box)[0]
+    got = reproject_box(rln.mirror_camera(P, 1242), rln.mirror_boxes(box))[0]
+    assert np.allclose(got, [1241 - u2, v1, 1241 - u1, v2], atol=1e-9)
 
 
 def test_plane_refinement_recovers_yaw_despite_outliers():
