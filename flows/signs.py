@@ -147,22 +147,14 @@ def rln_matched(session: Session, data: Path, detections: Path | None = None) ->
 
 
 def rln_samples(session: Session, data: Path, detections: Path | None = None, copies: int = 0, seed: int = 0,
-                near_copies: int = 0, near_scale: float = 0.015, crop: int = rln.CROP, mirror: bool = False
-                ) -> tuple:
+                crop: int = rln.CROP, mirror: bool = False) -> tuple:
     """Training tensors of one scene folder: the pipeline's initial boxes matched to the truth, plus
-    `copies` perturbed variants of each (augmentation), plus `near_copies` slight perturbations of the
-    boxes fitted to the truth (what a later refinement pass starts from); with `mirror`, all of them
-    also in the horizontally flipped images."""
+    `copies` perturbed variants of each (augmentation); with `mirror`, all of them also in the
+    horizontally flipped images (the signs' appearance seen twice as often)."""
     rows, gt, depth = rln_matched(session, data, detections)
-    rng = np.random.default_rng(seed)
-    init = boxes_of(rows, "init_")
-    boxes = rln.perturb(init, rng, copies)
+    boxes = rln.perturb(boxes_of(rows, "init_"), np.random.default_rng(seed), copies)
     ds = KittiStereo.open(data)
-    if near_copies and rows:
-        P = torch.from_numpy(np.array([ds.calib(r["frame"]).P2 for r in rows]))
-        fitted = rln.fit_to_truth(P, torch.from_numpy(init), torch.from_numpy(gt))
-        boxes = np.concatenate([boxes, rln.perturb(fitted, rng, near_copies, near_scale)[len(rows):]])
-    reps = len(boxes) // max(len(rows), 1)
+    reps = copies + 1
     parts = [(*rln.build_inputs(ds, depth, rows * reps, boxes, crop), torch.from_numpy(np.tile(gt, (reps, 1))))]
     if mirror:
         width = ds.image(rows[0]["frame"], 2).shape[1] if rows else 0
@@ -182,10 +174,12 @@ def cmd_train_rln(args) -> int:
             work, args.scenes, args.frames, args.seed, args.backgrounds, signs_per_frame=args.signs_per_frame,
             supersample=args.supersample)
         with Session.open(requested_store(args, args.signs_store), survey_id=args.survey, flow="signs-train-rln",
-                          args={"scenes": args.scenes, "frames": args.frames, "seed": args.seed}) as session:
+                          args={"scenes": args.scenes, "frames": args.frames, "seed": args.seed, "epochs": args.epochs,
+                                "augment": args.augment, "mirror": args.mirror, "passes": args.passes,
+                                "crop": args.crop}) as session:
             detections = [Path(d) / "label_2" if args.gt_boxes else None for d in dirs]
             samples = [rln_samples(session, d, det, copies=0 if k < test_groups else args.augment, seed=args.seed + k,
-                                   near_copies=0 if k < test_groups else args.near_copies, crop=args.crop)
+                                   crop=args.crop, mirror=args.mirror and k >= test_groups)
                        for k, (d, det) in enumerate(zip(dirs, detections))]
             t_data = time.perf_counter() - t0
             torch.save(samples, work / "samples.pt")
@@ -300,8 +294,8 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--signs-per-frame", type=int, default=5)
     train.add_argument("--epochs", type=int, default=60)
     train.add_argument("--augment", type=int, default=6, help="perturbed copies of each training box")
-    train.add_argument("--near-copies", type=int, default=0,
-                       help="slightly perturbed copies of each box fitted to the truth (for later passes)")
+    train.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
+                       help="also train on the horizontally flipped images (exact mirrored geometry)")
     train.add_argument("--passes", type=int, default=1, help="refinement passes at inference")
     train.add_argument("--crop", type=int, default=rln.CROP, help="crop side in pixels (a multiple of 8)")
     train.add_argument("--supersample", type=int, default=1,

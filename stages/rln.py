@@ -172,18 +172,6 @@ def perturb(boxes: np.ndarray, rng: np.random.Generator, copies: int, scale: flo
     return np.concatenate(out)
 
 
-def fit_to_truth(P: torch.Tensor, boxes: torch.Tensor, gt: torch.Tensor, steps: int = 400) -> np.ndarray:
-    """The corrections of boxes (n, 7) whose reprojection best fits the 2D truth (n, 4), by Adam on the edge
-    error (depth kept): the boxes a converged refinement would reach, around which later passes start."""
-    delta = torch.zeros(len(boxes), 5, dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.Adam([delta], lr=0.01)
-    for _ in range(steps):
-        opt.zero_grad()
-        edge_error(reproject_torch(P, apply_corrections(boxes, delta)), gt).sum().backward()
-        opt.step()
-    return apply_corrections(boxes, delta.detach()).numpy()
-
-
 def load_rln(path: Path) -> tuple[ReprojectionLossNet, int]:
     """The net and the number of refinement passes it was trained for."""
     try:

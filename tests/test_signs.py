@@ -17,7 +17,6 @@ from stages.sign_detect import box_iou
 from stages.sign_geometry import (
     box_columns,
     box_corners,
-    box_from_2d,
     boxes_of,
     polygon_shape,
     project,
@@ -142,23 +141,6 @@ def test_torch_reprojection_and_giou():
     assert loss[0].item() == pytest.approx(0.0) and 1.0 < loss[1].item() < 2.0
     loss.sum().backward()
     assert torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
-
-
-def test_fit_to_truth_reaches_a_turned_signs_2d_box(scenes):
-    """The boxes later refinement passes train around: from a loose fronto-parallel box at the true depth,
-    the fitted box's reprojection meets the 2D truth of each generated sign (turned up to 40 deg)."""
-    truth = read_rows(scenes / "signs_truth.parquet")
-    calib = KittiStereo.open(scenes).calib("000000")
-    gt = np.array([[r[k] for k in ("u1", "v1", "u2", "v2")] for r in truth])
-    size = np.tile(gt[:, 2:] - gt[:, :2], 2)
-    loose = gt + np.random.default_rng(0).uniform(-0.08, 0.08, gt.shape) * size
-    init = np.array([box_from_2d(calib, b, r["z"], 0.02) for b, r in zip(loose, truth)])
-    P = torch.from_numpy(np.repeat(calib.P2[None], len(truth), 0))
-    fitted = rln.fit_to_truth(P, torch.from_numpy(init), torch.from_numpy(gt))
-    before = sign_eval.reprojection_error(reproject_box(calib.P2, init), gt)
-    after = sign_eval.reprojection_error(reproject_box(calib.P2, fitted), gt)
-    assert before.mean() > 2.0 and after.mean() < 0.3
-    assert np.allclose(fitted[:, 2], init[:, 2])  # depth is kept
 
 
 def test_mirrored_training_samples_are_the_flipped_scene():
