@@ -232,7 +232,7 @@ def test_rln_training_lowers_the_reprojection_error_and_its_checkpoint_runs(scen
     with Session.open(None, survey_id="t", flow="t") as session:
         group = rln_samples(session, scenes, scenes / "label_2")
     torch.save([group, group], tmp_path / "samples.pt")
-    trained = run_plain(rln.TRAIN_STAGE, rln.RlnTrainParams(epochs=40, seed=0, device="cpu"),
+    trained = run_plain(rln.TRAIN_STAGE, rln.RlnTrainParams(epochs=40, seed=0, device="cpu", passes=2),
                         {"samples": tmp_path / "samples.pt"}, tmp_path / "rln")
     figures = trained.metrics
     assert trained.outputs["curve"].stat().st_size > 1000
@@ -252,6 +252,12 @@ def test_rln_training_lowers_the_reprojection_error_and_its_checkpoint_runs(scen
     out = read_rows(io.outputs["boxes"])
     assert len(out) == len(truth) and all(np.isfinite(r["rln_x"]) for r in out)
     assert any(abs(r["rln_w"] - r["init_w"]) > 1e-6 for r in out)  # the trained net does move boxes
+    assert rln.load_rln(tmp_path / "rln" / "rln.pt")[1] == 2  # the checkpoint's passes run by default
+    once = run_plain(rln.STAGE, rln.RlnParams(passes=1), {"stereo": scenes, "depth": depth.outputs["depth"],
+                                                          "boxes": tmp_path / "init.parquet",
+                                                          "model": tmp_path / "rln" / "rln.pt"}, tmp_path / "once")
+    first = boxes_of(read_rows(once.outputs["boxes"]), "rln_")
+    assert not np.allclose(first, boxes_of(out, "rln_"))  # the second pass re-crops and corrects again
 
 
 def test_learned_depth_net_trains_and_replaces_sgbm(scenes, tmp_path):
