@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
             print("\n## RLN training figures of the shipped checkpoint (report: train 18.65% -> 0.97%, test 16.30% -> 0.57%)")
             for name in ("train", "test"):
                 print(f"{name:>6}: {fig[f'{name}_reproj_error_init_pct']:.2f}% -> {fig[f'{name}_reproj_error_rln_pct']:.2f}%"
-                      f"  ({fig[f'n_{name}']} {'samples: signs + perturbed copies' if name == 'train' else 'signs'})"
+                      f"  ({fig[f'n_{name}']} {'samples: signs, perturbed and mirrored copies' if name == 'train' else 'signs'})"
                       + ("" if name == "train" else f", one pass; the flow runs {ckpt.get('passes', 1)}"))
         t0 = time.perf_counter()
         results = bench_generated(args.out, args.sets, args.frames, lidar=True)
