@@ -80,9 +80,10 @@ def bench_stereo(data: Path) -> list[tuple]:
     return rows
 
 
-def bench_generated(out: Path, n_sets: int, frames: int, lidar: bool) -> list[tuple[str, list[dict]]]:
+def bench_generated(out: Path, n_sets: int, frames: int, lidar: bool, supersample: int = 2
+                    ) -> list[tuple[str, list[dict]]]:
     """The flow with the built-in detector on held-out scenes (seeds 900+: unseen by RLN/detector training)."""
-    dirs = generate(out / "scenes", n_sets, frames, 900, lidar=lidar, supersample=2)
+    dirs = generate(out / "scenes", n_sets, frames, 900, lidar=lidar, supersample=supersample)
     summaries = {}
     with Session.open(None, survey_id="bench-signs", flow="bench-signs") as session:
         for d in dirs:
@@ -221,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("bench_out/signs"))
     ap.add_argument("--sets", type=int, default=3, help="held-out generated scene folders")
     ap.add_argument("--frames", type=int, default=8, help="frames per held-out folder")
+    ap.add_argument("--supersample", type=int, default=2,
+                    help="held-out scenes rendered with this many samples per pixel side (training used 2)")
     ap.add_argument("--skip", nargs="*", default=[], choices=["stereo", "generated", "kitti"])
     args = ap.parse_args(argv)
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
@@ -240,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"  ({fig[f'n_{name}']} {'samples: signs, perturbed and mirrored copies' if name == 'train' else 'signs'})"
                       + ("" if name == "train" else f", one pass; the flow runs {ckpt.get('passes', 1)}"))
         t0 = time.perf_counter()
-        results, detector = bench_generated(args.out, args.sets, args.frames, lidar=True)
+        results, detector = bench_generated(args.out, args.sets, args.frames, lidar=True, supersample=args.supersample)
         n_truth = sum(len(read_rows(d)) for d in sorted((args.out / "scenes").glob("scenes_*/signs_truth.parquet")))
         print(f"\n## Held-out generated scenes ({args.sets}x{args.frames} frames, seeds 900+, built-in detector), "
               f"{time.perf_counter() - t0:.0f} s")
