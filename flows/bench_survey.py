@@ -1,7 +1,8 @@
 """Survey benchmark: rendered drives with exact truth through ingest -> SfM -> dense -> scale -> potholes,
 plus the real samples in ../shared/data. Prints the figures of issue 5's target table (not pass/fail).
 
-    .venv/bin/python -m flows.bench_survey [--sizes 640x360,1280x720] [--duration 10] [--real] [--no-potholes]
+    .venv/bin/python -m flows.bench_survey [--sizes 640x360,1280x720] [--duration 10] [--seed 0] [--real]
+        [--no-potholes] [--work DIR (a drive rendered there before is reused)]
 """
 
 from __future__ import annotations
@@ -110,22 +111,41 @@ def pothole_figures(drive: Path, results: dict) -> dict:
             "max_depth_err_med_mm": 1000 * float(np.median(depth_err)) if depth_err else float("nan")}
 
 
-def run_synthetic(width: int, height: int, duration: float, potholes: bool, work: Path, overrides: list[str]) -> dict:
+def _rendered(drive: Path, render) -> bool:
+    """True when `drive` already holds this rendering (a --work folder reused between runs)."""
+    from dataclasses import asdict
+
+    from storage.tables import table_meta
+
+    try:
+        return table_meta(drive / "poses.parquet").get("render") == json.loads(json.dumps(asdict(render)))
+    except (OSError, ValueError):
+        return False
+
+
+def run_synthetic(width: int, height: int, duration: float, potholes: bool, work: Path, overrides: list[str],
+                  seed: int = 0) -> dict:
     from flows.survey import SurveyOptions, _apply_overrides, run_survey
     from stages.synth.drive import DriveParams, write_drive
     from stages.synth.render import RenderParams
     from stages.synth.road import RoadParams, make_road
     from storage.runner import Session
 
-    drive = work / f"drive_{width}x{height}"
-    render_s = write_drive(make_road(RoadParams(seed=0)), drive,
-                           DriveParams(render=RenderParams(width=width, height=height, duration_s=duration)))
-    row = {"input": f"synthetic {width}x{height} {duration:g}s", "render_s": render_s["render_video_s"]}
+    drive = work / f"drive_{width}x{height}" if seed == 0 else work / f"drive_{width}x{height}_seed{seed}"
+    render = RenderParams(width=width, height=height, duration_s=duration, seed=seed)
+    row = {"input": f"synthetic {width}x{height} {duration:g}s seed {seed}"}
+    if _rendered(drive, render):
+        row["render_s"] = "reused"
+    else:
+        row["render_s"] = write_drive(make_road(RoadParams(seed=seed)), drive, DriveParams(render=render))["render_video_s"]
     t0 = time.perf_counter()
-    with Session.open(work / f"store_{width}x{height}", survey_id=f"bench-{width}", flow="bench") as session:
+    with Session.open(work / f"store_{drive.name.removeprefix('drive_')}", survey_id=f"bench-{width}",
+                      flow="bench") as session:
         results = run_survey(session, drive, _apply_overrides(SurveyOptions(potholes=potholes), overrides))
     row["total_s"] = time.perf_counter() - t0
     row.update({f"{k}_s": r.seconds for k, r in results.items() if k != "potholes"})
+    if potholes:  # the pothole stages (clean .. heatmap) and the flow's own overhead
+        row["potholes_s"] = row["total_s"] - sum(r.seconds for k, r in results.items() if k != "potholes")
     row.update(evaluate_drive(drive, results))
     row.update(pothole_figures(drive, results))
     return row
@@ -193,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--real", action="store_true", help="also the real samples in ../shared/data")
     ap.add_argument("--no-potholes", action="store_true")
+    ap.add_argument("--seed", type=int, default=0, help="scene and sensor-noise seed of the rendered drives")
     ap.add_argument("--work", type=Path, default=None, help="keep drives and stores here")
     ap.add_argument("--param", "-p", action="append", default=[], metavar="STAGE.KEY=VALUE",
                     help="stage parameter overrides for every run, e.g. -p dense.threads=1")
@@ -201,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for size in filter(None, args.sizes.split(",")):
         w, h = (int(v) for v in size.lower().split("x"))
-        rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work, args.param))
+        rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work, args.param, args.seed))
         _print_table(rows[-1:])
     if args.real:
         rows.append(run_real("laila_scene2", DATA / "pothole_road_seq_laila" / "Scene2", work, args.param,

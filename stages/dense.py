@@ -40,7 +40,10 @@ class DenseParams:
     fine_planes: int = 9  # per-pixel refinement around the best coarse plane (spans +-1 coarse step)
     height_min: float = -0.12  # road mode: sweep from this height (fraction of the camera height) ...
     height_max: float = 0.08  # ... to this one, relative to the local road plane
-    max_range: float = 12.0  # road mode: keep pixels whose road depth is below this many camera heights
+    # road mode: keep pixels whose road depth is below this many camera heights; the road comes nearer in later
+    # keyframes, and farther heights are worse (rendered drive, median |error|: 6 mm below 4.5 m, 8 mm at 6-8 m,
+    # 12 mm at 8-11 m, 22 mm beyond)
+    max_range: float = 4.0
     window: int = 7  # ZNCC window (pixels, odd)
     min_zncc: float = 0.6
     min_texture: float = 2.0  # grey-level std in the window below which a pixel is not matched
@@ -98,12 +101,17 @@ def pixel_rays(K: np.ndarray, h: int, w: int) -> np.ndarray:
     return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
 
 
-def local_road_plane(view: View, sparse_xyz: np.ndarray, up_world: np.ndarray) -> tuple[np.ndarray, float] | None:
+def local_road_plane(view: View, sparse_xyz: np.ndarray, up_world: np.ndarray, expected: float | None = None
+                     ) -> tuple[np.ndarray, float] | None:
     """Road plane in the reference camera frame: (unit normal towards the camera, camera height).
 
     The height is the densest band of sparse points below the camera along the prior normal (the
     road dominates the lower image); the normal is then refined by MSAC on that band, and kept only
     if it stays within 8 degrees of the prior (a wall or car side must not become the road).
+    With `expected` (the drive's typical camera height: the camera is mounted rigidly) a band more
+    than 5% off it is not trusted and the plane is the prior normal at the expected height: where the
+    sparse points under a view are few or off the road (the first 10 m of a rendered drive), the
+    densest band was up to 0.5 m above the road and that view's sweep missed the road entirely.
     """
     cam = sparse_xyz @ view.R.T + view.t
     h, w = view.grey.shape
@@ -115,9 +123,11 @@ def local_road_plane(view: View, sparse_xyz: np.ndarray, up_world: np.ndarray) -
     pts, below = pts[below > 0], below[below > 0]
     if len(pts) < 10:
         return None
-    tol = 0.03 * float(np.median(below))
+    tol = 0.03 * float(expected or np.median(below))
     counts = (np.abs(below[:, None] - below[None, :]) < tol).sum(1)
     height = float(np.median(below[np.abs(below - below[np.argmax(counts)]) < tol]))
+    if expected and abs(height - expected) > 0.05 * expected:
+        return n_prior, expected
     band = pts[np.abs(below - height) < 2 * tol]
     n = n_prior
     if len(band) >= 10:
@@ -222,11 +232,11 @@ def sweep(ref: View, sources: list[View], normal: np.ndarray, offsets: np.ndarra
     return out_d, out_c
 
 
-def hypotheses(ref: View, up_world: np.ndarray, sparse_xyz: np.ndarray, p: DenseParams
-               ) -> tuple[np.ndarray, np.ndarray, float] | None:
+def hypotheses(ref: View, up_world: np.ndarray, sparse_xyz: np.ndarray, p: DenseParams,
+               expected_height: float | None = None) -> tuple[np.ndarray, np.ndarray, float] | None:
     """(plane normal in ref frame, plane offsets, scene unit) for the sweep, or None if unsupported."""
     if p.mode == "road":
-        plane = local_road_plane(ref, sparse_xyz, up_world)
+        plane = local_road_plane(ref, sparse_xyz, up_world, expected_height)
         if plane is None:
             return None
         n, height = plane
@@ -312,9 +322,13 @@ def dense(io: StageIO, params: DenseParams) -> None:
     confs: dict[int, np.ndarray] = {}
     units: list[float] = []
     neighbours: dict[int, list[int]] = {}
+    expected = None
+    if params.mode == "road":  # the camera height over the whole drive guards each view's road plane
+        planes = [local_road_plane(views[i], sparse_xyz, ups[i]) for i in refs]
+        expected = float(np.median([pl[1] for pl in planes if pl is not None])) if any(planes) else None
     for i in refs:
         nb = [i + o for o in params.source_offsets if 0 <= i + o < len(views)]
-        hyp = hypotheses(views[i], ups[i], sparse_xyz, params)
+        hyp = hypotheses(views[i], ups[i], sparse_xyz, params, expected)
         if not nb or hyp is None:
             continue
         normal, offsets, unit = hyp

@@ -164,11 +164,14 @@ def gnss_initialised_model(db: Path, image_root: Path, rows: list[dict], pitch_d
     ba.refine_focal_length = ba.refine_extra_params = ba.refine_sensor_from_rig = False
     ba.print_summary = False
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    for round_ in range(params.ba_rounds):
+    for round_ in range(params.ba_rounds + 1):
         rec.update_point_3d_errors()
         limit = 8.0 if round_ == 0 else 4.0
-        for pid in [pid for pid, p in rec.points3D.items() if not 0 <= p.error <= limit or p.track.length() < 2]:
+        for pid in [pid for pid, p in rec.points3D.items() if not 0 <= p.error <= limit or p.track.length() < 2
+                    or not np.isfinite(p.xyz).all()]:
             rec.delete_point3D(pid)
+        if round_ == params.ba_rounds:  # a last prune: the final BA can throw a weak point far off (or to inf)
+            break
         with _silenced_stderr():
             pycolmap.bundle_adjustment(rec, ba)
             if round_ < params.ba_rounds - 1:
@@ -285,8 +288,9 @@ def sfm(io: StageIO, params: SfmParams) -> None:
                          "(too little texture or overlap?)")
     ordered = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
     keyframe_of = {r["image"]: r["keyframe"] for r in rows}
-    cam_rows = [row for i, model in enumerate(ordered) for row in _camera_rows(i, model, keyframe_of)]
-    registered = [m.num_reg_images() for m in ordered]
+    cam_rows = [row for i, model in enumerate(ordered) for row in _on_track(_camera_rows(i, model, keyframe_of),
+                                                                             params.abs_pose_min_inliers)]
+    registered = [sum(r["model"] == i for r in cam_rows) for i in range(len(ordered))]
     out_meta = {"n_models": len(ordered), "pose_init": pose_init, "registered_per_model": registered, "keyframes": len(names),
                 "intrinsics": "known" if intr else "estimated",
                 "mean_reprojection_error_px": float(ordered[0].compute_mean_reprojection_error()),
@@ -327,6 +331,20 @@ def _camera_rows(model_index: int, model, keyframe_of: dict) -> list[dict]:
                      "fx": float(K[0, 0]), "fy": float(K[1, 1]), "ppx": float(K[0, 2]), "ppy": float(K[1, 2]),
                      "k1": extra[0] if extra else 0.0, "n_points": int(image.num_points3D)})
     return sorted(rows, key=lambda r: r["keyframe"])
+
+
+def _on_track(rows: list[dict], min_points: int) -> list[dict]:
+    """A model's cameras without those BA threw off the drive: too few observations to hold a pose, or
+    a centre far from every other camera (a keyframe of a rendered drive once landed 150 m away, with the
+    few points it still saw)."""
+    rows = [r for r in rows if r["n_points"] >= min_points]
+    if len(rows) < 3:
+        return rows
+    c = np.array([[r["cx"], r["cy"], r["cz"]] for r in rows])
+    spacing = float(np.median(np.linalg.norm(np.diff(c, axis=0), axis=1)))
+    d = np.linalg.norm(c[:, None] - c[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    return [r for r, nearest in zip(rows, d.min(1)) if nearest <= 10 * spacing]
 
 
 def _sparse_cloud(models: list) -> Cloud:

@@ -125,3 +125,24 @@ def test_sfm_needs_two_keyframes(tmp_path, reconstruction):
                       meta=table_meta(reconstruction["ingest"].outputs["frames"]))
     with pytest.raises(StageError, match="at least 2 keyframes"):
         run_plain(sfm.STAGE, sfm.SfmParams(), {"frames": one}, tmp_path / "out")
+
+
+def _plane_scene(n_road: int, n_car: int):
+    """A camera (identity pose, y down) 1.5 m over a road, and a parked car's roof 1.0 m below it."""
+    rng = np.random.default_rng(0)
+    K = np.array([[228.5, 0, 160], [0, 228.5, 90], [0, 0, 1.0]])
+    view = dense.View(0, K, np.eye(3), np.zeros(3), np.zeros((180, 320), np.float32), np.zeros((180, 320, 3), np.uint8))
+    road = np.column_stack([rng.uniform(-2, 2, n_road), np.full(n_road, 1.5), rng.uniform(5, 15, n_road)])
+    car = np.column_stack([rng.uniform(1, 2, n_car), np.full(n_car, 1.0), rng.uniform(5, 8, n_car)])
+    return view, np.vstack([road, car]) + rng.normal(0, 0.003, (n_road + n_car, 3)), np.array([0.0, -1.0, 0.0])
+
+
+def test_road_plane_guarded_by_the_drives_camera_height():
+    view, pts, up = _plane_scene(n_road=40, n_car=200)
+    _, alone = dense.local_road_plane(view, pts, up)
+    assert abs(alone - 1.0) < 0.03  # more sparse points on the car than on the road: the car wins
+    normal, guarded = dense.local_road_plane(view, pts, up, expected=1.48)
+    assert guarded == 1.48 and np.allclose(normal, up)  # off the drive's height: the prior plane at that height
+    view, pts, up = _plane_scene(n_road=200, n_car=40)
+    _, found = dense.local_road_plane(view, pts, up, expected=1.45)
+    assert abs(found - 1.5) < 0.01  # a road band near the expected height is measured, not replaced
