@@ -8,6 +8,8 @@ import os
 import sys
 from pathlib import Path
 
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before any flow loads torch's libgomp: see stages/dense.py
+
 # Flow modules that contribute sub-commands; each defines register(subparsers).
 FLOW_MODULES = (
     "flows.potholes",

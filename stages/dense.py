@@ -16,12 +16,18 @@ Runs on CUDA when torch sees a GPU, else on the CPU threads allowed.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
-import cv2
-import numpy as np
-import torch
-import torch.nn.functional as F
+# Before torch loads libgomp (flows/cli.py does the same for the whole command): with the default active
+# wait its threads spin for each other, and on a loaded 2-core machine one sweep took 8.9 s on 2 threads
+# against 1.2 s on 1; passive waiting made 2 threads 1.45x faster than 1 there.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
 
 from stages.msac import fit_plane
 from stages.sfm import camera_matrices, read_cameras, road_up_vectors
