@@ -130,7 +130,8 @@ def local_road_plane(view: View, sparse_xyz: np.ndarray, up_world: np.ndarray, e
     if len(pts) < 10:
         return None
     tol = 0.03 * float(expected or np.median(below))
-    counts = (np.abs(below[:, None] - below[None, :]) < tol).sum(1)
+    ordered = np.sort(below)  # points within tol of each: O(N log N); the N x N difference took 24 GB at 1280x720
+    counts = np.searchsorted(ordered, below + tol, "left") - np.searchsorted(ordered, below - tol, "right")
     height = float(np.median(below[np.abs(below - below[np.argmax(counts)]) < tol]))
     if expected and abs(height - expected) > 0.05 * expected:
         return n_prior, expected
