@@ -44,7 +44,9 @@ class SfmParams:
     init_min_tri_angle: float = 4.0  # degrees; COLMAP's 16 rejects most forward-driving pairs
     init_min_inliers: int = 30
     abs_pose_min_inliers: int = 15
-    num_threads: int = 2
+    # One thread: with two, COLMAP's per-thread RANSAC generators and BA change the poses by centimetres
+    # from run to run (and a pothole can appear or vanish); more threads are faster but not reproducible.
+    num_threads: int = 1
     seed: int = 0
     # a road is nearly a plane: above this homography/essential inlier ratio COLMAP calls a pair planar and
     # initialises from a homography, whose two-fold ambiguity gave the mirror-image trajectory; 1.0 keeps E

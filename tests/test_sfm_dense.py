@@ -56,6 +56,17 @@ def test_sfm_registers_keyframes(reconstruction):
     assert all(c["camera_model"] == "PINHOLE" and abs(c["fx"] - 228.5) < 0.1 for c in cams)  # known intrinsics held
 
 
+def test_sfm_is_reproducible(drive, reconstruction, tmp_path):
+    frames = reconstruction["ingest"].outputs["frames"]
+    again = run_plain(sfm.STAGE, sfm.SfmParams(), {"frames": frames}, tmp_path / "sfm")
+
+    def poses(io):
+        return np.array([[c[k] for k in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")]
+                         for c in read_rows(io.outputs["cameras"])])
+
+    assert np.array_equal(poses(again), poses(reconstruction["sfm"]))
+
+
 def test_sfm_follows_the_true_path(drive, reconstruction):
     io = reconstruction["sfm"]
     cams = [r for r in read_rows(io.outputs["cameras"]) if r["model"] == 0]
