@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flows.bench_survey import DATA, _print_table
+from flows.bench_survey import DATA, _print_table, fox_centres
 from flows.potholes import PotholeOptions, detect_potholes
 from flows.survey import SurveyOptions, _apply_overrides, run_survey
 from stages import dense, ingest, road_isolate
@@ -401,18 +401,6 @@ def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: l
             if figures is not None:
                 fox_figure(figures / "fox_poses.png", aligned, ref, row["fox_centre_rms_pct_of_radius"])
     return row
-
-
-def fox_centres(results: dict, folder: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Our registered camera centres and transforms.json's for the same images (matched by file name)."""
-    meta = json.loads((folder.parent / "transforms.json").read_text())
-    theirs = {Path(f["file_path"]).name: np.array(f["transform_matrix"])[:3, 3] for f in meta["frames"]}
-    files = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".png"))
-    frame_of = {f["keyframe"]: f["frame_index"] for f in read_rows(results["ingest"].outputs["frames"].path)}
-    pairs = [([c["cx"], c["cy"], c["cz"]], theirs[files[frame_of[c["keyframe"]]]])
-             for c in read_rows(results["sfm"].outputs["cameras"].path)
-             if c["model"] == 0 and files[frame_of[c["keyframe"]]] in theirs]
-    return np.array([a for a, _ in pairs]).reshape(-1, 3), np.array([b for _, b in pairs]).reshape(-1, 3)
 
 
 def survey_figure(path: Path, name: str, height_m: float, cloud_path: Path, arts: dict) -> None:

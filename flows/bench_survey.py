@@ -174,21 +174,23 @@ def run_real(name: str, source: Path, work: Path, overrides: list[str], compare=
     return row
 
 
-def fox_pose_figures(results: dict, folder: Path) -> dict:
-    """Our camera centres vs the COLMAP-derived ones in instant-ngp's transforms.json (after a similarity)."""
+def fox_centres(results: dict, folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Our registered camera centres and transforms.json's for the same images (matched by file name)."""
     meta = json.loads((folder.parent / "transforms.json").read_text())
     theirs = {Path(f["file_path"]).name: np.array(f["transform_matrix"])[:3, 3] for f in meta["frames"]}
     files = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".png"))
     frame_of = {f["keyframe"]: f["frame_index"] for f in read_rows(results["ingest"].outputs["frames"].path)}
-    ours, ref = [], []
-    for c in read_rows(results["sfm"].outputs["cameras"].path):
-        name = files[frame_of[c["keyframe"]]]
-        if c["model"] == 0 and name in theirs:
-            ours.append([c["cx"], c["cy"], c["cz"]])
-            ref.append(theirs[name])
+    pairs = [([c["cx"], c["cy"], c["cz"]], theirs[files[frame_of[c["keyframe"]]]])
+             for c in read_rows(results["sfm"].outputs["cameras"].path)
+             if c["model"] == 0 and files[frame_of[c["keyframe"]]] in theirs]
+    return np.array([a for a, _ in pairs]).reshape(-1, 3), np.array([b for _, b in pairs]).reshape(-1, 3)
+
+
+def fox_pose_figures(results: dict, folder: Path) -> dict:
+    """Our camera centres vs the COLMAP-derived ones in instant-ngp's transforms.json (after a similarity)."""
+    ours, ref = fox_centres(results, folder)
     if len(ours) < 3:
         return {"fox_matched_cameras": len(ours)}
-    ours, ref = np.array(ours), np.array(ref)
     s, R, t = umeyama(ours, ref)
     err = np.linalg.norm(s * ours @ R.T + t - ref, axis=1)
     extent = float(np.linalg.norm(ref - ref.mean(0), axis=1).mean())
