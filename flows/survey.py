@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from stages import dense, ingest, scale, sfm
+from flows.potholes import PotholeOptions, detect_potholes
+from stages import dense, ingest, pothole_detect, road_isolate, scale, sfm
 from storage.runner import Session
 from storage.stage import StageError
 
@@ -24,6 +25,7 @@ class SurveyOptions:
     scale: scale.ScaleParams = field(default_factory=scale.ScaleParams)
     metric: bool = True  # False: stop after the dense cloud (no camera height, no GNSS)
     potholes: bool = True
+    detection: PotholeOptions = field(default_factory=PotholeOptions)  # the pothole stages' options
 
 
 def drive_metadata(drive: Path) -> dict:
@@ -53,28 +55,34 @@ def run_survey(session: Session, drive: Path, o: SurveyOptions, meta: dict | Non
     results["scale"] = session.run(scale.STAGE, o.scale, {"cloud": results["dense"].outputs["cloud"],
                                                           "cameras": cameras, "frames": frames}, context=context)
     if o.potholes:
-        from flows.potholes import detect_potholes
         from storage.tables import read_rows
 
         metric_cams = read_rows(results["scale"].outputs["cameras"].path)
         trajectory = [[r["cx"], r["cy"]] for r in metric_cams]
-        results["potholes"] = detect_potholes(session, results["scale"].outputs["cloud"],
+        results["potholes"] = detect_potholes(session, results["scale"].outputs["cloud"], o.detection,
                                               context={"trajectory_xy": trajectory})
     return results
 
 
 def _apply_overrides(o: SurveyOptions, pairs: list[str]) -> SurveyOptions:
     """-p stage.key=value overrides on the default params, checked by each stage's own params."""
+    modules = {"ingest": ingest, "sfm": sfm, "dense": dense, "scale": scale, "road_isolate": road_isolate,
+               "potholes": pothole_detect}
     by_stage: dict[str, dict] = {}
     for kv in pairs:
         key, sep, value = kv.partition("=")
         stage_name, dot, name = key.partition(".")
-        if not sep or not dot or stage_name not in ("ingest", "sfm", "dense", "scale"):
-            raise StageError(f"--param expects STAGE.KEY=VALUE with STAGE in ingest, sfm, dense, scale; got {kv!r}")
+        if not sep or not dot or stage_name not in modules:
+            raise StageError(f"--param expects STAGE.KEY=VALUE with STAGE in {', '.join(modules)}; got {kv!r}")
         by_stage.setdefault(stage_name, {})[name] = value
-    modules = {"ingest": ingest, "sfm": sfm, "dense": dense, "scale": scale}
     for stage_name, overrides in by_stage.items():
-        setattr(o, stage_name, modules[stage_name].STAGE.make_params(overrides))
+        params = modules[stage_name].STAGE.make_params(overrides)
+        if stage_name == "potholes":
+            o.detection = replace(o.detection, potholes={**o.detection.potholes, **overrides})
+        elif stage_name == "road_isolate":
+            o.detection = replace(o.detection, road=params)
+        else:
+            setattr(o, stage_name, params)
     return o
 
 

@@ -39,7 +39,9 @@ from storage.tables import read_rows
 @dataclass(frozen=True)
 class DenseParams:
     mode: str = "road"  # road | fronto
-    depth_width: int = 320  # depth maps at this width (keyframes are downscaled to it, never up)
+    # depth maps at this width (keyframes are downscaled to it, never up); at 320 a 0.3 m pothole 4-6 m away
+    # is 4 rows tall and vanishes into the 7 px window (rendered drive: found at 640, missed at 320)
+    depth_width: int = 640
     source_offsets: tuple[int, ...] = (-2, -1, 1, 2)  # neighbour keyframes (by order) compared with a reference
     best_k: int = 2  # aggregate the best k source costs per pixel (occlusion robust)
     n_planes: int = 32  # coarse sweep

@@ -67,6 +67,11 @@ class PotholeParams:
     ring_m: float = 0.08
     min_coverage: float = 0.85
     min_density_ratio: float = 0.35
+    # max depth: the deepest point of the depth surface smoothed over min(depth_sigma_m, depth_sigma_frac x
+    # diameter), at least a cell. The deepest of a wide pothole's many noisy cells is biased deep by the
+    # noise (rendered drive, 1.1-1.6 m potholes 40-60 mm deep: +7..13 mm at one cell, +2..6 mm at 5 cm)
+    depth_sigma_m: float = 0.05
+    depth_sigma_frac: float = 0.1
 
 
 @dataclass
@@ -226,14 +231,15 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     ring_ok = ring & valid
     around = float(surf.counts[win][ring_ok].mean()) if ring_ok.any() else median_count
     density_ratio = float(surf.counts[win][inside].mean() / around) if inside.any() else 0.0
-    smooth = np.where(valid, masked_smooth(depth, valid, 1.0), np.nan)
     cell_area = g.cell**2
     outline = rim_outline(deep_fraction(surf, win, local, params.edge_depth_m), filled, 0.5)
     area = abs(polygon_area(outline)) * cell_area if len(outline) else float(filled.sum()) * cell_area
-    d_in = np.clip(depth[inside], 0.0, None)
-    max_depth = deepest(depth, smooth, inside)
-    volume = float(d_in.sum()) * cell_area * (filled.sum() / max(inside.sum(), 1))
     diameter = math.sqrt(4 * area / math.pi)
+    sigma = max(1.0, min(params.depth_sigma_m, params.depth_sigma_frac * diameter) / g.cell)
+    smooth = np.where(valid, masked_smooth(depth, valid, sigma), np.nan)
+    d_in = np.clip(depth[inside], 0.0, None)
+    max_depth = deepest(depth, smooth, inside, max(2, int(round(sigma))))
+    volume = float(d_in.sum()) * cell_area * (filled.sum() / max(inside.sum(), 1))
     pts = np.column_stack([X[filled], Y[filled]])
     centre = pts.mean(axis=0)
     if len(pts) >= 3:
@@ -263,7 +269,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
             "local": local, "filled": filled}
 
 
-def deepest(depth: np.ndarray, smooth: np.ndarray, inside: np.ndarray) -> float:
+def deepest(depth: np.ndarray, smooth: np.ndarray, inside: np.ndarray, r: int = 2) -> float:
     """Max depth: a quadratic fitted to the cells around the deepest smoothed cell, at its peak.
 
     Picking the deepest noisy cell biases the depth up; the deepest smoothed cell biases it down.
@@ -273,7 +279,6 @@ def deepest(depth: np.ndarray, smooth: np.ndarray, inside: np.ndarray) -> float:
         return 0.0
     s = np.where(inside, smooth, -np.inf)
     iy, ix = np.unravel_index(int(np.argmax(s)), s.shape)
-    r = 2
     yy, xx = (a.ravel() for a in np.mgrid[max(iy - r, 0):min(iy + r + 1, s.shape[0]),
                                            max(ix - r, 0):min(ix + r + 1, s.shape[1])])
     ok = np.isfinite(depth[yy, xx])

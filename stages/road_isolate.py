@@ -6,6 +6,11 @@ that surface and are smooth (low height spread): curbs, verges behind them, cars
 stand off the surface or are rough. The largest connected sheet of road cells is the road; its holes are
 filled and its outline closed, so a pothole's interior is never cut out even though it sits below the
 surface. Points are kept if their cell is road and they are not clutter above the surface.
+A road cut by a gap in the cloud (the end of a drive, a missed stretch) or by a line of rough cells
+is several sheets along its axis (x of the levelled frame): a sheet of at least `min_sheet_fraction`
+of the largest whose centre lies within the largest's central cross-section (10th-90th percentile of
+y) continues the road (a rendered drive lost the last 40% of its road, and a pothole in it, to
+'the largest sheet only'); verges and pavements beside the road do not.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ class RoadIsolateParams:
     below_max_m: float = 0.5  # points deeper than this below the surface are noise, not potholes
     close_m: float = 0.3
     min_area_m2: float = 1.0
+    min_sheet_fraction: float = 0.1
 
 
 def road_mask(levelled: np.ndarray, params: RoadIsolateParams) -> tuple[Grid, np.ndarray, np.ndarray]:
@@ -72,7 +78,12 @@ def road_mask(levelled: np.ndarray, params: RoadIsolateParams) -> tuple[Grid, np
     if n == 0:
         return grid, np.zeros(grid.shape, bool), surface
     sizes = np.bincount(labels.ravel())[1:]
-    road = labels == (int(np.argmax(sizes)) + 1)
+    largest = int(np.argmax(sizes)) + 1
+    lo, hi = np.percentile(np.nonzero(labels == largest)[0], [10, 90])
+    centre = ndimage.mean(np.indices(grid.shape)[0], labels, index=np.arange(1, n + 1))  # mean row (y)
+    big = ((sizes >= max(params.min_sheet_fraction * sizes.max(), params.min_area_m2 / params.cell_m**2))
+           & (centre >= lo) & (centre <= hi)) | (np.arange(1, n + 1) == largest)
+    road = np.isin(labels, np.flatnonzero(big) + 1)
     r = max(1, int(round(params.close_m / params.cell_m)))
     disk = np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r
     road = ndimage.binary_closing(np.pad(road, r), structure=disk)[r:-r, r:-r]
@@ -90,7 +101,7 @@ def road_isolate(io: StageIO, params: RoadIsolateParams) -> None:
     grid, road, surface = road_mask(levelled, params)
     area = float(road.sum()) * params.cell_m**2
     if area < params.min_area_m2:
-        raise StageError(f"road_isolate: no road found (largest smooth ground sheet is {area:.2f} m^2)")
+        raise StageError(f"road_isolate: no road found (the smooth ground sheets cover {area:.2f} m^2)")
     flat = grid.flat_index(levelled[:, :2])
     height = levelled[:, 2] - np.nan_to_num(surface.ravel()[flat])
     keep = road.ravel()[flat] & (height <= params.above_max_m) & (height >= -params.below_max_m)

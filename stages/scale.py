@@ -10,6 +10,12 @@ the mean road normal is +z, x points along the drive and the origin is the first
 point; the method, scale and its uncertainty are recorded. Close-range views whose foot points
 see no road (a camera looking steeply down at a pothole) take the normal of the cloud's dominant
 plane instead.
+
+Monocular SfM also drifts in scale along a drive (on a rendered drive by +-0.4% over 10-20 m:
++-7 mm of road height at a 1.5 m camera height). With camera-height scale the mounting height is
+known at every camera, so the smoothed per-camera scale corrects the reconstruction locally (as
+ground-plane scale correction does in monocular driving odometry, Song & Chandraker 2014): each
+stretch of the track and the cloud around it is rescaled about the track.
 """
 
 from __future__ import annotations
@@ -36,6 +42,10 @@ class ScaleParams:
     foot_radius: float = 1.0  # road disk around each camera's foot point, in camera heights
     min_points: int = 50
     model: int = 0
+    # camera_height method: correct scale drift along the track, the per-camera scale smoothed by a
+    # Gaussian of this many camera heights (after a running median of drift_median cameras); 0 = one global scale
+    drift_sigma: float = 2.0
+    drift_median: int = 5
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
@@ -71,6 +81,43 @@ def camera_heights(cloud_xyz: np.ndarray, centres: np.ndarray, ups: np.ndarray, 
         heights.append(float(c @ n + d))
         normals.append(n)
     return np.array(heights), np.array(normals)
+
+
+def drift_profile(centres: np.ndarray, per_cam: np.ndarray, ok: np.ndarray, unit: float, p: ScaleParams
+                  ) -> np.ndarray:
+    """Per camera, local scale / global scale: a running median then a Gaussian along the track."""
+    from scipy.ndimage import gaussian_filter1d, median_filter
+
+    tau = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
+    rel = per_cam / np.median(per_cam[ok])
+    filled = np.interp(tau, tau[ok], rel[ok])
+    filled = median_filter(filled, size=max(1, p.drift_median), mode="nearest")
+    step = max(float(np.median(np.diff(tau))), 1e-12)
+    return gaussian_filter1d(filled, p.drift_sigma * unit / step, mode="nearest")
+
+
+def undrift(xyz: np.ndarray, centres: np.ndarray, rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points and camera centres with each stretch of track rescaled by rel about the track.
+
+    Centres are re-chained with each step scaled by its local factor; a point follows the track
+    position nearest to it (projected on its segment) and its offset from there is scaled the same way.
+    """
+    from scipy.spatial import cKDTree
+
+    steps = np.diff(centres, axis=0)
+    new_centres = np.vstack([centres[:1], centres[0] + np.cumsum(steps * ((rel[1:] + rel[:-1]) / 2)[:, None], 0)])
+    k = cKDTree(centres).query(xyz)[1]
+    seg = np.clip(np.where(k == len(centres) - 1, k - 1, k), 0, len(steps) - 1)
+    d = steps[seg]
+    a = np.clip(((xyz - centres[seg]) * d).sum(1) / np.maximum((d * d).sum(1), 1e-24), -1.0, 1.0)
+    prev = (a < 0) & (seg > 0)  # behind the segment's start: on the previous segment
+    seg = np.where(prev, seg - 1, seg)
+    d = steps[seg]
+    a = np.clip(((xyz - centres[seg]) * d).sum(1) / np.maximum((d * d).sum(1), 1e-24), 0.0, 1.0)
+    on_old = centres[seg] + a[:, None] * d
+    on_new = new_centres[seg] + a[:, None] * (new_centres[seg + 1] - new_centres[seg])
+    r = rel[seg] + a * (rel[seg + 1] - rel[seg])
+    return on_new + r[:, None] * (xyz - on_old), new_centres
 
 
 def _gnss_scale(frames: list[dict], centres_by_kf: dict[int, np.ndarray]) -> tuple[float, float] | None:
@@ -162,11 +209,19 @@ def scale(io: StageIO, params: ScaleParams) -> None:
             raise StageError("scale: camera height unknown: give camera_height_m or camera_height_m in drive.json")
         if ok.sum() < 3:
             raise StageError(f"scale: only {int(ok.sum())} camera(s) have enough road under them to fit a plane")
-        per_cam = height_m / h_sfm[ok]
-        s = float(np.median(per_cam))
-        mad = 1.4826 * float(np.median(np.abs(per_cam - s)))
+        per_cam = np.where(ok, height_m / np.where(ok, h_sfm, 1.0), np.nan)
+        s = float(np.median(per_cam[ok]))
+        mad = 1.4826 * float(np.median(np.abs(per_cam[ok] - s)))
         rel_unc = mad / s / np.sqrt(ok.sum())
         io.metric("camera_height_sfm_units", float(np.median(h_sfm[ok])))
+        if params.drift_sigma > 0 and ok.sum() >= 3:
+            rel = drift_profile(centres, per_cam, ok, unit, params)
+            xyz, centres = undrift(cloud.xyz, centres, rel)
+            cloud = cloud.subset(np.arange(len(cloud)))
+            cloud.xyz = xyz
+            mats = [(K, R, -R @ c) for (K, R, _), c in zip(mats, centres)]
+            h_sfm = h_sfm * rel
+            io.metric("drift_range_pct", 100 * float(rel.max() - rel.min()))
     elif method == "stereo_baseline":
         found = _stereo_scale(frames, centres_by_kf, baseline_m, pairs)
         if found is None:

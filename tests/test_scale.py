@@ -81,3 +81,38 @@ def test_stereo_baseline_from_params_and_missing_pair(tmp_path, rig):
     assert io.metrics["scale_rel_uncertainty"] is None  # one pair: no spread to estimate it from
     with pytest.raises(StageError, match="stereo pair"):
         run_plain(scale.STAGE, scale.ScaleParams(method="stereo_baseline", stereo_pairs=((0, 9),)), rig, tmp_path / "b")
+
+
+def drifting_drive(tmp_path, amplitude: float = 0.01, wavelength_m: float = 30.0):
+    """A 60 m drive over a flat road, reconstructed with a local scale 1 + amplitude sin(2 pi x / wavelength):
+    the track is stretched and squeezed along its length and the road under it sits 1.5 m x that factor below."""
+    a = np.radians(15)
+    look = np.array([[0.0, -1.0, 0.0], [-np.sin(a), 0.0, -np.cos(a)], [np.cos(a), 0.0, -np.sin(a)]])
+    f = lambda x: 1 + amplitude * np.sin(2 * np.pi * x / wavelength_m)  # noqa: E731
+    grid = np.linspace(-5, 70, 7501)
+    along = np.interp  # the drifted along-track position: the integral of f
+    X = np.concatenate([[0.0], np.cumsum(f(grid[1:]) * np.diff(grid))]) - 5.0
+    xs = np.arange(0.0, 60.0, 0.5)
+    cams = [camera_row(k, np.array([along(x, grid, X), 0.0, 1.5]), look) for k, x in enumerate(xs)]
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(-1, 65, 150_000), rng.uniform(-3.5, 3.5, 150_000)
+    road = np.c_[along(x, grid, X), f(x) * y, 1.5 - 1.5 * f(x) + rng.normal(0, 0.001, len(x))]
+    cloud = Cloud(xyz=to_sfm(road), meta={"units": "sfm", "scene_unit": SFM_PER_M * 1.5})
+    return {"cloud": write_las(tmp_path / "dense.laz", cloud), "cameras": write_table(tmp_path / "cameras.parquet", cams)}
+
+
+def test_scale_drift_along_the_track_is_corrected_by_the_camera_height(tmp_path):
+    drive = drifting_drive(tmp_path)
+    rms = {}
+    for sigma in (0.0, 2.0):
+        p = scale.ScaleParams(method="camera_height", camera_height_m=1.5, drift_sigma=sigma)
+        io = run_plain(scale.STAGE, p, drive, tmp_path / f"s{sigma}")
+        xyz = read_cloud(io.outputs["cloud"]).xyz
+        z = xyz[(xyz[:, 0] > 0) & (xyz[:, 0] < 59), 2]  # under the track (beyond its ends no camera sees the drift)
+        rms[sigma] = float(np.std(z))
+        heights = [c["cz"] for c in read_rows(io.outputs["cameras"])]
+        if sigma:
+            assert io.metrics["drift_range_pct"] == pytest.approx(2.0, abs=0.5)  # the planted +-1%
+            assert np.ptp(heights) < 0.006  # the road is 1.5 m below every camera again
+    assert rms[0.0] > 0.008  # one global scale leaves the planted drift: +-15 mm of road height
+    assert rms[2.0] < 0.3 * rms[0.0]
