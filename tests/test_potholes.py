@@ -7,6 +7,7 @@ import pytest
 from potholes_fixture import BOWLS, DIP, HOLE, road_patch
 
 from stages import clean, heatmap, level, plane_fit, pothole_detect, road_isolate, tiles
+from stages.transform import apply
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import StageError, run_plain
 from storage.tables import read_rows, read_table, table_meta
@@ -153,3 +154,14 @@ def test_flat_road_gives_an_empty_typed_table(tmp_path):
     out = run_chain(tmp_path, xyz)
     rows = read_rows(out["p_potholes"])
     assert rows == [] and "max_depth_m" in read_table(out["p_potholes"]).schema.names
+
+
+def test_a_road_cut_by_a_gap_in_the_cloud_is_kept_on_both_sides(tmp_path):
+    xyz, matrix = road_patch(n=200_000)
+    x_level = (xyz - matrix[:3, 3]) @ matrix[:3, :3][:, 0]  # along the road
+    run = run_chain(tmp_path, xyz[(x_level < 5.0) | (x_level > 5.6)])  # no points across the road for 0.6 m
+    found = to_level(read_rows(run["p_potholes"]), matrix)
+    for b in BOWLS:  # on both sides of the gap
+        assert min(math.hypot(p[0] - b.x, p[1] - b.y) for p in found) < 0.2 * b.radius
+    road = apply(np.linalg.inv(matrix), read_cloud(run["road"]).xyz)
+    assert np.abs(road[:, 1]).max() < 2.6  # the verges beside the road are separate sheets too, and stay out
