@@ -13,8 +13,10 @@
    the rim outline, volume the integral of depth over that area.
 4. Guards against the report's false positives: a candidate whose outline and rim ring are not
    covered by data (holes in the cloud) or whose point density is far below the road's (sparse
-   regions) is rejected as "no data" rather than reported as deep. Confidence combines coverage,
-   density and depth-to-noise.
+   regions) is rejected as "no data" rather than reported as deep. A deep candidate may be less
+   covered: a forward camera never sees the floor behind a deep pothole's near wall (rendered drive:
+   139 and 64 mm deep, 66-75% covered), while the depressions that noise at a gap's edge makes are
+   shallow (15-25 mm). Confidence combines coverage, density and depth-to-noise.
 
 `surface="plane"` measures against the tile planes only (the report's notion of depth), and the
 report's detection (second-plane inliers) is used when the plane table came from `method=report`.
@@ -66,6 +68,8 @@ class PotholeParams:
     min_diameter_m: float = 0.10  # ASTM D6433's narrowest pothole class
     ring_m: float = 0.08
     min_coverage: float = 0.85
+    deep_m: float = 0.04  # candidates at least this deep need only deep_min_coverage
+    deep_min_coverage: float = 0.6
     min_density_ratio: float = 0.35
     # max depth: the deepest point of the depth surface smoothed over min(depth_sigma_m, depth_sigma_frac x
     # diameter), at least a cell. The deepest of a wide pothole's many noisy cells is biased deep by the
@@ -253,7 +257,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     confidence = coverage * min(1.0, density_ratio) * (1 - math.exp(-snr))
     outline_xy = np.column_stack([X[0, 0] + outline[:, 0] * g.cell, Y[0, 0] + outline[:, 1] * g.cell])
     reasons = []
-    if coverage < params.min_coverage:
+    if coverage < (params.deep_min_coverage if max_depth >= params.deep_m else params.min_coverage):
         reasons.append("no_data")
     if density_ratio < params.min_density_ratio:
         reasons.append("sparse")

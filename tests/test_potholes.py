@@ -165,3 +165,23 @@ def test_a_road_cut_by_a_gap_in_the_cloud_is_kept_on_both_sides(tmp_path):
         assert min(math.hypot(p[0] - b.x, p[1] - b.y) for p in found) < 0.2 * b.radius
     road = apply(np.linalg.inv(matrix), read_cloud(run["road"]).xyz)
     assert np.abs(road[:, 1]).max() < 2.6  # the verges beside the road are separate sheets too, and stay out
+
+
+def test_a_deep_pothole_with_an_unseen_floor_is_found_and_a_shallow_one_is_not(tmp_path):
+    """The far 60% of a bowl's interior has no points, as behind a deep pothole's near wall."""
+    xyz, matrix = road_patch(n=200_000)
+    level_xy = ((xyz - matrix[:3, 3]) @ matrix[:3, :3])[:, :2]
+    deep, shallow = BOWLS[1], BOWLS[2]  # 60 mm and 30 mm deep
+
+    def shadow(b):
+        return (np.hypot(level_xy[:, 0] - b.x, level_xy[:, 1] - b.y) < 0.9 * b.radius) & (level_xy[:, 0] > b.x - 0.2 * b.radius)
+
+    run = run_chain(tmp_path, xyz[~(shadow(deep) | shadow(shallow))])
+    rows = read_rows(run["p_potholes"])
+    near = lambda b: [r for r, p in zip(rows, to_level(rows, matrix)) if math.hypot(p[0] - b.x, p[1] - b.y) < 0.3]  # noqa: E731
+    (hit,) = near(deep)
+    assert hit["coverage"] < 0.85 and abs(hit["max_depth_m"] - deep.depth) < 0.2 * deep.depth
+    assert not near(shallow)
+    at = apply(matrix, np.array([[shallow.x, shallow.y, 0.0]]))[0]  # rejects are given in the input frame
+    assert any(r["why"].startswith("no_data") and math.hypot(r["x"] - at[0], r["y"] - at[1]) < 0.3
+               for r in run["metrics"]["rejected"])
