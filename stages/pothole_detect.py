@@ -16,7 +16,10 @@
    regions) is rejected as "no data" rather than reported as deep. A deep candidate may be less
    covered: a forward camera never sees the floor behind a deep pothole's near wall (rendered drive:
    139 and 64 mm deep, 66-75% covered), while the depressions that noise at a gap's edge makes are
-   shallow (15-25 mm). Confidence combines coverage, density and depth-to-noise.
+   shallow (15-25 mm). When the cloud comes from our dense stage, each point says how many other
+   depth maps agreed with it (`views_agreeing`); a candidate whose points were confirmed by one view
+   only, on average, was seen too poorly to be measured (rendered drives: 6 of 9 false positives at
+   1.00-1.01, true potholes at 1.10 or more). Confidence combines coverage, density and depth-to-noise.
 
 `surface="plane"` measures against the tile planes only (the report's notion of depth), and the
 report's detection (second-plane inliers) is used when the plane table came from `method=report`.
@@ -70,6 +73,7 @@ class PotholeParams:
     min_coverage: float = 0.85
     deep_m: float = 0.04  # candidates at least this deep need only deep_min_coverage
     deep_min_coverage: float = 0.6
+    min_views: float = 1.05  # mean views_agreeing of a candidate's points, when the cloud has it
     min_density_ratio: float = 0.35
     # max depth: the deepest point of the depth surface smoothed over min(depth_sigma_m, depth_sigma_frac x
     # diameter), at least a cell. The deepest of a wide pothole's many noisy cells is biased deep by the
@@ -89,6 +93,7 @@ class Surface:
     plane_z: np.ndarray  # levelled z of the tile plane at each cell
     point_cell: np.ndarray  # flat cell index of every point, sorted
     point_height: np.ndarray  # the points' heights in that order
+    views: np.ndarray | None = None  # mean views_agreeing per cell, when the cloud has it
 
     @property
     def valid(self) -> np.ndarray:
@@ -112,7 +117,8 @@ def auto_cell(xy: np.ndarray, points_per_cell: float) -> float:
     return float(np.clip(math.sqrt(points_per_cell / density), 0.002, 0.1))
 
 
-def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, cell: float) -> Surface:
+def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, cell: float,
+                  views: np.ndarray | None = None) -> Surface:
     grid = Grid.covering(levelled[:, :2], cell, pad=3)
     flat = grid.flat_index(levelled[:, :2])
     h, counts = grid.robust_mean(flat, height, params.blunder_m)
@@ -127,7 +133,8 @@ def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParam
         start = valid & (h >= coarse - 0.006)
         surface, _ = robust_surface(h, valid, params.surface_sigma_m / cell, (0.01, 0.006), start=start)
     order = np.argsort(flat, kind="stable")
-    return Surface(grid, counts, h, surface, plane_z, flat[order], height[order])
+    cell_views = None if views is None else grid.mean(flat, views.astype(np.float64))
+    return Surface(grid, counts, h, surface, plane_z, flat[order], height[order], cell_views)
 
 
 def disk(radius: int) -> np.ndarray:
@@ -259,6 +266,8 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     reasons = []
     if coverage < (params.deep_min_coverage if max_depth >= params.deep_m else params.min_coverage):
         reasons.append("no_data")
+    if surf.views is not None and inside.any() and float(np.nanmean(surf.views[win][inside])) < params.min_views:
+        reasons.append("one_view")
     if density_ratio < params.min_density_ratio:
         reasons.append("sparse")
     if max_depth < params.min_depth_m:
@@ -319,14 +328,14 @@ def wkt_polygon(xy: np.ndarray) -> str:
     return "POLYGON ((" + ", ".join(f"{x:.4f} {y:.4f}" for x, y in ring) + "))"
 
 
-def detect(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, report_points: np.ndarray | None = None
-           ) -> tuple[Surface, list[dict], np.ndarray, np.ndarray]:
+def detect(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, report_points: np.ndarray | None = None,
+           views: np.ndarray | None = None) -> tuple[Surface, list[dict], np.ndarray, np.ndarray]:
     """(surface grid, measured candidates (accepted and rejected), per-point pothole index (-1 none),
     per-point depth below the local surface)."""
     if params.surface not in SURFACES:
         raise StageError(f"potholes: unknown surface {params.surface!r}; use local or plane")
     cell = params.cell_m if params.cell_m > 0 else auto_cell(levelled[:, :2], params.points_per_cell)
-    surf = build_surface(levelled, height, params, cell)
+    surf = build_surface(levelled, height, params, cell, views)
     flat = surf.grid.flat_index(levelled[:, :2])
     report_cells = None
     if report_points is not None:
@@ -371,7 +380,7 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
         # On a crowned road each tile's plane lands on one lane's cross slope or the other's; the smooth
         # local surface is fitted to the levelled heights directly and carries crown, grade and warp.
         height = levelled[:, 2]
-    surf, found, point_owner, depth = detect(levelled, height, params, report_points)
+    surf, found, point_owner, depth = detect(levelled, height, params, report_points, cloud.extra.get("views_agreeing"))
     back = invert(matrix)
     units = cloud.meta.get("input_units", "m")
     rows, rejected, rejects = [], {}, []

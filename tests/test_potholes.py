@@ -13,8 +13,9 @@ from storage.stage import StageError, run_plain
 from storage.tables import read_rows, read_table, table_meta
 
 
-def run_chain(tmp_path, xyz, method="msac", tiling="static", **pothole_overrides):
-    src = write_las(tmp_path / "in.laz", Cloud(xyz, meta={"input_units": "m"}))
+def run_chain(tmp_path, xyz, method="msac", tiling="static", views=None, **pothole_overrides):
+    extra = {} if views is None else {"views_agreeing": views}
+    src = write_las(tmp_path / "in.laz", Cloud(xyz, extra=extra, meta={"input_units": "m"}))
     c = run_plain(clean.STAGE, clean.CleanParams(), {"cloud": src}, tmp_path / "clean").outputs["cloud"]
     t = run_plain(level.STAGE, level.LevelParams(), {"cloud": c}, tmp_path / "level").outputs["transform"]
     r = run_plain(road_isolate.STAGE, road_isolate.RoadIsolateParams(), {"cloud": c, "transform": t},
@@ -185,3 +186,16 @@ def test_a_deep_pothole_with_an_unseen_floor_is_found_and_a_shallow_one_is_not(t
     at = apply(matrix, np.array([[shallow.x, shallow.y, 0.0]]))[0]  # rejects are given in the input frame
     assert any(r["why"].startswith("no_data") and math.hypot(r["x"] - at[0], r["y"] - at[1]) < 0.3
                for r in run["metrics"]["rejected"])
+
+
+def test_a_depression_confirmed_by_one_view_only_is_rejected(tmp_path):
+    """Dense clouds carry per-point `views_agreeing`; the 30 mm bowl's points are marked as seen twice only."""
+    xyz, matrix = road_patch(n=200_000)
+    level_xy = ((xyz - matrix[:3, 3]) @ matrix[:3, :3])[:, :2]
+    weak = BOWLS[2]
+    views = np.where(np.hypot(level_xy[:, 0] - weak.x, level_xy[:, 1] - weak.y) < 2 * weak.radius, 1, 3).astype(np.uint8)
+    run = run_chain(tmp_path, xyz, views=views)
+    found = to_level(read_rows(run["p_potholes"]), matrix)
+    near = lambda b: [p for p in found if math.hypot(p[0] - b.x, p[1] - b.y) < 0.2 * b.radius]  # noqa: E731
+    assert near(BOWLS[0]) and near(BOWLS[1]) and not near(weak)
+    assert any("one_view" in r["why"] for r in run["metrics"]["rejected"])
