@@ -99,22 +99,23 @@ def drift_profile(centres: np.ndarray, per_cam: np.ndarray, ok: np.ndarray, unit
 def undrift(xyz: np.ndarray, centres: np.ndarray, rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Points and camera centres with each stretch of track rescaled by rel about the track.
 
-    Centres are re-chained with each step scaled by its local factor; a point follows the track
-    position nearest to it (projected on its segment) and its offset from there is scaled the same way.
+    Centres are re-chained with each step scaled by its local factor; a point follows its nearest
+    position on the track (on one of the two segments at its nearest camera), and its offset from
+    there is scaled by the factor at that position.
     """
     from scipy.spatial import cKDTree
 
     steps = np.diff(centres, axis=0)
     new_centres = np.vstack([centres[:1], centres[0] + np.cumsum(steps * ((rel[1:] + rel[:-1]) / 2)[:, None], 0)])
     k = cKDTree(centres).query(xyz)[1]
-    seg = np.clip(np.where(k == len(centres) - 1, k - 1, k), 0, len(steps) - 1)
-    d = steps[seg]
-    a = np.clip(((xyz - centres[seg]) * d).sum(1) / np.maximum((d * d).sum(1), 1e-24), -1.0, 1.0)
-    prev = (a < 0) & (seg > 0)  # behind the segment's start: on the previous segment
-    seg = np.where(prev, seg - 1, seg)
-    d = steps[seg]
-    a = np.clip(((xyz - centres[seg]) * d).sum(1) / np.maximum((d * d).sum(1), 1e-24), 0.0, 1.0)
-    on_old = centres[seg] + a[:, None] * d
+    best = None
+    for seg in (np.clip(k - 1, 0, len(steps) - 1), np.clip(k, 0, len(steps) - 1)):
+        d = steps[seg]
+        a = np.clip(((xyz - centres[seg]) * d).sum(1) / np.maximum((d * d).sum(1), 1e-24), 0.0, 1.0)
+        dist = np.linalg.norm(xyz - centres[seg] - a[:, None] * d, axis=1)
+        best = (seg, a, dist) if best is None else tuple(np.where(dist < best[2], n, o) for n, o in zip((seg, a, dist), best))
+    seg, a, _ = best
+    on_old = centres[seg] + a[:, None] * steps[seg]
     on_new = new_centres[seg] + a[:, None] * (new_centres[seg + 1] - new_centres[seg])
     r = rel[seg] + a * (rel[seg + 1] - rel[seg])
     return on_new + r[:, None] * (xyz - on_old), new_centres
