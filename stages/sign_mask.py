@@ -82,6 +82,7 @@ def grabcut_mask(img: np.ndarray, box, p: SignMaskParams) -> tuple[np.ndarray, t
     gc = np.zeros(crop.shape[:2], np.uint8)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     r = (int(xs.min()), int(ys.min()), int(np.ptp(xs)) + 1, int(np.ptp(ys)) + 1)
+    cv2.setRNGSeed(0)  # GrabCut's k-means draws from OpenCV's generator: seeded per call, a mask is one function of its crop
     cv2.grabCut(crop, gc, r, bgd, fgd, p.grabcut_iters, cv2.GC_INIT_WITH_RECT)
     return (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD), origin, scale
 
