@@ -51,6 +51,7 @@ class SignSceneParams:
     max_width_m: float = 1.2
     thickness_m: float = 0.02
     supersample: int = 2
+    sign_supersample: int = 0  # rays per pixel side in a window around each sign; 0 = supersample
     lidar: bool = False
     backgrounds: str = ""  # KITTI stereo folder whose frames serve as real backgrounds
     inverted_faces: float = 0.0  # fraction of signs with fill and border colours swapped (detector training)
@@ -71,6 +72,10 @@ class Patch:
     colour: tuple = (128, 128, 128)
     border: tuple = (128, 128, 128)
     seed: int = 0
+
+    def corners(self) -> np.ndarray:
+        return self.origin + np.array([[su * self.half_u, sv * self.half_v] for su in (-1, 1) for sv in (-1, 1)]) @ \
+            np.stack([self.ax_u, self.ax_v])
 
     @property
     def normal(self) -> np.ndarray:
@@ -156,22 +161,26 @@ def _shade(patch: Patch, a: np.ndarray, b: np.ndarray, noise: _Noise) -> np.ndar
 
 
 def cast(patches: list[Patch], origin: np.ndarray, dirs: np.ndarray, P: np.ndarray | None = None,
-         uv: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+         grid: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Nearest patch hit along each ray: (distance t or inf, patch index or -1).
 
-    With the camera matrix P and each ray's pixel uv, small patches (signs, poles) are only tested
-    against the rays inside their projected bounding box.
+    With the camera matrix P and the rays' raster `grid` (ascending column and row pixel
+    coordinates, rays in row-major order), a patch wholly in front of the camera is only tested
+    against the rays inside its projected bounding box (exact: a plane piece projects inside the
+    hull of its corners).
     """
     best_t = np.full(len(dirs), np.inf)
     best_i = np.full(len(dirs), -1)
     for i, p in enumerate(patches):
         cand = slice(None)
-        if P is not None and p.kind in ("sign", "pole"):
-            corners = p.origin + np.array([[su * p.half_u, sv * p.half_v] for su in (-1, 1) for sv in (-1, 1)]) @ \
-                np.stack([p.ax_u, p.ax_v])
-            box = project(P, corners)
-            lo, hi = box.min(0) - 1, box.max(0) + 1
-            cand = np.flatnonzero((uv[:, 0] >= lo[0]) & (uv[:, 0] <= hi[0]) & (uv[:, 1] >= lo[1]) & (uv[:, 1] <= hi[1]))
+        if P is not None:
+            corners = p.corners()
+            if np.all(corners @ P[2, :3] + P[2, 3] > 1e-6):
+                box = project(P, corners)
+                lo, hi = box.min(0) - 1, box.max(0) + 1
+                cols = np.flatnonzero((grid[0] >= lo[0]) & (grid[0] <= hi[0]))
+                rows = np.flatnonzero((grid[1] >= lo[1]) & (grid[1] <= hi[1]))
+                cand = (rows[:, None] * len(grid[0]) + cols[None, :]).ravel()
         n = p.normal
         d = dirs[cand]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -179,8 +188,6 @@ def cast(patches: list[Patch], origin: np.ndarray, dirs: np.ndarray, P: np.ndarr
         ok = np.isfinite(t) & (t > 0.05) & (t < best_t[cand])
         idx = np.arange(len(dirs))[cand][ok]
         t = t[ok]
-        if not idx.size:
-            continue
         if not idx.size:
             continue
         hit = origin + t[:, None] * dirs[idx]
@@ -193,22 +200,43 @@ def cast(patches: list[Patch], origin: np.ndarray, dirs: np.ndarray, P: np.ndarr
 
 
 def render(patches: list[Patch], P: np.ndarray, width: int, height: int, ss: int, noise: _Noise,
-           background: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Ray-cast one camera: BGR image (H, W, 3), sign labels (0 = none, k+1 = sign k) and depth (0 = sky)."""
+           background: np.ndarray | None = None, sign_ss: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ray-cast one camera: BGR image (H, W, 3), sign labels (0 = none, k+1 = sign k) and depth (0 = sky).
+
+    With `sign_ss`, a window around each sign (twice its projected size) is cast again with that many
+    rays per pixel side: its pixels are those a whole image at sign_ss would have, for a fraction of
+    the cost (training data that looks like finely sampled test scenes where it matters).
+    """
+    img, labels, depth = _render_window(patches, P, (0, 0, width, height), height, ss, noise, background)
+    if sign_ss and sign_ss != ss:
+        for p in (p for p in patches if p.kind == "sign"):
+            box = project(P, p.corners())
+            pad = 0.5 * np.ptp(box, 0).max() + 4
+            u0, v0 = np.maximum(np.floor(box.min(0) - pad).astype(int), 0)
+            u1, v1 = np.minimum(np.ceil(box.max(0) + pad).astype(int), (width, height))
+            win = _render_window(patches, P, (u0, v0, u1, v1), height, sign_ss, noise, background)
+            for full, part in zip((img, labels, depth), win):
+                full[v0:v1, u0:u1] = part
+    return img, labels, depth
+
+
+def _render_window(patches: list[Patch], P: np.ndarray, window: tuple[int, int, int, int], image_height: int, ss: int,
+                   noise: _Noise, background: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`render` of the pixels u0 <= u < u1, v0 <= v < v1 of the image."""
+    u0, v0, u1, v1 = window
+    width, height = u1 - u0, v1 - v0
     K, centre = P[:, :3], -np.linalg.solve(P[:, :3], P[:, 3])
     offs = (np.arange(ss) + 0.5) / ss - 0.5
-    us = (np.arange(width)[:, None] + offs[None]).ravel()
-    vs = (np.arange(height)[:, None] + offs[None]).ravel()
+    us = (np.arange(u0, u1)[:, None] + offs[None]).ravel()
+    vs = (np.arange(v0, v1)[:, None] + offs[None]).ravel()
     uu, vv = np.meshgrid(us, vs)
     dirs = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], -1) @ np.linalg.inv(K).T
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    t, idx = cast(patches, centre, dirs, P, np.stack([uu.ravel(), vv.ravel()], -1))
+    t, idx = cast(patches, centre, dirs, P, (us, vs))
     if background is not None:
-        colour = cv2.resize(background, (width * ss, height * ss), interpolation=cv2.INTER_NEAREST)
-        colour = colour.reshape(-1, 3).astype(float)
+        colour = np.repeat(np.repeat(background[v0:v1, u0:u1], ss, 0), ss, 1).reshape(-1, 3).astype(float)
     else:  # sky: a vertical gradient
-        sky = np.array([235, 205, 170], float) - 60 * (vv.ravel() / (height * ss))[:, None] * np.array([0, 0.5, 1])
-        colour = sky
+        colour = np.array([235, 205, 170], float) - 60 * (vv.ravel() / (image_height * ss))[:, None] * np.array([0, 0.5, 1])
     for i, p in enumerate(patches):
         sel = np.flatnonzero(idx == i)
         if not sel.size:
@@ -355,8 +383,10 @@ def make_sign_scenes(params: SignSceneParams, out_dir: Path) -> list[dict]:
             if made:
                 patches.extend(made[0])
                 rows.append({"frame": frame, "sign_id": len(rows), **made[1]})
-        left, labels, depth = render(patches, calib.P2, wid, hgt, params.supersample, noise, imgs[0] if imgs else None)
-        right, _, _ = render(patches, calib.P3, wid, hgt, params.supersample, noise, imgs[1] if imgs else None)
+        left, labels, depth = render(patches, calib.P2, wid, hgt, params.supersample, noise, imgs[0] if imgs else None,
+                                       params.sign_supersample)
+        right, _, _ = render(patches, calib.P3, wid, hgt, params.supersample, noise, imgs[1] if imgs else None,
+                             params.sign_supersample)
         for r in rows:
             r["mask_pixels"] = int((labels == r["sign_id"] + 1).sum())
         cv2.imwrite(str(out_dir / "image_2" / f"{frame}.png"), left)
