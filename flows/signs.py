@@ -159,7 +159,7 @@ def rln_samples(session: Session, data: Path, detections: Path | None = None, co
     parts = [(*rln.build_inputs(ds, depth, rows * reps, boxes, crop), torch.from_numpy(np.tile(gt, (reps, 1))))]
     if mirror:
         width = ds.image(rows[0]["frame"], 2).shape[1] if rows else 0
-        flipped = np.stack([width - 1 - gt[:, 2], gt[:, 1], width - 1 - gt[:, 0], gt[:, 3]], 1)
+        flipped = rln.mirror_edges(gt, width)
         parts.append((*rln.build_inputs(ds, depth, rows * reps, rln.mirror_boxes(boxes), crop, mirror=True),
                       torch.from_numpy(np.tile(flipped, (reps, 1)))))
     return tuple(torch.cat(t) for t in zip(*parts))
@@ -177,7 +177,7 @@ def cmd_train_rln(args) -> int:
         with Session.open(requested_store(args, args.signs_store), survey_id=args.survey, flow="signs-train-rln",
                           args={"scenes": args.scenes, "frames": args.frames, "seed": args.seed, "epochs": args.epochs,
                                 "augment": args.augment, "mirror": args.mirror, "passes": args.passes,
-                                "crop": args.crop}) as session:
+                                "crop": args.crop, "flip": args.flip, "width": args.width}) as session:
             detections = [Path(d) / "label_2" if args.gt_boxes else None for d in dirs]
             samples = [rln_samples(session, d, det, copies=0 if k < test_groups else args.augment, seed=args.seed + k,
                                    crop=args.crop, mirror=args.mirror and k >= test_groups)
@@ -185,7 +185,8 @@ def cmd_train_rln(args) -> int:
             t_data = time.perf_counter() - t0
             torch.save(samples, work / "samples.pt")
             res = session.run(rln.TRAIN_STAGE, rln.RlnTrainParams(epochs=args.epochs, seed=args.seed,
-                                                                  test_groups=test_groups, passes=args.passes),
+                                                                  test_groups=test_groups, passes=args.passes,
+                                                                  flip=args.flip, width=args.width),
                               {"samples": work / "samples.pt"})
             figures = dict(res.metrics)
             figures.update(split_test_passes(session, res.outputs["model"].path, dirs[:test_groups],
@@ -213,16 +214,17 @@ def cmd_train_rln(args) -> int:
 def split_test_passes(session: Session, model_path: Path, dirs: list[Path], detections: list) -> dict:
     """The split test's reprojection error after all of the checkpoint's passes, each re-cropping its
     scene's images around the previous pass's boxes (the training figures see one pass only)."""
-    model, passes = rln.load_rln(model_path)
+    net = rln.load_rln(model_path)
     errors = []
     for d, det in zip(dirs, detections):
         rows, gt, depth = rln_matched(session, d, det)
         if rows:
             ds = KittiStereo.open(d)
-            boxes = rln.refine_boxes(model, ds, depth, rows, boxes_of(rows, "init_"), passes)
+            boxes = rln.refine_boxes(net, ds, depth, rows, boxes_of(rows, "init_"))
             errors.append(sign_eval.reprojection_error(
                 np.array([reproject_box(ds.calib(r["frame"]).P2, b) for r, b in zip(rows, boxes)]), gt))
-    return {"test_reproj_error_rln_passes_pct": float(np.concatenate(errors).mean()), "passes": passes} if errors else {}
+    return {"test_reproj_error_rln_passes_pct": float(np.concatenate(errors).mean()), "passes": net.passes,
+            "flip": net.flip} if errors else {}
 
 
 def cmd_train_detector(args) -> int:
@@ -301,7 +303,10 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                        help="also train on the horizontally flipped images (exact mirrored geometry)")
     train.add_argument("--passes", type=int, default=1, help="refinement passes at inference")
-    train.add_argument("--crop", type=int, default=rln.CROP, help="crop side in pixels (a multiple of 8)")
+    train.add_argument("--crop", type=int, default=rln.CROP, help="crop side in pixels (even)")
+    train.add_argument("--width", type=int, default=16, help="channels of the net's first layer")
+    train.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True,
+                       help="at inference, average the edges found in the image and in its mirror image")
     train.add_argument("--supersample", type=int, default=1,
                        help="generator anti-aliasing (rays per pixel side); the benchmark's scenes use 2")
     train.add_argument("--seed", type=int, default=100)

@@ -1,9 +1,10 @@
 """The Reprojection Loss Network: a small CNN that corrects a sign's 3D box so its reprojection fits the 2D truth.
 
-Input: image + depth + validity crops around each box's reprojection, plus the box's image
-geometry. Output: bounded corrections of the box's centre (x, y), size (w, h) and yaw; depth z is
-kept, since a box's reprojection cannot tell its distance. Trained with the GIoU loss (our own,
-torchvision is not available) on the reprojected box, plus the report's edge error, with Adam.
+Input: image + depth + validity crops around each box's reprojection. The net finds the sign's four
+2D edges in the crop; the box is then moved and resized at its depth and yaw until its reprojection
+spans them (depth z is kept, since a box's reprojection cannot tell its distance; yaw is left to
+the plane refinement). Trained with the GIoU loss (our own, torchvision is not available) plus the
+report's edge error on those edges, with Adam.
 """
 
 from __future__ import annotations
@@ -13,12 +14,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
+from scipy.ndimage import map_coordinates
 from torch import nn
 
 from stages.sign_geometry import box_columns, boxes_of, reproject_box
+from stages.sign_refine import fit_extent
 from stages.stereo_depth import load_depth
 from storage.kitti import KittiStereo
 from storage.stage import Stage, StageError, StageIO, stage_main
@@ -26,8 +28,8 @@ from storage.tables import read_rows, write_table
 
 CROP = 40  # default crop side in pixels; the box spans its central INNER_FRACTION
 INNER_FRACTION = 0.6
+PRIOR_SIGMA = 2.0  # crop pixels: spread of the edge heat maps' prior around the reprojected box's edges
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "rln.pt"
-_LIMITS = torch.tensor([0.25, 0.25, 0.2, 0.2, 0.6])  # max |dx/w|, |dy/h|, |dlog w|, |dlog h|, |dyaw| (rad)
 
 
 @dataclass(frozen=True)
@@ -37,30 +39,68 @@ class RlnParams:
 
 
 class ReprojectionLossNet(nn.Module):
-    """Crops (5, crop, crop) + box features (6) -> bounded corrections (dx/w, dy/h, dlog w, dlog h, dyaw)."""
+    """Crops (5, crop, crop) -> the sign's four 2D edges [u1 v1 u2 v2] in crop pixels.
+
+    Fully convolutional: one heat map per edge at half the crop's resolution and its soft-argmax
+    (the expected column for left/right, row for top/bottom). An edge is found by what the pixels
+    around it look like wherever it lies in the crop, which is what sub-pixel precision from a few
+    thousand signs needs (a dense regression head must learn every offset separately).
+    """
 
     def __init__(self, width: int = 16, crop: int = CROP):
         super().__init__()
         self.crop = crop
+        w2 = 2 * width
         self.conv = nn.Sequential(
             nn.Conv2d(5, width, 3, padding=1), nn.ReLU(),
-            nn.Conv2d(width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
-            nn.Conv2d(2 * width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
-            nn.Conv2d(2 * width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
-            nn.Flatten(), nn.Linear(2 * width * (crop // 8) ** 2, 128), nn.ReLU())
-        self.head = nn.Sequential(nn.Linear(128 + 6, 64), nn.ReLU(), nn.Linear(64, 5))
-        nn.init.zeros_(self.head[-1].weight)
-        nn.init.zeros_(self.head[-1].bias)
+            nn.Conv2d(width, w2, 3, padding=1, stride=2), nn.ReLU(),
+            nn.Conv2d(w2, w2, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(w2, w2, 3, padding=2, dilation=2), nn.ReLU(),
+            nn.Conv2d(w2, w2, 3, padding=4, dilation=4), nn.ReLU(),
+            nn.Conv2d(w2, 4, 1))
+        nn.init.zeros_(self.conv[-1].weight)
+        nn.init.zeros_(self.conv[-1].bias)
+        cells = torch.arange(crop // 2, dtype=torch.float32) * 2 + 0.5
+        self.register_buffer("cells", cells, persistent=False)
+        # a Gaussian log-prior around where the reprojected box's edges lie: the untrained net returns them
+        lo = (crop - INNER_FRACTION * crop) / 2 - 0.5
+        near = lambda c: -((cells - c) / PRIOR_SIGMA) ** 2 / 2  # noqa: E731
+        g = len(cells)
+        prior = torch.stack([near(lo)[None].expand(g, g), near(lo)[:, None].expand(g, g),
+                             near(lo + INNER_FRACTION * crop)[None].expand(g, g),
+                             near(lo + INNER_FRACTION * crop)[:, None].expand(g, g)])
+        self.register_buffer("prior", prior, persistent=False)
+        self.offset = nn.Parameter(torch.zeros(4))
 
-    def forward(self, crops: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.head(torch.cat([self.conv(crops), feats], 1))) * _LIMITS
+    def forward(self, crops: torch.Tensor) -> torch.Tensor:
+        heat = self.conv(crops) + self.prior  # (n, 4, crop/2, crop/2): edges left, top, right, bottom
+        n, _, g, _ = heat.shape
+        p = torch.softmax(heat.flatten(2), -1).view(n, 4, g, g)
+        across = (p.sum(2) * self.cells).sum(-1)  # expected column
+        down = (p.sum(3) * self.cells).sum(-1)  # expected row
+        return torch.stack([across[:, 0], down[:, 1], across[:, 2], down[:, 3]], 1) + self.offset
 
 
-def apply_corrections(boxes: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-    """Boxes (n, 7) corrected by the net's output (n, 5)."""
-    x, y, z, w, h, t, yaw = boxes.unbind(1)
-    return torch.stack([x + delta[:, 0] * w, y + delta[:, 1] * h, z, w * torch.exp(delta[:, 2]),
-                        h * torch.exp(delta[:, 3]), t, yaw + delta[:, 4]], 1)
+def crop_frame(rbox: torch.Tensor, crop: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Image position of crop pixel (0, 0) and the image pixels per crop pixel (n, 2) each, of the crops
+    make_inputs cuts around reprojected boxes (n, 4): the box spans the central INNER_FRACTION, its
+    centre at the crop's centre."""
+    inner = INNER_FRACTION * crop
+    scale = (rbox[:, 2:] - rbox[:, :2]).clamp(min=1.0) / inner
+    return rbox[:, :2] - ((crop - inner) / 2 - 0.5) * scale, scale
+
+
+def image_edges(rbox: torch.Tensor, crop: int, edges: torch.Tensor) -> torch.Tensor:
+    """The net's edges (n, 4) in crop pixels -> image pixels, for crops around reprojected boxes (n, 4)."""
+    origin, scale = crop_frame(rbox, crop)
+    return torch.cat([origin, origin], 1) + edges * torch.cat([scale, scale], 1)
+
+
+def fit_box(calib, box: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The 3D box at the same depth and yaw whose reprojection is the 2D box `target` (the 2D box
+    pins four of the five free parameters; depth cannot be seen in it)."""
+    return fit_extent(calib, np.array(box, np.float64), target, np.asarray(box[:3], np.float64),
+                      np.array([0.0, 0.0, 1.0]), iters=6)
 
 
 def reproject_torch(P: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
@@ -98,24 +138,17 @@ def edge_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
 
 
 def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rbox: np.ndarray, z: float,
-                crop: int = CROP) -> tuple[np.ndarray, np.ndarray]:
-    """The crop (5, crop, crop) around a reprojected box and its feature vector (6)."""
-    u1, v1, u2, v2 = rbox
-    inner = INNER_FRACTION * crop
-    sx, sy = max(u2 - u1, 1.0) / inner, max(v2 - v1, 1.0) / inner
-    off = (crop - inner) / 2
-    src = np.float32([[u1 - off * sx, v1 - off * sy], [u2 + off * sx, v1 - off * sy], [u1 - off * sx, v2 + off * sy]])
-    M = cv2.getAffineTransform(src, np.float32([[0, 0], [crop, 0], [0, crop]]))
-    warp = lambda a, flags: cv2.warpAffine(a, M, (crop, crop), flags=flags, borderMode=cv2.BORDER_REPLICATE)  # noqa: E731
-    rgb = warp(img, cv2.INTER_LINEAR).astype(np.float32) / 255.0 - 0.5
-    d = warp(depth, cv2.INTER_NEAREST)
-    rel = np.clip(np.where(d > 0, d / max(z, 1e-3) - 1.0, 1.0), -1, 1).astype(np.float32)
-    ok = warp(valid.astype(np.float32), cv2.INTER_NEAREST)
-    crop = np.concatenate([rgb.transpose(2, 0, 1), rel[None], ok[None]], 0)
-    h, w = img.shape[:2]
-    feats = np.array([u1 / w, v1 / h, u2 / w, v2 / h, np.log(max(u2 - u1, 1.0) / 50.0), np.log(max(z, 0.1) / 20.0)],
-                     np.float32)
-    return crop, feats
+                crop: int = CROP) -> np.ndarray:
+    """The crop (5, crop, crop) around a reprojected box: colour, depth relative to the box's, and validity.
+    Sampled at exact float positions (OpenCV's warps round them to 1/32 pixel, a third of the precision
+    small signs need), symmetric about the box's centre, so the mirrored image gives the mirrored crop."""
+    (ou, ov), (sx, sy) = (t[0].numpy() for t in crop_frame(torch.as_tensor(np.asarray(rbox, np.float64))[None], crop))
+    vv, uu = np.meshgrid(ov + np.arange(crop) * sy, ou + np.arange(crop) * sx, indexing="ij")
+    at = lambda a, order: map_coordinates(a, [vv, uu], order=order, mode="nearest")  # noqa: E731
+    rgb = np.stack([at(img[..., c].astype(np.float32), 1) for c in range(3)]) / 255.0 - 0.5
+    d = at(depth, 0)
+    rel = np.clip(np.where(d > 0, d / max(z, 1e-3) - 1.0, 1.0), -1, 1)
+    return np.concatenate([rgb, rel[None], at(valid.astype(np.float32), 0)[None]], 0).astype(np.float32)
 
 
 def mirror_camera(P: np.ndarray, width: int) -> np.ndarray:
@@ -132,11 +165,16 @@ def mirror_boxes(boxes: np.ndarray) -> np.ndarray:
     return out
 
 
+def mirror_edges(edges, width: int):
+    """2D boxes (n, 4) [u1 v1 u2 v2] in the horizontally flipped image (and back)."""
+    return edges[:, [2, 1, 0, 3]] * np.array([-1.0, 1, -1, 1]) + np.array([width - 1.0, 0, width - 1, 0])
+
+
 def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray, crop: int = CROP,
-                 mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Crops, features, boxes (n, 7) and projection matrices (n, 3, 4) for 3D boxes of table rows' frames;
+                 mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Crops, boxes (n, 7) and projection matrices (n, 3, 4) for 3D boxes of table rows' frames;
     with `mirror`, of the flipped images, boxes given in the mirrored scene (training augmentation)."""
-    crops, feats, mats = [], [], []
+    crops, mats = [], []
     cache: dict = {}
     for r, box in zip(rows, boxes):
         frame = r["frame"]
@@ -148,12 +186,9 @@ def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.
                 P = mirror_camera(P, img.shape[1])
             cache = {frame: (img, depth, valid, P)}
         img, depth, valid, P = cache[frame]
-        c, f = make_inputs(img, depth, valid, reproject_box(P, box), box[2], crop)
-        crops.append(c)
-        feats.append(f)
+        crops.append(make_inputs(img, depth, valid, reproject_box(P, box), box[2], crop))
         mats.append(P)
     return (torch.from_numpy(np.array(crops, np.float32).reshape(-1, 5, crop, crop)),
-            torch.from_numpy(np.array(feats, np.float32).reshape(-1, 6)),
             torch.from_numpy(np.asarray(boxes, np.float64).reshape(-1, 7)),
             torch.from_numpy(np.array(mats, np.float64).reshape(-1, 3, 4)))
 
@@ -172,28 +207,45 @@ def perturb(boxes: np.ndarray, rng: np.random.Generator, copies: int, scale: flo
     return np.concatenate(out)
 
 
-def load_rln(path: Path) -> tuple[ReprojectionLossNet, int]:
-    """The net and the number of refinement passes it was trained for."""
+@dataclass
+class Rln:
+    """A loaded checkpoint: the net, its refinement passes and whether it averages each correction with
+    the one it predicts on the mirrored image (flip test-time augmentation)."""
+
+    model: ReprojectionLossNet
+    passes: int = 1
+    flip: bool = False
+
+
+def load_rln(path: Path) -> Rln:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
         model = ReprojectionLossNet(state["width"], state.get("crop", CROP))
         model.load_state_dict(state["model"])
     except (OSError, RuntimeError, KeyError, TypeError, AttributeError) as exc:
         raise StageError(f"{path}: not a ReprojectionLossNet checkpoint ({type(exc).__name__})") from None
-    return model.eval(), int(state.get("passes", 1))
+    return Rln(model.eval(), int(state.get("passes", 1)), bool(state.get("flip", False)))
 
 
-def correct(model: ReprojectionLossNet, crops, feats, boxes) -> np.ndarray:
+def predict(net: Rln, ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray) -> np.ndarray:
+    """One correction of boxes (n, 7): the 2D edges the net finds in crops around their reprojection
+    (with `net.flip`, averaged with those it finds in the mirrored image), and each box fitted to them."""
+    crops, b, P = build_inputs(ds, depth_path, rows, boxes, net.model.crop)
     with torch.no_grad():
-        return apply_corrections(boxes, model(crops, feats).double()).numpy()
+        edges = image_edges(reproject_torch(P, b), net.model.crop, net.model(crops).double()).numpy()
+        if net.flip:
+            mcrops, mb, mP = build_inputs(ds, depth_path, rows, mirror_boxes(boxes), net.model.crop, mirror=True)
+            medges = image_edges(reproject_torch(mP, mb), net.model.crop, net.model(mcrops).double()).numpy()
+            edges = (edges + mirror_edges(medges, ds.image(rows[0]["frame"], 2).shape[1])) / 2
+    return np.array([fit_box(ds.calib(r["frame"]), box, e) for r, box, e in zip(rows, boxes, edges)]).reshape(-1, 7)
 
 
-def refine_boxes(model: ReprojectionLossNet, ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray,
-                 passes: int) -> np.ndarray:
-    """`passes` corrections in turn, each on crops taken around the previous pass's reprojection."""
-    for _ in range(passes):
-        crops, feats, b, _ = build_inputs(ds, depth_path, rows, boxes, model.crop)
-        boxes = correct(model, crops, feats, b)
+def refine_boxes(net: Rln, ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray,
+                 passes: int = 0) -> np.ndarray:
+    """`passes` (default: the checkpoint's) corrections in turn, each on crops taken around the previous
+    pass's reprojection."""
+    for _ in range(passes or net.passes):
+        boxes = predict(net, ds, depth_path, rows, boxes)
     return boxes
 
 
@@ -205,8 +257,8 @@ def rln(io: StageIO, params: RlnParams) -> None:
         wanted = set(params.frames.split(","))
         rows = [r for r in rows if r["frame"] in wanted]
     if "model" in io.inputs and rows:
-        model, passes = load_rln(io.input("model"))
-        new = refine_boxes(model, ds, io.input("depth"), rows, boxes_of(rows, "init_"), params.passes or passes)
+        new = refine_boxes(load_rln(io.input("model")), ds, io.input("depth"), rows, boxes_of(rows, "init_"),
+                           params.passes)
     else:
         new = boxes_of(rows, "init_")
         if rows:
@@ -223,9 +275,10 @@ def rln(io: StageIO, params: RlnParams) -> None:
 
 
 def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float = 1e-3, test_groups: int = 1,
-              seed: int = 0, device: str | None = None, passes: int = 1) -> dict:
-    """Train on (crops, feats, boxes, P, gt_boxes) sample tensors; writes rln.pt, loss_curve.png, metrics.
-    `passes` goes into the checkpoint: how many refinement passes inference runs.
+              seed: int = 0, device: str | None = None, passes: int = 1, flip: bool = True, width: int = 16) -> dict:
+    """Train on (crops, boxes, P, gt_boxes) sample tensors; writes rln.pt, loss_curve.png, metrics.
+    `passes` and `flip` go into the checkpoint: how many refinement passes inference runs, and whether
+    it averages with the mirrored image's edges.
 
     The split is by sample groups (one per scene folder): the first `test_groups` are held out, so
     test signs come from unseen scenes.
@@ -236,21 +289,17 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
     train_g, test_g = samples[test_groups:], samples[:test_groups]
     if not train_g or not len(cat(train_g, 0)):
         raise StageError("train-rln: no training signs (did the detector find any matched to the truth?)")
-    tr = [cat(train_g, k).to(dev) for k in range(5)]
-    te = [cat(test_g, k).to(dev) for k in range(5)] if test_g else None
-    model = ReprojectionLossNet(crop=tr[0].shape[-1]).to(dev)
+    tr = [cat(train_g, k).to(dev) for k in range(4)]
+    te = [cat(test_g, k).to(dev) for k in range(4)] if test_g else None
+    model = ReprojectionLossNet(width, crop=tr[0].shape[-1]).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     curve = {"train": [], "test": []}
 
-    def loss_of(data, train: bool):
-        crops, feats, boxes, P, gt = data
-        delta = model(crops, feats).double()
-        pred = reproject_torch(P, apply_corrections(boxes, delta))
-        loss = giou_loss(pred, gt) + edge_error(pred, gt)
-        if train:
-            loss = loss + 1e-3 * (delta ** 2).sum(1)
-        return loss.mean(), pred
+    def loss_of(data):
+        crops, boxes, P, gt = data
+        pred = image_edges(reproject_torch(P, boxes), model.crop, model(crops).double())
+        return (giou_loss(pred, gt) + edge_error(pred, gt)).mean(), pred
 
     t0 = time.perf_counter()
     n = len(tr[0])
@@ -259,7 +308,7 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
         total = 0.0
         for idx in torch.randperm(n, device=dev).split(64):
             opt.zero_grad()
-            loss, _ = loss_of([a[idx] for a in tr], True)
+            loss, _ = loss_of([a[idx] for a in tr])
             loss.backward()
             opt.step()
             total += loss.item() * len(idx)
@@ -268,7 +317,7 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
         if te is not None:
             model.eval()
             with torch.no_grad():
-                curve["test"].append(float(loss_of(te, False)[0]))
+                curve["test"].append(float(loss_of(te)[0]))
     model.eval()
     figures = {"epochs": epochs, "n_train": n, "n_test": len(te[0]) if te else 0,
                "train_seconds": time.perf_counter() - t0, "device": str(dev)}
@@ -276,13 +325,13 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
         for name, data in (("train", tr), ("test", te)):
             if data is None:
                 continue
-            before = reproject_torch(data[3], data[2])
-            _, after = loss_of(data, False)
-            figures[f"{name}_reproj_error_init_pct"] = float(edge_error(before, data[4]).mean() * 100)
-            figures[f"{name}_reproj_error_rln_pct"] = float(edge_error(after, data[4]).mean() * 100)
+            before = reproject_torch(data[2], data[1])
+            _, after = loss_of(data)
+            figures[f"{name}_reproj_error_init_pct"] = float(edge_error(before, data[3]).mean() * 100)
+            figures[f"{name}_reproj_error_rln_pct"] = float(edge_error(after, data[3]).mean() * 100)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.save({"model": model.cpu().state_dict(), "width": model.conv[0].out_channels, "crop": model.crop,
-                "passes": passes, "figures": figures},
+                "passes": passes, "flip": flip, "figures": figures},
                out_dir / "rln.pt")
     _plot_curve(curve, out_dir / "loss_curve.png")
     (out_dir / "rln_metrics.json").write_text(json.dumps(figures, indent=2))
@@ -316,6 +365,8 @@ class RlnTrainParams:
     seed: int = 100
     device: str = ""  # empty = CUDA when available, else CPU
     passes: int = 1  # refinement passes inference runs (stored in the checkpoint)
+    flip: bool = True  # inference averages with the mirrored image's edges (stored in the checkpoint)
+    width: int = 16  # channels of the net's first layer
 
 
 def rln_train(io: StageIO, params: RlnTrainParams) -> None:
@@ -328,7 +379,7 @@ def rln_train(io: StageIO, params: RlnTrainParams) -> None:
         io.output(name, filename, kind="model" if name == "model" else name)
     figures = train_rln([tuple(g) for g in samples], io.outdir, epochs=params.epochs, lr=params.lr,
                         test_groups=params.test_groups, seed=params.seed, device=params.device or None,
-                        passes=params.passes)
+                        passes=params.passes, flip=params.flip, width=params.width)
     for k, v in figures.items():
         io.metric(k, v)
 

@@ -252,7 +252,7 @@ def test_rln_training_lowers_the_reprojection_error_and_its_checkpoint_runs(scen
     out = read_rows(io.outputs["boxes"])
     assert len(out) == len(truth) and all(np.isfinite(r["rln_x"]) for r in out)
     assert any(abs(r["rln_w"] - r["init_w"]) > 1e-6 for r in out)  # the trained net does move boxes
-    assert rln.load_rln(tmp_path / "rln" / "rln.pt")[1] == 2  # the checkpoint's passes run by default
+    assert rln.load_rln(tmp_path / "rln" / "rln.pt").passes == 2  # the checkpoint's passes run by default
     once = run_plain(rln.STAGE, rln.RlnParams(passes=1), {"stereo": scenes, "depth": depth.outputs["depth"],
                                                           "boxes": tmp_path / "init.parquet",
                                                           "model": tmp_path / "rln" / "rln.pt"}, tmp_path / "once")
