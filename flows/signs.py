@@ -124,13 +124,15 @@ def cmd_run(args) -> int:
 
 
 def generate(out: Path, n_sets: int, frames: int, seed: int, backgrounds: str = "", lidar: bool = False,
-             supersample: int = 1, signs_per_frame: int = 3, inverted_faces: float = 0.0) -> list[Path]:
+             supersample: int = 1, signs_per_frame: int = 3, inverted_faces: float = 0.0,
+             sign_supersample: int = 0) -> list[Path]:
     """`n_sets` scene folders under out (seeds seed, seed+1, ...)."""
     dirs = []
     for k in range(n_sets):
         d = out / f"scenes_{seed + k:04d}"
         make_sign_scenes(SignSceneParams(n_frames=frames, seed=seed + k, backgrounds=backgrounds, lidar=lidar,
-                                         supersample=supersample, signs_per_frame=signs_per_frame,
+                                         supersample=supersample, sign_supersample=sign_supersample,
+                                         signs_per_frame=signs_per_frame,
                                          inverted_faces=inverted_faces), d)
         dirs.append(d)
     return dirs
@@ -173,9 +175,10 @@ def cmd_train_rln(args) -> int:
     try:
         dirs = [Path(d) for d in args.data] if args.data else generate(
             work, args.scenes, args.frames, args.seed, args.backgrounds, signs_per_frame=args.signs_per_frame,
-            supersample=args.supersample)
+            supersample=args.supersample, sign_supersample=args.sign_supersample)
         with Session.open(requested_store(args, args.signs_store), survey_id=args.survey, flow="signs-train-rln",
                           args={"scenes": args.scenes, "frames": args.frames, "seed": args.seed, "epochs": args.epochs,
+                                "supersample": args.supersample, "sign_supersample": args.sign_supersample,
                                 "augment": args.augment, "mirror": args.mirror, "passes": args.passes,
                                 "crop": args.crop, "flip": args.flip, "width": args.width}) as session:
             detections = [Path(d) / "label_2" if args.gt_boxes else None for d in dirs]
@@ -191,9 +194,13 @@ def cmd_train_rln(args) -> int:
             figures = dict(res.metrics)
             figures.update(split_test_passes(session, res.outputs["model"].path, dirs[:test_groups],
                                              detections[:test_groups]))
+            figures["command"] = " ".join(["roadhealth", "signs", "train-rln", *args.argv])
+            figures["wall_seconds"] = time.perf_counter() - t0
             args.out.mkdir(parents=True, exist_ok=True)
             for art in res.outputs.values():
                 shutil.copyfile(art.path, args.out / art.path.name)
+            ckpt = torch.load(args.out / "rln.pt", map_location="cpu", weights_only=True)
+            torch.save({**ckpt, "figures": figures}, args.out / "rln.pt")  # how to make it again, and how good
             (args.out / "rln_metrics.json").write_text(json.dumps(figures, indent=2))
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -295,10 +302,10 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--out", type=Path, required=True, help="folder for rln.pt, loss_curve.png, rln_metrics.json")
     train.add_argument("--data", nargs="*", default=None, help="scene folders with signs_truth.parquet "
                                                                "(default: generate --scenes folders)")
-    train.add_argument("--scenes", type=int, default=5, help="generated scene folders; the first is the test split")
+    train.add_argument("--scenes", type=int, default=12, help="generated scene folders; the first is the test split")
     train.add_argument("--frames", type=int, default=8, help="frames per generated folder")
     train.add_argument("--signs-per-frame", type=int, default=5)
-    train.add_argument("--epochs", type=int, default=60)
+    train.add_argument("--epochs", type=int, default=50)
     train.add_argument("--augment", type=int, default=6, help="perturbed copies of each training box")
     train.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                        help="also train on the horizontally flipped images (exact mirrored geometry)")
@@ -308,7 +315,10 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True,
                        help="at inference, average the edges found in the image and in its mirror image")
     train.add_argument("--supersample", type=int, default=1,
-                       help="generator anti-aliasing (rays per pixel side); the benchmark's scenes use 2")
+                       help="generator anti-aliasing (rays per pixel side) of the whole image")
+    train.add_argument("--sign-supersample", type=int, default=4,
+                       help="rays per pixel side around each sign (the benchmark renders whole images at 4: the "
+                            "crops the net sees are the same pixels, at a fraction of the cost)")
     train.add_argument("--seed", type=int, default=100)
     train.add_argument("--backgrounds", default="", help="KITTI stereo folder as real backgrounds")
     train.add_argument("--gt-boxes", action="store_true", help="train on truth boxes instead of the built-in detector")
@@ -345,6 +355,7 @@ def cmd_signs(args) -> int:
     argv = list(args.signs_args)
     name = argv[0] if argv and argv[0] in parsers else "run"
     sub = parsers[name].parse_args(argv[1:] if name != "run" else argv)
+    sub.argv = argv[1:] if name != "run" else argv
     sub.store, sub.store_given = args.store, args.store_given
     if not hasattr(sub, "signs_store"):
         sub.signs_store = None

@@ -1,10 +1,9 @@
 """The Reprojection Loss Network: a small CNN that corrects a sign's 3D box so its reprojection fits the 2D truth.
 
-Input: image + depth + validity crops around each box's reprojection. The net finds the sign's four
-2D edges in the crop; the box is then moved and resized at its depth and yaw until its reprojection
-spans them (depth z is kept, since a box's reprojection cannot tell its distance; yaw is left to
-the plane refinement). Trained with the GIoU loss (our own, torchvision is not available) plus the
-report's edge error on those edges, with Adam.
+Input: image + depth + validity crops around each box's reprojection, plus the box's image
+geometry. Output: bounded corrections of the box's centre (x, y), size (w, h) and yaw; depth z is
+kept, since a box's reprojection cannot tell its distance. Trained with the GIoU loss (our own,
+torchvision is not available) on the reprojected box, plus the report's edge error, with Adam.
 """
 
 from __future__ import annotations
@@ -20,7 +19,6 @@ from scipy.ndimage import map_coordinates
 from torch import nn
 
 from stages.sign_geometry import box_columns, boxes_of, reproject_box
-from stages.sign_refine import fit_extent
 from stages.stereo_depth import load_depth
 from storage.kitti import KittiStereo
 from storage.stage import Stage, StageError, StageIO, stage_main
@@ -28,8 +26,8 @@ from storage.tables import read_rows, write_table
 
 CROP = 40  # default crop side in pixels; the box spans its central INNER_FRACTION
 INNER_FRACTION = 0.6
-PRIOR_SIGMA = 2.0  # crop pixels: spread of the edge heat maps' prior around the reprojected box's edges
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "rln.pt"
+_LIMITS = torch.tensor([0.25, 0.25, 0.2, 0.2, 0.6])  # max |dx/w|, |dy/h|, |dlog w|, |dlog h|, |dyaw| (rad)
 
 
 @dataclass(frozen=True)
@@ -39,68 +37,30 @@ class RlnParams:
 
 
 class ReprojectionLossNet(nn.Module):
-    """Crops (5, crop, crop) -> the sign's four 2D edges [u1 v1 u2 v2] in crop pixels.
-
-    Fully convolutional: one heat map per edge at half the crop's resolution and its soft-argmax
-    (the expected column for left/right, row for top/bottom). An edge is found by what the pixels
-    around it look like wherever it lies in the crop, which is what sub-pixel precision from a few
-    thousand signs needs (a dense regression head must learn every offset separately).
-    """
+    """Crops (5, crop, crop) + box features (6) -> bounded corrections (dx/w, dy/h, dlog w, dlog h, dyaw)."""
 
     def __init__(self, width: int = 16, crop: int = CROP):
         super().__init__()
         self.crop = crop
-        w2 = 2 * width
         self.conv = nn.Sequential(
             nn.Conv2d(5, width, 3, padding=1), nn.ReLU(),
-            nn.Conv2d(width, w2, 3, padding=1, stride=2), nn.ReLU(),
-            nn.Conv2d(w2, w2, 3, padding=1), nn.ReLU(),
-            nn.Conv2d(w2, w2, 3, padding=2, dilation=2), nn.ReLU(),
-            nn.Conv2d(w2, w2, 3, padding=4, dilation=4), nn.ReLU(),
-            nn.Conv2d(w2, 4, 1))
-        nn.init.zeros_(self.conv[-1].weight)
-        nn.init.zeros_(self.conv[-1].bias)
-        cells = torch.arange(crop // 2, dtype=torch.float32) * 2 + 0.5
-        self.register_buffer("cells", cells, persistent=False)
-        # a Gaussian log-prior around where the reprojected box's edges lie: the untrained net returns them
-        lo = (crop - INNER_FRACTION * crop) / 2 - 0.5
-        near = lambda c: -((cells - c) / PRIOR_SIGMA) ** 2 / 2  # noqa: E731
-        g = len(cells)
-        prior = torch.stack([near(lo)[None].expand(g, g), near(lo)[:, None].expand(g, g),
-                             near(lo + INNER_FRACTION * crop)[None].expand(g, g),
-                             near(lo + INNER_FRACTION * crop)[:, None].expand(g, g)])
-        self.register_buffer("prior", prior, persistent=False)
-        self.offset = nn.Parameter(torch.zeros(4))
+            nn.Conv2d(width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
+            nn.Conv2d(2 * width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
+            nn.Conv2d(2 * width, 2 * width, 3, padding=1, stride=2), nn.ReLU(),
+            nn.Flatten(), nn.Linear(2 * width * (crop // 8) ** 2, 128), nn.ReLU())
+        self.head = nn.Sequential(nn.Linear(128 + 6, 64), nn.ReLU(), nn.Linear(64, 5))
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
 
-    def forward(self, crops: torch.Tensor) -> torch.Tensor:
-        heat = self.conv(crops) + self.prior  # (n, 4, crop/2, crop/2): edges left, top, right, bottom
-        n, _, g, _ = heat.shape
-        p = torch.softmax(heat.flatten(2), -1).view(n, 4, g, g)
-        across = (p.sum(2) * self.cells).sum(-1)  # expected column
-        down = (p.sum(3) * self.cells).sum(-1)  # expected row
-        return torch.stack([across[:, 0], down[:, 1], across[:, 2], down[:, 3]], 1) + self.offset
+    def forward(self, crops: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.head(torch.cat([self.conv(crops), feats], 1))) * _LIMITS
 
 
-def crop_frame(rbox: torch.Tensor, crop: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Image position of crop pixel (0, 0) and the image pixels per crop pixel (n, 2) each, of the crops
-    make_inputs cuts around reprojected boxes (n, 4): the box spans the central INNER_FRACTION, its
-    centre at the crop's centre."""
-    inner = INNER_FRACTION * crop
-    scale = (rbox[:, 2:] - rbox[:, :2]).clamp(min=1.0) / inner
-    return rbox[:, :2] - ((crop - inner) / 2 - 0.5) * scale, scale
-
-
-def image_edges(rbox: torch.Tensor, crop: int, edges: torch.Tensor) -> torch.Tensor:
-    """The net's edges (n, 4) in crop pixels -> image pixels, for crops around reprojected boxes (n, 4)."""
-    origin, scale = crop_frame(rbox, crop)
-    return torch.cat([origin, origin], 1) + edges * torch.cat([scale, scale], 1)
-
-
-def fit_box(calib, box: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """The 3D box at the same depth and yaw whose reprojection is the 2D box `target` (the 2D box
-    pins four of the five free parameters; depth cannot be seen in it)."""
-    return fit_extent(calib, np.array(box, np.float64), target, np.asarray(box[:3], np.float64),
-                      np.array([0.0, 0.0, 1.0]), iters=6)
+def apply_corrections(boxes: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """Boxes (n, 7) corrected by the net's output (n, 5)."""
+    x, y, z, w, h, t, yaw = boxes.unbind(1)
+    return torch.stack([x + delta[:, 0] * w, y + delta[:, 1] * h, z, w * torch.exp(delta[:, 2]),
+                        h * torch.exp(delta[:, 3]), t, yaw + delta[:, 4]], 1)
 
 
 def reproject_torch(P: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
@@ -137,18 +97,37 @@ def edge_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return ((pred - gt).abs() / torch.stack([w, h, w, h], 1)).mean(1)
 
 
-def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rbox: np.ndarray, z: float,
-                crop: int = CROP) -> np.ndarray:
-    """The crop (5, crop, crop) around a reprojected box: colour, depth relative to the box's, and validity.
-    Sampled at exact float positions (OpenCV's warps round them to 1/32 pixel, a third of the precision
-    small signs need), symmetric about the box's centre, so the mirrored image gives the mirrored crop."""
-    (ou, ov), (sx, sy) = (t[0].numpy() for t in crop_frame(torch.as_tensor(np.asarray(rbox, np.float64))[None], crop))
-    vv, uu = np.meshgrid(ov + np.arange(crop) * sy, ou + np.arange(crop) * sx, indexing="ij")
+def crop_frame(rbox: torch.Tensor, crop: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Image position of crop pixel (0, 0) and the image pixels per crop pixel (n, 2) each, of the crops
+    make_inputs cuts around reprojected boxes (n, 4): the box spans the central INNER_FRACTION, its
+    centre at the crop's centre."""
+    inner = INNER_FRACTION * crop
+    scale = (rbox[:, 2:] - rbox[:, :2]).clamp(min=1.0) / inner
+    return rbox[:, :2] - ((crop - inner) / 2 - 0.5) * scale, scale
+
+
+def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rboxes: np.ndarray, z: np.ndarray,
+                crop: int = CROP) -> tuple[np.ndarray, np.ndarray]:
+    """Crops (n, 5, crop, crop) around reprojected boxes (n, 4) at depths z (n) and their feature vectors
+    (n, 6). The crops are colour, depth relative to the box's, and validity, sampled at exact float
+    positions (OpenCV's warps round them to 1/32 pixel, a third of the precision small signs need) and
+    symmetric about each box's centre, so the mirrored image gives the mirrored crop."""
+    rboxes = np.asarray(rboxes, np.float64).reshape(-1, 4)
+    z = np.asarray(z, np.float64).reshape(-1)
+    origin, scale = (t.numpy() for t in crop_frame(torch.from_numpy(rboxes), crop))
+    steps = np.arange(crop)
+    vv = np.broadcast_to((origin[:, 1, None] + steps * scale[:, 1, None])[:, :, None], (len(origin), crop, crop))
+    uu = np.broadcast_to((origin[:, 0, None] + steps * scale[:, 0, None])[:, None, :], (len(origin), crop, crop))
     at = lambda a, order: map_coordinates(a, [vv, uu], order=order, mode="nearest")  # noqa: E731
-    rgb = np.stack([at(img[..., c].astype(np.float32), 1) for c in range(3)]) / 255.0 - 0.5
+    rgb = np.stack([at(img[..., c].astype(np.float32), 1) for c in range(3)], 1) / 255.0 - 0.5
     d = at(depth, 0)
-    rel = np.clip(np.where(d > 0, d / max(z, 1e-3) - 1.0, 1.0), -1, 1)
-    return np.concatenate([rgb, rel[None], at(valid.astype(np.float32), 0)[None]], 0).astype(np.float32)
+    rel = np.clip(np.where(d > 0, d / np.maximum(z, 1e-3)[:, None, None] - 1.0, 1.0), -1, 1)
+    crops = np.concatenate([rgb, rel[:, None], at(valid.astype(np.float32), 0)[:, None]], 1).astype(np.float32)
+    h, w = img.shape[:2]
+    u1, v1, u2, v2 = rboxes.T
+    feats = np.stack([u1 / w, v1 / h, u2 / w, v2 / h, np.log(np.maximum(u2 - u1, 1.0) / 50.0),
+                      np.log(np.maximum(z, 0.1) / 20.0)], 1).astype(np.float32)
+    return crops, feats
 
 
 def mirror_camera(P: np.ndarray, width: int) -> np.ndarray:
@@ -171,26 +150,24 @@ def mirror_edges(edges, width: int):
 
 
 def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray, crop: int = CROP,
-                 mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Crops, boxes (n, 7) and projection matrices (n, 3, 4) for 3D boxes of table rows' frames;
+                 mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Crops, features, boxes (n, 7) and projection matrices (n, 3, 4) for 3D boxes of table rows' frames;
     with `mirror`, of the flipped images, boxes given in the mirrored scene (training augmentation)."""
-    crops, mats = [], []
-    cache: dict = {}
-    for r, box in zip(rows, boxes):
-        frame = r["frame"]
-        if frame not in cache:
-            calib = ds.calib(frame)
-            img, depth, valid, P = ds.image(frame, 2), *load_depth(depth_path, frame, calib), calib.P2
-            if mirror:
-                img, depth, valid = (np.ascontiguousarray(a[:, ::-1]) for a in (img, depth, valid))
-                P = mirror_camera(P, img.shape[1])
-            cache = {frame: (img, depth, valid, P)}
-        img, depth, valid, P = cache[frame]
-        crops.append(make_inputs(img, depth, valid, reproject_box(P, box), box[2], crop))
-        mats.append(P)
-    return (torch.from_numpy(np.array(crops, np.float32).reshape(-1, 5, crop, crop)),
-            torch.from_numpy(np.asarray(boxes, np.float64).reshape(-1, 7)),
-            torch.from_numpy(np.array(mats, np.float64).reshape(-1, 3, 4)))
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    crops = np.zeros((len(boxes), 5, crop, crop), np.float32)
+    feats = np.zeros((len(boxes), 6), np.float32)
+    mats = np.zeros((len(boxes), 3, 4))
+    frames = np.array([r["frame"] for r in rows])
+    for frame in dict.fromkeys(frames):
+        sel = np.flatnonzero(frames == frame)
+        calib = ds.calib(frame)
+        img, depth, valid, P = ds.image(frame, 2), *load_depth(depth_path, frame, calib), calib.P2
+        if mirror:
+            img, depth, valid = (np.ascontiguousarray(a[:, ::-1]) for a in (img, depth, valid))
+            P = mirror_camera(P, img.shape[1])
+        crops[sel], feats[sel] = make_inputs(img, depth, valid, reproject_box(P, boxes[sel]), boxes[sel, 2], crop)
+        mats[sel] = P
+    return torch.from_numpy(crops), torch.from_numpy(feats), torch.from_numpy(boxes), torch.from_numpy(mats)
 
 
 def perturb(boxes: np.ndarray, rng: np.random.Generator, copies: int, scale: float = 0.06) -> np.ndarray:
@@ -205,6 +182,9 @@ def perturb(boxes: np.ndarray, rng: np.random.Generator, copies: int, scale: flo
         b[:, 4] *= np.exp(rng.normal(0, scale, len(b)))
         out.append(b)
     return np.concatenate(out)
+
+
+_MIRROR_SIGN = torch.tensor([-1.0, 1, 1, 1, -1])  # corrections in the mirrored scene -> in the scene
 
 
 @dataclass
@@ -228,16 +208,15 @@ def load_rln(path: Path) -> Rln:
 
 
 def predict(net: Rln, ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray) -> np.ndarray:
-    """One correction of boxes (n, 7): the 2D edges the net finds in crops around their reprojection
-    (with `net.flip`, averaged with those it finds in the mirrored image), and each box fitted to them."""
-    crops, b, P = build_inputs(ds, depth_path, rows, boxes, net.model.crop)
+    """One correction of boxes (n, 7) by the net on crops around their reprojection; with `net.flip`,
+    the mean of that and the net's correction on the mirrored image, mapped back to the scene."""
+    crops, feats, b, _ = build_inputs(ds, depth_path, rows, boxes, net.model.crop)
     with torch.no_grad():
-        edges = image_edges(reproject_torch(P, b), net.model.crop, net.model(crops).double()).numpy()
+        delta = net.model(crops, feats)
         if net.flip:
-            mcrops, mb, mP = build_inputs(ds, depth_path, rows, mirror_boxes(boxes), net.model.crop, mirror=True)
-            medges = image_edges(reproject_torch(mP, mb), net.model.crop, net.model(mcrops).double()).numpy()
-            edges = (edges + mirror_edges(medges, ds.image(rows[0]["frame"], 2).shape[1])) / 2
-    return np.array([fit_box(ds.calib(r["frame"]), box, e) for r, box, e in zip(rows, boxes, edges)]).reshape(-1, 7)
+            mcrops, mfeats, _, _ = build_inputs(ds, depth_path, rows, mirror_boxes(boxes), net.model.crop, mirror=True)
+            delta = (delta + net.model(mcrops, mfeats) * _MIRROR_SIGN) / 2
+    return apply_corrections(b, delta.double()).numpy()
 
 
 def refine_boxes(net: Rln, ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray,
@@ -276,9 +255,9 @@ def rln(io: StageIO, params: RlnParams) -> None:
 
 def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float = 1e-3, test_groups: int = 1,
               seed: int = 0, device: str | None = None, passes: int = 1, flip: bool = True, width: int = 16) -> dict:
-    """Train on (crops, boxes, P, gt_boxes) sample tensors; writes rln.pt, loss_curve.png, metrics.
+    """Train on (crops, feats, boxes, P, gt_boxes) sample tensors; writes rln.pt, loss_curve.png, metrics.
     `passes` and `flip` go into the checkpoint: how many refinement passes inference runs, and whether
-    it averages with the mirrored image's edges.
+    it averages with the mirrored image's corrections.
 
     The split is by sample groups (one per scene folder): the first `test_groups` are held out, so
     test signs come from unseen scenes.
@@ -289,17 +268,21 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
     train_g, test_g = samples[test_groups:], samples[:test_groups]
     if not train_g or not len(cat(train_g, 0)):
         raise StageError("train-rln: no training signs (did the detector find any matched to the truth?)")
-    tr = [cat(train_g, k).to(dev) for k in range(4)]
-    te = [cat(test_g, k).to(dev) for k in range(4)] if test_g else None
+    tr = [cat(train_g, k).to(dev) for k in range(5)]
+    te = [cat(test_g, k).to(dev) for k in range(5)] if test_g else None
     model = ReprojectionLossNet(width, crop=tr[0].shape[-1]).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     curve = {"train": [], "test": []}
 
-    def loss_of(data):
-        crops, boxes, P, gt = data
-        pred = image_edges(reproject_torch(P, boxes), model.crop, model(crops).double())
-        return (giou_loss(pred, gt) + edge_error(pred, gt)).mean(), pred
+    def loss_of(data, train: bool):
+        crops, feats, boxes, P, gt = data
+        delta = model(crops, feats).double()
+        pred = reproject_torch(P, apply_corrections(boxes, delta))
+        loss = giou_loss(pred, gt) + edge_error(pred, gt)
+        if train:
+            loss = loss + 1e-3 * (delta ** 2).sum(1)
+        return loss.mean(), pred
 
     t0 = time.perf_counter()
     n = len(tr[0])
@@ -308,7 +291,7 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
         total = 0.0
         for idx in torch.randperm(n, device=dev).split(64):
             opt.zero_grad()
-            loss, _ = loss_of([a[idx] for a in tr])
+            loss, _ = loss_of([a[idx] for a in tr], True)
             loss.backward()
             opt.step()
             total += loss.item() * len(idx)
@@ -317,7 +300,7 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
         if te is not None:
             model.eval()
             with torch.no_grad():
-                curve["test"].append(float(loss_of(te)[0]))
+                curve["test"].append(float(loss_of(te, False)[0]))
     model.eval()
     figures = {"epochs": epochs, "n_train": n, "n_test": len(te[0]) if te else 0,
                "train_seconds": time.perf_counter() - t0, "device": str(dev)}
@@ -325,10 +308,10 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
         for name, data in (("train", tr), ("test", te)):
             if data is None:
                 continue
-            before = reproject_torch(data[2], data[1])
-            _, after = loss_of(data)
-            figures[f"{name}_reproj_error_init_pct"] = float(edge_error(before, data[3]).mean() * 100)
-            figures[f"{name}_reproj_error_rln_pct"] = float(edge_error(after, data[3]).mean() * 100)
+            before = reproject_torch(data[3], data[2])
+            _, after = loss_of(data, False)
+            figures[f"{name}_reproj_error_init_pct"] = float(edge_error(before, data[4]).mean() * 100)
+            figures[f"{name}_reproj_error_rln_pct"] = float(edge_error(after, data[4]).mean() * 100)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.save({"model": model.cpu().state_dict(), "width": model.conv[0].out_channels, "crop": model.crop,
                 "passes": passes, "flip": flip, "figures": figures},
@@ -359,13 +342,13 @@ def _plot_curve(curve: dict, path: Path) -> None:
 
 @dataclass(frozen=True)
 class RlnTrainParams:
-    epochs: int = 60
-    lr: float = 1e-3
+    epochs: int = 50
+    lr: float = 2e-3
     test_groups: int = 1
     seed: int = 100
     device: str = ""  # empty = CUDA when available, else CPU
     passes: int = 1  # refinement passes inference runs (stored in the checkpoint)
-    flip: bool = True  # inference averages with the mirrored image's edges (stored in the checkpoint)
+    flip: bool = True  # inference averages with the mirrored image's corrections (stored in the checkpoint)
     width: int = 16  # channels of the net's first layer
 
 

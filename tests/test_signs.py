@@ -152,6 +152,20 @@ def test_mirrored_training_samples_are_the_flipped_scene():
     assert np.allclose(got, [1241 - u2, v1, 1241 - u1, v2], atol=1e-9)
 
 
+def test_mirrored_crops_are_the_flipped_crops(scenes, tmp_path):
+    """Flip test-time averaging sees the same pixels mirrored: the crop of the mirrored box in the
+    flipped image is the original crop flipped left to right, sample for sample."""
+    truth = [r for r in read_rows(scenes / "signs_truth.parquet") if r["frame"] == "000000"]
+    depth = run_plain(stereo_depth.STAGE, StereoDepthParams(frames="000000", num_disparities=64), {"stereo": scenes},
+                      tmp_path / "d").outputs["depth"]
+    boxes = boxes_of(truth) * np.array([1.01, 0.98, 1, 1.03, 0.97, 1, 1])  # off the pixel grid
+    ds = KittiStereo.open(scenes)
+    crops, _, _, _ = rln.build_inputs(ds, depth, truth, boxes)
+    mirrored, _, _, _ = rln.build_inputs(ds, depth, truth, rln.mirror_boxes(boxes), mirror=True)
+    assert torch.allclose(mirrored[:, :3], crops[:, :3].flip(-1), atol=1e-5)
+    assert (mirrored[:, 3:] == crops[:, 3:].flip(-1)).float().mean() > 0.99  # nearest samples: ties may differ
+
+
 def test_plane_refinement_recovers_yaw_despite_outliers():
     rng = np.random.default_rng(0)
     yaw = np.radians(25.0)
@@ -232,7 +246,7 @@ def test_rln_training_lowers_the_reprojection_error_and_its_checkpoint_runs(scen
     with Session.open(None, survey_id="t", flow="t") as session:
         group = rln_samples(session, scenes, scenes / "label_2")
     torch.save([group, group], tmp_path / "samples.pt")
-    trained = run_plain(rln.TRAIN_STAGE, rln.RlnTrainParams(epochs=40, seed=0, device="cpu", passes=2),
+    trained = run_plain(rln.TRAIN_STAGE, rln.RlnTrainParams(epochs=40, seed=0, device="cpu", passes=2, flip=False),
                         {"samples": tmp_path / "samples.pt"}, tmp_path / "rln")
     figures = trained.metrics
     assert trained.outputs["curve"].stat().st_size > 1000
@@ -258,6 +272,20 @@ def test_rln_training_lowers_the_reprojection_error_and_its_checkpoint_runs(scen
                                                           "model": tmp_path / "rln" / "rln.pt"}, tmp_path / "once")
     first = boxes_of(read_rows(once.outputs["boxes"]), "rln_")
     assert not np.allclose(first, boxes_of(out, "rln_"))  # the second pass re-crops and corrects again
+    net = rln.load_rln(tmp_path / "rln" / "rln.pt")
+    assert not net.flip
+    ds, depth_path, init_boxes = KittiStereo.open(scenes), depth.outputs["depth"], boxes_of(init, "init_")
+    net.flip = True  # flip averaging: the mean of the corrections seen in the image and in its mirror image
+    both = rln.predict(net, ds, depth_path, init, init_boxes)
+    mirrored = rln.mirror_boxes(rln.apply_corrections(  # the net on the mirrored crops, mapped back by hand
+        torch.from_numpy(rln.mirror_boxes(init_boxes)),
+        net.model(*rln.build_inputs(ds, depth_path, init, rln.mirror_boxes(init_boxes), mirror=True)[:2]).double()
+    ).detach().numpy())
+    one = boxes_of(read_rows(once.outputs["boxes"]), "rln_")
+    lin, size = [0, 1, 2, 5, 6], [3, 4]  # centre and yaw average; sizes (corrected in log) multiply
+    assert np.allclose(both[:, lin], (one[:, lin] + mirrored[:, lin]) / 2, atol=1e-6)
+    assert np.allclose(both[:, size], np.sqrt(one[:, size] * mirrored[:, size]), atol=1e-6)
+    assert not np.allclose(both, one)
 
 
 def test_learned_depth_net_trains_and_replaces_sgbm(scenes, tmp_path):
