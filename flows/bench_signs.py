@@ -224,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=8, help="frames per held-out folder")
     ap.add_argument("--supersample", type=int, default=4,
                     help="held-out scenes rendered with this many samples per pixel side (default 4: with 2, every "
-                         "edge lands on a half pixel, a ~0.3 px disparity error no real camera has; training used 2)")
+                         "edge lands on a half pixel, a ~0.3 px disparity error no real camera has; the RLN is "
+                         "trained on 4x4 windows around its signs)")
     ap.add_argument("--skip", nargs="*", default=[], choices=["stereo", "generated", "kitti"])
     args = ap.parse_args(argv)
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
