@@ -152,6 +152,20 @@ def test_mirrored_training_samples_are_the_flipped_scene():
     assert np.allclose(got, [1241 - u2, v1, 1241 - u1, v2], atol=1e-9)
 
 
+def test_fine_sampling_around_signs_gives_the_finely_sampled_image_there(tmp_path):
+    """sign_supersample: a 1x1 image with 4x4 windows around its signs has, around each sign, the very
+    pixels of a whole 4x4 image (cheap training crops like the benchmark's)."""
+    base = {**SMALL, "n_frames": 1, "seed": 5, "signs_per_frame": 4, "max_range_m": 30.0}
+    make_sign_scenes(SignSceneParams(**{**base, "supersample": 4}), tmp_path / "fine")
+    truth = make_sign_scenes(SignSceneParams(**base, sign_supersample=4), tmp_path / "windows")
+    make_sign_scenes(SignSceneParams(**base), tmp_path / "coarse")
+    img = {k: cv2.imread(str(tmp_path / k / "image_2" / "000000.png")).astype(int) for k in ("fine", "windows", "coarse")}
+    for r in truth:
+        u1, v1, u2, v2 = int(r["u1"]) - 2, int(r["v1"]) - 2, int(r["u2"]) + 3, int(r["v2"]) + 3
+        assert np.array_equal(img["windows"][v1:v2, u1:u2], img["fine"][v1:v2, u1:u2])
+        assert not np.array_equal(img["coarse"][v1:v2, u1:u2], img["fine"][v1:v2, u1:u2])
+
+
 def test_mirrored_crops_are_the_flipped_crops(scenes, tmp_path):
     """Flip test-time averaging sees the same pixels mirrored: the crop of the mirrored box in the
     flipped image is the original crop flipped left to right, sample for sample."""
