@@ -124,13 +124,15 @@ def cmd_run(args) -> int:
 
 
 def generate(out: Path, n_sets: int, frames: int, seed: int, backgrounds: str = "", lidar: bool = False,
-             supersample: int = 1, signs_per_frame: int = 3, inverted_faces: float = 0.0) -> list[Path]:
+             supersample: int = 1, signs_per_frame: int = 3, inverted_faces: float = 0.0,
+             sign_supersample: int = 0) -> list[Path]:
     """`n_sets` scene folders under out (seeds seed, seed+1, ...)."""
     dirs = []
     for k in range(n_sets):
         d = out / f"scenes_{seed + k:04d}"
         make_sign_scenes(SignSceneParams(n_frames=frames, seed=seed + k, backgrounds=backgrounds, lidar=lidar,
-                                         supersample=supersample, signs_per_frame=signs_per_frame,
+                                         supersample=supersample, sign_supersample=sign_supersample,
+                                         signs_per_frame=signs_per_frame,
                                          inverted_faces=inverted_faces), d)
         dirs.append(d)
     return dirs
@@ -159,7 +161,7 @@ def rln_samples(session: Session, data: Path, detections: Path | None = None, co
     parts = [(*rln.build_inputs(ds, depth, rows * reps, boxes, crop), torch.from_numpy(np.tile(gt, (reps, 1))))]
     if mirror:
         width = ds.image(rows[0]["frame"], 2).shape[1] if rows else 0
-        flipped = np.stack([width - 1 - gt[:, 2], gt[:, 1], width - 1 - gt[:, 0], gt[:, 3]], 1)
+        flipped = rln.mirror_edges(gt, width)
         parts.append((*rln.build_inputs(ds, depth, rows * reps, rln.mirror_boxes(boxes), crop, mirror=True),
                       torch.from_numpy(np.tile(flipped, (reps, 1)))))
     return tuple(torch.cat(t) for t in zip(*parts))
@@ -173,11 +175,12 @@ def cmd_train_rln(args) -> int:
     try:
         dirs = [Path(d) for d in args.data] if args.data else generate(
             work, args.scenes, args.frames, args.seed, args.backgrounds, signs_per_frame=args.signs_per_frame,
-            supersample=args.supersample)
+            supersample=args.supersample, sign_supersample=args.sign_supersample)
         with Session.open(requested_store(args, args.signs_store), survey_id=args.survey, flow="signs-train-rln",
                           args={"scenes": args.scenes, "frames": args.frames, "seed": args.seed, "epochs": args.epochs,
+                                "supersample": args.supersample, "sign_supersample": args.sign_supersample,
                                 "augment": args.augment, "mirror": args.mirror, "passes": args.passes,
-                                "crop": args.crop}) as session:
+                                "crop": args.crop, "flip": args.flip, "width": args.width}) as session:
             detections = [Path(d) / "label_2" if args.gt_boxes else None for d in dirs]
             samples = [rln_samples(session, d, det, copies=0 if k < test_groups else args.augment, seed=args.seed + k,
                                    crop=args.crop, mirror=args.mirror and k >= test_groups)
@@ -185,14 +188,19 @@ def cmd_train_rln(args) -> int:
             t_data = time.perf_counter() - t0
             torch.save(samples, work / "samples.pt")
             res = session.run(rln.TRAIN_STAGE, rln.RlnTrainParams(epochs=args.epochs, seed=args.seed,
-                                                                  test_groups=test_groups, passes=args.passes),
+                                                                  test_groups=test_groups, passes=args.passes,
+                                                                  flip=args.flip, width=args.width),
                               {"samples": work / "samples.pt"})
             figures = dict(res.metrics)
             figures.update(split_test_passes(session, res.outputs["model"].path, dirs[:test_groups],
                                              detections[:test_groups]))
+            figures["command"] = " ".join(["roadhealth", "signs", "train-rln", *args.argv])
+            figures["wall_seconds"] = time.perf_counter() - t0
             args.out.mkdir(parents=True, exist_ok=True)
             for art in res.outputs.values():
                 shutil.copyfile(art.path, args.out / art.path.name)
+            ckpt = torch.load(args.out / "rln.pt", map_location="cpu", weights_only=True)
+            torch.save({**ckpt, "figures": figures}, args.out / "rln.pt")  # how to make it again, and how good
             (args.out / "rln_metrics.json").write_text(json.dumps(figures, indent=2))
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -213,16 +221,17 @@ def cmd_train_rln(args) -> int:
 def split_test_passes(session: Session, model_path: Path, dirs: list[Path], detections: list) -> dict:
     """The split test's reprojection error after all of the checkpoint's passes, each re-cropping its
     scene's images around the previous pass's boxes (the training figures see one pass only)."""
-    model, passes = rln.load_rln(model_path)
+    net = rln.load_rln(model_path)
     errors = []
     for d, det in zip(dirs, detections):
         rows, gt, depth = rln_matched(session, d, det)
         if rows:
             ds = KittiStereo.open(d)
-            boxes = rln.refine_boxes(model, ds, depth, rows, boxes_of(rows, "init_"), passes)
+            boxes = rln.refine_boxes(net, ds, depth, rows, boxes_of(rows, "init_"))
             errors.append(sign_eval.reprojection_error(
                 np.array([reproject_box(ds.calib(r["frame"]).P2, b) for r, b in zip(rows, boxes)]), gt))
-    return {"test_reproj_error_rln_passes_pct": float(np.concatenate(errors).mean()), "passes": passes} if errors else {}
+    return {"test_reproj_error_rln_passes_pct": float(np.concatenate(errors).mean()), "passes": net.passes,
+            "flip": net.flip} if errors else {}
 
 
 def cmd_train_detector(args) -> int:
@@ -293,17 +302,23 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--out", type=Path, required=True, help="folder for rln.pt, loss_curve.png, rln_metrics.json")
     train.add_argument("--data", nargs="*", default=None, help="scene folders with signs_truth.parquet "
                                                                "(default: generate --scenes folders)")
-    train.add_argument("--scenes", type=int, default=5, help="generated scene folders; the first is the test split")
+    train.add_argument("--scenes", type=int, default=12, help="generated scene folders; the first is the test split")
     train.add_argument("--frames", type=int, default=8, help="frames per generated folder")
     train.add_argument("--signs-per-frame", type=int, default=5)
-    train.add_argument("--epochs", type=int, default=60)
+    train.add_argument("--epochs", type=int, default=50)
     train.add_argument("--augment", type=int, default=6, help="perturbed copies of each training box")
     train.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                        help="also train on the horizontally flipped images (exact mirrored geometry)")
     train.add_argument("--passes", type=int, default=1, help="refinement passes at inference")
-    train.add_argument("--crop", type=int, default=rln.CROP, help="crop side in pixels (a multiple of 8)")
+    train.add_argument("--crop", type=int, default=rln.CROP, help="crop side in pixels (even)")
+    train.add_argument("--width", type=int, default=16, help="channels of the net's first layer")
+    train.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True,
+                       help="at inference, average the edges found in the image and in its mirror image")
     train.add_argument("--supersample", type=int, default=1,
-                       help="generator anti-aliasing (rays per pixel side); the benchmark's scenes use 2")
+                       help="generator anti-aliasing (rays per pixel side) of the whole image")
+    train.add_argument("--sign-supersample", type=int, default=4,
+                       help="rays per pixel side around each sign (the benchmark renders whole images at 4: the "
+                            "crops the net sees are the same pixels, at a fraction of the cost)")
     train.add_argument("--seed", type=int, default=100)
     train.add_argument("--backgrounds", default="", help="KITTI stereo folder as real backgrounds")
     train.add_argument("--gt-boxes", action="store_true", help="train on truth boxes instead of the built-in detector")
@@ -340,6 +355,7 @@ def cmd_signs(args) -> int:
     argv = list(args.signs_args)
     name = argv[0] if argv and argv[0] in parsers else "run"
     sub = parsers[name].parse_args(argv[1:] if name != "run" else argv)
+    sub.argv = argv[1:] if name != "run" else argv
     sub.store, sub.store_given = args.store, args.store_given
     if not hasattr(sub, "signs_store"):
         sub.signs_store = None

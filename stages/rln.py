@@ -13,9 +13,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
+from scipy.ndimage import map_coordinates
 from torch import nn
 
 from stages.sign_geometry import box_columns, boxes_of, reproject_box
@@ -97,25 +97,37 @@ def edge_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return ((pred - gt).abs() / torch.stack([w, h, w, h], 1)).mean(1)
 
 
-def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rbox: np.ndarray, z: float,
-                crop: int = CROP) -> tuple[np.ndarray, np.ndarray]:
-    """The crop (5, crop, crop) around a reprojected box and its feature vector (6)."""
-    u1, v1, u2, v2 = rbox
+def crop_frame(rbox: torch.Tensor, crop: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Image position of crop pixel (0, 0) and the image pixels per crop pixel (n, 2) each, of the crops
+    make_inputs cuts around reprojected boxes (n, 4): the box spans the central INNER_FRACTION, its
+    centre at the crop's centre."""
     inner = INNER_FRACTION * crop
-    sx, sy = max(u2 - u1, 1.0) / inner, max(v2 - v1, 1.0) / inner
-    off = (crop - inner) / 2
-    src = np.float32([[u1 - off * sx, v1 - off * sy], [u2 + off * sx, v1 - off * sy], [u1 - off * sx, v2 + off * sy]])
-    M = cv2.getAffineTransform(src, np.float32([[0, 0], [crop, 0], [0, crop]]))
-    warp = lambda a, flags: cv2.warpAffine(a, M, (crop, crop), flags=flags, borderMode=cv2.BORDER_REPLICATE)  # noqa: E731
-    rgb = warp(img, cv2.INTER_LINEAR).astype(np.float32) / 255.0 - 0.5
-    d = warp(depth, cv2.INTER_NEAREST)
-    rel = np.clip(np.where(d > 0, d / max(z, 1e-3) - 1.0, 1.0), -1, 1).astype(np.float32)
-    ok = warp(valid.astype(np.float32), cv2.INTER_NEAREST)
-    crop = np.concatenate([rgb.transpose(2, 0, 1), rel[None], ok[None]], 0)
+    scale = (rbox[:, 2:] - rbox[:, :2]).clamp(min=1.0) / inner
+    return rbox[:, :2] - ((crop - inner) / 2 - 0.5) * scale, scale
+
+
+def make_inputs(img: np.ndarray, depth: np.ndarray, valid: np.ndarray, rboxes: np.ndarray, z: np.ndarray,
+                crop: int = CROP) -> tuple[np.ndarray, np.ndarray]:
+    """Crops (n, 5, crop, crop) around reprojected boxes (n, 4) at depths z (n) and their feature vectors
+    (n, 6). The crops are colour, depth relative to the box's, and validity, sampled at exact float
+    positions (OpenCV's warps round them to 1/32 pixel, a third of the precision small signs need) and
+    symmetric about each box's centre, so the mirrored image gives the mirrored crop."""
+    rboxes = np.asarray(rboxes, np.float64).reshape(-1, 4)
+    z = np.asarray(z, np.float64).reshape(-1)
+    origin, scale = (t.numpy() for t in crop_frame(torch.from_numpy(rboxes), crop))
+    steps = np.arange(crop)
+    vv = np.broadcast_to((origin[:, 1, None] + steps * scale[:, 1, None])[:, :, None], (len(origin), crop, crop))
+    uu = np.broadcast_to((origin[:, 0, None] + steps * scale[:, 0, None])[:, None, :], (len(origin), crop, crop))
+    at = lambda a, order: map_coordinates(a, [vv, uu], order=order, mode="nearest")  # noqa: E731
+    rgb = np.stack([at(img[..., c].astype(np.float32), 1) for c in range(3)], 1) / 255.0 - 0.5
+    d = at(depth, 0)
+    rel = np.clip(np.where(d > 0, d / np.maximum(z, 1e-3)[:, None, None] - 1.0, 1.0), -1, 1)
+    crops = np.concatenate([rgb, rel[:, None], at(valid.astype(np.float32), 0)[:, None]], 1).astype(np.float32)
     h, w = img.shape[:2]
-    feats = np.array([u1 / w, v1 / h, u2 / w, v2 / h, np.log(max(u2 - u1, 1.0) / 50.0), np.log(max(z, 0.1) / 20.0)],
-                     np.float32)
-    return crop, feats
+    u1, v1, u2, v2 = rboxes.T
+    feats = np.stack([u1 / w, v1 / h, u2 / w, v2 / h, np.log(np.maximum(u2 - u1, 1.0) / 50.0),
+                      np.log(np.maximum(z, 0.1) / 20.0)], 1).astype(np.float32)
+    return crops, feats
 
 
 def mirror_camera(P: np.ndarray, width: int) -> np.ndarray:
@@ -132,30 +144,30 @@ def mirror_boxes(boxes: np.ndarray) -> np.ndarray:
     return out
 
 
+def mirror_edges(edges, width: int):
+    """2D boxes (n, 4) [u1 v1 u2 v2] in the horizontally flipped image (and back)."""
+    return edges[:, [2, 1, 0, 3]] * np.array([-1.0, 1, -1, 1]) + np.array([width - 1.0, 0, width - 1, 0])
+
+
 def build_inputs(ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray, crop: int = CROP,
                  mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Crops, features, boxes (n, 7) and projection matrices (n, 3, 4) for 3D boxes of table rows' frames;
     with `mirror`, of the flipped images, boxes given in the mirrored scene (training augmentation)."""
-    crops, feats, mats = [], [], []
-    cache: dict = {}
-    for r, box in zip(rows, boxes):
-        frame = r["frame"]
-        if frame not in cache:
-            calib = ds.calib(frame)
-            img, depth, valid, P = ds.image(frame, 2), *load_depth(depth_path, frame, calib), calib.P2
-            if mirror:
-                img, depth, valid = (np.ascontiguousarray(a[:, ::-1]) for a in (img, depth, valid))
-                P = mirror_camera(P, img.shape[1])
-            cache = {frame: (img, depth, valid, P)}
-        img, depth, valid, P = cache[frame]
-        c, f = make_inputs(img, depth, valid, reproject_box(P, box), box[2], crop)
-        crops.append(c)
-        feats.append(f)
-        mats.append(P)
-    return (torch.from_numpy(np.array(crops, np.float32).reshape(-1, 5, crop, crop)),
-            torch.from_numpy(np.array(feats, np.float32).reshape(-1, 6)),
-            torch.from_numpy(np.asarray(boxes, np.float64).reshape(-1, 7)),
-            torch.from_numpy(np.array(mats, np.float64).reshape(-1, 3, 4)))
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    crops = np.zeros((len(boxes), 5, crop, crop), np.float32)
+    feats = np.zeros((len(boxes), 6), np.float32)
+    mats = np.zeros((len(boxes), 3, 4))
+    frames = np.array([r["frame"] for r in rows])
+    for frame in dict.fromkeys(frames):
+        sel = np.flatnonzero(frames == frame)
+        calib = ds.calib(frame)
+        img, depth, valid, P = ds.image(frame, 2), *load_depth(depth_path, frame, calib), calib.P2
+        if mirror:
+            img, depth, valid = (np.ascontiguousarray(a[:, ::-1]) for a in (img, depth, valid))
+            P = mirror_camera(P, img.shape[1])
+        crops[sel], feats[sel] = make_inputs(img, depth, valid, reproject_box(P, boxes[sel]), boxes[sel, 2], crop)
+        mats[sel] = P
+    return torch.from_numpy(crops), torch.from_numpy(feats), torch.from_numpy(boxes), torch.from_numpy(mats)
 
 
 def perturb(boxes: np.ndarray, rng: np.random.Generator, copies: int, scale: float = 0.06) -> np.ndarray:
@@ -172,28 +184,47 @@ def perturb(boxes: np.ndarray, rng: np.random.Generator, copies: int, scale: flo
     return np.concatenate(out)
 
 
-def load_rln(path: Path) -> tuple[ReprojectionLossNet, int]:
-    """The net and the number of refinement passes it was trained for."""
+_MIRROR_SIGN = torch.tensor([-1.0, 1, 1, 1, -1])  # corrections in the mirrored scene -> in the scene
+
+
+@dataclass
+class Rln:
+    """A loaded checkpoint: the net, its refinement passes and whether it averages each correction with
+    the one it predicts on the mirrored image (flip test-time augmentation)."""
+
+    model: ReprojectionLossNet
+    passes: int = 1
+    flip: bool = False
+
+
+def load_rln(path: Path) -> Rln:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
         model = ReprojectionLossNet(state["width"], state.get("crop", CROP))
         model.load_state_dict(state["model"])
     except (OSError, RuntimeError, KeyError, TypeError, AttributeError) as exc:
         raise StageError(f"{path}: not a ReprojectionLossNet checkpoint ({type(exc).__name__})") from None
-    return model.eval(), int(state.get("passes", 1))
+    return Rln(model.eval(), int(state.get("passes", 1)), bool(state.get("flip", False)))
 
 
-def correct(model: ReprojectionLossNet, crops, feats, boxes) -> np.ndarray:
+def predict(net: Rln, ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray) -> np.ndarray:
+    """One correction of boxes (n, 7) by the net on crops around their reprojection; with `net.flip`,
+    the mean of that and the net's correction on the mirrored image, mapped back to the scene."""
+    crops, feats, b, _ = build_inputs(ds, depth_path, rows, boxes, net.model.crop)
     with torch.no_grad():
-        return apply_corrections(boxes, model(crops, feats).double()).numpy()
+        delta = net.model(crops, feats)
+        if net.flip:
+            mcrops, mfeats, _, _ = build_inputs(ds, depth_path, rows, mirror_boxes(boxes), net.model.crop, mirror=True)
+            delta = (delta + net.model(mcrops, mfeats) * _MIRROR_SIGN) / 2
+    return apply_corrections(b, delta.double()).numpy()
 
 
-def refine_boxes(model: ReprojectionLossNet, ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray,
-                 passes: int) -> np.ndarray:
-    """`passes` corrections in turn, each on crops taken around the previous pass's reprojection."""
-    for _ in range(passes):
-        crops, feats, b, _ = build_inputs(ds, depth_path, rows, boxes, model.crop)
-        boxes = correct(model, crops, feats, b)
+def refine_boxes(net: Rln, ds: KittiStereo, depth_path: Path, rows: list[dict], boxes: np.ndarray,
+                 passes: int = 0) -> np.ndarray:
+    """`passes` (default: the checkpoint's) corrections in turn, each on crops taken around the previous
+    pass's reprojection."""
+    for _ in range(passes or net.passes):
+        boxes = predict(net, ds, depth_path, rows, boxes)
     return boxes
 
 
@@ -205,8 +236,8 @@ def rln(io: StageIO, params: RlnParams) -> None:
         wanted = set(params.frames.split(","))
         rows = [r for r in rows if r["frame"] in wanted]
     if "model" in io.inputs and rows:
-        model, passes = load_rln(io.input("model"))
-        new = refine_boxes(model, ds, io.input("depth"), rows, boxes_of(rows, "init_"), params.passes or passes)
+        new = refine_boxes(load_rln(io.input("model")), ds, io.input("depth"), rows, boxes_of(rows, "init_"),
+                           params.passes)
     else:
         new = boxes_of(rows, "init_")
         if rows:
@@ -223,9 +254,10 @@ def rln(io: StageIO, params: RlnParams) -> None:
 
 
 def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float = 1e-3, test_groups: int = 1,
-              seed: int = 0, device: str | None = None, passes: int = 1) -> dict:
+              seed: int = 0, device: str | None = None, passes: int = 1, flip: bool = True, width: int = 16) -> dict:
     """Train on (crops, feats, boxes, P, gt_boxes) sample tensors; writes rln.pt, loss_curve.png, metrics.
-    `passes` goes into the checkpoint: how many refinement passes inference runs.
+    `passes` and `flip` go into the checkpoint: how many refinement passes inference runs, and whether
+    it averages with the mirrored image's corrections.
 
     The split is by sample groups (one per scene folder): the first `test_groups` are held out, so
     test signs come from unseen scenes.
@@ -238,7 +270,7 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
         raise StageError("train-rln: no training signs (did the detector find any matched to the truth?)")
     tr = [cat(train_g, k).to(dev) for k in range(5)]
     te = [cat(test_g, k).to(dev) for k in range(5)] if test_g else None
-    model = ReprojectionLossNet(crop=tr[0].shape[-1]).to(dev)
+    model = ReprojectionLossNet(width, crop=tr[0].shape[-1]).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     curve = {"train": [], "test": []}
@@ -282,7 +314,7 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
             figures[f"{name}_reproj_error_rln_pct"] = float(edge_error(after, data[4]).mean() * 100)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.save({"model": model.cpu().state_dict(), "width": model.conv[0].out_channels, "crop": model.crop,
-                "passes": passes, "figures": figures},
+                "passes": passes, "flip": flip, "figures": figures},
                out_dir / "rln.pt")
     _plot_curve(curve, out_dir / "loss_curve.png")
     (out_dir / "rln_metrics.json").write_text(json.dumps(figures, indent=2))
@@ -310,12 +342,14 @@ def _plot_curve(curve: dict, path: Path) -> None:
 
 @dataclass(frozen=True)
 class RlnTrainParams:
-    epochs: int = 60
-    lr: float = 1e-3
+    epochs: int = 50
+    lr: float = 2e-3
     test_groups: int = 1
     seed: int = 100
     device: str = ""  # empty = CUDA when available, else CPU
     passes: int = 1  # refinement passes inference runs (stored in the checkpoint)
+    flip: bool = True  # inference averages with the mirrored image's corrections (stored in the checkpoint)
+    width: int = 16  # channels of the net's first layer
 
 
 def rln_train(io: StageIO, params: RlnTrainParams) -> None:
@@ -328,7 +362,7 @@ def rln_train(io: StageIO, params: RlnTrainParams) -> None:
         io.output(name, filename, kind="model" if name == "model" else name)
     figures = train_rln([tuple(g) for g in samples], io.outdir, epochs=params.epochs, lr=params.lr,
                         test_groups=params.test_groups, seed=params.seed, device=params.device or None,
-                        passes=params.passes)
+                        passes=params.passes, flip=params.flip, width=params.width)
     for k, v in figures.items():
         io.metric(k, v)
 
