@@ -253,6 +253,12 @@ def rln(io: StageIO, params: RlnParams) -> None:
     io.metric("n_boxes", len(out))
 
 
+def _finite(data: list[torch.Tensor]) -> list[torch.Tensor]:
+    """The samples whose every tensor is finite: one NaN box makes every weight NaN after a step."""
+    keep = torch.stack([torch.isfinite(t.reshape(len(t), -1)).all(1) for t in data]).all(0)
+    return [t[keep] for t in data]
+
+
 def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float = 1e-3, test_groups: int = 1,
               seed: int = 0, device: str | None = None, passes: int = 1, flip: bool = True, width: int = 16) -> dict:
     """Train on (crops, feats, boxes, P, gt_boxes) sample tensors; writes rln.pt, loss_curve.png, metrics.
@@ -268,8 +274,8 @@ def train_rln(samples: list[tuple], out_dir: Path, epochs: int = 40, lr: float =
     train_g, test_g = samples[test_groups:], samples[:test_groups]
     if not train_g or not len(cat(train_g, 0)):
         raise StageError("train-rln: no training signs (did the detector find any matched to the truth?)")
-    tr = [cat(train_g, k).to(dev) for k in range(5)]
-    te = [cat(test_g, k).to(dev) for k in range(5)] if test_g else None
+    tr = _finite([cat(train_g, k).to(dev) for k in range(5)])
+    te = _finite([cat(test_g, k).to(dev) for k in range(5)]) if test_g else None
     model = ReprojectionLossNet(width, crop=tr[0].shape[-1]).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)

@@ -27,11 +27,15 @@ class SignProjectParams:
 
 
 def interquartile_mean(values: np.ndarray) -> tuple[float, float]:
-    """Mean of the values between the first and third quartiles, and the interquartile range."""
+    """Mean of the values between the first and third quartiles, and the interquartile range.
+
+    With two values both lie outside the interpolated quartiles; their median stands in (it was NaN,
+    and one such sign in a training set turned every RLN weight into NaN).
+    """
     v = np.sort(np.asarray(values, dtype=np.float64))
     q1, q3 = np.percentile(v, [25, 75])
     mid = v[(v >= q1) & (v <= q3)]
-    return float(mid.mean()), float(q3 - q1)
+    return float(mid.mean() if mid.size else np.median(v)), float(q3 - q1)
 
 
 def mask_depths(depth: np.ndarray, valid: np.ndarray, mask: np.ndarray, origin: tuple[int, int],

@@ -1,4 +1,4 @@
-"""GrabCut masks are one function of their crop: the same sign gives the same mask on every call."""
+"""Masks and the depth read inside them: GrabCut is one function of its crop; the interquartile depth."""
 
 from __future__ import annotations
 
@@ -20,3 +20,11 @@ def test_grabcut_mask_is_the_same_on_every_call(tmp_path):
     assert any(m.sum() < m.size for m in first)  # real segmentations, not whole-crop boxes
     for _ in range(3):  # unseeded, OpenCV's generator moved on and the masks changed by up to 400 pixels
         assert all(np.array_equal(a, grabcut_mask(img, b, SignMaskParams())[0]) for a, b in zip(first, boxes))
+
+
+def test_interquartile_depth_drops_the_outer_quartiles_and_survives_two_pixels():
+    from stages.sign_project import interquartile_mean
+
+    z, spread = interquartile_mean([10.0, 10.2, 9.8, 10.1, 9.9, 50.0, 0.5, 10.0])  # pole and background pixels
+    assert abs(z - 10.0) < 0.1 and spread < 0.5
+    assert interquartile_mean([12.0, 13.0])[0] == 12.5  # both outside the quartiles: not NaN

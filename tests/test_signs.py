@@ -259,7 +259,9 @@ def test_bad_input_is_one_line(tmp_path):
 def test_rln_training_lowers_the_reprojection_error_and_its_checkpoint_runs(scenes, tmp_path):
     with Session.open(None, survey_id="t", flow="t") as session:
         group = rln_samples(session, scenes, scenes / "label_2")
-    torch.save([group, group], tmp_path / "samples.pt")
+    poisoned = tuple(t.clone() for t in group)
+    poisoned[2][0, 2] = float("nan")  # a sign whose depth came out NaN must not turn the net into NaN
+    torch.save([group, group, poisoned], tmp_path / "samples.pt")
     trained = run_plain(rln.TRAIN_STAGE, rln.RlnTrainParams(epochs=40, seed=0, device="cpu", passes=2, flip=False),
                         {"samples": tmp_path / "samples.pt"}, tmp_path / "rln")
     figures = trained.metrics
