@@ -350,10 +350,12 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-# (source under the data root, survey options as in bench_survey --real, assumed camera height m or None)
+# (source under the data root, survey options as in bench_survey --real, assumed camera height m or None);
+# laila's camera height is a guess, so dense.max_range (in camera heights) is opened up: at the default 4
+# the sweep kept 0.5 m bands of road per view (62k points against 200k)
 SURVEYS = {
     "laila": ("pothole_road_seq_laila/Scene2", ["ingest.target_motion=0.0", "dense.mode=road",
-                                                "dense.depth_width=640"], 1.0),
+                                                "dense.max_range=12"], 1.0),
     "walk": ("pothole_videos/damaged_road_walk_prabhakarsharma.mp4", ["ingest.max_keyframes=60"], 1.2),
     "fox": ("sfm_fox_instantngp/images", ["ingest.target_motion=0.0", "dense.mode=fronto"], None),
 }
