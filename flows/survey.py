@@ -76,8 +76,8 @@ def _apply_overrides(o: SurveyOptions, pairs: list[str]) -> SurveyOptions:
             raise StageError(f"--param expects STAGE.KEY=VALUE with STAGE in {', '.join(modules)}; got {kv!r}")
         by_stage.setdefault(stage_name, {})[name] = value
     for stage_name, overrides in by_stage.items():
-        params = modules[stage_name].STAGE.make_params(overrides)
-        if stage_name == "potholes":
+        params = modules[stage_name].STAGE.make_params(overrides)  # checks every key and value
+        if stage_name == "potholes":  # PotholeOptions carries PotholeParams overrides as a dict
             o.detection = replace(o.detection, potholes={**o.detection.potholes, **overrides})
         elif stage_name == "road_isolate":
             o.detection = replace(o.detection, road=params)

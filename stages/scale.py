@@ -108,13 +108,15 @@ def undrift(xyz: np.ndarray, centres: np.ndarray, rel: np.ndarray) -> tuple[np.n
     steps = np.diff(centres, axis=0)
     new_centres = np.vstack([centres[:1], centres[0] + np.cumsum(steps * ((rel[1:] + rel[:-1]) / 2)[:, None], 0)])
     k = cKDTree(centres).query(xyz)[1]
-    best = None
-    for seg in (np.clip(k - 1, 0, len(steps) - 1), np.clip(k, 0, len(steps) - 1)):
+
+    def foot(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         d = steps[seg]
         a = np.clip(((xyz - centres[seg]) * d).sum(1) / np.maximum((d * d).sum(1), 1e-24), 0.0, 1.0)
-        dist = np.linalg.norm(xyz - centres[seg] - a[:, None] * d, axis=1)
-        best = (seg, a, dist) if best is None else tuple(np.where(dist < best[2], n, o) for n, o in zip((seg, a, dist), best))
-    seg, a, _ = best
+        return seg, a, np.linalg.norm(xyz - centres[seg] - a[:, None] * d, axis=1)
+
+    before, after = foot(np.clip(k - 1, 0, len(steps) - 1)), foot(np.clip(k, 0, len(steps) - 1))
+    nearer = before[2] < after[2]
+    seg, a = np.where(nearer, before[0], after[0]), np.where(nearer, before[1], after[1])
     on_old = centres[seg] + a[:, None] * steps[seg]
     on_new = new_centres[seg] + a[:, None] * (new_centres[seg + 1] - new_centres[seg])
     r = rel[seg] + a * (rel[seg + 1] - rel[seg])
