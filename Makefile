@@ -24,7 +24,7 @@ $(VENV_STAMP): pyproject.toml
 	@touch $(VENV_STAMP)
 
 lint: setup
-	$(PY) -m ruff check flows stages storage tests
+	$(PY) -m ruff check flows stages storage bench tests
 
 test: setup lint
 	$(PY) -m pytest
@@ -33,7 +33,7 @@ demo: setup
 	$(RH) demo
 
 bench: setup
-	$(PY) -m flows.bench $(AREAS)
+	$(PY) -m bench $(AREAS)
 
 clean-store:
 	rm -rf $(STORE)

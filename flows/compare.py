@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from stages import pothole_match
+from stages.potholes import pothole_match
 from storage.runner import Artifact, Session
 from storage.stage import StageError
 from storage.store import Store, record_pothole_tracks

@@ -6,7 +6,7 @@ Everything goes through the same Session as a real run, so a second `make demo` 
 
 from __future__ import annotations
 
-from stages import synth_cloud
+from stages.synth import synth_cloud
 from storage.runner import Session
 from storage.store import Store
 

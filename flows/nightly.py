@@ -48,7 +48,7 @@ def discover(inbox: Path) -> list[Path]:
 
 def run_cloud_drive(session, drive_dir: Path, meta: dict) -> None:
     from flows.potholes import detect_potholes
-    from stages import pointcloud_import
+    from stages.potholes import pointcloud_import
 
     imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(units=meta.get("units", "auto")),
                            {"source": drive_dir / meta["cloud"]})

@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from flows.cli import requested_store
-from stages import clean, heatmap, level, plane_fit, pointcloud_import, pothole_detect, road_isolate, tiles
+from stages.potholes import clean, heatmap, level, plane_fit, pointcloud_import, road_isolate, tiles
+from stages.potholes import potholes as pothole_detect
 from storage.runner import Artifact, Session
 from storage.stage import StageError
 

@@ -24,8 +24,8 @@ import numpy as np
 import torch
 
 from flows.cli import requested_store
-from stages import rln, sign_detect, sign_eval, sign_mask, sign_project, sign_refine, stereo_depth
-from stages.sign_geometry import STEPS, boxes_of, reproject_box
+from stages.signs import rln, sign_detect, sign_eval, sign_mask, sign_project, sign_refine, stereo_depth
+from stages.signs.sign_geometry import STEPS, boxes_of, reproject_box
 from stages.synth.signs import SignSceneParams, make_sign_scenes
 from storage.kitti import KittiStereo
 from storage.runner import Artifact, Session
@@ -248,7 +248,7 @@ def cmd_train_detector(args) -> int:
 
 
 def cmd_train_depth(args) -> int:
-    from stages.depth_net import train_depth_net
+    from stages.signs.depth_net import train_depth_net
 
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     with tempfile.TemporaryDirectory(prefix="depth-scenes-") as work:

@@ -26,7 +26,7 @@ def _catalog(store: Path) -> Catalog:
 
 
 def cmd_import(args) -> int:
-    from stages import pointcloud_import
+    from stages.potholes import pointcloud_import
 
     params = pointcloud_import.STAGE.make_params({"units": args.units, "nan_policy": args.nan_policy})
     with Session.open(args.store, survey_id=args.survey, flow="import",

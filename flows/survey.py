@@ -12,7 +12,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from flows.potholes import PotholeOptions, detect_potholes
-from stages import dense, ingest, pothole_detect, road_isolate, scale, sfm
+from stages.potholes import potholes as pothole_detect
+from stages.potholes import road_isolate
+from stages.survey import dense, ingest, scale, sfm
 from storage.runner import Session
 from storage.stage import StageError
 

@@ -14,7 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
-from stages import synth_cloud
+from stages.synth import synth_cloud
 from storage.stage import run_plain
 
 

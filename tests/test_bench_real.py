@@ -1,11 +1,11 @@
-"""The mould comparison of flows.bench_real on a synthetic bowl: the cast turned back over, then registered."""
+"""The mould comparison of bench.real on a synthetic bowl: the cast turned back over, then registered."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from flows.bench_real import _yaw, depth_figures, mould_surface, register_mould
+from bench.real import _yaw, depth_figures, mould_surface, register_mould
 from storage.pointcloud import Cloud, write_cloud
 
 DEPTH_M, RX, RY = 0.025, 0.04, 0.03  # an elliptic bowl 80 x 60 mm, 25 mm deep

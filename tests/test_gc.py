@@ -9,7 +9,7 @@ import pytest
 from conftest import plane_cloud
 from test_store import DECIMATE, DecimateParams
 
-from stages import pointcloud_import
+from stages.potholes import pointcloud_import
 from storage.catalog import Catalog
 from storage.gc import GcPolicy, collect
 from storage.pointcloud import read_cloud, write_las

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stages.ingest import STAGE, IngestParams
+from stages.survey.ingest import STAGE, IngestParams
 from stages.synth.render import write_video
 from storage.mcap_io import GnssFix, read_mcap_gnss, read_mcap_images, write_drive_mcap
 from storage.stage import StageError, run_plain

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from stages.msac import fit_plane, least_squares_plane, required_trials, truncated_cost
+from stages.geometry.msac import fit_plane, least_squares_plane, required_trials, truncated_cost
 
 
 def noisy_plane(n=5000, outlier_frac=0.3, noise=0.003, seed=1):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from stages import synth_cloud
+from stages.synth import synth_cloud
 from storage.catalog import Catalog
 from storage.recording import entity_summary
 from storage.stage import run_plain

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stages import pothole_match
+from stages.potholes import pothole_match
 from storage.catalog import index_domain_rows
 from storage.stage import StageError, run_plain
 from storage.store import Store, record_pothole_tracks

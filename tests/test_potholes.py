@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from potholes_fixture import BOWLS, DIP, HOLE, road_patch
 
-from stages import clean, heatmap, level, plane_fit, pothole_detect, road_isolate, tiles
-from stages.transform import apply
+from stages.geometry.transform import apply
+from stages.potholes import clean, heatmap, level, plane_fit, road_isolate, tiles
+from stages.potholes import potholes as pothole_detect
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import StageError, run_plain
 from storage.tables import read_rows, read_table, table_meta

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stages import scale
-from stages.msac import fit_plane
+from stages.geometry.msac import fit_plane
+from stages.survey import scale
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import StageError, run_plain
 from storage.tables import read_rows, write_table

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from flows.bench_survey import align_to_truth, road_height_errors
-from stages import dense, ingest, scale, sfm
+from bench.survey import align_to_truth, road_height_errors
+from stages.survey import dense, ingest, scale, sfm
 from stages.synth.drive import DriveParams, write_drive
 from stages.synth.render import RenderParams
 from stages.synth.road import RoadParams, make_road

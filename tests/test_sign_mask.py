@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.sign_mask import SignMaskParams, grabcut_mask
+from stages.signs.sign_mask import SignMaskParams, grabcut_mask
 from stages.synth.signs import SignSceneParams, make_sign_scenes
 from storage.kitti import KittiStereo
 from storage.tables import read_rows
@@ -23,7 +23,7 @@ def test_grabcut_mask_is_the_same_on_every_call(tmp_path):
 
 
 def test_interquartile_depth_drops_the_outer_quartiles_and_survives_two_pixels():
-    from stages.sign_project import interquartile_mean
+    from stages.signs.sign_project import interquartile_mean
 
     z, spread = interquartile_mean([10.0, 10.2, 9.8, 10.1, 9.9, 50.0, 0.5, 10.0])  # pole and background pixels
     assert abs(z - 10.0) < 0.1 and spread < 0.5

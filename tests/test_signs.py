@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from flows.signs import rln_samples
-from stages import rln, sign_eval, sign_refine, stereo_depth
-from stages.sign_detect import box_iou
-from stages.sign_geometry import (
+from stages.signs import rln, sign_eval, sign_refine, stereo_depth
+from stages.signs.sign_detect import box_iou
+from stages.signs.sign_geometry import (
     box_columns,
     box_corners,
     boxes_of,
@@ -23,7 +23,7 @@ from stages.sign_geometry import (
     reproject_box,
     sign_shape,
 )
-from stages.stereo_depth import StereoDepthParams, disparity_to_depth, fill_holes, sgbm_disparity
+from stages.signs.stereo_depth import StereoDepthParams, disparity_to_depth, fill_holes, sgbm_disparity
 from stages.synth.signs import SignSceneParams, make_sign_scenes, stereo_calib
 from storage.kitti import (
     KittiError,
@@ -224,7 +224,7 @@ def test_flow_end_to_end_with_truth_boxes_and_lidar(scenes, tmp_path):
 
 
 def test_builtin_detector_finds_generated_signs(scenes, tmp_path):
-    from stages import sign_detect
+    from stages.signs import sign_detect
     from storage.stage import run_plain
 
     io = run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(), {"stereo": scenes}, tmp_path)
@@ -235,7 +235,7 @@ def test_builtin_detector_finds_generated_signs(scenes, tmp_path):
 
 
 def test_mask_tightens_a_loose_box(scenes, tmp_path):
-    from stages.sign_mask import SignMaskParams, clean_mask, grabcut_mask
+    from stages.signs.sign_mask import SignMaskParams, clean_mask, grabcut_mask
 
     ds = KittiStereo.open(scenes)
     r = min(read_rows(scenes / "signs_truth.parquet"), key=lambda r: r["z"])
@@ -305,7 +305,7 @@ def test_rln_training_lowers_the_reprojection_error_and_its_checkpoint_runs(scen
 
 
 def test_learned_depth_net_trains_and_replaces_sgbm(scenes, tmp_path):
-    from stages.depth_net import train_depth_net
+    from stages.signs.depth_net import train_depth_net
 
     torch.manual_seed(0)
     figures = train_depth_net([scenes], tmp_path / "depth.pt", epochs=8, crop=(64, 160))
@@ -321,7 +321,7 @@ def test_learned_depth_net_trains_and_replaces_sgbm(scenes, tmp_path):
 def test_shape_yaw_from_a_rendered_circle_sign(yaw_deg):
     """A circle sign turned 30 deg at 20 m: its mask's aspect gives |yaw| where disparity is weak, and a
     loose stereo guess (right side, wrong size) only picks the side."""
-    from stages.sign_mask import SignMaskParams, clean_mask, grabcut_mask, outline
+    from stages.signs.sign_mask import SignMaskParams, clean_mask, grabcut_mask, outline
     from stages.synth.signs import Patch, _background_patches, _Noise, render, stereo_calib
 
     rng = np.random.default_rng(1)
@@ -395,7 +395,7 @@ def test_disparity_plane_fit_recovers_a_known_slope():
     fit = stereo_depth.fit_disparity_plane(left, right, uu.ravel(), vv.ravel(), (0.0, 0.0, 14.5), blur_px=0.3)
     assert abs(fit.a - a) < 1e-4 and abs(fit.c - (c + a * (fit.uc - uc))) < 1e-3 and fit.sigma[0] < 1e-4
 
-    from stages.sign_refine import upright_slope
+    from stages.signs.sign_refine import upright_slope
     from stages.synth.signs import Patch, _background_patches, _Noise, render, stereo_calib
 
     calib = stereo_calib(SignSceneParams(width=400, height=200))
@@ -429,7 +429,7 @@ def test_detection_figures_count_dontcare_regions_as_neither():
 
 def test_colour_proposals_take_white_plates_with_a_coloured_strip_and_leave_the_sky():
     """A white direction plate with a blue strip under it, in front of trees below a blue sky."""
-    from stages.sign_detect import SignDetectParams, colour_proposals
+    from stages.signs.sign_detect import SignDetectParams, colour_proposals
 
     img = np.zeros((120, 200, 3), np.uint8)
     img[:50] = (235, 160, 90)  # saturated light-blue sky (BGR)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, plane_cloud
 
-from stages import pointcloud_import
+from stages.potholes import pointcloud_import
 from storage.atomic import sha256_file
 from storage.catalog import MIGRATIONS, SCHEMA_VERSION, Catalog
 from storage.pointcloud import read_cloud, write_las
@@ -249,11 +249,11 @@ def test_import_open3d_formats(tmp_path, suffix):
 
 def test_stage_module_cli(tmp_path, cloud_file):
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "stages.pointcloud_import", "--source", str(cloud_file), "--out",
+    proc = subprocess.run([sys.executable, "-m", "stages.potholes.pointcloud_import", "--source", str(cloud_file), "--out",
                            str(out), "-p", "nan_policy=refuse"], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert len(read_cloud(out / "cloud.laz")) == 20_000
-    proc = subprocess.run([sys.executable, "-m", "stages.pointcloud_import", "--source", str(cloud_file), "--out",
+    proc = subprocess.run([sys.executable, "-m", "stages.potholes.pointcloud_import", "--source", str(cloud_file), "--out",
                            str(out), "-p", "bogus=1"], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 1 and "unknown parameter(s) bogus" in proc.stderr
 

@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from stages import synth_cloud
-from stages.severity import astm_equivalent_count, severity_astm, severity_fhwa
+from stages.geometry.transform import apply
+from stages.potholes.severity import astm_equivalent_count, severity_astm, severity_fhwa
+from stages.synth import synth_cloud
 from stages.synth.cloud import LABEL_IDS, CloudParams, sample_cloud
 from stages.synth.repeat import RepeatParams, evolve, repeat_cloud_params
 from stages.synth.road import PotholeTruth, RoadParams, make_road
-from stages.transform import apply
 from storage.pointcloud import read_cloud, write_las
 from storage.stage import StageError, run_plain
 from storage.tables import read_rows, table_meta

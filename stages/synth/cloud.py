@@ -25,8 +25,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from stages.geometry.transform import apply
 from stages.synth.road import RoadScene, SceneObject
-from stages.transform import apply
 from storage.pointcloud import Cloud
 
 LABELS = {0: "road", 1: "curb", 2: "verge", 3: "pothole", 4: "dip", 5: "patch", 6: "water", 7: "car",

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.special import beta as beta_fn
 
-from stages.severity import severity_astm, severity_fhwa
+from stages.potholes.severity import severity_astm, severity_fhwa
 
 N_RIM_ANGLES = 4096
 POTHOLE_MIN_DEPTH_M = 0.013  # shallower bowls are "dips": not potholes (ASTM D6433 lower bound)

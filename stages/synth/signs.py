@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-from stages.sign_geometry import project, shape_outline
+from stages.signs.sign_geometry import project, shape_outline
 from storage.kitti import KittiStereo, StereoCalib, write_calib, write_labels, write_velodyne
 from storage.stage import StageError
 from storage.tables import write_table

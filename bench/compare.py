@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from flows.bench_potholes import match
+from bench.potholes import match
 from flows.compare import compare_surveys
 from flows.potholes import detect_potholes
 from flows.store_cmds import format_table
-from stages import synth_cloud
+from stages.synth import synth_cloud
 from storage.runner import Session
 from storage.store import Store
 from storage.tables import read_rows, table_meta
@@ -73,7 +73,7 @@ def bench_seed(seed: int, n_points: int, folder: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m flows.bench_compare", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m bench.compare", description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--points", type=int, default=1_000_000)
     args = ap.parse_args(argv)

@@ -1,7 +1,7 @@
 """Real-sample benchmark for issue 5: a real pothole against its laser-scanned plaster mould, and
 pictures of the real samples in ../shared/data (not pass/fail).
 
-    .venv/bin/python -m flows.bench_real [--samples model3,laila,walk,fox] [--figures docs/figures] [--work DIR]
+    .venv/bin/python -m bench.real [--samples model3,laila,walk,fox] [--figures docs/figures] [--work DIR]
 
 model3 (pothole_stereo_fan_gtmold): two rectified stereo captures (L3/R3, L4/R4) of one pothole go
 through the survey path (ingest -> SfM -> dense -> scale -> pothole stages). The rectified camera
@@ -37,16 +37,17 @@ from pathlib import Path
 
 import numpy as np
 
-from flows.bench_survey import DATA, _print_table, fox_centres
+from bench.survey import DATA, _print_table, fox_centres
 from flows.potholes import PotholeOptions, detect_potholes
 from flows.survey import SurveyOptions, _apply_overrides, run_survey
-from stages import dense, ingest, road_isolate
-from stages.heatmap import load_grid
-from stages.msac import fit_plane
-from stages.road_grid import read_transform
-from stages.scale import umeyama
-from stages.stereo_depth import StereoDepthParams, sgbm_disparity
-from stages.transform import apply
+from stages.geometry.msac import fit_plane
+from stages.geometry.transform import apply
+from stages.potholes import road_isolate
+from stages.potholes.heatmap import load_grid
+from stages.potholes.road_grid import read_transform
+from stages.signs.stereo_depth import StereoDepthParams, sgbm_disparity
+from stages.survey import dense, ingest
+from stages.survey.scale import umeyama
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.runner import Session
 from storage.tables import read_rows
@@ -183,7 +184,7 @@ def register_mould(mould: np.ndarray, ours: np.ndarray, max_corr_m: float = 0.00
 
 
 def sgbm_cloud(model3: Path, width: int, num_disparities: int = 256) -> Cloud:
-    """The check that skips SfM: L3/R3 through our SGBM (stages.stereo_depth) at `width` pixels, with the same
+    """The check that skips SfM: L3/R3 through our SGBM (stages.signs.stereo_depth) at `width` pixels, with the same
     assumed rectified camera; points in metres, x right, y forward, z up (the left camera's frame turned)."""
     import cv2
 
@@ -319,7 +320,7 @@ def model3_figure(path: Path, panels: list[tuple[str, np.ndarray, tuple, dict]],
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m flows.bench_real", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m bench.real", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", default="model3", help="comma-separated: model3, " + ", ".join(SURVEYS))
     ap.add_argument("--figures", type=Path, default=None, help="write the PNG figures here (e.g. docs/figures)")

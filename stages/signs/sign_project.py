@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.sign_geometry import box_columns, box_from_2d
-from stages.sign_mask import load_masks
-from stages.stereo_depth import load_depth
+from stages.signs.sign_geometry import box_columns, box_from_2d
+from stages.signs.sign_mask import load_masks
+from stages.signs.stereo_depth import load_depth
 from storage.kitti import KittiStereo
 from storage.stage import Stage, StageIO, stage_main
 from storage.tables import write_table

@@ -16,7 +16,7 @@ from itertools import combinations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from stages.transform import apply
+from stages.geometry.transform import apply
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, write_table
 

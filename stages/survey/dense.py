@@ -29,8 +29,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from stages.msac import fit_plane
-from stages.sfm import camera_matrices, read_cameras, road_up_vectors
+from stages.geometry.msac import fit_plane
+from stages.survey.sfm import camera_matrices, read_cameras, road_up_vectors
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows

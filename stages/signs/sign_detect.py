@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from stages.stereo_depth import select_frames
+from stages.signs.stereo_depth import select_frames
 from storage.kitti import KittiStereo, read_detections, write_detections
 from storage.stage import Stage, StageError, StageIO, stage_main
 

@@ -1,7 +1,7 @@
 """One road plane per tile, by our MSAC, by the report's MATLAB procedure, or by Open3D for comparison.
 
 Methods:
-- ``msac``: stages.msac with the Torr–Zisserman truncated quadratic cost, adaptive trials, LS refit.
+- ``msac``: stages.geometry.msac with the Torr–Zisserman truncated quadratic cost, adaptive trials, LS refit.
 - ``report``: the study's MATLAB procedure reproduced: ``pcfitplane`` (MSAC, truncated-linear cost,
   99% confidence, at most 1000 trials, no refit) on the tile, then ``pcfitplane`` again on the first
   plane's outliers; the second plane's inliers are the report's "pothole" points (plane index 1).
@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.msac import PlaneFit, fit_plane
-from stages.road_grid import read_transform
-from stages.tiles import owner_index
-from stages.transform import apply, invert
+from stages.geometry.msac import PlaneFit, fit_plane
+from stages.geometry.transform import apply, invert
+from stages.potholes.road_grid import read_transform
+from stages.potholes.tiles import owner_index
 from storage.pointcloud import read_cloud
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, write_table

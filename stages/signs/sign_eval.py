@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.sign_detect import box_iou
-from stages.sign_geometry import STEPS, wrap_angle
+from stages.signs.sign_detect import box_iou
+from stages.signs.sign_geometry import STEPS, wrap_angle
 from storage.kitti import read_detections
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, write_table

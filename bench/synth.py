@@ -1,6 +1,6 @@
 """Generation time per output of the synthetic road generator (issue 3): a printed table, not pass/fail.
 
-    .venv/bin/python -m flows.bench_synth [--quick] [--out DIR]
+    .venv/bin/python -m bench.synth [--quick] [--out DIR]
 
 Rows: scene construction, the scene's per-point functions (height, albedo), the ray-casting mesh,
 the 60 m photogrammetry cloud at 2 M and 5 M points, the LiDAR variant, LAZ writing, the truth
@@ -26,7 +26,7 @@ def _timed(fn):
 
 
 def run(quick: bool, out: Path) -> list[tuple[str, str, tuple[float, float] | float]]:
-    from stages import synth_cloud
+    from stages.synth import synth_cloud
     from stages.synth.cloud import CloudParams, sample_cloud
     from stages.synth.repeat import RepeatParams, evolve
     from stages.synth.road import RoadParams, make_road
@@ -72,7 +72,7 @@ def run(quick: bool, out: Path) -> list[tuple[str, str, tuple[float, float] | fl
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m flows.bench_synth", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.synth", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     ap.add_argument("--out", type=Path, default=None, help="scratch folder (default: a temp dir)")
     args = ap.parse_args(argv)

@@ -3,7 +3,7 @@ stereo and LiDAR refinement, the built-in detector's precision and recall (held-
 the real KITTI odometry frames against our own labels in flows/labels), and those real frames end to end
 (timing, sign position stability).
 
-    python -m flows.bench_signs [--data ../shared/data] [--out bench_out/signs] [--frames N]
+    python -m bench.signs [--data ../shared/data] [--out bench_out/signs] [--frames N]
 
 Prints tables of figures (not pass/fail); the issue's targets are shown beside them.
 """
@@ -19,9 +19,9 @@ import numpy as np
 import torch
 
 from flows.signs import draw_boxes, generate, run_signs
-from stages import rln
-from stages.sign_eval import detection_figures, format_summary, match
-from stages.stereo_depth import StereoDepthParams, fill_holes, sgbm_disparity
+from stages.signs import rln
+from stages.signs.sign_eval import detection_figures, format_summary, match
+from stages.signs.stereo_depth import StereoDepthParams, fill_holes, sgbm_disparity
 from storage.kitti import KittiStereo, read_detections
 from storage.runner import Session
 from storage.tables import read_rows
@@ -100,7 +100,7 @@ def bench_generated(out: Path, n_sets: int, frames: int, lidar: bool, supersampl
 
 def summarise(rows: list[dict], truth_total: int) -> list[dict]:
     """Per-step summary over all held-out scenes, from the per-sign rows."""
-    from stages.sign_eval import _mean
+    from stages.signs.sign_eval import _mean
 
     matched = [r for r in rows if r.get("gt_index", -1) >= 0]
     out = []
@@ -217,7 +217,7 @@ def bench_kitti(data: Path, out: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m flows.bench_signs", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m bench.signs", description=__doc__)
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--out", type=Path, default=Path("bench_out/signs"))
     ap.add_argument("--sets", type=int, default=3, help="held-out generated scene folders")

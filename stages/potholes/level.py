@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.msac import fit_plane
-from stages.road_grid import write_transform
-from stages.transform import apply
+from stages.geometry.msac import fit_plane
+from stages.geometry.transform import apply
+from stages.potholes.road_grid import write_transform
 from storage.pointcloud import read_cloud
 from storage.stage import Stage, StageError, StageIO, stage_main
 

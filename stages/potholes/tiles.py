@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.road_grid import read_transform
-from stages.transform import apply
+from stages.geometry.transform import apply
+from stages.potholes.road_grid import read_transform
 from storage.pointcloud import read_cloud
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import write_table

@@ -18,8 +18,8 @@ import torch
 from scipy.ndimage import map_coordinates
 from torch import nn
 
-from stages.sign_geometry import box_columns, boxes_of, reproject_box
-from stages.stereo_depth import load_depth
+from stages.signs.sign_geometry import box_columns, boxes_of, reproject_box
+from stages.signs.stereo_depth import load_depth
 from storage.kitti import KittiStereo
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, write_table

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.msac import fit_plane
-from stages.sfm import camera_matrices, read_cameras, road_up_vectors
+from stages.geometry.msac import fit_plane
+from stages.survey.sfm import camera_matrices, read_cameras, road_up_vectors
 from storage.pointcloud import read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, table_meta, write_table

@@ -1,7 +1,7 @@
 """Survey benchmark: rendered drives with exact truth through ingest -> SfM -> dense -> scale -> potholes,
 plus the real samples in ../shared/data. Prints the figures of issue 5's target table (not pass/fail).
 
-    .venv/bin/python -m flows.bench_survey [--sizes 640x360,1280x720] [--duration 10] [--seed 0] [--real]
+    .venv/bin/python -m bench.survey [--sizes 640x360,1280x720] [--duration 10] [--seed 0] [--real]
         [--no-potholes] [--work DIR (a drive rendered there before is reused)]
 """
 
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.scale import umeyama
-from stages.sfm import camera_matrices
+from stages.survey.scale import umeyama
+from stages.survey.sfm import camera_matrices
 from storage.pointcloud import read_cloud
 from storage.tables import read_rows
 
@@ -210,7 +210,7 @@ def _print_table(rows: list[dict]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m flows.bench_survey", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m bench.survey", description=__doc__)
     ap.add_argument("--sizes", default="640x360", help="comma-separated WxH of rendered drives")
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--real", action="store_true", help="also the real samples in ../shared/data")

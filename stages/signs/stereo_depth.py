@@ -185,7 +185,7 @@ def stereo_depth(io: StageIO, params: StereoDepthParams) -> None:
     ds = KittiStereo.open(io.input("stereo"))
     net = None
     if "model" in io.inputs:  # a learned CostVolumeDepthNet checkpoint instead of SGBM
-        from stages.depth_net import load_depth_net
+        from stages.signs.depth_net import load_depth_net
 
         net = load_depth_net(io.input("model"))
     arrays: dict[str, np.ndarray] = {}
@@ -195,7 +195,7 @@ def stereo_depth(io: StageIO, params: StereoDepthParams) -> None:
         if left.shape != right.shape:
             raise StageError(f"frame {frame}: left and right images differ in size")
         if net is not None:
-            from stages.depth_net import predict_disparity
+            from stages.signs.depth_net import predict_disparity
 
             disp = predict_disparity(net, left, right, calib)
             valid = disp > 0

@@ -1,7 +1,7 @@
 """`make bench`: every area's benchmark, each printing a table of figures (not pass/fail).
 
-`python -m flows.bench [AREA ...]` (`make bench AREAS="potholes signs"`) runs some of them; each
-area's own module takes options too: `python -m flows.bench_potholes --help`.
+`python -m bench [AREA ...]` (`make bench AREAS="potholes signs"`) runs some of them; each
+area's own module takes options too: `python -m bench.potholes --help`.
 """
 
 from __future__ import annotations
@@ -11,13 +11,13 @@ import sys
 import time
 
 BENCHES = {
-    "store": "flows.bench_store",
-    "synth": "flows.bench_synth",
-    "potholes": "flows.bench_potholes",
-    "signs": "flows.bench_signs",
-    "compare": "flows.bench_compare",
-    "survey": "flows.bench_survey",
-    "real": "flows.bench_real",
+    "store": "bench.store",
+    "synth": "bench.synth",
+    "potholes": "bench.potholes",
+    "signs": "bench.signs",
+    "compare": "bench.compare",
+    "survey": "bench.survey",
+    "real": "bench.real",
 }
 
 

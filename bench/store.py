@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from flows.store_cmds import format_table
-from stages import pointcloud_import
+from stages.potholes import pointcloud_import
 from storage.pointcloud import Cloud, write_las
 from storage.runner import Session
 from storage.stage import run_plain

@@ -38,11 +38,11 @@ import numpy as np
 import pyarrow as pa
 from scipy import ndimage
 
-from stages.msac import fit_plane
-from stages.plane_fit import second_plane_points, tile_planes
-from stages.road_grid import Grid, masked_smooth, read_transform, robust_surface
-from stages.severity import severity_astm, severity_fhwa
-from stages.transform import apply, invert
+from stages.geometry.msac import fit_plane
+from stages.geometry.transform import apply, invert
+from stages.potholes.plane_fit import second_plane_points, tile_planes
+from stages.potholes.road_grid import Grid, masked_smooth, read_transform, robust_surface
+from stages.potholes.severity import severity_astm, severity_fhwa
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, table_meta, write_table

@@ -17,10 +17,10 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pyarrow as pa
 
+from stages.geometry.transform import apply
 from stages.synth.cloud import CloudParams, cloud_from_world, s_range, sample_cloud
 from stages.synth.repeat import RepeatParams, evolve, repeat_cloud_params
 from stages.synth.road import RoadParams, RoadScene, make_road
-from stages.transform import apply
 from storage.atomic import atomic_path
 from storage.pointcloud import write_las
 from storage.stage import Stage, StageError, StageIO, stage_main

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from stages.sign_geometry import (
+from stages.signs.sign_geometry import (
     SHAPE_ASPECT,
     STEPS,
     backproject,
@@ -55,9 +55,9 @@ from stages.sign_geometry import (
     reproject_box,
     sign_shape,
 )
-from stages.sign_mask import load_masks, load_polygons
-from stages.sign_project import mask_depths
-from stages.stereo_depth import fit_disparity_plane, load_depth
+from stages.signs.sign_mask import load_masks, load_polygons
+from stages.signs.sign_project import mask_depths
+from stages.signs.stereo_depth import fit_disparity_plane, load_depth
 from storage.kitti import KittiStereo, StereoCalib
 from storage.stage import Stage, StageError, StageIO, stage_main
 from storage.tables import read_rows, write_table

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from stages.road_grid import Grid, read_transform, robust_surface
-from stages.transform import apply
+from stages.geometry.transform import apply
+from stages.potholes.road_grid import Grid, read_transform, robust_surface
 from storage.pointcloud import read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO, stage_main
 

@@ -1,7 +1,7 @@
 """Pothole benchmark (issue 4): detection and measurement against generated truth, speed, MSAC vs Open3D,
 and the real semi-synthetic scan. Prints tables of figures; it does not pass or fail.
 
-    .venv/bin/python -m flows.bench_potholes [--seeds 0 1 2] [--points 2000000] [--speed-points 5000000]
+    .venv/bin/python -m bench.potholes [--seeds 0 1 2] [--points 2000000] [--speed-points 5000000]
                                              [--skip-speed] [--real PATH]
 """
 
@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from flows.potholes import PotholeOptions, find_potholes, prepare_road
-from stages import pointcloud_import, road_isolate
-from stages.msac import fit_plane
+from stages.geometry.msac import fit_plane
+from stages.potholes import pointcloud_import, road_isolate
 from storage.pointcloud import read_cloud, write_las
 from storage.runner import Session
 from storage.tables import read_rows
@@ -166,7 +166,7 @@ def bench_speed(n_points: int, folder: Path) -> Path:
     path, _ = make_drive(folder, n_points, seed=0)
     env = {**os.environ, "OMP_NUM_THREADS": "2", "OPENBLAS_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-m", "flows.bench_potholes", "--speed-worker", str(path)], env=env,
+    out = subprocess.run([sys.executable, "-m", "bench.potholes", "--speed-worker", str(path)], env=env,
                          capture_output=True, text=True, check=True)
     wall = time.perf_counter() - t0
     peak_gib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
@@ -246,7 +246,7 @@ def bench_real(path: Path, folder: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m flows.bench_potholes", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m bench.potholes", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--points", type=int, default=2_000_000)

@@ -1,0 +1,1 @@
+"""Accuracy and speed benchmarks (`make bench`): tables of figures, apart from the jobs."""

@@ -1,0 +1,1 @@
+"""Geometry two pipelines share: MSAC plane fitting and rigid transforms."""

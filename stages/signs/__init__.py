@@ -1,0 +1,1 @@
+"""Study 2: traffic signs in 3D from stereo frames."""
