@@ -6,7 +6,7 @@ STORE ?= $(or $(ROADHEALTH_STORE),store)
 SURVEY ?= demo
 RH := $(PY) -m flows.cli --store $(STORE)
 
-.PHONY: setup test lint demo bench clean-store potholes survey FORCE
+.PHONY: setup test lint demo bench clean-store FORCE
 
 setup: $(VENV_STAMP)
 
@@ -38,60 +38,33 @@ bench: setup
 clean-store:
 	rm -rf $(STORE)
 
-# --- per-stage file targets for one survey ------------------------------------------------------
-# make potholes INPUT=road.laz SURVEY=s1 STORE=store [PARAMS_clean="-p std_ratio=2.5" ...]
-# make survey DRIVE=drive_dir SURVEY=s1 STORE=store    (ingest -> sfm -> dense -> scale -> the pothole stages)
-# Each stage's .out file lists its output artifacts; Make reruns a stage when its inputs' .out files
-# or its PARAMS_<stage> change, and the runner itself skips any stage whose cache key is unchanged.
+# --- per-stage file targets, generated from the pipeline declarations (flows/pipelines.py) ----------
+# make potholes INPUT=road.laz SURVEY=s1 STORE=store [P="plane_fit.seed=7 clean.std_ratio=2.5"]
+# make survey DRIVE=drive_dir SURVEY=s1 STORE=store        (ingest -> sfm -> dense -> scale -> pothole steps)
+# make signs STEREO=kitti_dir SURVEY=s1 STORE=store [GT=truth.parquet DETECTIONS=... RLN_MODEL=... DEPTH_MODEL=...]
+# P takes the jobs' -p language (STAGE.KEY=VALUE). $(MK)/<pipeline>/<step>.out lists a step's artifacts;
+# Make reruns a step when an input's .out, a source or the step's params change, and the runner skips
+# any step whose cache key is unchanged, so these targets and the roadhealth jobs share one cache.
 MK := $(STORE)/make/$(SURVEY)
+P ?=
 INPUT ?=
 DRIVE ?=
-# the stage whose "cloud" output the pothole stages start from
-SOURCE_STAGE ?= pointcloud_import
-out_of = $$(awk -F'\t' '$$1=="$(2)"{print $$2}' $(MK)/$(1).out)
+STEREO ?=
+PIPELINE_RULES := .make/pipelines.mk
 
-define run_stage
-	@mkdir -p $(MK)
-	$(PY) -m stages.$(1) --store $(STORE) --survey $(SURVEY) $(2) $(PARAMS_$(1)) > $@.part && mv $@.part $@
-	@cat $@
+-include $(PIPELINE_RULES)
+
+$(PIPELINE_RULES): flows/pipelines.py | $(VENV_STAMP)
+	@mkdir -p $(@D)
+	@$(PY) -m flows.pipelines make-rules > $@.part && mv $@.part $@
+
+define run_step
+	@mkdir -p $(@D)
+	$(PY) -m flows.pipelines step $(1) $(2) --store $(STORE) --survey $(SURVEY) --outs $(MK)/$(1) \
+		$(SOURCES_$(1)) $(addprefix -p ,$(filter $(2).%,$(P))) > $@.part && mv $@.part $@
 endef
 
 $(MK)/params.%: FORCE
-	@mkdir -p $(MK); echo '$(PARAMS_$*)' | cmp -s - $@ || echo '$(PARAMS_$*)' > $@
-
-$(MK)/pointcloud_import.out: $(INPUT) $(MK)/params.pointcloud_import | setup
-	@test -n "$(INPUT)" || (echo "usage: make potholes INPUT=cloud.laz SURVEY=id STORE=dir" >&2; exit 2)
-	$(call run_stage,pointcloud_import,--source $(INPUT))
-$(MK)/ingest.out: $(DRIVE) $(MK)/params.ingest | setup
-	@test -n "$(DRIVE)" || (echo "usage: make survey DRIVE=drive_dir SURVEY=id STORE=dir" >&2; exit 2)
-	$(call run_stage,ingest,--drive $(DRIVE))
-$(MK)/sfm.out: $(MK)/ingest.out $(MK)/params.sfm
-	$(call run_stage,sfm,--frames $(call out_of,ingest,frames))
-$(MK)/dense.out: $(MK)/sfm.out $(MK)/params.dense
-	$(call run_stage,dense,--frames $(call out_of,ingest,frames) --cameras $(call out_of,sfm,cameras) --sparse $(call out_of,sfm,sparse))
-$(MK)/scale.out: $(MK)/dense.out $(MK)/params.scale
-	$(call run_stage,scale,--cloud $(call out_of,dense,cloud) --cameras $(call out_of,sfm,cameras) --frames $(call out_of,ingest,frames))
-
-$(MK)/clean.out: $(MK)/$(SOURCE_STAGE).out $(MK)/params.clean
-	$(call run_stage,clean,--cloud $(call out_of,$(SOURCE_STAGE),cloud))
-$(MK)/level.out: $(MK)/clean.out $(MK)/params.level
-	$(call run_stage,level,--cloud $(call out_of,clean,cloud))
-$(MK)/road_isolate.out: $(MK)/clean.out $(MK)/level.out $(MK)/params.road_isolate
-	$(call run_stage,road_isolate,--cloud $(call out_of,clean,cloud) --transform $(call out_of,level,transform))
-ROAD = --cloud $(call out_of,road_isolate,cloud) --transform $(call out_of,level,transform)
-$(MK)/tiles.out: $(MK)/road_isolate.out $(MK)/params.tiles
-	$(call run_stage,tiles,$(ROAD))
-$(MK)/plane_fit.out: $(MK)/tiles.out $(MK)/params.plane_fit
-	$(call run_stage,plane_fit,$(ROAD) --tiles $(call out_of,tiles,tiles))
-$(MK)/pothole_detect.out: $(MK)/plane_fit.out $(MK)/params.pothole_detect
-	$(call run_stage,pothole_detect,$(ROAD) --tiles $(call out_of,tiles,tiles) --planes $(call out_of,plane_fit,planes))
-$(MK)/heatmap.out: $(MK)/pothole_detect.out $(MK)/params.heatmap
-	$(call run_stage,heatmap,--grid $(call out_of,pothole_detect,grid) --potholes $(call out_of,pothole_detect,potholes))
-
-potholes: $(MK)/heatmap.out
-	@echo "potholes: $$(awk -F'\t' '$$1=="potholes"{print $$2}' $(MK)/pothole_detect.out)"
-
-survey:
-	$(MAKE) potholes SOURCE_STAGE=scale DRIVE=$(DRIVE) SURVEY=$(SURVEY) STORE=$(STORE)
+	@mkdir -p $(MK); echo '$(filter $*.%,$(P))' | cmp -s - $@ || echo '$(filter $*.%,$(P))' > $@
 
 FORCE:

@@ -27,10 +27,10 @@ def _survey(store: Store, survey_id: str, date: str, params: synth_cloud.SynthCl
     with Session.open(store, survey_id=survey_id, survey_meta={"route_id": "bench", "survey_date": date},
                       flow="bench-compare") as session:
         synth = session.run(synth_cloud.STAGE, params, {})
-        arts = detect_potholes(session, synth.outputs["cloud"])
+        results = detect_potholes(session, synth.outputs["cloud"])
     truth = [{**t, "x": t["x_cloud"], "y": t["y_cloud"]} for t in read_rows(synth.outputs["truth_potholes"].path)
              if t["kind"] == "pothole" and t["covered"]]
-    found = read_rows(arts["potholes"].path)
+    found = read_rows(results["potholes"].outputs["potholes"].path)
     return {"found": {f["pothole_id"]: f for f in found},
             "to_truth": {f["pothole_id"]: t for f, t in match(found, truth) if f is not None and t is not None},
             "world_from_cloud": np.array(table_meta(synth.outputs["truth_potholes"].path)["truth_world_from_cloud"]),

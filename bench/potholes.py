@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from flows.potholes import PotholeOptions, find_potholes, prepare_road
+from flows import pipelines
+from flows.pipelines import POTHOLES
 from stages.geometry.msac import fit_plane
-from stages.potholes import pointcloud_import, road_isolate
+from stages.potholes import pointcloud_import
 from storage.pointcloud import read_cloud, write_las
 from storage.runner import Session
 from storage.tables import read_rows
@@ -122,11 +123,12 @@ def bench_detection(seeds: list[int], n_points: int, folder: Path, verbose: bool
     for seed in seeds:
         path, truth = make_drive(folder, n_points, seed)
         with Session.open(None, survey_id=f"bench{seed}") as session:
-            imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(), {"source": path})
-            road = prepare_road(session, imported.outputs["cloud"], PotholeOptions())
+            road = pipelines.run(session, POTHOLES, {"input": path}, steps=POTHOLES.between(until="road_isolate"))
             for label, (method, surface) in METHODS.items():
-                arts = find_potholes(session, road, PotholeOptions(method=method, surface=surface))
-                rows = read_rows(arts["potholes"].path)
+                params = {"plane_fit": {"method": method}, "potholes": {"surface": surface}}
+                found = pipelines.run(session, POTHOLES, {}, params, done=road,
+                                      steps=POTHOLES.between(after="road_isolate"))
+                rows = read_rows(found["potholes"].outputs["potholes"].path)
                 pairs = match(rows, truth)
                 per_method[label].append(score(pairs))
                 if verbose:
@@ -153,9 +155,7 @@ def speed_worker(path: Path) -> None:
     """Child process of bench_speed: the CLI's stages on one cloud; prints per-stage JSON."""
     with Session.open(None, survey_id="speed") as session:
         t0 = time.perf_counter()
-        imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(), {"source": path})
-        road = prepare_road(session, imported.outputs["cloud"], PotholeOptions())
-        find_potholes(session, road, PotholeOptions())
+        pipelines.run(session, POTHOLES, {"input": path})
         total = time.perf_counter() - t0
         stages = [{"stage": r.stage, "seconds": r.seconds, "n_in": r.metrics.get("n_in") or r.metrics.get("n_points")}
                   for r in session.results]
@@ -213,18 +213,14 @@ def bench_real(path: Path, folder: Path) -> None:
     if not path.exists():
         print(f"\n## Real scan: {path} not found, skipped")
         return
-    options = PotholeOptions(road=road_isolate.RoadIsolateParams(cell_m=0.01, surface_sigma_m=0.1, close_m=0.03,
-                                                                 min_area_m2=0.05),
-                             potholes={"min_diameter_m": 0.02, "ring_m": 0.01, "max_growth_m": 0.02,
-                                       "surface_sigma_m": 0.05})
+    params = {"road_isolate": {"cell_m": 0.01, "surface_sigma_m": 0.1, "close_m": 0.03, "min_area_m2": 0.05},
+              "potholes": {"min_diameter_m": 0.02, "ring_m": 0.01, "max_growth_m": 0.02, "surface_sigma_m": 0.05}}
     source = read_cloud(path)
     with Session.open(None, survey_id="stagakis") as session:
-        imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(), {"source": path})
-        arts = {**prepare_road(session, imported.outputs["cloud"], options)}
-        arts.update(find_potholes(session, arts, options))
-        rows = read_rows(arts["potholes"].path)
-        found = read_cloud(arts["pothole_cloud"].path).xyz
-        scale = imported.metrics.get("units_assumed")
+        results = pipelines.run(session, POTHOLES, {"input": path}, params)
+        rows = read_rows(results["potholes"].outputs["potholes"].path)
+        found = read_cloud(results["potholes"].outputs["cloud"].path).xyz
+        scale = results["pointcloud_import"].metrics.get("units_assumed")
     factor = pointcloud_import.UNIT_TO_M[scale]
     from scipy.spatial import cKDTree
 

@@ -38,15 +38,14 @@ from pathlib import Path
 import numpy as np
 
 from bench.survey import DATA, _print_table, fox_centres
-from flows.potholes import PotholeOptions, detect_potholes
-from flows.survey import SurveyOptions, _apply_overrides, run_survey
+from flows.pipelines import SURVEY, parse_params
+from flows.potholes import detect_potholes
+from flows.survey import run_survey
 from stages.geometry.msac import fit_plane
 from stages.geometry.transform import apply
-from stages.potholes import road_isolate
 from stages.potholes.heatmap import load_grid
 from stages.potholes.road_grid import read_transform
 from stages.signs.stereo_depth import StereoDepthParams, sgbm_disparity
-from stages.survey import dense, ingest
 from stages.survey.scale import umeyama
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.runner import Session
@@ -61,15 +60,21 @@ MODEL3_DENSE = {"mode": "fronto", "depth_width": 1040, "ref_stride": 1, "source_
                 "fine_planes": 13, "window": 9, "voxel": 0.0025, "min_texture": 1.0, "min_zncc": 0.4,
                 "consistency_tol": 0.02}
 # the pothole stages' road-scale defaults (5 m tiles, 0.1 m road cells, >= 0.1 m potholes) scaled to a 1 m patch
-MODEL3_POTHOLES = PotholeOptions(
-    tile_length_m=0.5, max_distance_m=0.003,
-    road=road_isolate.RoadIsolateParams(cell_m=0.01, surface_sigma_m=0.1, start_band_m=0.03, height_band_m=0.03,
-                                        max_spread_m=0.01, step_m=0.03, above_max_m=0.01, below_max_m=0.1,
-                                        close_m=0.03, min_area_m2=0.05),
-    potholes={"surface_sigma_m": 0.06, "coarse_sigma_m": 0.2, "min_depth_m": 0.008, "rim_depth_m": 0.003,
-              "edge_depth_m": 0.0025, "max_growth_m": 0.03, "blunder_m": 0.01, "min_diameter_m": 0.03,
-              "ring_m": 0.015})
+MODEL3_POTHOLES = {
+    "tiles": {"length_m": 0.5}, "plane_fit": {"max_distance_m": 0.003},
+    "road_isolate": {"cell_m": 0.01, "surface_sigma_m": 0.1, "start_band_m": 0.03, "height_band_m": 0.03,
+                     "max_spread_m": 0.01, "step_m": 0.03, "above_max_m": 0.01, "below_max_m": 0.1, "close_m": 0.03,
+                     "min_area_m2": 0.05},
+    "potholes": {"surface_sigma_m": 0.06, "coarse_sigma_m": 0.2, "min_depth_m": 0.008, "rim_depth_m": 0.003,
+                 "edge_depth_m": 0.0025, "max_growth_m": 0.03, "blunder_m": 0.01, "min_diameter_m": 0.03,
+                 "ring_m": 0.015}}
 MOULD_CELL_M = 0.001
+
+
+def artifacts(results: dict) -> dict:
+    """The pothole steps' artifacts the figures read, by what they are."""
+    return {"potholes": results["potholes"].outputs["potholes"], "grid": results["potholes"].outputs["grid"],
+            "pothole_cloud": results["potholes"].outputs["cloud"], "transform": results["level"].outputs["transform"]}
 
 
 def stereo_calibration(path: Path) -> dict:
@@ -226,10 +231,9 @@ def run_model3(data: Path, work: Path, figures: Path | None, dense_overrides: di
     """model3 through the survey path and the pothole stages, compared with the four mould scans; the same
     pothole stages on a direct SGBM cloud of one pair as a check."""
     drive = model3_drive(data / MODEL3, work)
-    o = SurveyOptions(potholes=False, ingest=ingest.IngestParams(target_motion=0.0),
-                      dense=dense.STAGE.make_params({**MODEL3_DENSE, **(dense_overrides or {})}))
+    o = {"ingest": {"target_motion": 0.0}, "dense": {**MODEL3_DENSE, **(dense_overrides or {})}}
     row: dict = {"input": "model3 (stereo + mould)"}
-    edge = MODEL3_POTHOLES.potholes["edge_depth_m"]
+    edge = MODEL3_POTHOLES["potholes"]["edge_depth_m"]
     mould_stats = {}
     for scan in sorted((data / MODEL3 / "gt").glob("model_*.ply")):
         gt = mould_stats[scan.stem] = depth_figures(mould_surface(scan), edge)
@@ -237,12 +241,12 @@ def run_model3(data: Path, work: Path, figures: Path | None, dense_overrides: di
                     f"{scan.stem}_volume_cm3": 1e6 * gt["volume_m3"]})
     t0 = time.perf_counter()
     with Session.open(work / "store_model3", survey_id="model3", flow="bench") as session:
-        results = run_survey(session, drive, o, meta={})
-        arts = detect_potholes(session, results["scale"].outputs["cloud"], MODEL3_POTHOLES)
+        results = run_survey(session, drive, o, until="scale")
+        arts = artifacts(detect_potholes(session, results["scale"].outputs["cloud"], MODEL3_POTHOLES))
         row["total_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         sgbm_path = write_las(work / "model3_sgbm.laz", sgbm_cloud(data / MODEL3, MODEL3_DENSE["depth_width"]))
-        sgbm_arts = detect_potholes(session, sgbm_path, MODEL3_POTHOLES)
+        sgbm_arts = artifacts(detect_potholes(session, sgbm_path, MODEL3_POTHOLES))
         row["sgbm_check_s"] = time.perf_counter() - t1
     row.update({f"{k}_s": r.seconds for k, r in results.items()})
     sm, scm = results["sfm"].metrics, results["scale"].metrics
@@ -370,19 +374,16 @@ def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: l
     metric = height_m is not None
     if metric:
         overrides = [*overrides, f"scale.camera_height_m={height_m}", "scale.method=camera_height"]
-    o = _apply_overrides(SurveyOptions(metric=metric, potholes=False), overrides)
+    o = parse_params(SURVEY, overrides)
     row: dict = {"input": name, "camera_height_assumed_m": height_m}
     t0 = time.perf_counter()
     with Session.open(work / f"store_{name}", survey_id=name, flow="bench") as session:
-        results = run_survey(session, source, o, meta={})
-        arts = None
+        results = run_survey(session, source, o, until=None if metric else "dense")
+        arts = artifacts(results) if metric else None
         if metric:
-            cams = read_rows(results["scale"].outputs["cameras"].path)
-            arts = detect_potholes(session, results["scale"].outputs["cloud"],
-                                   context={"trajectory_xy": [[r["cx"], r["cy"]] for r in cams]})
-            row["candidates_rejected"] = {r.stage: r for r in session.results}["potholes"].metrics["n_rejected"]
+            row["candidates_rejected"] = results["potholes"].metrics["n_rejected"]
     row["total_s"] = time.perf_counter() - t0
-    row.update({f"{k}_s": r.seconds for k, r in results.items()})
+    row.update({f"{k}_s": results[k].seconds for k in ("ingest", "sfm", "dense", "scale") if k in results})
     sm = results["sfm"].metrics
     row.update(registered=f"{sm['registered']}/{sm['keyframes']}", n_models=sm["n_models"],
                dense_points=results["dense"].metrics["dense_points"])

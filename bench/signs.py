@@ -88,9 +88,10 @@ def bench_generated(out: Path, n_sets: int, frames: int, lidar: bool, supersampl
     with Session.open(None, survey_id="bench-signs", flow="bench-signs") as session:
         for d in dirs:
             for source in ("stereo", "lidar") if lidar else ("stereo",):
-                arts = run_signs(session, d, gt=d / "signs_truth.parquet", lidar=source == "lidar")
-                summaries.setdefault(source, []).append(read_rows(arts["boxes"].path))
-            dets = [{**r, "frame": f"{d.name}/{r['frame']}"} for r in read_detections(arts["detections"].path)]
+                results = run_signs(session, d, {"sign_refine": {"source": source}}, gt=d / "signs_truth.parquet")
+                summaries.setdefault(source, []).append(read_rows(results["sign_eval"].outputs["boxes"].path))
+            detected = results["sign_detect"].outputs["detections"].path
+            dets = [{**r, "frame": f"{d.name}/{r['frame']}"} for r in read_detections(detected)]
             truth = [{**r, "frame": f"{d.name}/{r['frame']}"} for r in read_detections(d / "signs_truth.parquet")]
             summaries.setdefault("detections", []).append((dets, truth))
     detections = summaries.pop("detections")
@@ -173,13 +174,13 @@ def draw_detections(ds: KittiStereo, dets: list[dict], labels: list[dict], out_d
 
 def bench_kitti(data: Path, out: Path) -> dict:
     """Built-in detector end to end on the KITTI odometry frames; its precision and recall against our
-    labels (flows/labels); world positions of signs seen repeatedly."""
+    labels (bench/labels); world positions of signs seen repeatedly."""
     root = data / "kitti_odom02_stereo"
     t0 = time.perf_counter()
     with Session.open(None, survey_id="bench-kitti-signs", flow="bench-signs") as session:
-        arts = run_signs(session, root)
-        rows = read_rows(arts["boxes"].path)
-        dets = read_detections(arts["detections"].path)
+        results = run_signs(session, root)
+        rows = read_rows(results["sign_refine"].outputs["boxes"].path)
+        dets = read_detections(results["sign_detect"].outputs["detections"].path)
         stage_s = {r.stage: r.seconds for r in session.results}
     wall = time.perf_counter() - t0
     draw_boxes(KittiStereo.open(root), rows, out / "kitti_images")

@@ -89,7 +89,7 @@ def pothole_figures(drive: Path, results: dict) -> dict:
         return {}
     truth = [r for r in read_rows(drive / "truth_potholes.parquet")
              if r["is_pothole"] and not r["water_filled"] and r["max_depth_m"] >= 0.04 and r["diameter_m"] >= 0.3]
-    found = read_rows(results["potholes"]["potholes"].path)
+    found = read_rows(results["potholes"].outputs["potholes"].path)
     if not truth:
         return {"potholes_truth": 0}
     meta = read_rows(results["scale"].outputs["cameras"].path)
@@ -125,7 +125,8 @@ def _rendered(drive: Path, render) -> bool:
 
 def run_synthetic(width: int, height: int, duration: float, potholes: bool, work: Path, overrides: list[str],
                   seed: int = 0) -> dict:
-    from flows.survey import SurveyOptions, _apply_overrides, run_survey
+    from flows.pipelines import SURVEY, parse_params
+    from flows.survey import run_survey
     from stages.synth.drive import DriveParams, write_drive
     from stages.synth.render import RenderParams
     from stages.synth.road import RoadParams, make_road
@@ -141,11 +142,12 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
     t0 = time.perf_counter()
     with Session.open(work / f"store_{drive.name.removeprefix('drive_')}", survey_id=f"bench-{width}",
                       flow="bench") as session:
-        results = run_survey(session, drive, _apply_overrides(SurveyOptions(potholes=potholes), overrides))
+        results = run_survey(session, drive, parse_params(SURVEY, overrides), until=None if potholes else "scale")
     row["total_s"] = time.perf_counter() - t0
-    row.update({f"{k}_s": r.seconds for k, r in results.items() if k != "potholes"})
+    survey_steps = [s.name for s in SURVEY.between(until="scale")]
+    row.update({f"{k}_s": results[k].seconds for k in survey_steps})
     if potholes:  # the pothole stages (clean .. heatmap) and the flow's own overhead
-        row["potholes_s"] = row["total_s"] - sum(r.seconds for k, r in results.items() if k != "potholes")
+        row["potholes_s"] = row["total_s"] - sum(results[k].seconds for k in survey_steps)
     row.update(evaluate_drive(drive, results))
     row.update(pothole_figures(drive, results))
     return row
@@ -153,15 +155,16 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
 
 def run_real(name: str, source: Path, work: Path, overrides: list[str], compare=None, **params) -> dict:
     """Ingest -> SfM -> dense (no truth) on a real sample: registered frames, dense points."""
-    from flows.survey import SurveyOptions, _apply_overrides, run_survey
+    from flows.pipelines import SURVEY, parse_params
+    from flows.survey import run_survey
     from storage.runner import Session
 
-    o = _apply_overrides(SurveyOptions(metric=False, potholes=False), [f"{k}={v}" for k, v in params.items()] + overrides)
+    o = parse_params(SURVEY, [f"{k}={v}" for k, v in params.items()] + overrides)
     t0 = time.perf_counter()
     row = {"input": name}
     try:
         with Session.open(work / f"store_{name}", survey_id=name, flow="bench") as session:
-            results = run_survey(session, source, o, meta={})
+            results = run_survey(session, source, o, until="dense")
         row.update({f"{k}_s": r.seconds for k, r in results.items()})
         row.update(registered_pct=100 * results["sfm"].metrics["registered_fraction"],
                    keyframes=results["sfm"].metrics["keyframes"], n_models=results["sfm"].metrics["n_models"],

@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-from stages.potholes import pothole_match
-from storage.runner import Artifact, Session
-from storage.stage import StageError
-from storage.store import Store, record_pothole_tracks
-from storage.tables import read_rows
+from flows.cli import store_option
+from storage.errors import StageError
 
 _POTHOLE_RESULTS = """SELECT a.artifact_id, a.path, r.survey_id, r.finished_at FROM artifacts a
     JOIN run_outputs o ON o.artifact_id = a.artifact_id JOIN runs r ON r.run_id = o.run_id
     WHERE a.kind = 'potholes' AND r.status IN ('ok', 'cached')"""
 
 
-def previous_survey(store: Store, survey_id: str) -> str | None:
+def previous_survey(store, survey_id: str) -> str | None:
     """The latest earlier survey of the same route that has a pothole result (even an empty one)."""
     rows = store.catalog.rows(
         f"""SELECT p.survey_id FROM surveys p JOIN surveys c ON p.route_id = c.route_id
@@ -23,7 +20,9 @@ def previous_survey(store: Store, survey_id: str) -> str | None:
     return rows[0]["survey_id"] if rows else None
 
 
-def potholes_artifact(store: Store, survey_id: str) -> Artifact:
+def potholes_artifact(store, survey_id: str):
+    from storage.runner import Artifact
+
     """The survey's latest pothole table: the one the catalog's `potholes` rows were indexed from."""
     rows = store.catalog.rows(f"SELECT * FROM ({_POTHOLE_RESULTS}) WHERE survey_id = ? ORDER BY finished_at DESC LIMIT 1",
                               [survey_id])
@@ -32,9 +31,13 @@ def potholes_artifact(store: Store, survey_id: str) -> Artifact:
     return Artifact(rows[0]["artifact_id"], store.resolve(rows[0]["path"]), "potholes", "potholes")
 
 
-def compare_surveys(store: Store, current: str, previous: str | None = None,
-                    params: pothole_match.MatchParams | None = None) -> dict:
+def compare_surveys(store, current: str, previous: str | None = None, params=None) -> dict:
     """Match `current` against `previous` (default: the route's previous survey) and record tracks."""
+    from stages.potholes import pothole_match
+    from storage.runner import Session
+    from storage.store import record_pothole_tracks
+    from storage.tables import read_rows
+
     previous = previous or previous_survey(store, current)
     if previous is None:
         raise StageError(f"survey {current!r} has no earlier survey of its route to compare with")
@@ -49,9 +52,12 @@ def compare_surveys(store: Store, current: str, previous: str | None = None,
 
 def cmd_compare(args) -> int:
     from flows.store_cmds import format_table
+    from stages.potholes import pothole_match
+    from storage.store import Store
 
     store = Store(args.store)
-    params = pothole_match.STAGE.make_params({"align": args.align, "match_radius_m": args.match_radius})
+    overrides = {"align": args.align, **({"match_radius_m": args.match_radius} if args.match_radius else {})}
+    params = pothole_match.STAGE.make_params(overrides)
     out = compare_surveys(store, args.survey, args.previous, params)
     m = out["result"].metrics
     print(f"{out['current']} vs {out['previous']}: {m['n_matched']} matched, {m['n_new']} new, "
@@ -72,6 +78,7 @@ def register(sub) -> None:
     p.add_argument("--previous", help="survey to compare with (default: the route's previous survey)")
     p.add_argument("--align", default="auto", choices=("auto", "none"),
                    help="auto: find the rigid transform between reconstruction frames; none: shared frame")
-    p.add_argument("--match-radius", type=float, default=pothole_match.MatchParams.match_radius_m)
+    p.add_argument("--match-radius", type=float, default=None, help="metres (default: the pothole_match stage's)")
+    store_option(p)
     p.set_defaults(func=cmd_compare)
 

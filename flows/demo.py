@@ -6,9 +6,7 @@ Everything goes through the same Session as a real run, so a second `make demo` 
 
 from __future__ import annotations
 
-from stages.synth import synth_cloud
-from storage.runner import Session
-from storage.store import Store
+from flows.cli import store_option
 
 ROUTE = "demo-route"
 SURVEYS = (  # survey id, date, weeks after the first, reconstruction frame
@@ -17,9 +15,11 @@ SURVEYS = (  # survey id, date, weeks after the first, reconstruction frame
 )
 
 
-def run_demo(store: Store, n_points: int = 1_000_000, seed: int = 0) -> list[dict]:
+def run_demo(store, n_points: int = 1_000_000, seed: int = 0) -> list[dict]:
     from flows.compare import compare_surveys
     from flows.potholes import detect_potholes
+    from stages.synth import synth_cloud
+    from storage.runner import Session
 
     done = []
     for survey_id, date, weeks, frame in SURVEYS:
@@ -28,8 +28,8 @@ def run_demo(store: Store, n_points: int = 1_000_000, seed: int = 0) -> list[dic
                           args={"n_points": n_points, "seed": seed}) as session:
             synth = session.run(synth_cloud.STAGE, synth_cloud.SynthCloudParams(
                 seed=seed, n_points=n_points, weeks_later=weeks, frame=frame), {})
-            arts = detect_potholes(session, synth.outputs["cloud"])
-        done.append({"survey_id": survey_id, "session": session, "artifacts": arts})
+            results = detect_potholes(session, synth.outputs["cloud"])
+        done.append({"survey_id": survey_id, "session": session, "results": results})
     comparison = compare_surveys(store, SURVEYS[-1][0], SURVEYS[0][0])
     done.append({"survey_id": "compare", "comparison": comparison})
     return done
@@ -37,6 +37,7 @@ def run_demo(store: Store, n_points: int = 1_000_000, seed: int = 0) -> list[dic
 
 def cmd_demo(args) -> int:
     from flows.store_cmds import format_table
+    from storage.store import Store
 
     store = Store(args.store)
     done = run_demo(store, n_points=args.points)
@@ -45,8 +46,8 @@ def cmd_demo(args) -> int:
         statuses = [r.status for r in s.results]
         print(f"\n{item['survey_id']}: {statuses.count('cached')} of {len(statuses)} stages were cache hits")
         print(s.summary())
-        print(f"  potholes : {item['artifacts']['potholes'].path}")
-        print(f"  heatmap  : {item['artifacts']['heatmap'].path}")
+        print(f"  potholes : {item['results']['potholes'].outputs['potholes'].path}")
+        print(f"  heatmap  : {item['results']['heatmap'].outputs['heatmap'].path}")
         print(f"  recording: {s.recording_path}")
     cmp = done[-1]["comparison"]
     m = cmp["result"].metrics
@@ -76,4 +77,5 @@ recording: {rh} open {SURVEYS[-1][0]}
 def register(sub) -> None:
     p = sub.add_parser("demo", help="two generated surveys of one road -> potholes -> growth, into the store")
     p.add_argument("--points", type=int, default=1_000_000, help="points per generated survey cloud")
+    store_option(p)
     p.set_defaults(func=cmd_demo)

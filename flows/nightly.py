@@ -1,89 +1,73 @@
-"""`roadhealth nightly INBOX`: every drive folder in the inbox through its job, then tracked against
+"""`roadhealth nightly INBOX`: every drive folder in the inbox through its pipeline, then tracked against
 the previous survey of its route. Rerunning is cheap (finished stages are cache hits) and one bad
 drive does not stop the others; the exit status says whether all of them went through.
 
-A drive folder has a `drive.json` (survey_id, route_id, survey_date, camera_height_m, camera_pitch_deg,
-intrinsics, ...) and either a camera source (video / frames / MCAP: the survey job) or
-`"cloud": "<file>"` naming a point cloud that was reconstructed elsewhere (the pothole job).
+A drive folder (format in the README) has a `drive.json` and either a camera source (video /
+frames / MCAP: the `survey` pipeline) or `"cloud": "<file>"` naming a point cloud that was
+reconstructed elsewhere (the `potholes` pipeline).
 """
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 
-import storage.gc
-from storage.stage import StageError
-from storage.store import Store
-
-
-def read_drive(drive_dir: Path) -> dict:
-    path = drive_dir / "drive.json"
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise StageError(f"{path}: unreadable drive.json ({exc})") from None
-    if not isinstance(meta, dict) or "survey_id" not in meta:
-        raise StageError(f"{path}: drive.json needs at least a survey_id")
-    return meta
+from flows import pipelines
+from flows.cli import param_option, store_option
 
 
 def discover(inbox: Path) -> list[Path]:
     """Drive folders in the inbox (or the inbox itself), oldest survey first."""
+    from storage.drive import read_drive
+
+    from storage.stage import StageError
+
     if not inbox.is_dir():
         raise StageError(f"{inbox}: not a folder")
     drives = [inbox] if (inbox / "drive.json").exists() else sorted(p.parent for p in inbox.glob("*/drive.json"))
     dated = []
     for d in drives:
         try:
-            meta = read_drive(d)
-        except StageError:
+            drive = read_drive(d)
+        except (StageError, ValueError):
             dated.append(("", d.name, d))  # surfaces as a failure when processed
             continue
-        dated.append((str(meta.get("survey_date", "")), str(meta["survey_id"]), d))
+        dated.append((str(drive.survey_date or ""), drive.survey_id, d))
     return [d for *_, d in sorted(dated)]
 
 
-def run_cloud_drive(session, drive_dir: Path, meta: dict) -> None:
-    from flows.potholes import detect_potholes
-    from stages.potholes import pointcloud_import
+def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
+    """The drive's pipeline in one Session (one recording), then the comparison with the route's last survey."""
+    from storage.drive import read_drive
 
-    imported = session.run(pointcloud_import.STAGE, pointcloud_import.ImportParams(units=meta.get("units", "auto")),
-                           {"source": drive_dir / meta["cloud"]})
-    detect_potholes(session, imported.outputs["cloud"])
-
-
-def run_camera_drive(session, drive_dir: Path, meta: dict) -> None:
-    from flows.survey import SurveyOptions, run_survey
-
-    run_survey(session, drive_dir, SurveyOptions(), meta)
-
-
-def process_drive(store: Store, drive_dir: Path) -> dict:
-    """The drive's job in one Session (one recording), then the comparison with the route's last survey."""
     from flows.compare import compare_surveys, previous_survey
     from storage.runner import Session
 
-    meta = read_drive(drive_dir)
-    survey_id = meta["survey_id"]
-    survey_meta = {k: meta[k] for k in ("route_id", "survey_date", "camera_height_m") if k in meta}
-    if meta.get("cloud"):
-        survey_meta["source_path"] = str(drive_dir / meta["cloud"])
-    job = run_cloud_drive if meta.get("cloud") else run_camera_drive
-    with Session.open(store, survey_id=survey_id, survey_meta=survey_meta, flow="nightly",
+    drive = read_drive(drive_dir)
+    if drive.cloud:
+        pipeline, sources = pipelines.POTHOLES, {"input": drive.cloud_path}
+        if drive.units:  # the drive's own word on its units, unless -p says otherwise
+            params = {**(params or {}), "pointcloud_import": {"units": drive.units,
+                                                              **(params or {}).get("pointcloud_import", {})}}
+    else:
+        pipeline, sources = pipelines.SURVEY, {"drive": drive_dir}
+    with Session.open(store, survey_id=drive.survey_id, survey_meta=drive.survey_meta(), flow="nightly",
                       args={"drive": str(drive_dir)}) as session:
-        job(session, drive_dir, meta)
+        pipelines.run(session, pipeline, sources, params)
     out = {"results": session.results, "recording": session.recording_path,
-           "previous": previous_survey(store, survey_id)}
+           "previous": previous_survey(store, drive.survey_id)}
     if out["previous"]:
-        out["comparison"] = compare_surveys(store, survey_id, out["previous"])
+        out["comparison"] = compare_surveys(store, drive.survey_id, out["previous"])
     return out
 
 
 def cmd_nightly(args) -> int:
+    from storage.stage import StageError
+    from storage.store import Store
+
     store = Store(args.store)
+    params = pipelines.parse_params((pipelines.SURVEY, pipelines.POTHOLES), args.param)
     drives = discover(args.inbox)
     if not drives:
         raise StageError(f"{args.inbox}: no drive folders (*/drive.json)")
@@ -91,7 +75,7 @@ def cmd_nightly(args) -> int:
     for drive in drives:
         t0 = time.perf_counter()
         try:
-            out = process_drive(store, drive)
+            out = process_drive(store, drive, params)
         except (StageError, ValueError, OSError) as exc:
             failures += 1
             print(f"FAILED {drive.name}: {str(exc).splitlines()[0]}", file=sys.stderr)
@@ -104,6 +88,7 @@ def cmd_nightly(args) -> int:
         print(line, flush=True)
     print(f"{len(drives) - failures} of {len(drives)} drive(s) processed into {store.root}")
     if args.gc:
+        import storage.gc
         from flows.store_cmds import collect_garbage
 
         collect_garbage(store, storage.gc.GcPolicy(intermediates_days=args.gc_intermediates_days))
@@ -111,9 +96,13 @@ def cmd_nightly(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("nightly", help="process every drive folder in an inbox and track potholes per route")
+    p = sub.add_parser("nightly", help="process every drive folder in an inbox and track potholes per route",
+                       description=__doc__, epilog=pipelines.params_pointer(pipelines.SURVEY) + " Cloud drives run "
+                       "the potholes pipeline: " + " -> ".join(s.name for s in pipelines.POTHOLES.steps) + ".")
     p.add_argument("inbox", type=Path, help="folder of drive folders (each with drive.json)")
+    param_option(p, "Applies to every drive whose pipeline has that stage.")
     p.add_argument("--gc", action="store_true", help="then collect superseded outputs (as `roadhealth gc`)")
     p.add_argument("--gc-intermediates-days", type=int, default=None, metavar="D",
                    help="with --gc: surveys older than D days keep only their results and recordings")
+    store_option(p)
     p.set_defaults(func=cmd_nightly)

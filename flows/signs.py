@@ -19,59 +19,28 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
-import torch
-
-from flows.cli import requested_store
-from stages.signs import rln, sign_detect, sign_eval, sign_mask, sign_project, sign_refine, stereo_depth
-from stages.signs.sign_geometry import STEPS, boxes_of, reproject_box
-from stages.synth.signs import SignSceneParams, make_sign_scenes
-from storage.kitti import KittiStereo
-from storage.runner import Artifact, Session
-from storage.stage import StageError
-from storage.tables import read_rows
+from flows import pipelines
+from flows.cli import param_option, requested_store, store_option
+from flows.pipelines import SIGNS
 
 STEP_COLOURS = {"gt": (255, 255, 255), "init": (255, 120, 0), "rln": (0, 220, 255), "refined": (0, 200, 0)}
 
 
-def init_boxes(session: Session, data: Path, detections: Path | None = None, frames: str = "",
-               depth_model: Path | None = None) -> dict[str, Artifact]:
-    """Depth, detections, masks and the initial 3D boxes of one stereo folder."""
-    depth_in = {"stereo": data, **({"model": depth_model} if depth_model else {})}
-    out = {"depth": session.run(stereo_depth.STAGE, stereo_depth.StereoDepthParams(frames=frames),
-                                depth_in).outputs["depth"]}
-    det_in = {"stereo": data, **({"detections": detections} if detections else {})}
-    out["detections"] = session.run(sign_detect.STAGE, sign_detect.SignDetectParams(frames=frames),
-                                    det_in).outputs["detections"]
-    out["masks"] = session.run(sign_mask.STAGE, sign_mask.SignMaskParams(),
-                               {"stereo": data, "detections": out["detections"]}).outputs["masks"]
-    out["init"] = session.run(sign_project.STAGE, sign_project.SignProjectParams(),
-                              {"stereo": data, "depth": out["depth"], "masks": out["masks"]}).outputs["boxes"]
-    return out
+def run_signs(session, data: Path, params: dict | None = None, until: str | None = None, **sources) -> dict:
+    """The signs pipeline on one stereo folder (up to `until`); results by step name.
+
+    `sources`: detections, gt, rln_model, depth_model (files; None: not given or the shipped default).
+    """
+    return pipelines.run(session, SIGNS, {"stereo": data, **sources}, params, steps=SIGNS.between(until=until))
 
 
-def run_signs(session: Session, data: Path, detections: Path | None = None, gt: Path | None = None,
-              lidar: bool = False, rln_model: Path | None = None, frames: str = "",
-              depth_model: Path | None = None) -> dict[str, Artifact]:
-    """The whole sign flow on one stereo folder; returns the artifacts by name."""
-    out = init_boxes(session, data, detections, frames, depth_model)
-    model = rln_model if rln_model is not None else rln.DEFAULT_WEIGHTS
-    rln_in = {"stereo": data, "depth": out["depth"], "boxes": out["init"],
-              **({"model": model} if model.is_file() else {})}
-    out["rln"] = session.run(rln.STAGE, rln.RlnParams(), rln_in).outputs["boxes"]
-    ref_params = sign_refine.SignRefineParams(source="lidar" if lidar else "stereo")
-    out["boxes"] = session.run(sign_refine.STAGE, ref_params, {"stereo": data, "boxes": out["rln"],
-                                                               "depth": out["depth"], "masks": out["masks"]}
-                               ).outputs["boxes"]
-    if gt is not None:
-        ev = session.run(sign_eval.STAGE, sign_eval.SignEvalParams(), {"boxes": out["boxes"], "gt": gt})
-        out["boxes"], out["eval"] = ev.outputs["boxes"], ev.outputs["eval"]
-    return out
-
-
-def draw_boxes(ds: KittiStereo, rows: list[dict], out_dir: Path) -> list[Path]:
+def draw_boxes(ds, rows: list[dict], out_dir: Path) -> list[Path]:
     """Left images with each sign's reprojected box per step (and the truth when known)."""
+    import cv2
+    import numpy as np
+
+    from stages.signs.sign_geometry import STEPS
+
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for frame in sorted({r["frame"] for r in rows}):
@@ -93,20 +62,37 @@ def draw_boxes(ds: KittiStereo, rows: list[dict], out_dir: Path) -> list[Path]:
 
 
 def cmd_run(args) -> int:
+    import torch
+
+    from stages.signs import sign_eval
+    from storage.kitti import KittiStereo
+    from storage.runner import Session
+    from storage.stage import StageError
+    from storage.tables import read_rows
+
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     data = Path(args.data_dir)
+    if not data.is_dir():
+        raise StageError(f"{data}: no such folder")
+    params = pipelines.parse_params(SIGNS, args.param)
     ds = KittiStereo.open(data)
     survey = args.survey or f"signs-{data.resolve().name}"
-    store = requested_store(args, args.signs_store)
-    with Session.open(store, survey_id=survey, flow="signs", survey_meta={"source_path": str(data)},
-                      args={"data": str(data), "detections": str(args.detections), "gt": str(args.gt),
-                            "lidar": args.lidar}) as session:
-        arts = run_signs(session, data, args.detections, args.gt, args.lidar, args.rln, args.frames, args.depth_model)
+    sources = {"detections": args.detections, "gt": args.gt, "rln_model": args.rln, "depth_model": args.depth_model}
+    if args.lidar:
+        params.setdefault("sign_refine", {})["source"] = "lidar"
+    if args.frames:
+        for step in ("stereo_depth", "sign_detect"):
+            params.setdefault(step, {})["frames"] = args.frames
+    with Session.open(requested_store(args), survey_id=survey, flow="signs", survey_meta={"source_path": str(data)},
+                      args={"data": str(data), **{k: str(v) for k, v in sources.items()}, "lidar": args.lidar,
+                            "param": args.param}) as session:
+        results = run_signs(session, data, params, **sources)
+        final = results["sign_eval" if "sign_eval" in results else "sign_refine"]
         args.out.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(arts["boxes"].path, args.out / "sign_boxes.parquet")
-        if "eval" in arts:
-            shutil.copyfile(arts["eval"].path, args.out / "eval.parquet")
+        shutil.copyfile(final.outputs["boxes"].path, args.out / "sign_boxes.parquet")
+        if "sign_eval" in results:
+            shutil.copyfile(final.outputs["eval"].path, args.out / "eval.parquet")
         rows = read_rows(args.out / "sign_boxes.parquet")
         for frame in sorted({r["frame"] for r in rows}):
             session.recorder.image(f"/signs/{frame}/image", ds.image(frame, 2)[..., ::-1])
@@ -118,7 +104,7 @@ def cmd_run(args) -> int:
         print(f"warning ({stage}): {w}")
     print(f"{len(rows)} sign box(es) in {len({r['frame'] for r in rows})} frame(s); {len(images)} image(s) in "
           f"{args.out / 'images'}; {time.perf_counter() - t0:.1f} s")
-    if "eval" in arts:
+    if "sign_eval" in results:
         print(sign_eval.format_summary(read_rows(args.out / "eval.parquet")))
     return 0
 
@@ -127,6 +113,8 @@ def generate(out: Path, n_sets: int, frames: int, seed: int, backgrounds: str = 
              supersample: int = 1, signs_per_frame: int = 3, inverted_faces: float = 0.0,
              sign_supersample: int = 0) -> list[Path]:
     """`n_sets` scene folders under out (seeds seed, seed+1, ...)."""
+    from stages.synth.signs import SignSceneParams, make_sign_scenes
+
     dirs = []
     for k in range(n_sets):
         d = out / f"scenes_{seed + k:04d}"
@@ -138,22 +126,35 @@ def generate(out: Path, n_sets: int, frames: int, seed: int, backgrounds: str = 
     return dirs
 
 
-def rln_matched(session: Session, data: Path, detections: Path | None = None) -> tuple:
+def rln_matched(session, data: Path, detections: Path | None = None) -> tuple:
     """The pipeline's initial boxes of one scene folder matched to the truth: rows, their 2D truth (n, 4)
     and the depth artifact."""
-    arts = init_boxes(session, data, detections)
-    rows = read_rows(arts["init"].path)
+    import numpy as np
+
+    from stages.signs import sign_eval
+    from storage.tables import read_rows
+
+    results = run_signs(session, data, until="sign_project", detections=detections)
+    rows = read_rows(results["sign_project"].outputs["boxes"].path)
     truth = sign_eval.read_truth(data / "signs_truth.parquet")
     pairs = sign_eval.match(rows, truth, 0.3)
     gt = np.array([[truth[j][k] for k in ("u1", "v1", "u2", "v2")] for _, j in pairs], np.float64).reshape(-1, 4)
-    return [rows[i] for i, _ in pairs], gt, arts["depth"].path
+    return [rows[i] for i, _ in pairs], gt, results["stereo_depth"].outputs["depth"].path
 
 
-def rln_samples(session: Session, data: Path, detections: Path | None = None, copies: int = 0, seed: int = 0,
-                crop: int = rln.CROP, mirror: bool = False) -> tuple:
+def rln_samples(session, data: Path, detections: Path | None = None, copies: int = 0, seed: int = 0,
+                crop: int | None = None, mirror: bool = False) -> tuple:
     """Training tensors of one scene folder: the pipeline's initial boxes matched to the truth, plus
     `copies` perturbed variants of each (augmentation); with `mirror`, all of them also in the
     horizontally flipped images (the signs' appearance seen twice as often)."""
+    import numpy as np
+    import torch
+
+    from stages.signs import rln
+    from stages.signs.sign_geometry import boxes_of
+    from storage.kitti import KittiStereo
+
+    crop = crop or rln.CROP
     rows, gt, depth = rln_matched(session, data, detections)
     boxes = rln.perturb(boxes_of(rows, "init_"), np.random.default_rng(seed), copies)
     ds = KittiStereo.open(data)
@@ -168,6 +169,11 @@ def rln_samples(session: Session, data: Path, detections: Path | None = None, co
 
 
 def cmd_train_rln(args) -> int:
+    import torch
+
+    from stages.signs import rln
+    from storage.runner import Session
+
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     t0 = time.perf_counter()
     test_groups = 1
@@ -176,7 +182,7 @@ def cmd_train_rln(args) -> int:
         dirs = [Path(d) for d in args.data] if args.data else generate(
             work, args.scenes, args.frames, args.seed, args.backgrounds, signs_per_frame=args.signs_per_frame,
             supersample=args.supersample, sign_supersample=args.sign_supersample)
-        with Session.open(requested_store(args, args.signs_store), survey_id=args.survey, flow="signs-train-rln",
+        with Session.open(requested_store(args), survey_id=args.survey, flow="signs-train-rln",
                           args={"scenes": args.scenes, "frames": args.frames, "seed": args.seed, "epochs": args.epochs,
                                 "supersample": args.supersample, "sign_supersample": args.sign_supersample,
                                 "augment": args.augment, "mirror": args.mirror, "passes": args.passes,
@@ -194,7 +200,7 @@ def cmd_train_rln(args) -> int:
             figures = dict(res.metrics)
             figures.update(split_test_passes(session, res.outputs["model"].path, dirs[:test_groups],
                                              detections[:test_groups]))
-            figures["command"] = " ".join(["roadhealth", "signs", "train-rln", *args.argv])
+            figures["command"] = " ".join(["roadhealth", "signs", "train-rln", *args.argv[args.argv.index("train-rln") + 1:]])
             figures["wall_seconds"] = time.perf_counter() - t0
             args.out.mkdir(parents=True, exist_ok=True)
             for art in res.outputs.values():
@@ -218,9 +224,15 @@ def cmd_train_rln(args) -> int:
     return 0
 
 
-def split_test_passes(session: Session, model_path: Path, dirs: list[Path], detections: list) -> dict:
+def split_test_passes(session, model_path: Path, dirs: list[Path], detections: list) -> dict:
     """The split test's reprojection error after all of the checkpoint's passes, each re-cropping its
     scene's images around the previous pass's boxes (the training figures see one pass only)."""
+    import numpy as np
+
+    from stages.signs import rln, sign_eval
+    from stages.signs.sign_geometry import boxes_of, reproject_box
+    from storage.kitti import KittiStereo
+
     net = rln.load_rln(model_path)
     errors = []
     for d, det in zip(dirs, detections):
@@ -235,6 +247,10 @@ def split_test_passes(session: Session, model_path: Path, dirs: list[Path], dete
 
 
 def cmd_train_detector(args) -> int:
+    import torch
+
+    from stages.signs import sign_detect
+
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     with tempfile.TemporaryDirectory(prefix="det-scenes-") as work:
         dirs = generate(Path(work), args.scenes, args.frames, args.seed, args.backgrounds,
@@ -248,6 +264,8 @@ def cmd_train_detector(args) -> int:
 
 
 def cmd_train_depth(args) -> int:
+    import torch
+
     from stages.signs.depth_net import train_depth_net
 
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
@@ -260,6 +278,8 @@ def cmd_train_depth(args) -> int:
 
 
 def cmd_synth(args) -> int:
+    from stages.synth.signs import SignSceneParams, make_sign_scenes
+
     t0 = time.perf_counter()
     params = SignSceneParams(n_frames=args.frames, seed=args.seed, lidar=args.lidar, backgrounds=args.backgrounds,
                              width=args.width, height=args.height, fx=721.5377 * args.width / 1242,
@@ -270,9 +290,14 @@ def cmd_synth(args) -> int:
     return 0
 
 
-def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
-    run = argparse.ArgumentParser(prog="roadhealth signs", description=__doc__,
-                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+def register(subparsers) -> None:
+    top = subparsers.add_parser("signs", help="traffic signs in 3D from KITTI-layout stereo; also synth, train-rln, "
+                                              "train-detector, train-depth", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = top.add_subparsers(dest="signs_command", metavar="SUBCOMMAND", required=True)
+    run = sub.add_parser("run", help="the signs pipeline on a stereo folder (the default: `roadhealth signs DATA_DIR`)",
+                         description=__doc__, epilog=pipelines.params_pointer(SIGNS),
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     run.add_argument("data_dir", type=Path, help="KITTI-layout folder: image_2/, image_3/, calib/ or calib.txt")
     run.add_argument("--out", type=Path, required=True, help="folder for sign_boxes.parquet, eval.parquet, images/")
     run.add_argument("--detections", type=Path, default=None,
@@ -284,10 +309,11 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
                      help="learned depth net checkpoint (from train-depth) instead of SGBM")
     run.add_argument("--frames", default="", help="comma-separated frame names (default: all)")
     run.add_argument("--survey", default=None, help="survey id (default: signs-<folder name>)")
-    run.add_argument("--store", dest="signs_store", type=Path, default=None, help="run through this store")
+    param_option(run, "E.g. -p sign_mask.grabcut_iters=5 -p stereo_depth.num_disparities=192.")
+    store_option(run)
     run.set_defaults(func=cmd_run)
 
-    synth = argparse.ArgumentParser(prog="roadhealth signs synth", description="generate stereo sign scenes")
+    synth = sub.add_parser("synth", help="generate stereo sign scenes with exact truth", description="generate stereo sign scenes")
     synth.add_argument("--out", type=Path, required=True)
     synth.add_argument("--frames", type=int, default=10)
     synth.add_argument("--seed", type=int, default=0)
@@ -298,7 +324,7 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     synth.add_argument("--backgrounds", default="", help="KITTI stereo folder whose frames serve as backgrounds")
     synth.set_defaults(func=cmd_synth)
 
-    train = argparse.ArgumentParser(prog="roadhealth signs train-rln", description="train the RLN")
+    train = sub.add_parser("train-rln", help="train the Reprojection Loss Network", description="train the RLN")
     train.add_argument("--out", type=Path, required=True, help="folder for rln.pt, loss_curve.png, rln_metrics.json")
     train.add_argument("--data", nargs="*", default=None, help="scene folders with signs_truth.parquet "
                                                                "(default: generate --scenes folders)")
@@ -310,7 +336,7 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                        help="also train on the horizontally flipped images (exact mirrored geometry)")
     train.add_argument("--passes", type=int, default=1, help="refinement passes at inference")
-    train.add_argument("--crop", type=int, default=rln.CROP, help="crop side in pixels (even)")
+    train.add_argument("--crop", type=int, default=None, help="crop side in pixels (even; default the net's)")
     train.add_argument("--width", type=int, default=16, help="channels of the net's first layer")
     train.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True,
                        help="at inference, average the edges found in the image and in its mirror image")
@@ -323,12 +349,12 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     train.add_argument("--backgrounds", default="", help="KITTI stereo folder as real backgrounds")
     train.add_argument("--gt-boxes", action="store_true", help="train on truth boxes instead of the built-in detector")
     train.add_argument("--survey", default="signs-rln-training", help="survey id for the store")
-    train.add_argument("--store", dest="signs_store", type=Path, default=None,
-                       help="run through this store: the checkpoint becomes an artifact with provenance")
+    store_option(train)
     train.set_defaults(func=cmd_train_rln)
 
-    det = argparse.ArgumentParser(prog="roadhealth signs train-detector", description="train the built-in detector")
-    det.add_argument("--out", type=Path, default=sign_detect.DEFAULT_WEIGHTS)
+    det = sub.add_parser("train-detector", help="train the built-in detector", description="train the built-in detector")
+    det.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "stages" / "signs" / "weights"
+                     / "sign_detector.pt", help="weights file to write (default: the shipped weights)")
     det.add_argument("--scenes", type=int, default=6)
     det.add_argument("--frames", type=int, default=8)
     det.add_argument("--epochs", type=int, default=12)
@@ -339,47 +365,11 @@ def _sub_parsers() -> dict[str, argparse.ArgumentParser]:
     det.add_argument("--inverted-faces", type=float, default=0.0,
                      help="fraction of generated signs drawn as white plates with a coloured border")
     det.set_defaults(func=cmd_train_detector)
-    depth = argparse.ArgumentParser(prog="roadhealth signs train-depth",
-                                    description="train the learned stereo depth net (stereo_depth checkpoint=...)")
+    depth = sub.add_parser("train-depth", help="train the learned stereo depth net",
+                           description="train the learned stereo depth net (stereo_depth checkpoint=...)")
     depth.add_argument("--out", type=Path, required=True, help="checkpoint file to write")
     depth.add_argument("--scenes", type=int, default=3)
     depth.add_argument("--frames", type=int, default=8)
     depth.add_argument("--epochs", type=int, default=10)
     depth.add_argument("--seed", type=int, default=700)
     depth.set_defaults(func=cmd_train_depth)
-    return {"run": run, "synth": synth, "train-rln": train, "train-detector": det, "train-depth": depth}
-
-
-def cmd_signs(args) -> int:
-    parsers = _sub_parsers()
-    argv = list(args.signs_args)
-    name = argv[0] if argv and argv[0] in parsers else "run"
-    sub = parsers[name].parse_args(argv[1:] if name != "run" else argv)
-    sub.argv = argv[1:] if name != "run" else argv
-    sub.store, sub.store_given = args.store, args.store_given
-    if not hasattr(sub, "signs_store"):
-        sub.signs_store = None
-    if name == "run" and not sub.data_dir.is_dir():
-        raise StageError(f"{sub.data_dir}: no such folder")
-    return sub.func(sub)
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("signs", help="traffic signs in 3D from KITTI-layout stereo; also synth, train-rln, "
-                                            "train-detector", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter, add_help=False)
-    p.add_argument("-h", "--help", action=_Help, nargs=0, help="show this help and exit")
-    p.add_argument("signs_args", nargs=argparse.REMAINDER, metavar="DATA_DIR|synth|train-rln|train-detector|train-depth ...")
-    p.set_defaults(func=cmd_signs)
-
-
-class _Help(argparse.Action):
-    """`roadhealth signs --help`: the flow's help and each sub-command's usage."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        parsers = _sub_parsers()
-        parsers["run"].print_help()
-        for name in ("synth", "train-rln", "train-detector", "train-depth"):
-            print()
-            parsers[name].print_usage()
-        parser.exit()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import os
@@ -11,14 +10,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-import storage.gc
-from storage.catalog import Catalog
-from storage.runner import Session
-from storage.stage import StageError
-from storage.store import Store
+from flows.cli import store_option
+from storage.errors import StageError
 
 
-def _catalog(store: Path) -> Catalog:
+def _catalog(store: Path):
+    from storage.catalog import Catalog
+
     path = Path(store) / "catalog.duckdb"
     if not path.exists():
         raise StageError(f"no catalog at {path}; run a flow with --store {store} first")
@@ -27,6 +25,7 @@ def _catalog(store: Path) -> Catalog:
 
 def cmd_import(args) -> int:
     from stages.potholes import pointcloud_import
+    from storage.runner import Session
 
     params = pointcloud_import.STAGE.make_params({"units": args.units, "nan_policy": args.nan_policy})
     with Session.open(args.store, survey_id=args.survey, flow="import",
@@ -71,7 +70,7 @@ def cmd_sql(args) -> int:
     return 0
 
 
-def lineage_chain(catalog: Catalog, ident: str) -> list[str]:
+def lineage_chain(catalog, ident: str) -> list[str]:
     """Lines describing how an artifact (or a run's outputs, or a pothole) came to be, back to sources."""
     hits = catalog.rows("SELECT artifact_id FROM artifacts WHERE artifact_id LIKE ? || '%'", [ident])
     if not hits:
@@ -116,6 +115,8 @@ def cmd_lineage(args) -> int:
 
 
 def cmd_open(args) -> int:
+    from storage.store import Store
+
     rows = _catalog(args.store).rows(
         """SELECT recording_path FROM flow_runs WHERE survey_id = ? AND recording_path IS NOT NULL
            AND recording_collected_at IS NULL ORDER BY finished_at DESC LIMIT ?""", [args.survey, 1 if not args.all else 1000])
@@ -138,7 +139,9 @@ def _megabytes(n: int) -> str:
     return f"{n / 1e6:.1f} MB"
 
 
-def collect_garbage(store: Store, policy: storage.gc.GcPolicy, dry_run: bool = False) -> storage.gc.GcPlan:
+def collect_garbage(store, policy, dry_run: bool = False):
+    import storage.gc
+
     """`roadhealth gc`, printing one summary line (and with `dry_run` what would go)."""
     from storage.store import StoreBusy
 
@@ -157,6 +160,9 @@ def collect_garbage(store: Store, policy: storage.gc.GcPolicy, dry_run: bool = F
 
 
 def cmd_gc(args) -> int:
+    import storage.gc
+    from storage.store import Store
+
     _catalog(args.store)
     policy = storage.gc.GcPolicy(keep_runs=args.keep_runs, intermediates_days=args.intermediates_days)
     collect_garbage(Store(args.store), policy, dry_run=args.dry_run)
@@ -169,6 +175,7 @@ def register(sub) -> None:
     p.add_argument("--survey", default="adhoc", help="survey id (default adhoc)")
     p.add_argument("--units", default="auto", help="auto | m | cm | mm | ft | us-ft")
     p.add_argument("--nan-policy", default="drop", choices=("drop", "refuse"))
+    store_option(p)
     p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("sql", help="run SQL on the catalog and print the result")
@@ -176,24 +183,29 @@ def register(sub) -> None:
     fmt = p.add_mutually_exclusive_group()
     fmt.add_argument("--csv", action="store_true")
     fmt.add_argument("--json", action="store_true")
+    store_option(p)
     p.set_defaults(func=cmd_sql)
 
     p = sub.add_parser("lineage", help="trace an artifact, run or pothole back to its source drive")
     p.add_argument("id", help="artifact id (or prefix), run id, or pothole id (SURVEY:POTHOLE)")
+    store_option(p)
     p.set_defaults(func=cmd_lineage)
 
     p = sub.add_parser("open", help="print a survey's latest recording and open the rerun viewer if present")
     p.add_argument("survey")
     p.add_argument("--all", action="store_true", help="all recordings of the survey")
     p.add_argument("--no-viewer", action="store_true")
+    store_option(p)
     p.set_defaults(func=cmd_open)
 
     p = sub.add_parser("gc", help="delete superseded artifacts and recordings; results and their lineage stay",
-                       description=storage.gc.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description="Keeps every survey's current result with its whole lineage and the latest "
+                                   "successful run of each flow; deletes the rest (catalog rows stay, marked collected).")
     p.add_argument("--keep-runs", type=int, default=1, metavar="N",
                    help="keep the outputs of each survey's latest N successful runs of every flow (default 1)")
     p.add_argument("--intermediates-days", type=int, default=None, metavar="D",
                    help="surveys older than D days keep only their results and recordings")
     p.add_argument("--dry-run", action="store_true", help="list what would go; delete nothing")
+    store_option(p)
     p.set_defaults(func=cmd_gc)
 

@@ -1,4 +1,4 @@
-"""`roadhealth synth ...`: synthetic survey drives with exact ground truth (issue 3).
+"""`roadhealth synth ...`: synthetic survey drives with exact ground truth.
 
   synth road   --out DIR   one survey: cloud.laz, truth_potholes.parquet, truth_heightfield.npz (+ truth_links)
   synth repeat --out DIR   the same road twice: DIR/survey_a (first), DIR/survey_b (weeks later, with
@@ -13,9 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-
-from stages.synth import synth_cloud
-from storage.stage import run_plain
 
 
 def _cloud_args(p: argparse.ArgumentParser) -> None:
@@ -41,7 +38,9 @@ def _cloud_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--heightfield-res", type=float, default=0.02, help="truth raster cell (m)")
 
 
-def _params(args: argparse.Namespace, **over) -> synth_cloud.SynthCloudParams:
+def _params(args: argparse.Namespace, **over):
+    from stages.synth import synth_cloud
+
     return synth_cloud.SynthCloudParams(
         seed=args.seed, length_m=args.length, width_m=args.width, lanes=args.lanes, n_potholes=args.potholes,
         n_water=args.water, water=args.water_mode, n_points=args.points, sensor=args.sensor, noise_m=args.noise,
@@ -50,7 +49,10 @@ def _params(args: argparse.Namespace, **over) -> synth_cloud.SynthCloudParams:
         heightfield_res_m=args.heightfield_res, **over)
 
 
-def _run(params: synth_cloud.SynthCloudParams, out: Path) -> None:
+def _run(params, out: Path) -> None:
+    from stages.synth import synth_cloud
+    from storage.stage import run_plain
+
     io = run_plain(synth_cloud.STAGE, params, {}, out)
     secs = io.metrics["seconds"]
     print(f"{out}: {io.metrics['n_points']} points, {io.metrics['n_potholes']} potholes "
@@ -83,34 +85,35 @@ def add_repeat(sub) -> None:
     p.set_defaults(func=cmd_repeat)
 
 
+RENDER_OPTIONS = {"width": int, "height": int, "fps": float, "duration_s": float, "speed_mps": float,
+                  "camera_height_m": float, "pitch_deg": float, "lateral_offset_m": float, "hfov_deg": float}
+
+
 def add_drive(sub) -> None:
     """`synth drive --out DIR`: a rendered survey drive folder (video, MCAP, GNSS, poses, truth)."""
-    from stages.synth.drive import DriveParams
-    from stages.synth.render import RenderParams
-
-    p = sub.add_parser("drive", help="a rendered survey drive folder: video.mp4, drive.mcap, gnss.csv, truth")
+    p = sub.add_parser("drive", help="a rendered survey drive folder: video.mp4, drive.mcap, gnss.csv, truth",
+                       epilog="Render options left out keep stages.synth.render.RenderParams' defaults.")
     p.add_argument("--out", type=Path, required=True, help="drive folder to write")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--survey-id", default=DriveParams.survey_id)
-    for name in ("width", "height", "fps", "duration_s", "speed_mps", "camera_height_m", "pitch_deg",
-                 "lateral_offset_m", "hfov_deg"):
-        default = getattr(RenderParams, name)
-        p.add_argument(f"--{name.replace('_', '-')}", type=type(default), default=default)
+    p.add_argument("--survey-id", default=None, help="default: the generator's")
+    for name, kind in RENDER_OPTIONS.items():
+        p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None)
     p.add_argument("--no-mcap", action="store_true", help="skip drive.mcap")
-
-    def cmd_drive(args: argparse.Namespace) -> int:
-        from stages.synth.drive import write_drive
-        from stages.synth.road import RoadParams, make_road
-
-        render = RenderParams(**{k: getattr(args, k) for k in ("width", "height", "fps", "duration_s", "speed_mps",
-                                                                 "camera_height_m", "pitch_deg", "lateral_offset_m",
-                                                                 "hfov_deg")}, seed=args.seed)
-        timings = write_drive(make_road(RoadParams(seed=args.seed)), args.out,
-                              DriveParams(survey_id=args.survey_id, write_mcap=not args.no_mcap, render=render))
-        print(json.dumps({"out": str(args.out), **{k: round(v, 2) for k, v in timings.items()}}))
-        return 0
-
     p.set_defaults(func=cmd_drive)
+
+
+def cmd_drive(args: argparse.Namespace) -> int:
+    from stages.synth.drive import DriveParams, write_drive
+    from stages.synth.render import RenderParams
+    from stages.synth.road import RoadParams, make_road
+
+    render = RenderParams(**{k: getattr(args, k) for k in RENDER_OPTIONS if getattr(args, k) is not None},
+                          seed=args.seed)
+    drive = DriveParams(write_mcap=not args.no_mcap, render=render,
+                        **({"survey_id": args.survey_id} if args.survey_id else {}))
+    timings = write_drive(make_road(RoadParams(seed=args.seed)), args.out, drive)
+    print(json.dumps({"out": str(args.out), **{k: round(v, 2) for k, v in timings.items()}}))
+    return 0
 
 
 SUBCOMMANDS = (add_road, add_repeat, add_drive)

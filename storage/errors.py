@@ -8,6 +8,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 
+class StageError(RuntimeError):
+    """A stage could not do its job; the message is one line for the user."""
+
+
 @dataclass
 class ExitStatus:
     code: int = 0
@@ -16,8 +20,6 @@ class ExitStatus:
 @contextlib.contextmanager
 def user_errors() -> Iterator[ExitStatus]:
     """Catch the errors a user can cause (bad files, bad params) and print them as one line."""
-    from storage.stage import StageError
-
     status = ExitStatus()
     try:
         yield status

@@ -20,9 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-
-class StageError(RuntimeError):
-    """A stage could not do its job; the message is one line for the user."""
+from storage.errors import StageError
 
 
 class Recorder(Protocol):

@@ -6,29 +6,27 @@ import numpy as np
 import pytest
 from potholes_fixture import BOWLS, DIP, HOLE, road_patch
 
+from flows import pipelines
+from flows.pipelines import POTHOLES
 from stages.geometry.transform import apply
-from stages.potholes import clean, heatmap, level, plane_fit, road_isolate, tiles
-from stages.potholes import potholes as pothole_detect
+from stages.potholes import clean, heatmap, level, road_isolate, tiles
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import StageError, run_plain
 from storage.tables import read_rows, read_table, table_meta
 
 
 def run_chain(tmp_path, xyz, method="msac", tiling="static", views=None, **pothole_overrides):
+    """The declared potholes pipeline, step by step without a store."""
     extra = {} if views is None else {"views_agreeing": views}
     src = write_las(tmp_path / "in.laz", Cloud(xyz, extra=extra, meta={"input_units": "m"}))
-    c = run_plain(clean.STAGE, clean.CleanParams(), {"cloud": src}, tmp_path / "clean").outputs["cloud"]
-    t = run_plain(level.STAGE, level.LevelParams(), {"cloud": c}, tmp_path / "level").outputs["transform"]
-    r = run_plain(road_isolate.STAGE, road_isolate.RoadIsolateParams(), {"cloud": c, "transform": t},
-                  tmp_path / "road").outputs["cloud"]
-    tl = run_plain(tiles.STAGE, tiles.TilesParams(mode=tiling, length_m=5.0), {"cloud": r, "transform": t},
-                   tmp_path / "tiles").outputs["tiles"]
-    pl = run_plain(plane_fit.STAGE, plane_fit.PlaneFitParams(method=method), {"cloud": r, "transform": t, "tiles": tl},
-                   tmp_path / "planes").outputs["planes"]
-    io = run_plain(pothole_detect.STAGE, pothole_detect.STAGE.make_params(pothole_overrides),
-                   {"cloud": r, "transform": t, "tiles": tl, "planes": pl}, tmp_path / "potholes")
-    return {"clean": c, "transform": t, "road": r, "tiles": tl, "planes": pl, **{f"p_{k}": v for k, v in io.outputs.items()},
-            "metrics": io.metrics}
+    params = {"tiles": {"mode": tiling}, "plane_fit": {"method": method}, "potholes": pothole_overrides}
+    res = pipelines.run(pipelines.PlainRunner(tmp_path), POTHOLES, {}, params,
+                        done={"pointcloud_import": pipelines.given(cloud=src)},
+                        steps=POTHOLES.between(after="pointcloud_import", until="potholes"))
+    out = {"clean": res["clean"].outputs["cloud"], "transform": res["level"].outputs["transform"],
+           "road": res["road_isolate"].outputs["cloud"], "tiles": res["tiles"].outputs["tiles"],
+           "planes": res["plane_fit"].outputs["planes"]}
+    return {**out, **{f"p_{k}": v for k, v in res["potholes"].outputs.items()}, "metrics": res["potholes"].metrics}
 
 
 def to_level(rows, matrix):
