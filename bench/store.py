@@ -57,6 +57,20 @@ def main(argv: list[str] | None = None) -> None:
     print(format_table(["case", "plain_s", "through_store_s", "overhead_s", "cache_hit_s", "second_run"], rows))
     print(f"\n4 concurrent CLI writers into one store: {writers:.1f} s wall, exit codes {codes}")
     print("\n" + format_table(["gc: surveys", "stage runs", "plan_s", "collect_s", "folders freed", "kept"], [gc_row]))
+    print("\n" + format_table(["CLI answer (median of 5)", "seconds", "exit"], _bench_cli()))
+
+
+def _bench_cli(repeats: int = 5) -> list[tuple]:
+    """How long a user waits for help and for a usage error: the flows load no stage library for them."""
+    rows = []
+    for args in (["--help"], ["signs", "--help"], ["survey", "--help"], ["potholes"], ["pipelines", "survey"]):
+        times, code = [], None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            code = subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=ROOT, capture_output=True).returncode
+            times.append(time.perf_counter() - t0)
+        rows.append((f"roadhealth {' '.join(args)}", f"{np.median(times):.2f}", code))
+    return rows
 
 
 def _bench_gc(store: Path, sources: list[Path]) -> tuple:

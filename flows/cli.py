@@ -26,6 +26,7 @@ FLOW_MODULES = (
     "flows.synth",
     "flows.demo",
     "flows.store_cmds",
+    "flows.pipelines",
 )
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from flows.cli import store_option
+from flows import pipelines
+from flows.cli import param_option, store_option
+from flows.pipelines import COMPARE
 from storage.errors import StageError
 
 _POTHOLE_RESULTS = """SELECT a.artifact_id, a.path, r.survey_id, r.finished_at FROM artifacts a
@@ -31,9 +33,8 @@ def potholes_artifact(store, survey_id: str):
     return Artifact(rows[0]["artifact_id"], store.resolve(rows[0]["path"]), "potholes", "potholes")
 
 
-def compare_surveys(store, current: str, previous: str | None = None, params=None) -> dict:
+def compare_surveys(store, current: str, previous: str | None = None, params: dict | None = None) -> dict:
     """Match `current` against `previous` (default: the route's previous survey) and record tracks."""
-    from stages.potholes import pothole_match
     from storage.runner import Session
     from storage.store import record_pothole_tracks
     from storage.tables import read_rows
@@ -43,7 +44,7 @@ def compare_surveys(store, current: str, previous: str | None = None, params=Non
         raise StageError(f"survey {current!r} has no earlier survey of its route to compare with")
     inputs = {"previous": potholes_artifact(store, previous), "current": potholes_artifact(store, current)}
     with Session.open(store, survey_id=current, flow="compare", args={"previous": previous}) as session:
-        result = session.run(pothole_match.STAGE, params or pothole_match.MatchParams(), inputs)
+        result = pipelines.run(session, COMPARE, inputs, params)["pothole_match"]
     matches = read_rows(result.outputs["matches"].path)
     tracks = record_pothole_tracks(store, previous, current, result.run_id, matches)
     return {"previous": previous, "current": current, "result": result, "tracks": tracks,
@@ -52,12 +53,12 @@ def compare_surveys(store, current: str, previous: str | None = None, params=Non
 
 def cmd_compare(args) -> int:
     from flows.store_cmds import format_table
-    from stages.potholes import pothole_match
     from storage.store import Store
 
+    shorthands = [f"pothole_match.{k}={v}" for k, v in (("align", args.align), ("match_radius_m", args.match_radius))
+                  if v is not None]
+    params = pipelines.parse_params(COMPARE, shorthands + args.param)
     store = Store(args.store)
-    overrides = {"align": args.align, **({"match_radius_m": args.match_radius} if args.match_radius else {})}
-    params = pothole_match.STAGE.make_params(overrides)
     out = compare_surveys(store, args.survey, args.previous, params)
     m = out["result"].metrics
     print(f"{out['current']} vs {out['previous']}: {m['n_matched']} matched, {m['n_new']} new, "
@@ -76,9 +77,11 @@ def register(sub) -> None:
     p = sub.add_parser("compare", help="track potholes of a survey against the previous survey of its route")
     p.add_argument("survey", help="the current survey id")
     p.add_argument("--previous", help="survey to compare with (default: the route's previous survey)")
-    p.add_argument("--align", default="auto", choices=("auto", "none"),
-                   help="auto: find the rigid transform between reconstruction frames; none: shared frame")
-    p.add_argument("--match-radius", type=float, default=None, help="metres (default: the pothole_match stage's)")
+    p.add_argument("--align", default=None, choices=("auto", "none"),
+                   help="auto (default): find the rigid transform between reconstruction frames; none: shared frame; "
+                        "= -p pothole_match.align=...")
+    p.add_argument("--match-radius", type=float, default=None, help="metres; = -p pothole_match.match_radius_m=...")
+    param_option(p, pipelines.params_pointer(COMPARE))
     store_option(p)
     p.set_defaults(func=cmd_compare)
 

@@ -58,7 +58,7 @@ def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
     out = {"results": session.results, "recording": session.recording_path,
            "previous": previous_survey(store, drive.survey_id)}
     if out["previous"]:
-        out["comparison"] = compare_surveys(store, drive.survey_id, out["previous"])
+        out["comparison"] = compare_surveys(store, drive.survey_id, out["previous"], params)
     return out
 
 
@@ -67,7 +67,7 @@ def cmd_nightly(args) -> int:
     from storage.store import Store
 
     store = Store(args.store)
-    params = pipelines.parse_params((pipelines.SURVEY, pipelines.POTHOLES), args.param)
+    params = pipelines.parse_params((pipelines.SURVEY, pipelines.POTHOLES, pipelines.COMPARE), args.param)
     drives = discover(args.inbox)
     if not drives:
         raise StageError(f"{args.inbox}: no drive folders (*/drive.json)")
@@ -100,7 +100,7 @@ def register(sub) -> None:
                        description=__doc__, epilog=pipelines.params_pointer(pipelines.SURVEY) + " Cloud drives run "
                        "the potholes pipeline: " + " -> ".join(s.name for s in pipelines.POTHOLES.steps) + ".")
     p.add_argument("inbox", type=Path, help="folder of drive folders (each with drive.json)")
-    param_option(p, "Applies to every drive whose pipeline has that stage.")
+    param_option(p, "Applies to every drive whose pipeline has that stage, and pothole_match.* to the comparisons.")
     p.add_argument("--gc", action="store_true", help="then collect superseded outputs (as `roadhealth gc`)")
     p.add_argument("--gc-intermediates-days", type=int, default=None, metavar="D",
                    help="with --gc: surveys older than D days keep only their results and recordings")

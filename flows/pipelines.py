@@ -5,7 +5,7 @@ The jobs run these declarations (`run`), the Makefile's per-stage targets are ge
 (`python -m flows.pipelines make-rules`), and the tests use them, so the wiring exists once.
 Stages are imported only when a step runs: reading a declaration costs nothing.
 
-    python -m flows.pipelines show [PIPELINE]      the steps, their inputs and their params
+    roadhealth pipelines [PIPELINE]      the steps, their inputs and every stage param with its default
 """
 
 from __future__ import annotations
@@ -106,7 +106,11 @@ SIGNS = Pipeline(
      Step("stages.signs.sign_eval", {"boxes": "sign_refine.boxes", "gt": "$gt"}, when_given="gt")),
     defaults={"rln_model": "stages.signs.rln:DEFAULT_WEIGHTS"})
 
-PIPELINES = {p.name: p for p in (POTHOLES, SURVEY, SIGNS)}
+COMPARE = Pipeline(
+    "compare", "two surveys' pothole tables of one route -> matched potholes (tracks and growth)",
+    (Step("stages.potholes.pothole_match", {"previous": "$previous", "current": "$current"}),))
+
+PIPELINES = {p.name: p for p in (POTHOLES, SURVEY, SIGNS, COMPARE)}
 
 
 # ---------------------------------------------------------------------------------------- params
@@ -138,7 +142,7 @@ def params_help(pipeline: Pipeline) -> str:
 def params_pointer(pipeline: Pipeline) -> str:
     """What a job's --help says without importing the stages (so --help answers at once)."""
     return (f"stages: {' -> '.join(s.name for s in pipeline.steps)}. Override any stage parameter with "
-            f"-p STAGE.KEY=VALUE; `python -m flows.pipelines show {pipeline.name}` lists them with their defaults.")
+            f"-p STAGE.KEY=VALUE; `roadhealth pipelines {pipeline.name}` lists them with their defaults.")
 
 
 def _default(f: dataclasses.Field) -> Any:
@@ -287,14 +291,35 @@ def cmd_step(args) -> int:
     return 0
 
 
+def show(names: list[str]) -> str:
+    unknown = [n for n in names if n not in PIPELINES]
+    if unknown:
+        raise StageError(f"no pipeline {unknown[0]!r}; have {', '.join(PIPELINES)}")
+    lines = []
+    for p in [PIPELINES[n] for n in names] or PIPELINES.values():
+        lines.append(f"{p.name}: {p.doc}")
+        for s in p.steps:
+            lines.append(f"  {s.name:<18} {', '.join(f'{k}<-{v}' for k, v in s.inputs.items())}"
+                         + (f"   (only with {s.when_given})" if s.when_given else ""))
+        lines.append(params_help(p) + "\n")
+    return "\n".join(lines)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("pipelines", help="the declared pipelines: steps, inputs, and every stage param",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("name", nargs="*", metavar="PIPELINE", help=", ".join(PIPELINES) + " (default: all)")
+    p.set_defaults(func=lambda args: print(show(args.name)))
+
+
 def main(argv: list[str] | None = None) -> int:
     from storage.errors import user_errors
 
     ap = argparse.ArgumentParser(prog="python -m flows.pipelines", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
-    show = sub.add_parser("show", help="the steps of each pipeline, their inputs and params")
-    show.add_argument("pipeline", nargs="?", choices=list(PIPELINES))
+    show_p = sub.add_parser("show", help="the steps of each pipeline, their inputs and params")
+    show_p.add_argument("pipeline", nargs="*", metavar="PIPELINE")
     sub.add_parser("make-rules", help="print the Makefile rules generated from the declarations")
     step = sub.add_parser("step", help="run one step, its inputs from earlier steps' .out files (for Make)")
     step.add_argument("pipeline", choices=list(PIPELINES))
@@ -309,12 +334,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "make-rules":
             sys.stdout.write(make_rules())
         elif args.command == "show":
-            for p in [PIPELINES[args.pipeline]] if args.pipeline else PIPELINES.values():
-                print(f"{p.name}: {p.doc}")
-                for s in p.steps:
-                    print(f"  {s.name:<18} {', '.join(f'{k}<-{v}' for k, v in s.inputs.items())}"
-                          + (f"   (only with {s.when_given})" if s.when_given else ""))
-                print(params_help(p) + "\n")
+            print(show(args.pipeline))
         else:
             status.code = cmd_step(args)
     return status.code

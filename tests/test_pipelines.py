@@ -137,7 +137,7 @@ def test_bad_param_is_one_line_before_any_work(tmp_path, cli, cloud_file):
 
 
 def test_help_lists_params_and_piped_output_ends_quietly():
-    proc = subprocess.run([sys.executable, "-m", "flows.pipelines", "show", "survey"], cwd=ROOT, capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "flows.cli", "pipelines", "survey"], cwd=ROOT, capture_output=True,
                           text=True, check=True)
     assert "dense: " in proc.stdout and "depth_width=" in proc.stdout and "level: " in proc.stdout
     for cmd in (["signs", "--help"], ["signs", "run", "--help"], ["--help"]):
