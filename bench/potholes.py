@@ -1,4 +1,4 @@
-"""Pothole benchmark (issue 4): detection and measurement against generated truth, speed, MSAC vs Open3D,
+"""Pothole benchmark: detection and measurement against generated truth, speed, MSAC vs Open3D,
 and the real semi-synthetic scan. Prints tables of figures; it does not pass or fail.
 
     .venv/bin/python -m bench.potholes [--seeds 0 1 2] [--points 2000000] [--speed-points 5000000]

@@ -1,4 +1,4 @@
-"""Real-sample benchmark for issue 5: a real pothole against its laser-scanned plaster mould, and
+"""Real-sample benchmark: a real pothole against its laser-scanned plaster mould, and
 pictures of the real samples in ../shared/data (not pass/fail).
 
     .venv/bin/python -m bench.real [--samples model3,laila,walk,fox] [--figures docs/figures] [--work DIR]

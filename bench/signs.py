@@ -5,7 +5,7 @@ the real KITTI odometry frames against our own labels in flows/labels), and thos
 
     python -m bench.signs [--data ../shared/data] [--out bench_out/signs] [--frames N]
 
-Prints tables of figures (not pass/fail); the issue's targets are shown beside them.
+Prints tables of figures (not pass/fail); the targets are shown beside them.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Survey benchmark: rendered drives with exact truth through ingest -> SfM -> dense -> scale -> potholes,
-plus the real samples in ../shared/data. Prints the figures of issue 5's target table (not pass/fail).
+plus the real samples in ../shared/data. Prints the figures of the survey's target table (not pass/fail).
 
     .venv/bin/python -m bench.survey [--sizes 640x360,1280x720] [--duration 10] [--seed 0] [--real]
         [--no-potholes] [--work DIR (a drive rendered there before is reused)]

@@ -1,4 +1,4 @@
-"""Generation time per output of the synthetic road generator (issue 3): a printed table, not pass/fail.
+"""Generation time per output of the synthetic road generator: a printed table, not pass/fail.
 
     .venv/bin/python -m bench.synth [--quick] [--out DIR]
 
