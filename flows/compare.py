@@ -8,28 +8,18 @@ from storage.stage import StageError
 from storage.store import Store, record_pothole_tracks
 from storage.tables import read_rows
 
-_POTHOLE_RESULTS = """SELECT a.artifact_id, a.path, r.survey_id, r.finished_at FROM artifacts a
-    JOIN run_outputs o ON o.artifact_id = a.artifact_id JOIN runs r ON r.run_id = o.run_id
-    WHERE a.kind = 'potholes' AND r.status IN ('ok', 'cached')"""
-
 
 def previous_survey(store: Store, survey_id: str) -> str | None:
     """The latest earlier survey of the same route that has a pothole result (even an empty one)."""
-    rows = store.catalog.rows(
-        f"""SELECT p.survey_id FROM surveys p JOIN surveys c ON p.route_id = c.route_id
-            WHERE c.survey_id = ? AND p.survey_id <> c.survey_id AND p.survey_date < c.survey_date
-              AND p.survey_id IN (SELECT survey_id FROM ({_POTHOLE_RESULTS}))
-            ORDER BY p.survey_date DESC LIMIT 1""", [survey_id])
-    return rows[0]["survey_id"] if rows else None
+    return store.catalog.previous_survey(survey_id)
 
 
 def potholes_artifact(store: Store, survey_id: str) -> Artifact:
     """The survey's latest pothole table: the one the catalog's `potholes` rows were indexed from."""
-    rows = store.catalog.rows(f"SELECT * FROM ({_POTHOLE_RESULTS}) WHERE survey_id = ? ORDER BY finished_at DESC LIMIT 1",
-                              [survey_id])
-    if not rows:
+    row = store.catalog.latest_potholes_artifact(survey_id)
+    if row is None:
         raise StageError(f"survey {survey_id!r} has no pothole results in {store.root}; run the survey first")
-    return Artifact(rows[0]["artifact_id"], store.resolve(rows[0]["path"]), "potholes", "potholes")
+    return Artifact(row["artifact_id"], store.resolve(row["path"]), "potholes", "potholes")
 
 
 def compare_surveys(store: Store, current: str, previous: str | None = None,
@@ -56,11 +46,7 @@ def cmd_compare(args) -> int:
     m = out["result"].metrics
     print(f"{out['current']} vs {out['previous']}: {m['n_matched']} matched, {m['n_new']} new, "
           f"{m['n_gone']} gone ({out['result'].status})")
-    cols, rows = store.catalog.query(
-        """SELECT track_id, pothole_id, previous_date, days_between, round(max_depth_m*1000, 1) AS depth_mm,
-                  round(depth_change_m*1000, 1) AS depth_change_mm, round(area_m2, 3) AS area_m2,
-                  round(area_change_m2, 3) AS area_change_m2, round(volume_change_m3*1e3, 2) AS volume_change_l
-           FROM pothole_growth WHERE survey_id = ? ORDER BY depth_change_m DESC NULLS LAST""", [out["current"]])
+    cols, rows = store.catalog.pothole_growth_report(out["current"])
     print(format_table(cols, rows))
     print(f"\nquery it:  roadhealth --store {args.store} sql \"SELECT * FROM pothole_growth WHERE survey_id='{out['current']}'\"")
     return 0

@@ -52,15 +52,10 @@ def cmd_demo(args) -> int:
     m = cmp["result"].metrics
     print(f"\ncompare {cmp['current']} vs {cmp['previous']}: {m['n_matched']} matched, {m['n_new']} new, "
           f"{m['n_gone']} gone ({cmp['result'].status})")
-    cols, rows = store.catalog.query(
-        """SELECT track_id, round(max_depth_m*1000, 1) AS depth_mm, round(depth_change_m*1000, 1) AS depth_change_mm,
-                  round(area_change_m2, 3) AS area_change_m2, days_between
-           FROM pothole_growth WHERE survey_id = ? ORDER BY depth_change_m DESC NULLS LAST""", [cmp["current"]])
+    cols, rows = store.catalog.pothole_growth_summary(cmp["current"])
     print(format_table(cols, rows))
     rh = f"roadhealth --store {args.store}"
-    sample = store.catalog.rows("SELECT pothole_id FROM potholes WHERE survey_id = ? ORDER BY max_depth_m DESC LIMIT 1",
-                                [SURVEYS[-1][0]])
-    pothole = sample[0]["pothole_id"] if sample else "<pothole_id>"
+    pothole = store.catalog.deepest_pothole(SURVEYS[-1][0]) or "<pothole_id>"
     print(f"""
 store    : {store.root}
 catalog  : {store.catalog.path}

@@ -73,12 +73,7 @@ def cmd_sql(args) -> int:
 
 def lineage_chain(catalog: Catalog, ident: str) -> list[str]:
     """Lines describing how an artifact (or a run's outputs, or a pothole) came to be, back to sources."""
-    hits = catalog.rows("SELECT artifact_id FROM artifacts WHERE artifact_id LIKE ? || '%'", [ident])
-    if not hits:
-        hits = catalog.rows("SELECT artifact_id FROM run_outputs WHERE run_id = ?", [ident])
-    if not hits:
-        hits = catalog.rows("SELECT artifact_id FROM potholes WHERE pothole_id = ? OR survey_id || ':' || pothole_id = ?",
-                            [ident, ident])
+    hits = catalog.find_artifacts(ident)
     if not hits:
         raise StageError(f"no artifact, run or pothole matches {ident!r}")
     lines: list[str] = []
@@ -86,7 +81,7 @@ def lineage_chain(catalog: Catalog, ident: str) -> list[str]:
 
     def walk(artifact_id: str, depth: int) -> None:
         pad = "  " * depth
-        art = catalog.rows("SELECT * FROM artifacts WHERE artifact_id = ?", [artifact_id])[0]
+        art = catalog.artifact(artifact_id)
         size = f"{art['n_points']} points" if art["n_points"] is not None else (
             f"{art['n_rows']} rows" if art["n_rows"] is not None else f"{art['bytes']} bytes")
         lines.append(f"{pad}artifact {artifact_id[:16]}  {art['kind']} {art['path']} ({size})")
@@ -96,17 +91,16 @@ def lineage_chain(catalog: Catalog, ident: str) -> list[str]:
         if art["external"]:
             lines.append(f"{pad}  source file (sha256 {artifact_id})")
             return
-        run = catalog.rows("SELECT * FROM runs WHERE run_id = ?", [art["run_id"]])[0]
+        run = catalog.run(art["run_id"])
         lines.append(f"{pad}  <- run {run['run_id']} stage={run['stage']} status={run['status']} "
                      f"code={run['code_version']} finished={run['finished_at']}")
         lines.append(f"{pad}     params {run['params']}")
-        for inp in catalog.rows("SELECT input_name, input_artifact_id FROM lineage WHERE artifact_id=? AND run_id=?",
-                                [artifact_id, run["run_id"]]):
+        for inp in catalog.run_inputs(artifact_id, run["run_id"]):
             lines.append(f"{pad}     input {inp['input_name']}:")
             walk(inp["input_artifact_id"], depth + 3)
 
     for hit in hits:
-        walk(hit["artifact_id"], 0)
+        walk(hit, 0)
     return lines
 
 
@@ -116,12 +110,10 @@ def cmd_lineage(args) -> int:
 
 
 def cmd_open(args) -> int:
-    rows = _catalog(args.store).rows(
-        """SELECT recording_path FROM flow_runs WHERE survey_id = ? AND recording_path IS NOT NULL
-           AND recording_collected_at IS NULL ORDER BY finished_at DESC LIMIT ?""", [args.survey, 1 if not args.all else 1000])
+    rows = _catalog(args.store).latest_recordings(args.survey, 1 if not args.all else 1000)
     if not rows:
         raise StageError(f"no recording for survey {args.survey!r} in {args.store}")
-    paths = [str(Store(args.store).resolve(r["recording_path"])) for r in rows]
+    paths = [str(Store(args.store).resolve(r)) for r in rows]
     print("\n".join(paths))
     viewer = shutil.which("rerun")
     has_screen = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform == "darwin"

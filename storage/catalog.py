@@ -14,7 +14,7 @@ import importlib
 import json
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import duckdb
@@ -89,6 +89,10 @@ MIGRATIONS: list[list[str]] = [
 DOMAIN_TABLES = {"potholes": "potholes", "sign_boxes": "sign_boxes"}
 # Rows that depend on a survey's domain rows and go stale when those are replaced.
 DEPENDENT_ROWS = {"potholes": ("pothole_tracks",)}
+# The pothole tables stage runs produced or reused, with the survey and finish time of the run.
+_POTHOLE_RESULTS = """SELECT a.artifact_id, a.path, r.survey_id, r.finished_at FROM artifacts a
+    JOIN run_outputs o ON o.artifact_id = a.artifact_id JOIN runs r ON r.run_id = o.run_id
+    WHERE a.kind = 'potholes' AND r.status IN ('ok', 'cached')"""
 
 
 def index_domain_rows(con: duckdb.DuckDBPyConnection, kind: str, survey_id: str, run_id: str,
@@ -239,6 +243,266 @@ class Catalog:
         cols, rows = self.query(sql, params)
         return [dict(zip(cols, r)) for r in rows]
 
+    # The rest of roadhealth reads and writes the catalog's tables through the methods below, so
+    # each table's SQL lives here. `query`/`rows` above stay for user SQL (`roadhealth sql`).
+
+    # ------------------------------------------------------------------ surveys
+    def register_survey(self, survey_id: str, route_id: str | None, survey_date: str | None,
+                        source_path: str | None, source_sha256: str | None, camera: dict, meta: dict) -> None:
+        """Insert the survey row, or update it keeping the known values the new ones leave NULL."""
+        values = [route_id, survey_date, source_path, source_sha256, to_json(camera), to_json(meta)]
+        with self.write() as con:
+            exists = con.execute("SELECT count(*) FROM surveys WHERE survey_id=?", [survey_id]).fetchone()[0]
+            if exists:
+                con.execute("""UPDATE surveys SET route_id=coalesce(?, route_id), survey_date=coalesce(?, survey_date),
+                               source_path=coalesce(?, source_path), source_sha256=coalesce(?, source_sha256),
+                               camera=?, meta=? WHERE survey_id=?""", values + [survey_id])
+            else:
+                con.execute("INSERT INTO surveys (route_id, survey_date, source_path, source_sha256, camera, meta,"
+                            " survey_id) VALUES (?,?,?,?,?,?,?)", values + [survey_id])
+
+    def previous_survey(self, survey_id: str) -> str | None:
+        """The latest earlier survey of the same route that has a pothole result (even an empty one)."""
+        rows = self.rows(
+            f"""SELECT p.survey_id FROM surveys p JOIN surveys c ON p.route_id = c.route_id
+                WHERE c.survey_id = ? AND p.survey_id <> c.survey_id AND p.survey_date < c.survey_date
+                  AND p.survey_id IN (SELECT survey_id FROM ({_POTHOLE_RESULTS}))
+                ORDER BY p.survey_date DESC LIMIT 1""", [survey_id])
+        return rows[0]["survey_id"] if rows else None
+
+    # ------------------------------------------------------------------ flow runs
+    def insert_flow_run(self, flow_run_id: str, flow: str, survey_id: str, args: dict, started_at) -> None:
+        with self.write() as con:
+            con.execute("INSERT INTO flow_runs (flow_run_id, flow, survey_id, args, started_at, status) "
+                        "VALUES (?, ?, ?, ?, ?, 'running')", [flow_run_id, flow, survey_id, to_json(args), started_at])
+
+    def finish_flow_run(self, flow_run_id: str, status: str, error: str | None, finished_at,
+                        recording_path: str | None) -> None:
+        with self.write() as con:
+            con.execute("UPDATE flow_runs SET status=?, error=?, finished_at=?, recording_path=? "
+                        "WHERE flow_run_id=?", [status, error, finished_at, recording_path, flow_run_id])
+
+    def latest_recordings(self, survey_id: str, limit: int) -> list[str]:
+        """Store-relative paths of the survey's newest recordings that were not collected."""
+        rows = self.rows("""SELECT recording_path FROM flow_runs WHERE survey_id = ? AND recording_path IS NOT NULL
+                            AND recording_collected_at IS NULL ORDER BY finished_at DESC LIMIT ?""", [survey_id, limit])
+        return [r["recording_path"] for r in rows]
+
+    # ------------------------------------------------------------------ stage runs
+    def insert_run(self, row: dict) -> None:
+        """One `runs` row; `row` maps column names to values."""
+        with self.write() as con:
+            _insert_row(con, "runs", row)
+
+    def fail_run(self, run_id: str, error: str, finished_at, seconds: float) -> None:
+        with self.write() as con:
+            con.execute("UPDATE runs SET status='failed', error=?, finished_at=?, seconds=? WHERE run_id=?",
+                        [error, finished_at, seconds, run_id])
+
+    def finish_run(self, run_id: str, survey_id: str, stage: str, outputs: dict[str, dict],
+                   input_ids: dict[str, str], finished_at, seconds: float, metrics: dict, warnings: list) -> None:
+        """Mark a run ok and record, in one transaction, its output artifacts and their lineage.
+
+        `outputs` maps output name -> artifact_id, kind, path (store-relative), format, bytes,
+        n_rows, n_points and file (the absolute path, for indexing domain rows).
+        """
+        with self.write() as con:
+            for name, art in outputs.items():
+                con.execute(
+                    """INSERT INTO artifacts (artifact_id, run_id, survey_id, stage, name, kind, path, format,
+                       bytes, n_rows, n_points, external) VALUES (?,?,?,?,?,?,?,?,?,?,?, false)
+                       ON CONFLICT DO UPDATE SET path = excluded.path, collected_at = NULL
+                       WHERE artifacts.collected_at IS NOT NULL""",
+                    [art["artifact_id"], run_id, survey_id, stage, name, art["kind"], art["path"], art["format"],
+                     art["bytes"], art["n_rows"], art["n_points"]])
+                con.execute("INSERT INTO run_outputs VALUES (?, ?, ?)", [run_id, name, art["artifact_id"]])
+                for in_name, in_id in input_ids.items():
+                    con.execute("INSERT INTO lineage VALUES (?, ?, ?, ?)", [art["artifact_id"], in_id, in_name, run_id])
+            con.execute("UPDATE runs SET status='ok', finished_at=?, seconds=?, metrics=?, warnings=? WHERE run_id=?",
+                        [finished_at, seconds, to_json(metrics), to_json(warnings), run_id])
+            _index_domain(con, survey_id, run_id, [(a["kind"], a["artifact_id"], a["file"]) for a in outputs.values()])
+
+    def cache_hit(self, cache_key: str) -> dict | None:
+        """The newest ok run with this cache key: run_id, metrics, warnings and its outputs as rows of
+        name, artifact_id, path (store-relative), kind, bytes; None when there is none."""
+        rows = self.rows(
+            """SELECT r.run_id, r.metrics, r.warnings, r.seconds, o.name, a.artifact_id, a.path, a.kind, a.bytes
+               FROM runs r JOIN run_outputs o USING (run_id) JOIN artifacts a ON a.artifact_id = o.artifact_id
+               WHERE r.cache_key = ? AND r.status = 'ok'
+               ORDER BY r.finished_at DESC""", [cache_key])
+        if not rows:
+            return None
+        run_id = rows[0]["run_id"]
+        mine = [r for r in rows if r["run_id"] == run_id]
+        return {"run_id": run_id, "metrics": json.loads(mine[0]["metrics"] or "{}"),
+                "warnings": json.loads(mine[0]["warnings"] or "[]"),
+                "outputs": [{k: r[k] for k in ("name", "artifact_id", "path", "kind", "bytes")} for r in mine]}
+
+    def record_cache_hit(self, row: dict, survey_id: str, outputs: list[tuple[str, str, str, Path]]) -> None:
+        """A cached run's row and the outputs it reuses, as (name, artifact_id, kind, file) tuples."""
+        with self.write() as con:
+            _insert_row(con, "runs", row)
+            for name, artifact_id, _, _ in outputs:
+                con.execute("INSERT INTO run_outputs VALUES (?, ?, ?)", [row["run_id"], name, artifact_id])
+            _index_domain(con, survey_id, row["run_id"], [(kind, aid, file) for _, aid, kind, file in outputs])
+
+    def mark_dead_runs(self, host: str, alive: Callable[[int], bool]) -> list[str]:
+        """Runs of `host` left 'running' whose process is gone (per `alive(pid)`) become 'killed'."""
+        rows = self.rows("SELECT run_id, pid FROM runs WHERE status='running' AND host=?", [host])
+        dead = [r["run_id"] for r in rows if r["pid"] is None or not alive(int(r["pid"]))]
+        if dead:
+            with self.write() as con:
+                for run_id in dead:
+                    con.execute("UPDATE runs SET status='killed', error='process died before finishing' "
+                                "WHERE run_id=?", [run_id])
+        return dead
+
+    def run(self, run_id: str) -> dict | None:
+        rows = self.rows("SELECT * FROM runs WHERE run_id = ?", [run_id])
+        return rows[0] if rows else None
+
+    # ------------------------------------------------------------------ artifacts and lineage
+    def register_external(self, artifact_id: str, survey_id: str, name: str, path: str, fmt: str, nbytes: int,
+                          n_rows: int | None, n_points: int | None) -> None:
+        """A source file from outside the store, once per content hash."""
+        with self.write() as con:
+            con.execute("""INSERT INTO artifacts (artifact_id, run_id, survey_id, stage, name, kind, path, format,
+                           bytes, n_rows, n_points, external) VALUES (?, NULL, ?, 'source', ?, 'source', ?, ?, ?, ?, ?, true)
+                           ON CONFLICT DO NOTHING""",
+                        [artifact_id, survey_id, name, path, fmt, nbytes, n_rows, n_points])
+
+    def artifact(self, artifact_id: str) -> dict | None:
+        rows = self.rows("SELECT * FROM artifacts WHERE artifact_id = ?", [artifact_id])
+        return rows[0] if rows else None
+
+    def find_artifacts(self, ident: str) -> list[str]:
+        """Artifact ids `ident` names: an artifact id prefix, else a run's outputs, else a pothole
+        (`pothole_id` or `survey_id:pothole_id`)."""
+        hits = self.rows("SELECT artifact_id FROM artifacts WHERE artifact_id LIKE ? || '%'", [ident])
+        if not hits:
+            hits = self.rows("SELECT artifact_id FROM run_outputs WHERE run_id = ?", [ident])
+        if not hits:
+            hits = self.rows("SELECT artifact_id FROM potholes WHERE pothole_id = ? OR survey_id || ':' || pothole_id = ?",
+                             [ident, ident])
+        return [h["artifact_id"] for h in hits]
+
+    def run_inputs(self, artifact_id: str, run_id: str) -> list[dict]:
+        """The inputs (input_name, input_artifact_id) run `run_id` computed `artifact_id` from."""
+        return self.rows("SELECT input_name, input_artifact_id FROM lineage WHERE artifact_id=? AND run_id=?",
+                         [artifact_id, run_id])
+
+    def latest_potholes_artifact(self, survey_id: str) -> dict | None:
+        """The survey's newest pothole table (artifact_id, path): the one its `potholes` rows came from."""
+        rows = self.rows(f"SELECT * FROM ({_POTHOLE_RESULTS}) WHERE survey_id = ? ORDER BY finished_at DESC LIMIT 1",
+                         [survey_id])
+        return rows[0] if rows else None
+
+    # ------------------------------------------------------------------ potholes
+    def record_pothole_tracks(self, previous_survey: str, current_survey: str, run_id: str,
+                              matches: list[dict]) -> dict[str, str]:
+        """Give each current pothole a track id: its predecessor's track if matched, a new one if not.
+
+        Tracks of the previous survey are created on first use, so the first survey of a route
+        needs no comparison of its own. Returns current pothole id -> track id.
+        """
+        with self.write() as con:
+            prev_tracks = dict(con.execute("SELECT pothole_id, track_id FROM pothole_tracks WHERE survey_id = ?",
+                                           [previous_survey]).fetchall())
+            if not prev_tracks:
+                for (pid,) in con.execute("SELECT pothole_id FROM potholes WHERE survey_id = ?",
+                                          [previous_survey]).fetchall():
+                    prev_tracks[pid] = f"{previous_survey}:{pid}"
+                    con.execute("INSERT INTO pothole_tracks VALUES (?, ?, ?, ?, NULL, NULL, NULL)",
+                                [prev_tracks[pid], previous_survey, pid, run_id])
+            con.execute("DELETE FROM pothole_tracks WHERE survey_id = ?", [current_survey])
+            assigned = {}
+            for m in matches:
+                pid = m.get("pothole_id")
+                if pid is None:
+                    continue
+                prev_pid = m.get("previous_pothole_id")
+                track = prev_tracks.get(prev_pid) if prev_pid is not None else None
+                assigned[pid] = track or f"{current_survey}:{pid}"
+                con.execute("INSERT INTO pothole_tracks VALUES (?, ?, ?, ?, ?, ?, ?)",
+                            [assigned[pid], current_survey, pid, run_id, m.get("distance_m"),
+                             previous_survey if prev_pid is not None else None, prev_pid])
+        return assigned
+
+    def deepest_pothole(self, survey_id: str) -> str | None:
+        rows = self.rows("SELECT pothole_id FROM potholes WHERE survey_id = ? ORDER BY max_depth_m DESC LIMIT 1",
+                         [survey_id])
+        return rows[0]["pothole_id"] if rows else None
+
+    def pothole_growth_report(self, survey_id: str) -> tuple[list[str], list[tuple]]:
+        """The survey's tracked potholes with their change since the previous survey (mm, m², litres)."""
+        return self.query(
+            """SELECT track_id, pothole_id, previous_date, days_between, round(max_depth_m*1000, 1) AS depth_mm,
+                      round(depth_change_m*1000, 1) AS depth_change_mm, round(area_m2, 3) AS area_m2,
+                      round(area_change_m2, 3) AS area_change_m2, round(volume_change_m3*1e3, 2) AS volume_change_l
+               FROM pothole_growth WHERE survey_id = ? ORDER BY depth_change_m DESC NULLS LAST""", [survey_id])
+
+    def pothole_growth_summary(self, survey_id: str) -> tuple[list[str], list[tuple]]:
+        """A shorter `pothole_growth_report`: track, depth and its change, area change, days between."""
+        return self.query(
+            """SELECT track_id, round(max_depth_m*1000, 1) AS depth_mm, round(depth_change_m*1000, 1) AS depth_change_mm,
+                      round(area_change_m2, 3) AS area_change_m2, days_between
+               FROM pothole_growth WHERE survey_id = ? ORDER BY depth_change_m DESC NULLS LAST""", [survey_id])
+
+    # ------------------------------------------------------------------ garbage collection
+    def lineage_edges(self) -> list[tuple[str, str]]:
+        """Every (artifact_id, input_artifact_id) pair."""
+        return self.query("SELECT artifact_id, input_artifact_id FROM lineage")[1]
+
+    def current_results(self) -> list[dict]:
+        """(survey_id, run_id, artifact_id) of every survey's current domain rows."""
+        return self.rows(" UNION ".join(f"SELECT DISTINCT survey_id, run_id, artifact_id FROM {t}"
+                                        for t in sorted(set(DOMAIN_TABLES.values()))))
+
+    def latest_ok_flow_runs(self, keep: int) -> list[dict]:
+        """flow_run_id, survey_id, recording_path of the `keep` newest ok flow runs per survey and flow."""
+        return self.rows(
+            """SELECT flow_run_id, survey_id, recording_path FROM (
+                   SELECT *, row_number() OVER (PARTITION BY survey_id, flow ORDER BY started_at DESC) AS k
+                   FROM flow_runs WHERE status = 'ok') WHERE k <= ?""", [keep])
+
+    def surveys_before(self, cutoff) -> set[str]:
+        """Surveys dated before `cutoff` (undated ones are never old)."""
+        return {r["survey_id"] for r in self.rows(
+            "SELECT survey_id FROM surveys WHERE survey_date IS NOT NULL AND survey_date < ?", [cutoff])}
+
+    def flow_run_outputs(self, flow_run_ids: list[str]) -> list[dict]:
+        """artifact_id and the run's survey_id of every output of the stage runs of these flow runs."""
+        return self.rows(
+            """SELECT o.artifact_id, r.survey_id FROM run_outputs o JOIN runs r USING (run_id)
+               WHERE r.flow_run_id IN (SELECT unnest(?::VARCHAR[]))""", [flow_run_ids])
+
+    def uncollected_artifacts(self) -> list[dict]:
+        """artifact_id and path of every artifact of ours (not external) whose files are still kept."""
+        return self.rows("SELECT artifact_id, path FROM artifacts WHERE NOT external AND collected_at IS NULL")
+
+    def origin_flow_runs(self, run_ids: list[str]) -> set[str]:
+        """The flow runs that computed these runs' outputs (for a cache hit, the run it reused)."""
+        return {r["flow_run_id"] for r in self.rows(
+            """SELECT coalesce(origin.flow_run_id, r.flow_run_id) AS flow_run_id
+               FROM runs r LEFT JOIN runs origin ON origin.run_id = r.cached_from
+               WHERE r.run_id IN (SELECT unnest(?::VARCHAR[]))""", [run_ids])}
+
+    def uncollected_recordings(self) -> list[dict]:
+        """flow_run_id and recording_path of finished flow runs whose recording is still kept."""
+        return self.rows("""SELECT flow_run_id, recording_path FROM flow_runs
+                            WHERE recording_path IS NOT NULL AND recording_collected_at IS NULL
+                            AND status IN ('ok', 'failed', 'killed')""")
+
+    def mark_collected(self, artifact_ids: list[str], flow_run_ids: list[str], when) -> None:
+        """Artifacts whose files and flow runs whose recordings were deleted, at `when`."""
+        with self.write() as con:
+            if artifact_ids:
+                con.execute("UPDATE artifacts SET collected_at = ? WHERE artifact_id IN (SELECT unnest(?::VARCHAR[]))",
+                            [when, artifact_ids])
+            if flow_run_ids:
+                con.execute("UPDATE flow_runs SET recording_collected_at = ? "
+                            "WHERE flow_run_id IN (SELECT unnest(?::VARCHAR[]))", [when, flow_run_ids])
+
 
 def _version(con: duckdb.DuckDBPyConnection) -> int:
     exists = con.execute(
@@ -246,6 +510,18 @@ def _version(con: duckdb.DuckDBPyConnection) -> int:
     if not exists:
         return 0
     return int(con.execute("SELECT coalesce(max(version), 0) FROM schema_version").fetchone()[0])
+
+
+def _insert_row(con: duckdb.DuckDBPyConnection, table: str, row: dict) -> None:
+    con.execute(f"INSERT INTO {table} ({', '.join(row)}) VALUES ({', '.join('?' * len(row))})", list(row.values()))
+
+
+def _index_domain(con: duckdb.DuckDBPyConnection, survey_id: str, run_id: str,
+                  outputs: list[tuple[str, str, Path]]) -> None:
+    """Index the (kind, artifact_id, file) outputs that are domain tables as the survey's current rows."""
+    for kind, artifact_id, file in outputs:
+        if kind in DOMAIN_TABLES and Path(file).suffix == ".parquet":
+            index_domain_rows(con, kind, survey_id, run_id, artifact_id, Path(file))
 
 
 def to_json(obj) -> str:

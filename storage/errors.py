@@ -7,6 +7,8 @@ import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+from storage.stage import StageError
+
 
 @dataclass
 class ExitStatus:
@@ -16,8 +18,6 @@ class ExitStatus:
 @contextlib.contextmanager
 def user_errors() -> Iterator[ExitStatus]:
     """Catch the errors a user can cause (bad files, bad params) and print them as one line."""
-    from storage.stage import StageError
-
     status = ExitStatus()
     try:
         yield status

@@ -26,7 +26,6 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from storage.catalog import DOMAIN_TABLES
 from storage.store import Store
 
 
@@ -67,29 +66,20 @@ def plan(store: Store, policy: GcPolicy = GcPolicy(), today: dt.date | None = No
     cat = store.catalog
     today = today or dt.date.today()
     lineage: dict[str, list[str]] = {}
-    for child, parent in cat.query("SELECT artifact_id, input_artifact_id FROM lineage")[1]:
+    for child, parent in cat.lineage_edges():
         lineage.setdefault(child, []).append(parent)
-    result_rows = " UNION ".join(f"SELECT DISTINCT survey_id, run_id, artifact_id FROM {t}"
-                                 for t in sorted(set(DOMAIN_TABLES.values())))
-    results = cat.rows(result_rows)
-    kept_runs = cat.rows(
-        """SELECT flow_run_id, survey_id, recording_path FROM (
-               SELECT *, row_number() OVER (PARTITION BY survey_id, flow ORDER BY started_at DESC) AS k
-               FROM flow_runs WHERE status = 'ok') WHERE k <= ?""", [max(policy.keep_runs, 0)])
+    results = cat.current_results()
+    kept_runs = cat.latest_ok_flow_runs(max(policy.keep_runs, 0))
     old_surveys: set[str] = set()
     if policy.intermediates_days is not None:
-        cutoff = today - dt.timedelta(days=policy.intermediates_days)
-        old_surveys = {r["survey_id"] for r in cat.rows(
-            "SELECT survey_id FROM surveys WHERE survey_date IS NOT NULL AND survey_date < ?", [cutoff])}
+        old_surveys = cat.surveys_before(today - dt.timedelta(days=policy.intermediates_days))
 
     # Roots belong to the survey that uses them (a cache hit may reuse another survey's artifact).
-    recent_outputs = cat.rows(
-        """SELECT o.artifact_id, r.survey_id FROM run_outputs o JOIN runs r USING (run_id)
-           WHERE r.flow_run_id IN (SELECT unnest(?::VARCHAR[]))""", [[r["flow_run_id"] for r in kept_runs]])
+    recent_outputs = cat.flow_run_outputs([r["flow_run_id"] for r in kept_runs])
     roots = {r["artifact_id"] for r in [*results, *recent_outputs] if r["survey_id"] not in old_surveys}
     keep = _closure(lineage, roots) | {r["artifact_id"] for r in results}
 
-    artifacts = cat.rows("SELECT artifact_id, path FROM artifacts WHERE NOT external AND collected_at IS NULL")
+    artifacts = cat.uncollected_artifacts()
     kept_folders = {store.resolve(a["path"]).parent for a in artifacts if a["artifact_id"] in keep}
     out = GcPlan(kept_artifacts=sum(a["artifact_id"] in keep for a in artifacts))
     surveys_root = store.root / "surveys"
@@ -104,13 +94,8 @@ def plan(store: Store, policy: GcPolicy = GcPolicy(), today: dt.date | None = No
                      or not store.resolve(a["path"]).exists()]
 
     keep_recordings = {r["flow_run_id"] for r in kept_runs}
-    keep_recordings |= {r["flow_run_id"] for r in cat.rows(
-        """SELECT coalesce(origin.flow_run_id, r.flow_run_id) AS flow_run_id
-           FROM runs r LEFT JOIN runs origin ON origin.run_id = r.cached_from
-           WHERE r.run_id IN (SELECT unnest(?::VARCHAR[]))""", [[r["run_id"] for r in results]])}
-    for r in cat.rows("""SELECT flow_run_id, recording_path FROM flow_runs
-                         WHERE recording_path IS NOT NULL AND recording_collected_at IS NULL
-                         AND status IN ('ok', 'failed', 'killed')"""):
+    keep_recordings |= cat.origin_flow_runs([r["run_id"] for r in results])
+    for r in cat.uncollected_recordings():
         path = store.resolve(r["recording_path"])
         if r["flow_run_id"] not in keep_recordings:
             out.recordings.append((r["flow_run_id"], path))
@@ -141,11 +126,5 @@ def collect(store: Store, policy: GcPolicy = GcPolicy(), dry_run: bool = False) 
         for path in [*todo.leftovers, *todo.folders, *(p for _, p in todo.recordings)]:
             _remove(path)
         now = dt.datetime.now(dt.UTC).replace(tzinfo=None)
-        with store.catalog.write() as con:
-            if todo.artifacts:
-                con.execute("UPDATE artifacts SET collected_at = ? WHERE artifact_id IN (SELECT unnest(?::VARCHAR[]))",
-                            [now, todo.artifacts])
-            if todo.recordings:
-                con.execute("UPDATE flow_runs SET recording_collected_at = ? "
-                            "WHERE flow_run_id IN (SELECT unnest(?::VARCHAR[]))", [now, [f for f, _ in todo.recordings]])
+        store.catalog.mark_collected(todo.artifacts, [f for f, _ in todo.recordings], now)
         return todo

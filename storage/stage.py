@@ -8,7 +8,6 @@ It never touches the catalog or rerun directly.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -59,7 +58,6 @@ class StageIO:
     warnings: list[str] = field(default_factory=list)
     outputs: dict[str, Path] = field(default_factory=dict)
     kinds: dict[str, str] = field(default_factory=dict)
-    context: dict[str, Any] = field(default_factory=dict)  # e.g. survey metadata (camera height)
 
     def input(self, name: str) -> Path:
         try:
@@ -147,63 +145,12 @@ def canonical_json(obj: Any) -> str:
     return json.dumps(_plain(obj), sort_keys=True, separators=(",", ":"), default=str)
 
 
-def run_plain(stage: Stage, params, inputs: dict[str, Path], outdir: Path, rec: Recorder | None = None,
-              context: dict | None = None) -> StageIO:
+def run_plain(stage: Stage, params, inputs: dict[str, Path], outdir: Path, rec: Recorder | None = None) -> StageIO:
     """Run a stage without a store: outputs land in `outdir` directly. For tests and one-offs."""
     outdir.mkdir(parents=True, exist_ok=True)
-    io = StageIO(inputs={k: Path(v) for k, v in inputs.items()}, outdir=outdir, rec=rec or NullRecorder(),
-                 context=dict(context or {}))
+    io = StageIO(inputs={k: Path(v) for k, v in inputs.items()}, outdir=outdir, rec=rec or NullRecorder())
     stage.fn(io, params)
     missing = [name for name in stage.outputs if name not in io.outputs]
     if missing:
         raise StageError(f"{stage.name}: did not write output(s) {', '.join(missing)}")
     return io
-
-
-def stage_main(stage: Stage, argv: list[str] | None = None) -> int:
-    """`python -m stages.<name>`: run one stage on files, through the store when --store is given."""
-    parser = argparse.ArgumentParser(prog=f"python -m stages.{stage.name}", description=stage.doc or stage.fn.__doc__)
-    for name in stage.inputs + stage.optional_inputs:
-        parser.add_argument(f"--{name.replace('_', '-')}", dest=f"in_{name}", metavar="PATH",
-                            required=name in stage.inputs, help=f"input artifact '{name}'")
-    parser.add_argument("--out", type=Path, help="output directory (without --store)")
-    parser.add_argument("--store", type=Path, help="run through the store: cached, recorded, indexed")
-    parser.add_argument("--survey", default="adhoc", help="survey id when run through the store")
-    parser.add_argument("--param", "-p", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a parameter; known: " + ", ".join(f.name for f in dataclasses.fields(stage.params)))
-    args = parser.parse_args(argv)
-    try:
-        overrides = dict(_split_kv(kv) for kv in args.param)
-        params = stage.make_params(overrides)
-        inputs = {n: Path(getattr(args, f"in_{n}")) for n in stage.inputs + stage.optional_inputs
-                  if getattr(args, f"in_{n}") is not None}
-        for name, path in inputs.items():
-            if not path.exists():
-                raise StageError(f"input {name}: {path}: no such file")
-        if args.store:
-            from storage.runner import Session
-
-            with Session.open(args.store, survey_id=args.survey) as session:
-                result = session.run(stage, params, inputs)
-            for name, art in result.outputs.items():
-                print(f"{name}\t{art.path}")
-            print(f"run {result.run_id} ({result.status})")
-        else:
-            if args.out is None:
-                parser.error("give --out DIR or --store STORE")
-            io = run_plain(stage, params, inputs, args.out)
-            for name, path in io.outputs.items():
-                print(f"{name}\t{path}")
-            if io.metrics:
-                print(json.dumps(io.metrics, indent=2, sort_keys=True))
-    except (StageError, ValueError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    return 0
-
-
-def _split_kv(kv: str) -> tuple[str, str]:
-    if "=" not in kv:
-        raise StageError(f"--param expects KEY=VALUE, got {kv!r}")
-    k, v = kv.split("=", 1)
-    return k.strip(), v.strip()

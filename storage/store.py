@@ -14,8 +14,9 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 
+from storage.artifact import Artifact
 from storage.atomic import sha256_file, sha256_path
-from storage.catalog import Catalog, to_json
+from storage.catalog import Catalog
 
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
@@ -91,36 +92,21 @@ class Store:
         check_id("survey id", survey_id)
         source = meta.get("source_path")
         sha = meta.get("source_sha256") or (sha256_file(source) if source and Path(source).is_file() else None)
-        camera = meta.get("camera") or {}
         extra = {k: v for k, v in meta.items()
                  if k not in ("route_id", "survey_date", "source_path", "source_sha256", "camera")}
-        with self.catalog.write() as con:
-            exists = con.execute("SELECT count(*) FROM surveys WHERE survey_id=?", [survey_id]).fetchone()[0]
-            values = [meta.get("route_id"), meta.get("survey_date"), str(source) if source else None, sha,
-                      to_json(camera), to_json(extra)]
-            if exists:
-                con.execute("""UPDATE surveys SET route_id=coalesce(?, route_id), survey_date=coalesce(?, survey_date),
-                               source_path=coalesce(?, source_path), source_sha256=coalesce(?, source_sha256),
-                               camera=?, meta=? WHERE survey_id=?""", values + [survey_id])
-            else:
-                con.execute("INSERT INTO surveys (route_id, survey_date, source_path, source_sha256, camera, meta,"
-                            " survey_id) VALUES (?,?,?,?,?,?,?)", values + [survey_id])
+        self.catalog.register_survey(survey_id, meta.get("route_id"), meta.get("survey_date"),
+                                     str(source) if source else None, sha, meta.get("camera") or {}, extra)
 
-    def register_external(self, path: Path, survey_id: str, name: str):
+    def register_external(self, path: Path, survey_id: str, name: str) -> Artifact:
         """An input file from outside the store becomes an artifact (by content hash), not a copy."""
-        from storage.runner import Artifact
-
         path = Path(path)
         if not path.exists():
             raise ValueError(f"input {name}: {path}: no such file")
         sha = sha256_path(path)
         fmt, nbytes, n_rows, n_points = _safe_stats(path)
-        with self.catalog.write() as con:
-            con.execute("""INSERT INTO artifacts (artifact_id, run_id, survey_id, stage, name, kind, path, format,
-                           bytes, n_rows, n_points, external) VALUES (?, NULL, ?, 'source', ?, 'source', ?, ?, ?, ?, ?, true)
-                           ON CONFLICT DO NOTHING""",
-                        [sha, survey_id, name, str(path.resolve()), fmt, nbytes, n_rows, n_points])
+        self.catalog.register_external(sha, survey_id, name, str(path.resolve()), fmt, nbytes, n_rows, n_points)
         return Artifact(sha, path.resolve(), "source", name)
+
 
 def _safe_stats(path: Path):
     try:
@@ -131,29 +117,5 @@ def _safe_stats(path: Path):
 
 def record_pothole_tracks(store: Store, previous_survey: str, current_survey: str, run_id: str,
                           matches: list[dict]) -> dict[str, str]:
-    """Give each current pothole a track id: its predecessor's track if matched, a new one if not.
-
-    Tracks of the previous survey are created on first use, so the first survey of a route
-    needs no comparison of its own. Returns current pothole id -> track id.
-    """
-    with store.catalog.write() as con:
-        prev_tracks = dict(con.execute("SELECT pothole_id, track_id FROM pothole_tracks WHERE survey_id = ?",
-                                       [previous_survey]).fetchall())
-        if not prev_tracks:
-            for (pid,) in con.execute("SELECT pothole_id FROM potholes WHERE survey_id = ?", [previous_survey]).fetchall():
-                prev_tracks[pid] = f"{previous_survey}:{pid}"
-                con.execute("INSERT INTO pothole_tracks VALUES (?, ?, ?, ?, NULL, NULL, NULL)",
-                            [prev_tracks[pid], previous_survey, pid, run_id])
-        con.execute("DELETE FROM pothole_tracks WHERE survey_id = ?", [current_survey])
-        assigned = {}
-        for m in matches:
-            pid = m.get("pothole_id")
-            if pid is None:
-                continue
-            prev_pid = m.get("previous_pothole_id")
-            track = prev_tracks.get(prev_pid) if prev_pid is not None else None
-            assigned[pid] = track or f"{current_survey}:{pid}"
-            con.execute("INSERT INTO pothole_tracks VALUES (?, ?, ?, ?, ?, ?, ?)",
-                        [assigned[pid], current_survey, pid, run_id, m.get("distance_m"),
-                         previous_survey if prev_pid is not None else None, prev_pid])
-    return assigned
+    """`Catalog.record_pothole_tracks` of the store's catalog: current pothole id -> track id."""
+    return store.catalog.record_pothole_tracks(previous_survey, current_survey, run_id, matches)

@@ -18,7 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from storage.pointcloud import read_cloud, write_las
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 
 
 @dataclass(frozen=True)

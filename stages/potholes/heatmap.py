@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from storage.atomic import atomic_path
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import read_rows
 
 

@@ -17,7 +17,8 @@ from stages.geometry.msac import fit_plane
 from stages.geometry.transform import apply
 from stages.potholes.road_grid import write_transform
 from storage.pointcloud import read_cloud
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 
 
 @dataclass(frozen=True)

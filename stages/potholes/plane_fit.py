@@ -22,7 +22,8 @@ from stages.geometry.transform import apply, invert
 from stages.potholes.road_grid import read_transform
 from stages.potholes.tiles import owner_index
 from storage.pointcloud import read_cloud
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import read_rows, write_table
 
 METHODS = ("msac", "report", "open3d")

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from storage.pointcloud import Cloud, read_cloud, write_las
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 
 UNIT_TO_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "ft": 0.3048, "us-ft": 1200.0 / 3937.0}
 

@@ -17,7 +17,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from stages.geometry.transform import apply
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import read_rows, write_table
 
 

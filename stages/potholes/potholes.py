@@ -44,7 +44,8 @@ from stages.potholes.plane_fit import second_plane_points, tile_planes
 from stages.potholes.road_grid import Grid, masked_smooth, read_transform, robust_surface
 from stages.potholes.severity import severity_astm, severity_fhwa
 from storage.pointcloud import Cloud, read_cloud, write_las
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import read_rows, table_meta, write_table
 
 SURFACES = ("local", "plane")

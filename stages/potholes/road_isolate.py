@@ -23,7 +23,8 @@ from scipy import ndimage
 from stages.geometry.transform import apply
 from stages.potholes.road_grid import Grid, read_transform, robust_surface
 from storage.pointcloud import read_cloud, write_las
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,8 @@ import numpy as np
 from stages.geometry.transform import apply
 from stages.potholes.road_grid import read_transform
 from storage.pointcloud import read_cloud
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import write_table
 
 MODES = ("static", "sliding")

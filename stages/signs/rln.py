@@ -21,7 +21,8 @@ from torch import nn
 from stages.signs.sign_geometry import box_columns, boxes_of, reproject_box
 from stages.signs.stereo_depth import load_depth
 from storage.kitti import KittiStereo
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import read_rows, write_table
 
 CROP = 40  # default crop side in pixels; the box spans its central INNER_FRACTION

@@ -19,7 +19,8 @@ from torch import nn
 
 from stages.signs.stereo_depth import select_frames
 from storage.kitti import KittiStereo, read_detections, write_detections
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 
 CLASSES = ("background", "rectangle", "triangle", "circle", "octagon", "diamond")
 CROP = 32

@@ -14,7 +14,8 @@ import numpy as np
 from stages.signs.sign_detect import box_iou
 from stages.signs.sign_geometry import STEPS, wrap_angle
 from storage.kitti import read_detections
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import read_rows, write_table
 
 

@@ -15,7 +15,8 @@ import cv2
 import numpy as np
 
 from storage.kitti import KittiStereo, read_detections
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,8 @@ from stages.signs.sign_geometry import box_columns, box_from_2d
 from stages.signs.sign_mask import load_masks
 from stages.signs.stereo_depth import load_depth
 from storage.kitti import KittiStereo
-from storage.stage import Stage, StageIO, stage_main
+from storage.stage import Stage, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import write_table
 
 

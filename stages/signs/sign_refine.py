@@ -59,7 +59,8 @@ from stages.signs.sign_mask import load_masks, load_polygons
 from stages.signs.sign_project import mask_depths
 from stages.signs.stereo_depth import fit_disparity_plane, load_depth
 from storage.kitti import KittiStereo, StereoCalib
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import read_rows, write_table
 
 

@@ -32,7 +32,8 @@ import torch.nn.functional as F  # noqa: E402
 from stages.geometry.msac import fit_plane
 from stages.survey.sfm import camera_matrices, read_cameras, road_up_vectors
 from storage.pointcloud import Cloud, read_cloud, write_las
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import read_rows
 
 

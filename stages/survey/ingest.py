@@ -19,7 +19,8 @@ import cv2
 import numpy as np
 
 from storage.mcap_io import McapError, gnss_to_local, read_mcap_gnss, read_mcap_images
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import write_table
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")

@@ -27,7 +27,8 @@ import numpy as np
 from stages.geometry.msac import fit_plane
 from stages.survey.sfm import camera_matrices, read_cameras, road_up_vectors
 from storage.pointcloud import read_cloud, write_las
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import read_rows, table_meta, write_table
 
 METHODS = ("auto", "camera_height", "stereo_baseline", "gnss")

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from storage.pointcloud import Cloud, write_las
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import read_rows, table_meta, write_table
 
 

@@ -23,7 +23,8 @@ from stages.synth.repeat import RepeatParams, evolve, repeat_cloud_params
 from stages.synth.road import RoadParams, RoadScene, make_road
 from storage.atomic import atomic_path
 from storage.pointcloud import write_las
-from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
 from storage.tables import write_table
 
 LINKS_SCHEMA = pa.schema([
