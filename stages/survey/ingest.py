@@ -9,8 +9,6 @@ faster and more reliable than feeding it every frame of a 30 fps video.
 
 from __future__ import annotations
 
-import csv
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from storage.drive import GNSS_CSV, read_drive, read_gnss_csv
 from storage.mcap_io import McapError, gnss_to_local, read_mcap_gnss, read_mcap_images
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
@@ -53,19 +52,13 @@ def resolve_source(path: Path, prefer: str = "") -> DriveSource:
     path = Path(path)
     if not path.exists():
         raise StageError(f"{path}: no such file or folder")
-    if path.is_file():
+    if path.is_file():  # a bare video or MCAP: its drive.json is not read here, only gnss.csv beside it
         kind = "mcap" if path.suffix.lower() == ".mcap" else "video"
-        gnss = path.with_name("gnss.csv")
+        gnss = path.with_name(GNSS_CSV)
         return DriveSource(kind, path, {}, gnss if gnss.exists() else None)
-    meta = {}
-    if (path / "drive.json").exists():
-        try:
-            meta = json.loads((path / "drive.json").read_text())
-        except json.JSONDecodeError as exc:
-            raise StageError(f"{path / 'drive.json'}: not valid JSON ({exc})") from None
-    gnss = path / (meta.get("gnss") or "gnss.csv")
-    gnss = gnss if gnss.exists() else None
-    candidates = [prefer] if prefer else [meta["source"]] if meta.get("source") else list(DRIVE_SOURCES)
+    drive = read_drive(path)
+    meta, gnss = drive.meta, drive.gnss_csv
+    candidates = [prefer] if prefer else [drive.source] if drive.source else list(DRIVE_SOURCES)
     for name in candidates:
         cand = path / name
         if cand.exists():
@@ -216,12 +209,7 @@ def _analysis_grey(rgb: np.ndarray, width: int) -> np.ndarray:
 def read_gnss(src: DriveSource) -> list[tuple[float, float, float, float]]:
     """(t_s, lat, lon, alt) fixes from gnss.csv beside the drive or the MCAP's LocationFix topic."""
     if src.gnss_csv is not None:
-        with open(src.gnss_csv, newline="") as f:
-            try:
-                return [(float(r["t_s"]), float(r["lat"]), float(r["lon"]), float(r.get("alt") or 0.0))
-                        for r in csv.DictReader(f)]
-            except (KeyError, ValueError) as exc:
-                raise StageError(f"{src.gnss_csv}: needs numeric columns t_s, lat, lon ({exc})") from None
+        return read_gnss_csv(src.gnss_csv)
     if src.kind == "mcap":
         try:
             return [(fx.t_s, fx.lat, fx.lon, fx.alt) for fx in read_mcap_gnss(src.path)]
