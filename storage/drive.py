@@ -69,10 +69,6 @@ class Drive:
         return self.meta.get(key)
 
     @property
-    def has_json(self) -> bool:
-        return (self.folder / DRIVE_JSON).exists()
-
-    @property
     def survey_id(self) -> str | None:
         return self._get("survey_id")
 

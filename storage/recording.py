@@ -1,8 +1,9 @@
 """Rerun recordings: the `Recorder` that stages log through, and reading .rrd files back.
 
-Conventions (see ARCHITECTURE.md): right-handed, z up, metres; relative entity paths go under
-`world/<survey>/`, paths starting with "/" are absolute (e.g. `/signs/<frame>/image`); timelines
-`stage` (stage order within a flow run) and `frame` (video frame index).
+Conventions, shared by every stage so that all of a flow's stages line up in one viewer:
+right-handed, z up, metres; relative entity paths go under `world/<survey>/`, paths starting
+with "/" are absolute (e.g. `/signs/<frame>/image`); timelines `stage` (stage order within a
+flow run) and `frame` (video frame index).
 """
 
 from __future__ import annotations
