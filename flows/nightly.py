@@ -29,7 +29,7 @@ def discover(inbox: Path) -> list[Path]:
     dated = []
     for d in drives:
         try:
-            drive = read_drive(d)
+            drive = read_drive(d, require_json=True)
         except (StageError, ValueError):
             dated.append(("", d.name, d))  # surfaces as a failure when processed
             continue
@@ -44,12 +44,12 @@ def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
     from flows.compare import compare_surveys, previous_survey
     from storage.runner import Session
 
-    drive = read_drive(drive_dir)
+    drive = read_drive(drive_dir, require_json=True)
     if drive.cloud:
-        pipeline, sources = pipelines.POTHOLES, {"input": drive.cloud_path}
-        if drive.units:  # the drive's own word on its units, unless -p says otherwise
-            params = {**(params or {}), "pointcloud_import": {"units": drive.units,
-                                                              **(params or {}).get("pointcloud_import", {})}}
+        pipeline, sources = pipelines.POTHOLES, {"input": drive.cloud}
+        # the drive's own word on its units, unless -p says otherwise
+        params = {**(params or {}), "pointcloud_import": {"units": drive.units,
+                                                          **(params or {}).get("pointcloud_import", {})}}
     else:
         pipeline, sources = pipelines.SURVEY, {"drive": drive_dir}
     with Session.open(store, survey_id=drive.survey_id, survey_meta=drive.survey_meta(), flow="nightly",

@@ -28,7 +28,7 @@ def cmd_survey(args: argparse.Namespace) -> int:
 
     drive = read_drive(Path(args.drive))
     params = pipelines.parse_params(SURVEY, args.param)
-    survey_id = args.survey or drive.survey_id
+    survey_id = args.survey or drive.survey_id or Path(args.drive).stem
     with Session.open(args.store, survey_id=survey_id, survey_meta=drive.survey_meta(), flow="survey",
                       args={"drive": str(args.drive), "param": args.param}) as session:
         results = run_survey(session, Path(args.drive), params, until="scale" if args.no_potholes else None)
