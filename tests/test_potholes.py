@@ -1,5 +1,6 @@
 """Pothole stages end to end on a generated road patch with exact truth, plus bad-input behaviour."""
 
+import json
 import math
 
 import numpy as np
@@ -11,7 +12,7 @@ from stages.potholes import clean, heatmap, level, plane_fit, road_isolate, tile
 from stages.potholes import potholes as pothole_detect
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import StageError, run_plain
-from storage.tables import read_rows, read_table, table_meta
+from storage.tables import read_rows, read_table, table_meta, write_table
 
 
 def run_chain(tmp_path, xyz, method="msac", tiling="static", views=None, **pothole_overrides):
@@ -120,6 +121,21 @@ def test_level_recovers_tilt_of_30_degrees(tmp_path):
     io = run_plain(level.STAGE, level.LevelParams(), {"cloud": src}, tmp_path / "lv")
     assert abs(io.metrics["tilt_deg"] - 30.0) < 1.0
     assert any("tilted" in w for w in io.warnings)
+
+
+def test_level_takes_the_road_axis_from_the_cameras_input(tmp_path):
+    xyz, _ = road_patch(n=20_000, tilt_deg=0.0, bowls=(), hole=None)  # the road runs at 20 deg in the cloud frame
+    src = write_las(tmp_path / "in.laz", Cloud(xyz))
+    assert run_plain(level.STAGE, level.LevelParams(), {"cloud": src}, tmp_path / "lv0").metrics["heading_deg"] == \
+        pytest.approx(20.0, abs=1.0)
+    a = math.radians(35.0)  # a camera path that heads elsewhere: its first-to-last direction wins
+    rows = [{"keyframe": k, "cx": 500.0 + k * math.cos(a), "cy": 200.0 + k * math.sin(a), "cz": 31.5} for k in range(10)]
+    for name, path in (("fwd", rows), ("back", rows[::-1])):
+        cams = write_table(tmp_path / f"cameras_{name}.parquet", path)
+        io = run_plain(level.STAGE, level.LevelParams(), {"cloud": src, "cameras": cams}, tmp_path / f"lv_{name}")
+        info = json.loads(io.outputs["transform"].read_text())
+        assert info["axis_source"] == "trajectory"
+        assert io.metrics["heading_deg"] == pytest.approx(35.0 if name == "fwd" else -145.0, abs=1.0)
 
 
 def test_bad_inputs_are_one_line_errors(tmp_path):

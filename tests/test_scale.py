@@ -116,3 +116,18 @@ def test_scale_drift_along_the_track_is_corrected_by_the_camera_height(tmp_path)
             assert np.ptp(heights) < 0.006  # the road is 1.5 m below every camera again
     assert rms[0.0] > 0.008  # one global scale leaves the planted drift: +-15 mm of road height
     assert rms[2.0] < 0.3 * rms[0.0]
+
+
+def test_camera_height_from_the_frames_tables_drive_metadata(tmp_path):
+    """Without camera_height_m in the params, the height comes from drive.json as ingest copied it."""
+    drive = drifting_drive(tmp_path)
+    frames = [{"keyframe": k, "frame_index": k, "t_s": float(k), "image": f"kf_{k:05d}.jpg"} for k in range(120)]
+    with_frames = {**drive, "frames": write_table(tmp_path / "frames.parquet", frames,
+                                                  meta={"drive": {"camera_height_m": 1.5}})}
+    p = scale.ScaleParams(method="camera_height")
+    from_meta = run_plain(scale.STAGE, p, with_frames, tmp_path / "meta").metrics
+    given = run_plain(scale.STAGE, scale.ScaleParams(method="camera_height", camera_height_m=1.5), drive,
+                      tmp_path / "given").metrics
+    assert from_meta["scale"] == given["scale"]
+    with pytest.raises(StageError, match="camera height unknown"):
+        run_plain(scale.STAGE, p, drive, tmp_path / "none")

@@ -2,7 +2,8 @@
 
 Tiling along the road and "depth below the plane" both need this frame. The dominant plane comes
 from our MSAC on a subsample with a generous threshold (crown, grade and clutter are outliers);
-the long axis from the camera path when the flow passes one (`io.context["trajectory_xy"]`), else
+the long axis from the camera path when the optional `cameras` input is given (the metric
+cameras.parquet of the survey's scale stage, centres `cx, cy` in the input cloud's frame), else
 from the principal axis of the plane's inliers. Only the transform is written; clouds stay in the
 input frame so every output can be given back in it.
 """
@@ -18,6 +19,7 @@ from stages.geometry.transform import apply
 from stages.potholes.road_grid import write_transform
 from storage.pointcloud import read_cloud
 from storage.stage import Stage, StageError, StageIO, stage_main
+from storage.tables import read_rows
 
 
 @dataclass(frozen=True)
@@ -88,8 +90,9 @@ def level(io: StageIO, params: LevelParams) -> None:
     cloud = read_cloud(io.input("cloud"))
     if len(cloud) < 3:
         raise StageError(f"level: only {len(cloud)} points")
-    traj = io.context.get("trajectory_xy")
-    matrix, info = level_transform(cloud.xyz, params, None if traj is None else np.asarray(traj, float))
+    cameras = io.inputs.get("cameras")
+    traj = None if cameras is None else np.array([[r["cx"], r["cy"]] for r in read_rows(cameras)], dtype=float)
+    matrix, info = level_transform(cloud.xyz, params, traj)
     write_transform(io.output("transform", "level.json", kind="transform"), info)
     levelled = apply(matrix, cloud.xyz)
     length = float(np.ptp(levelled[:, 0]))
@@ -102,6 +105,7 @@ def level(io: StageIO, params: LevelParams) -> None:
 
 
 STAGE = Stage(name="level", fn=level, params=LevelParams, inputs=("cloud",), outputs=("transform",),
+              optional_inputs=("cameras",),
               doc="Road plane to z=0 and long axis to +x; writes the transform.")
 
 if __name__ == "__main__":

@@ -193,7 +193,7 @@ def scale(io: StageIO, params: ScaleParams) -> None:
     frames_path = io.inputs.get("frames")
     frames = read_rows(frames_path) if frames_path else []
     drive = (table_meta(frames_path).get("drive") or {}) if frames_path else {}
-    height_m = params.camera_height_m or float(io.context.get("camera_height_m") or drive.get("camera_height_m") or 0)
+    height_m = params.camera_height_m or float(drive.get("camera_height_m") or 0)
     mats = [camera_matrices(r) for r in cams]
     centres = np.array([-R.T @ t for _, R, t in mats])
     ups = road_up_vectors([R for _, R, _ in mats], centres)
