@@ -14,12 +14,6 @@ from pathlib import Path
 import numpy as np
 
 
-def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()  # x, y, z, w
-
-
 class RerunRecorder:
     """Implements storage.stage.Recorder on a rerun RecordingStream saved to a file.
 
@@ -81,17 +75,6 @@ class RerunRecorder:
 
     def depth(self, path, depth, meter: float = 1.0) -> None:
         self.stream.log(self._entity(path), self._rr.DepthImage(np.asarray(depth, dtype=np.float32), meter=meter))
-
-    def pinhole(self, path, K, width, height, R_wc=None, t_wc=None) -> None:
-        entity = self._entity(path)
-        if R_wc is not None and t_wc is not None:
-            self.stream.log(entity, self._rr.Transform3D(translation=np.asarray(t_wc, dtype=np.float64),
-                                                         quaternion=self._rr.Quaternion(xyzw=_quat_from_matrix(R_wc))))
-        self.stream.log(entity, self._rr.Pinhole(image_from_camera=np.asarray(K, dtype=np.float64),
-                                                 width=int(width), height=int(height)))
-
-    def scalar(self, path, value: float) -> None:
-        self.stream.log(self._entity(path), self._rr.Scalars(float(value)))
 
     def text(self, path, message: str, level: str = "INFO") -> None:
         self.stream.log(self._entity(path), self._rr.TextLog(message, level=level))

@@ -39,10 +39,6 @@ class PlaneFit:
     def coefficients(self) -> tuple[float, float, float, float]:
         return (float(self.normal[0]), float(self.normal[1]), float(self.normal[2]), float(self.d))
 
-    def distance(self, xyz: np.ndarray) -> np.ndarray:
-        """Signed distance (positive on the side the normal points to, i.e. above for n_z > 0)."""
-        return xyz @ self.normal + self.d
-
 
 def truncated_cost(residuals: np.ndarray, max_distance: float, cost: str) -> np.ndarray:
     """Per-hypothesis MSAC cost summed over axis 0 of a residual matrix (points x hypotheses)."""

@@ -85,9 +85,6 @@ class Grid:
         kept = np.bincount(flat[keep], minlength=self.nx * self.ny).reshape(self.shape)
         return self.mean(flat[keep], values[keep], kept), kept
 
-    def as_dict(self) -> dict:
-        return {"x0": self.x0, "y0": self.y0, "cell": self.cell, "nx": self.nx, "ny": self.ny}
-
 
 def masked_smooth(values: np.ndarray, weight: np.ndarray, sigma_cells: float) -> np.ndarray:
     """Normalised convolution: Gaussian average of `values` over cells where `weight` > 0.

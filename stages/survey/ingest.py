@@ -134,14 +134,6 @@ def iter_frames(src: DriveSource) -> Iterator[tuple[float, np.ndarray | None]]:
 
 # --- keyframe selection ---
 
-@dataclass
-class FrameStats:
-    frame_index: int
-    t_s: float
-    sharpness: float
-    motion: float  # median displacement since last keyframe, fraction of width
-
-
 class KeyframeSelector:
     """Streaming keyframe choice by motion since the last keyframe and relative sharpness."""
 
