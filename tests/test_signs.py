@@ -189,7 +189,7 @@ def test_plane_refinement_recovers_yaw_despite_outliers():
     pts = box[:3] + a[:, None] * ax + b[:, None] * np.array([0, 1, 0]) + rng.normal(0, 0.01, (300, 1)) * an
     pole = np.stack([np.full(40, 0.5), np.linspace(-0.5, 1.6, 40), np.full(40, 15.05)], -1)
     background = rng.uniform([-2, -3, 30], [2, 1, 40], (30, 3))
-    fit = sign_refine.fit_plane(np.vstack([pts, pole, background]), 0.04, 200, rng)
+    fit = sign_refine.sign_plane(np.vstack([pts, pole, background]), 0.04, 200, rng)
     assert fit is not None
     _, normal, inliers = fit
     assert abs(np.degrees(np.arctan2(normal[0], normal[2])) - 25.0) < 1.0

@@ -85,9 +85,14 @@ class SignRefineParams:
     seed: int = 0
 
 
-def fit_plane(points: np.ndarray, threshold: float, iters: int, rng: np.random.Generator
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """RANSAC then PCA: (centroid, unit normal, inlier mask), or None for degenerate point sets."""
+def sign_plane(points: np.ndarray, threshold: float, iters: int, rng: np.random.Generator
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A sign's plane: the largest RANSAC inlier set, refit by PCA.
+
+    Returns (centroid, unit normal, inlier mask), or None for degenerate point sets. Unlike
+    `stages.geometry.msac.fit_plane` (MSAC cost, a `PlaneFit` result) it counts inliers and returns
+    the centroid that the sign's box is placed from.
+    """
     n = len(points)
     best = None
     for _ in range(iters):
@@ -279,7 +284,7 @@ def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: floa
     """
     if len(points) < p.min_points:
         return None
-    fit = fit_plane(points, threshold, p.ransac_iters, rng)
+    fit = sign_plane(points, threshold, p.ransac_iters, rng)
     info: dict = {}
     if uvd and p.upright_stereo:
         up = upright_uvd_fit(points, threshold, p.ransac_iters, rng, p.stereo_slope_px)
