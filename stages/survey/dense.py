@@ -325,6 +325,30 @@ def dense(io: StageIO, params: DenseParams) -> None:
         raise StageError(f"dense: SfM model {params.model} has {len(views)} registered keyframe(s); need 2")
     sparse = read_cloud(io.input("sparse"))
     sparse_xyz = sparse.xyz[sparse.extra["model"] == params.model] if "model" in sparse.extra else sparse.xyz
+    depths, confs, neighbours, units = _depth_maps(views, sparse_xyz, params, device, io.rec)
+    if not depths:
+        raise StageError("dense: no reference keyframe had enough sparse points to set up the sweep")
+    points, colors, conf, support, n_depth_px = _consistent_points(views, depths, confs, neighbours, params)
+    if len(points) == 0:
+        raise StageError("dense: no depth survived the consistency check (poses or texture too poor)")
+    unit = float(np.median(units))
+    cloud = fuse(points, colors, conf, support, params.voxel * unit)
+    cloud.meta = {"units": "sfm", "frame": "sfm", "mode": params.mode, "scene_unit": unit,
+                  "scene_unit_is": "median camera height above road" if params.mode == "road" else "median depth",
+                  "cameras": str(cameras_path)}
+    write_las(io.output("cloud", "dense.laz", kind="pointcloud"), cloud)
+    io.metric("reference_views", len(depths))
+    io.metric("depth_pixels", n_depth_px)
+    io.metric("consistent_fraction", len(points) / max(n_depth_px, 1))
+    io.metric("dense_points", len(cloud))
+    io.metric("device", device.type)
+    io.rec.points("cloud/dense", cloud.xyz, cloud.rgb)
+
+
+def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, device, rec
+                ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, list[int]], list[float]]:
+    """Plane-sweep depth and confidence for every `ref_stride`-th view, with the neighbours each used and
+    its scene unit; views without neighbours, sweep hypotheses or road pixels are skipped."""
     refs = list(range(0, len(views), max(1, params.ref_stride)))
     ups = road_up_vectors([v.R for v in views], np.array([v.centre for v in views]))
     depths: dict[int, np.ndarray] = {}
@@ -350,36 +374,27 @@ def dense(io: StageIO, params: DenseParams) -> None:
         depth, conf = np.where(keep, depth, 0), np.where(keep, conf, 0)
         depths[i], confs[i], neighbours[i] = depth, conf, nb
         units.append(unit)
-        io.rec.set_frame(views[i].keyframe)
-        io.rec.depth("camera/depth", depth)
-    if not depths:
-        raise StageError("dense: no reference keyframe had enough sparse points to set up the sweep")
+        rec.set_frame(views[i].keyframe)
+        rec.depth("camera/depth", depth)
+    return depths, confs, neighbours, units
+
+
+def _consistent_points(views: list[View], depths: dict[int, np.ndarray], confs: dict[int, np.ndarray],
+                       neighbours: dict[int, list[int]], params: DenseParams
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """The depth pixels that at least `min_consistent` neighbours agree with, as world points with their
+    colour, confidence and number of agreeing views; and how many depth pixels there were in all."""
     pts, cols, cfs, sup = [], [], [], []
-    n_depth_px = n_consistent = 0
+    n_depth_px = 0
     for i in depths:
         world, agree, valid = consistent(views, depths, i, neighbours[i], params)
         good = agree >= params.min_consistent
         n_depth_px += len(world)
-        n_consistent += int(good.sum())
         pts.append(world[good])
         cols.append(views[i].rgb[valid][good])
         cfs.append(confs[i][valid][good])
         sup.append(agree[good])
-    points = np.concatenate(pts)
-    if len(points) == 0:
-        raise StageError("dense: no depth survived the consistency check (poses or texture too poor)")
-    unit = float(np.median(units))
-    cloud = fuse(points, np.concatenate(cols), np.concatenate(cfs), np.concatenate(sup), params.voxel * unit)
-    cloud.meta = {"units": "sfm", "frame": "sfm", "mode": params.mode, "scene_unit": unit,
-                  "scene_unit_is": "median camera height above road" if params.mode == "road" else "median depth",
-                  "cameras": str(cameras_path)}
-    write_las(io.output("cloud", "dense.laz", kind="pointcloud"), cloud)
-    io.metric("reference_views", len(depths))
-    io.metric("depth_pixels", n_depth_px)
-    io.metric("consistent_fraction", n_consistent / max(n_depth_px, 1))
-    io.metric("dense_points", len(cloud))
-    io.metric("device", device.type)
-    io.rec.points("cloud/dense", cloud.xyz, cloud.rgb)
+    return np.concatenate(pts), np.concatenate(cols), np.concatenate(cfs), np.concatenate(sup), n_depth_px
 
 
 STAGE = Stage(name="dense", fn=dense, params=DenseParams, inputs=("frames", "cameras", "sparse"),

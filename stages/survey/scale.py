@@ -203,10 +203,7 @@ def scale(io: StageIO, params: ScaleParams) -> None:
     baseline_m = params.baseline_m or float(drive.get("stereo_baseline_m") or 0)
     pairs = params.stereo_pairs or tuple(tuple(p) for p in drive.get("stereo_pairs") or ())
     centres_by_kf = {r["keyframe"]: c for r, c in zip(cams, centres)}
-    method = params.method
-    if method == "auto":
-        method = "camera_height" if height_m > 0 and ok.sum() >= 3 else \
-            "stereo_baseline" if baseline_m > 0 and pairs else "gnss"
+    method = _resolve_method(params.method, height_m, ok, baseline_m, pairs)
     if method == "camera_height":
         if height_m <= 0:
             raise StageError("scale: camera height unknown: give camera_height_m or camera_height_m in drive.json")
@@ -237,15 +234,38 @@ def scale(io: StageIO, params: ScaleParams) -> None:
         if found is None:
             raise StageError("scale: no camera height and no GNSS track: metric scale cannot be set")
         s, rel_unc = found
+    T = _sfm_to_metric(cloud.xyz, centres, h_sfm, normals, ok, unit, s)
+    _write_metric(io, cloud, cams, mats, T, s, method, rel_unc)
+    io.metric("cameras_with_plane", int(ok.sum()))
+
+
+def _resolve_method(method: str, height_m: float, ok: np.ndarray, baseline_m: float, pairs) -> str:
+    """auto: the camera height when it is known and 3+ cameras see road, else a stereo baseline, else GNSS."""
+    if method != "auto":
+        return method
+    return "camera_height" if height_m > 0 and ok.sum() >= 3 else \
+        "stereo_baseline" if baseline_m > 0 and pairs else "gnss"
+
+
+def _sfm_to_metric(cloud_xyz: np.ndarray, centres: np.ndarray, h_sfm: np.ndarray, normals: np.ndarray,
+                   ok: np.ndarray, unit: float, s: float) -> np.ndarray:
+    """4x4 SfM -> metric levelled frame: up from the road planes under the cameras (else the cloud), origin
+    at the first camera's foot point, then scaled by `s`."""
     if ok.any():
         up = np.median(normals[ok], axis=0)
         up /= np.linalg.norm(up)
         foot0 = centres[0] - (h_sfm[0] if ok[0] else float(np.median(h_sfm[ok]))) * up
     else:
-        up, above = _cloud_up(cloud.xyz, centres, unit)
+        up, above = _cloud_up(cloud_xyz, centres, unit)
         foot0 = centres[0] - above[0] * up
     T = levelled_frame(centres, up, foot0)
     T[:3, :] *= s  # rotate, then scale: x_m = s * (R x + t)
+    return T
+
+
+def _write_metric(io: StageIO, cloud, cams: list[dict], mats, T: np.ndarray, s: float, method: str,
+                  rel_unc: float) -> None:
+    """The metric cloud and cameras, and the scale's metrics."""
     metric = cloud.subset(np.arange(len(cloud)))
     metric.xyz = cloud.xyz @ T[:3, :3].T + T[:3, 3]
     metric.meta = {**cloud.meta, "units": "m", "frame": "levelled road frame (z up along the road normal)",
@@ -258,7 +278,6 @@ def scale(io: StageIO, params: ScaleParams) -> None:
     io.metric("scale", s)
     io.metric("scale_method", method)
     io.metric("scale_rel_uncertainty", rel_unc)
-    io.metric("cameras_with_plane", int(ok.sum()))
     io.rec.points("cloud/metric", metric.xyz, metric.rgb)
 
 

@@ -199,8 +199,6 @@ def _quiet_colmap() -> None:
 
 def sfm(io: StageIO, params: SfmParams) -> None:
     """Reconstruct keyframe poses and a sparse cloud; write cameras.parquet and sparse.las."""
-    import pycolmap
-
     _quiet_colmap()
     frames_path = io.input("frames")
     rows = read_rows(frames_path)
@@ -214,95 +212,140 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     work = Path(tempfile.mkdtemp(prefix="sfm_"))
     try:
         db = work / "database.db"
-        reader = pycolmap.ImageReaderOptions()
-        if intr:
-            reader.camera_model = "PINHOLE"
-            reader.camera_params = f"{intr['fx']},{intr['fy']},{intr['cx']},{intr['cy']}"
-        else:
-            reader.camera_model = "SIMPLE_RADIAL"
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = params.num_threads
-        extraction.max_image_size = params.max_image_size
-        extraction.sift.max_num_features = params.max_features
-        extraction.sift.peak_threshold = params.peak_threshold
-        extraction.sift.upright = params.upright_sift
-        pycolmap.extract_features(db, image_root, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+        _extract_features(db, image_root, names, intr, params)
         n_priors = _write_gnss_priors(db, rows, params.gnss_prior_sigma_m) if params.gnss_prior_sigma_m > 0 else 0
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = params.num_threads
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = params.overlap
-        pairing.num_threads = params.num_threads
-        if params.vocab_tree_path:
-            pairing.loop_detection = True
-            pairing.vocab_tree_path = params.vocab_tree_path
-        verification = pycolmap.TwoViewGeometryOptions()
-        verification.max_H_inlier_ratio = params.max_h_inlier_ratio
-        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
-        options = pycolmap.IncrementalPipelineOptions()
-        options.num_threads = params.num_threads
-        options.random_seed = params.seed
-        options.min_model_size = params.min_model_size
-        options.extract_colors = True
-        if n_priors >= 3:
-            options.use_prior_position = True
-            options.use_robust_loss_on_prior_position = True
-        options.ba_refine_sensor_from_rig = False  # one camera: nothing to refine, and BA turns rank-deficient
-        for key, value in params.mapper_options.items():
-            _set_option(options, key, value)
-        options.mapper.init_min_tri_angle = params.init_min_tri_angle
-        options.mapper.init_min_num_inliers = params.init_min_inliers
-        options.mapper.abs_pose_min_num_inliers = params.abs_pose_min_inliers
-        if intr:
-            options.ba_refine_focal_length = False
-            options.ba_refine_extra_params = False
-            options.mapper.abs_pose_refine_focal_length = False
-            options.mapper.abs_pose_refine_extra_params = False
-        done = [0]
-
-        def progress() -> None:
-            done[0] += 1
-            if sys.stderr.isatty():
-                print(f"\rsfm: registering {done[0]}/{len(names)}", end="", file=sys.stderr, flush=True)
-
+        _match_sequential(db, params)
+        options = _mapper_options(params, intr, n_priors)
         pitch = _mount_pitch(meta, params)
-        pose_init = params.pose_init
-        if pose_init == "auto":
-            pose_init = "gnss" if intr and pitch is not None and sum(r.get("east_m") is not None for r in rows) >= 3 \
-                else "mapper"
-        if pose_init == "gnss":
-            if pitch is None or not intr:
-                raise StageError("sfm: pose_init=gnss needs known intrinsics and camera_pitch_deg (drive.json or params)")
-            models = {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params)}
-        elif pose_init == "mapper":
-            models = pycolmap.incremental_mapping(db, image_root, work / "sparse", options=options,
-                                                  next_image_callback=progress)
-        else:
-            raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss or mapper")
-        if sys.stderr.isatty() and pose_init == "mapper":
-            print(file=sys.stderr)
+        pose_init = _pose_init(params, intr, pitch, rows)
+        models = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     if not models:
         raise StageError(f"SfM could not reconstruct any model from {len(names)} keyframes "
                          "(too little texture or overlap?)")
     ordered = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
+    cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
+    _write_outputs(io, ordered, cam_rows, pose_init, intr, meta, frames_path, len(names))
+
+
+def _extract_features(db: Path, image_root: Path, names: list[str], intr: dict | None, params: SfmParams) -> None:
+    """SIFT on every keyframe into a new COLMAP database; one camera for the drive, fixed when `intr` is known."""
+    import pycolmap
+
+    reader = pycolmap.ImageReaderOptions()
+    if intr:
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = f"{intr['fx']},{intr['fy']},{intr['cx']},{intr['cy']}"
+    else:
+        reader.camera_model = "SIMPLE_RADIAL"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = params.num_threads
+    extraction.max_image_size = params.max_image_size
+    extraction.sift.max_num_features = params.max_features
+    extraction.sift.peak_threshold = params.peak_threshold
+    extraction.sift.upright = params.upright_sift
+    pycolmap.extract_features(db, image_root, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+
+
+def _match_sequential(db: Path, params: SfmParams) -> None:
+    """Match each keyframe with its `overlap` neighbours (plus loop closure with a vocabulary tree)."""
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = params.num_threads
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = params.overlap
+    pairing.num_threads = params.num_threads
+    if params.vocab_tree_path:
+        pairing.loop_detection = True
+        pairing.vocab_tree_path = params.vocab_tree_path
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.max_H_inlier_ratio = params.max_h_inlier_ratio
+    pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
+                              verification_options=verification, device=pycolmap.Device.cpu)
+
+
+def _mapper_options(params: SfmParams, intr: dict | None, n_priors: int):
+    """COLMAP's incremental mapper options from the params (checked even when the mapper is not run)."""
+    import pycolmap
+
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = params.num_threads
+    options.random_seed = params.seed
+    options.min_model_size = params.min_model_size
+    options.extract_colors = True
+    if n_priors >= 3:
+        options.use_prior_position = True
+        options.use_robust_loss_on_prior_position = True
+    options.ba_refine_sensor_from_rig = False  # one camera: nothing to refine, and BA turns rank-deficient
+    for key, value in params.mapper_options.items():
+        _set_option(options, key, value)
+    options.mapper.init_min_tri_angle = params.init_min_tri_angle
+    options.mapper.init_min_num_inliers = params.init_min_inliers
+    options.mapper.abs_pose_min_num_inliers = params.abs_pose_min_inliers
+    if intr:
+        options.ba_refine_focal_length = False
+        options.ba_refine_extra_params = False
+        options.mapper.abs_pose_refine_focal_length = False
+        options.mapper.abs_pose_refine_extra_params = False
+    return options
+
+
+def _pose_init(params: SfmParams, intr: dict | None, pitch: float | None, rows: list[dict]) -> str:
+    """'gnss' or 'mapper': auto picks gnss when intrinsics, mounting pitch and 3+ GNSS fixes are known."""
+    if params.pose_init == "auto":
+        return "gnss" if intr and pitch is not None and sum(r.get("east_m") is not None for r in rows) >= 3 \
+            else "mapper"
+    return params.pose_init
+
+
+def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dict | None, pitch: float | None,
+         options, work: Path, params: SfmParams) -> dict:
+    """Models by index: one GNSS-initialised model, or what COLMAP's incremental mapper finds."""
+    import pycolmap
+
+    if pose_init == "gnss":
+        if pitch is None or not intr:
+            raise StageError("sfm: pose_init=gnss needs known intrinsics and camera_pitch_deg (drive.json or params)")
+        return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params)}
+    if pose_init != "mapper":
+        raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss or mapper")
+    done = [0]
+
+    def progress() -> None:
+        done[0] += 1
+        if sys.stderr.isatty():
+            print(f"\rsfm: registering {done[0]}/{len(rows)}", end="", file=sys.stderr, flush=True)
+
+    models = pycolmap.incremental_mapping(db, image_root, work / "sparse", options=options,
+                                          next_image_callback=progress)
+    if sys.stderr.isatty():
+        print(file=sys.stderr)
+    return models
+
+
+def _pruned_camera_rows(ordered: list, rows: list[dict], min_points: int) -> list[dict]:
+    """Camera rows of every model (0 = largest), without the cameras BA threw off the drive."""
     keyframe_of = {r["image"]: r["keyframe"] for r in rows}
-    cam_rows = [row for i, model in enumerate(ordered) for row in _on_track(_camera_rows(i, model, keyframe_of),
-                                                                             params.abs_pose_min_inliers)]
+    return [row for i, model in enumerate(ordered) for row in _on_track(_camera_rows(i, model, keyframe_of), min_points)]
+
+
+def _write_outputs(io: StageIO, ordered: list, cam_rows: list[dict], pose_init: str, intr: dict | None, meta: dict,
+                   frames_path: Path, n_keyframes: int) -> None:
+    """cameras.parquet and sparse.las, the metrics, and the camera path and sparse cloud for the recording."""
     registered = [sum(r["model"] == i for r in cam_rows) for i in range(len(ordered))]
-    out_meta = {"n_models": len(ordered), "pose_init": pose_init, "registered_per_model": registered, "keyframes": len(names),
-                "intrinsics": "known" if intr else "estimated",
+    out_meta = {"n_models": len(ordered), "pose_init": pose_init, "registered_per_model": registered,
+                "keyframes": n_keyframes, "intrinsics": "known" if intr else "estimated",
                 "mean_reprojection_error_px": float(ordered[0].compute_mean_reprojection_error()),
                 "width": meta.get("width"), "height": meta.get("height"), "frames": str(frames_path)}
     write_table(io.output("cameras", "cameras.parquet", kind="cameras"), cam_rows, meta=out_meta)
     sparse = _sparse_cloud(ordered)
     write_las(io.output("sparse", "sparse.las", kind="pointcloud"), sparse)
-    io.metric("keyframes", len(names))
+    io.metric("keyframes", n_keyframes)
     io.metric("registered", registered[0])
-    io.metric("registered_fraction", registered[0] / len(names))
+    io.metric("registered_fraction", registered[0] / n_keyframes)
     io.metric("n_models", len(ordered))
     io.metric("pose_init", pose_init)
     io.metric("sparse_points", len(sparse))
