@@ -124,7 +124,7 @@ def test_fill_holes_takes_the_farther_neighbour():
     assert fill_holes(disp, valid).tolist() == [[10, 10, 10, 20, 20]]
 
 
-def test_reprojection_error_is_the_reports_edge_formula():
+def test_reprojection_error_is_the_mean_relative_edge_error():
     gt = np.array([[100.0, 50.0, 110.0, 70.0]])  # 10 px wide, 20 px high
     pred = gt + np.array([1.0, 2.0, 1.0, 0.0])  # left/right off by 1 px (10 %), top off by 2 px (10 %)
     assert sign_eval.reprojection_error(pred, gt)[0] == pytest.approx((10 + 10 + 10 + 0) / 4)

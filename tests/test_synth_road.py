@@ -39,7 +39,7 @@ def test_determinism_by_seed(scene, cloud):
     assert other.truth_table() != scene.truth_table()
 
 
-def test_feature_mix_matches_the_issue(scene):
+def test_feature_mix_matches_the_road_params(scene):
     rows = scene.truth_table()
     pot = [r for r in rows if r["is_pothole"]]
     assert len(pot) == SMALL.n_potholes

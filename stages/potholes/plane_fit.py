@@ -1,10 +1,10 @@
-"""One road plane per tile, by our MSAC, by the report's MATLAB procedure, or by Open3D for comparison.
+"""One road plane per tile, by our MSAC, by a reproduced MATLAB two-plane procedure, or by Open3D for comparison.
 
 Methods:
 - ``msac``: stages.geometry.msac with the Torr–Zisserman truncated quadratic cost, adaptive trials, LS refit.
-- ``report``: the study's MATLAB procedure reproduced: ``pcfitplane`` (MSAC, truncated-linear cost,
-  99% confidence, at most 1000 trials, no refit) on the tile, then ``pcfitplane`` again on the first
-  plane's outliers; the second plane's inliers are the report's "pothole" points (plane index 1).
+- ``report``: the MATLAB baseline this project is compared with, reproduced: ``pcfitplane`` (MSAC,
+  truncated-linear cost, 99% confidence, at most 1000 trials, no refit) on the tile, then ``pcfitplane``
+  again on the first plane's outliers; the second plane's inliers are its "pothole" points (plane index 1).
 - ``open3d``: ``PointCloud.segment_plane`` (RANSAC + final refit) with the same threshold and trials.
 
 Planes are fitted in the levelled frame and also given in the input frame.
@@ -31,10 +31,10 @@ METHODS = ("msac", "report", "open3d")
 @dataclass(frozen=True)
 class PlaneFitParams:
     method: str = "msac"
-    max_distance_m: float = 0.01  # the report used 0.071 or 0.01
+    max_distance_m: float = 0.01  # the MATLAB baseline used 0.071 or 0.01
     confidence: float = 0.99
     max_trials: int = 1000
-    cost: str = "quadratic"  # msac only; the report method is always "linear" (pcfitplane)
+    cost: str = "quadratic"  # msac only; method=report is always "linear" (pcfitplane)
     seed: int = 0
     min_points: int = 200
 
@@ -59,7 +59,7 @@ def open3d_plane(xyz: np.ndarray, max_distance: float, trials: int, confidence: 
 
 
 def fit_tile(xyz: np.ndarray, params: PlaneFitParams) -> list[PlaneFit]:
-    """The plane(s) of one tile: one for msac/open3d, two for the report's procedure."""
+    """The plane(s) of one tile: one for msac/open3d, two for method=report."""
     if params.method == "open3d":
         return [open3d_plane(xyz, params.max_distance_m, params.max_trials, params.confidence)]
     if params.method == "msac":
@@ -168,7 +168,7 @@ def tile_planes(levelled: np.ndarray, tiles: list[dict], planes: list[dict]) -> 
 
 def second_plane_points(levelled: np.ndarray, owner: np.ndarray, tiles: list[dict], planes: list[dict]
                         ) -> np.ndarray:
-    """The report's pothole points: outliers of a tile's road plane lying within the threshold of its second plane."""
+    """method=report's pothole points: outliers of a tile's road plane lying within the threshold of its second plane."""
     index = {t["tile_id"]: i for i, t in enumerate(tiles)}
     flag = np.zeros(len(levelled), bool)
     by_tile: dict[int, dict[int, dict]] = {}
@@ -186,7 +186,7 @@ def second_plane_points(levelled: np.ndarray, owner: np.ndarray, tiles: list[dic
 
 
 STAGE = Stage(name="plane_fit", fn=plane_fit, params=PlaneFitParams, inputs=("cloud", "transform", "tiles"),
-              outputs=("planes",), doc="Per-tile road planes: our MSAC, the report's pcfitplane procedure, or Open3D.")
+              outputs=("planes",), doc="Per-tile road planes: our MSAC, the MATLAB pcfitplane baseline, or Open3D.")
 
 if __name__ == "__main__":
     raise SystemExit(stage_main(STAGE))

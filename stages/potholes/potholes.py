@@ -11,7 +11,7 @@
 3. Each candidate is measured against its *local* surface: a plane fitted (our MSAC) to the ring of
    cells just outside its rim. Max depth is the deepest lightly smoothed cell, area the cells inside
    the rim outline, volume the integral of depth over that area.
-4. Guards against the report's false positives: a candidate whose outline and rim ring are not
+4. Guards against false positives from gaps in the data: a candidate whose outline and rim ring are not
    covered by data (holes in the cloud) or whose point density is far below the road's (sparse
    regions) is rejected as "no data" rather than reported as deep. A deep candidate may be less
    covered: a forward camera never sees the floor behind a deep pothole's near wall (rendered drive:
@@ -21,11 +21,11 @@
    only, on average, was seen too poorly to be measured (rendered drives: 6 of 9 false positives at
    1.00-1.01, true potholes at 1.10 or more). Confidence combines coverage, density and depth-to-noise.
 
-`surface="plane"` measures against the tile planes only (the report's notion of depth), and the
-report's detection (second-plane inliers) is used when the plane table came from `method=report`.
+`surface="plane"` measures against the tile planes only (the MATLAB baseline's notion of depth), and
+its detection (second-plane inliers) is used when the plane table came from `method=report`.
 With `surface="local"` the tile planes are not the reference: on a crowned road a tile's plane is
 bistable (it lands on either lane's cross slope), so the smooth surface is fitted to the levelled
-heights themselves; the planes remain the per-tile record of the road and the report's baseline.
+heights themselves; the planes remain the per-tile record of the road and the baseline's reference.
 """
 
 from __future__ import annotations
@@ -375,7 +375,7 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
     report_points = second_plane_points(levelled, owner, tiles, planes) if method == "report" else None
     if report_points is not None and params.surface == "local":
         params = PotholeParams(**{**params.__dict__, "surface": "plane"})
-        io.warn("potholes: method=report measures depth from the tile planes (surface=plane), as the report did")
+        io.warn("potholes: method=report measures depth from the tile planes (surface=plane), as its MATLAB baseline did")
     if params.surface == "local":
         # On a crowned road each tile's plane lands on one lane's cross slope or the other's; the smooth
         # local surface is fitted to the levelled heights directly and carries crown, grade and warp.

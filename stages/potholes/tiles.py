@@ -1,4 +1,4 @@
-"""Tiles along the road's long axis: static (the report's) or sliding windows with overlap.
+"""Tiles along the road's long axis: static (the MATLAB baseline's) or sliding windows with overlap.
 
 Each tile is a window [x0, x1) in the levelled frame used for one plane fit, and owns the core
 [core_x0, core_x1): the part of the road whose potholes are measured against that tile's plane.

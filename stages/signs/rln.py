@@ -3,7 +3,7 @@
 Input: image + depth + validity crops around each box's reprojection, plus the box's image
 geometry. Output: bounded corrections of the box's centre (x, y), size (w, h) and yaw; depth z is
 kept, since a box's reprojection cannot tell its distance. Trained with the GIoU loss (our own,
-torchvision is not available) on the reprojected box, plus the report's edge error, with Adam.
+torchvision is not available) on the reprojected box, plus the edge error that sign_eval scores, with Adam.
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ def giou_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
 
 
 def edge_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
-    """The report's reprojection error as a fraction (not %), per box."""
+    """sign_eval's reprojection error as a fraction (not %), per box, so training minimises the score."""
     w = (gt[:, 2] - gt[:, 0]).clamp(min=1e-6)
     h = (gt[:, 3] - gt[:, 1]).clamp(min=1e-6)
     return ((pred - gt).abs() / torch.stack([w, h, w, h], 1)).mean(1)

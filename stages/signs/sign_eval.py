@@ -1,8 +1,8 @@
-"""The report's evaluation of sign boxes, at each step (init, rln, refined), against ground truth.
+"""Evaluation of sign boxes, at each step (init, rln, refined), against ground truth.
 
 Reprojection error of a box = mean over its four edges of |edge_pred - edge_gt| divided by the GT
 width (left/right edges) or GT height (top/bottom), x 100 %, averaged over signs; also 1 - IoU.
-Beyond the report: 3D centre error against range, size error and yaw error, where the truth has 3D.
+Where the truth has 3D, also: 3D centre error against range, size error and yaw error.
 """
 
 from __future__ import annotations
@@ -140,7 +140,7 @@ def read_truth(path) -> list[dict]:
 
 
 def format_summary(summary: list[dict]) -> str:
-    """The report's table form: one line per step."""
+    """A table: one line per step."""
     lines = []
     for s in summary:
         line = (f"{s['step']:>8}: reprojection error {s['reproj_error_pct']:6.2f}%  1-IoU {s['one_minus_iou']:.3f}"

@@ -110,7 +110,7 @@ def backproject(calib: StereoCalib, u, v, z) -> np.ndarray:
 
 
 def box_from_2d(calib: StereoCalib, uv_box, z: float, thickness: float) -> np.ndarray:
-    """A fronto-parallel 3D box whose face spans the 2D box at depth z (the report's projection)."""
+    """A fronto-parallel 3D box whose face spans the 2D box at depth z (pinhole back-projection of its corners)."""
     u1, v1, u2, v2 = uv_box
     c1, c2 = backproject(calib, np.array([u1, u2]), np.array([v1, v2]), np.array([z, z]))
     centre = (c1 + c2) / 2

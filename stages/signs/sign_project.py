@@ -1,7 +1,7 @@
 """First 3D box of each sign: its depth from the masked pixels only, and the tight 2D box lifted to it.
 
-Depth is the interquartile mean of the measured depths inside the mask (the report drops the
-lower and upper quartiles, which holds off background bleeding through the edges and the pole);
+Depth is the interquartile mean of the measured depths inside the mask (dropping the lower and
+upper quartiles holds off background bleeding through the edges and the pole);
 the box corners go to 3D by x = (u - cx) z / fx, y = (v - cy) z / fy.
 """
 

@@ -5,7 +5,7 @@ off the pole and the background, then PCA on the inliers gives the plane from it
 eigenvectors and the normal from the smallest. Stereo points are fitted as (u, v, disparity): a
 3D plane is a plane there too, and disparity noise is the same at every pixel while depth noise
 grows with z squared, so the fit is far better conditioned; the plane then maps back to 3D. The
-angle between the normal and the camera's optical axis (the report's eq. 5, theta = arccos |n.z|)
+angle between the normal and the camera's optical axis (theta = arccos |n.z|)
 and the normal's direction set the box's yaw; the box is then centred on the plane where the ray
 through the previous step's 2D box centre meets it, and shrunk to the sign's extent: sized and
 slid within the plane until its reprojection spans that 2D box.

@@ -1,4 +1,4 @@
-"""Synthetic survey drives with exact ground truth (issue 3).
+"""Synthetic survey drives with exact ground truth, to score every stage against.
 
 `road` is the scene model (surface, potholes, objects, truth); `cloud` samples it like a
 photogrammetry or LiDAR cloud; `repeat` ages a scene into a later survey with known growth.

@@ -1,4 +1,4 @@
-"""Stage: a synthetic road survey as a point cloud with its exact truth (issue 3).
+"""Stage: a synthetic road survey as a point cloud with its exact truth, so detection can be scored.
 
 Outputs: `cloud` (LAZ with per-point truth labels and the true frame transform in its meta),
 `truth_potholes` (Parquet, one row per pothole/dip/patch: world and cloud-frame centroid, depth,
