@@ -20,7 +20,6 @@ from flows.cli import param_option, store_option
 def discover(inbox: Path) -> list[Path]:
     """Drive folders in the inbox (or the inbox itself), oldest survey first."""
     from storage.drive import read_drive
-
     from storage.stage import StageError
 
     if not inbox.is_dir():
@@ -39,9 +38,8 @@ def discover(inbox: Path) -> list[Path]:
 
 def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
     """The drive's pipeline in one Session (one recording), then the comparison with the route's last survey."""
-    from storage.drive import read_drive
-
     from flows.compare import compare_surveys, previous_survey
+    from storage.drive import read_drive
     from storage.runner import Session
 
     drive = read_drive(drive_dir, require_json=True)

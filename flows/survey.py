@@ -23,7 +23,6 @@ def run_survey(session, drive: Path, params: dict | None = None, until: str | No
 
 def cmd_survey(args: argparse.Namespace) -> int:
     from storage.drive import read_drive
-
     from storage.runner import Session
 
     drive = read_drive(Path(args.drive))

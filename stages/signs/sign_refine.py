@@ -5,7 +5,7 @@ off the pole and the background, then PCA on the inliers gives the plane from it
 eigenvectors and the normal from the smallest. Stereo points are fitted as (u, v, disparity): a
 3D plane is a plane there too, and disparity noise is the same at every pixel while depth noise
 grows with z squared, so the fit is far better conditioned; the plane then maps back to 3D. The
-angle between the normal and the camera's optical axis (the report's eq. 5, theta = arccos |n.z|)
+angle between the normal and the camera's optical axis (theta = arccos |n.z|)
 and the normal's direction set the box's yaw; the box is then centred on the plane where the ray
 through the previous step's 2D box centre meets it, and shrunk to the sign's extent: sized and
 slid within the plane until its reprojection spans that 2D box.
@@ -86,9 +86,14 @@ class SignRefineParams:
     seed: int = 0
 
 
-def fit_plane(points: np.ndarray, threshold: float, iters: int, rng: np.random.Generator
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """RANSAC then PCA: (centroid, unit normal, inlier mask), or None for degenerate point sets."""
+def sign_plane(points: np.ndarray, threshold: float, iters: int, rng: np.random.Generator
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A sign's plane: the largest RANSAC inlier set, refit by PCA.
+
+    Returns (centroid, unit normal, inlier mask), or None for degenerate point sets. Unlike
+    `stages.geometry.msac.fit_plane` (MSAC cost, a `PlaneFit` result) it counts inliers and returns
+    the centroid that the sign's box is placed from.
+    """
     n = len(points)
     best = None
     for _ in range(iters):
@@ -280,7 +285,7 @@ def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: floa
     """
     if len(points) < p.min_points:
         return None
-    fit = fit_plane(points, threshold, p.ransac_iters, rng)
+    fit = sign_plane(points, threshold, p.ransac_iters, rng)
     info: dict = {}
     if uvd and p.upright_stereo:
         up = upright_uvd_fit(points, threshold, p.ransac_iters, rng, p.stereo_slope_px)
