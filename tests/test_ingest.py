@@ -123,8 +123,9 @@ def test_drive_folder_reads_metadata_and_gnss_csv(tmp_path):
         w = csv.writer(f)
         w.writerow(["t_s", "lat", "lon", "alt"])
         w.writerows([[k, 52.0, 5.0 + k * 1e-5, 0] for k in range(4)])
-    io = _ingest(tmp_path, drive, target_motion=0.1)
-    meta = table_meta(io.outputs["frames"])
-    assert meta["drive"]["camera_height_m"] == 1.5
-    east = [r["east_m"] for r in read_rows(io.outputs["frames"])]
-    assert np.all(np.diff(east) > 0)
+    for given in (drive, drive / "video.mp4"):  # the folder, or its video: the same drive.json and gnss.csv
+        io = _ingest(tmp_path, given, target_motion=0.1)
+        meta = table_meta(io.outputs["frames"])
+        assert meta["drive"]["camera_height_m"] == 1.5  # what the scale stage reads the mounting height from
+        east = [r["east_m"] for r in read_rows(io.outputs["frames"])]
+        assert np.all(np.diff(east) > 0)

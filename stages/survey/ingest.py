@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from storage.drive import GNSS_CSV, read_drive, read_gnss_csv
+from storage.drive import read_drive, read_gnss_csv
 from storage.mcap_io import McapError, gnss_to_local, read_mcap_gnss, read_mcap_images
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
@@ -52,12 +52,10 @@ def resolve_source(path: Path, prefer: str = "") -> DriveSource:
     path = Path(path)
     if not path.exists():
         raise StageError(f"{path}: no such file or folder")
-    if path.is_file():  # a bare video or MCAP: its drive.json is not read here, only gnss.csv beside it
-        kind = "mcap" if path.suffix.lower() == ".mcap" else "video"
-        gnss = path.with_name(GNSS_CSV)
-        return DriveSource(kind, path, {}, gnss if gnss.exists() else None)
-    drive = read_drive(path)
+    drive = read_drive(path)  # a video or MCAP file: the drive.json and gnss.csv beside it, as for its folder
     meta, gnss = drive.meta, drive.gnss_csv
+    if path.is_file():
+        return _source_for(path, meta, gnss)
     candidates = [prefer] if prefer else [drive.source] if drive.source else list(DRIVE_SOURCES)
     for name in candidates:
         cand = path / name
