@@ -18,11 +18,22 @@ import numpy as np
 class RerunRecorder:
     """Implements storage.stage.Recorder on a rerun RecordingStream saved to a file.
 
-    Clouds above `max_points` are logged as an even subsample (and say so), so years of nightly
-    recordings stay a size one can keep; the full clouds are artifacts in the store.
+    Positions in the survey's world are logged relative to a survey origin: the rounded centre of the
+    first world positions logged (zero when they are all within a kilometre of zero), kept on
+    `world/<survey>` as a Transform3D (whose float32 translation holds it exactly, by choice of the
+    rounding) and as float64 `origin_x/y/z` values. float32 offsets from it stay within 0.5 mm up to
+    16 km away, so a recording at map coordinates is as faithful as the cloud it came from.
+    Subtrees declared with `frame(path, matrix)` are in a frame of their own (e.g. the SfM frame),
+    tied to the world by the transform logged there.
+
+    Clouds above `max_points` are logged as an even subsample (and say so), and camera images and
+    depth maps are downsampled to `max_image_width`, so years of nightly recordings stay a size one can
+    keep; the full data are artifacts in the store. `close()` sends the default layout (a blueprint)
+    drawn from what was logged.
     """
 
-    def __init__(self, path: str | os.PathLike, recording_id: str, world_prefix: str, max_points: int = 1_000_000):
+    def __init__(self, path: str | os.PathLike, recording_id: str, world_prefix: str, max_points: int = 1_000_000,
+                 max_image_width: int = 480, title: str = ""):
         import rerun as rr
 
         self._rr = rr
@@ -30,19 +41,87 @@ class RerunRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.stream = rr.RecordingStream("roadhealth", recording_id=recording_id)
         self.stream.save(str(self.path))
-        self.prefix = world_prefix.strip("/")
+        self.prefix = world_prefix.strip("/") or "world"
         self.max_points = max_points
-        self.stream.log(self.prefix or "world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.max_image_width = max_image_width
+        self.title = title
+        self.origin: np.ndarray | None = None
+        self._frames: dict[str, np.ndarray | None] = {}  # local frame subtree -> its matrix into the world
+        self._logged: dict[str, str] = {}  # entity -> archetype, in the order first logged
+        self._hidden: set[str] = set()
+        self._frame_ids: dict[str, int] = {}
+        self._images: set[str] = set()
+        self.stream.log(self.prefix, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
+    # ------------------------------------------------------------------ paths and the survey origin
     def _entity(self, path: str) -> str:
         return path[1:] if path.startswith("/") else f"{self.prefix}/{path}"
 
-    def set_stage(self, index: int, name: str) -> None:
-        self.stream.set_time("stage", sequence=index)
-        self.stream.log(f"{self.prefix}/log", self._rr.TextLog(f"stage {index}: {name}", level="INFO"))
+    def _local(self, entity: str) -> bool:
+        """True when `entity` is not in the survey world's frame: absolute paths outside it, local frames."""
+        if not (entity == self.prefix or entity.startswith(self.prefix + "/")):
+            return True
+        return any(entity == f or entity.startswith(f + "/") for f in self._frames)
 
-    def set_frame(self, frame: int) -> None:
+    def set_origin(self, origin) -> None:
+        """Fix the survey origin (float64, metres in the survey's frame); before any world position is logged."""
+        if self.origin is not None:
+            raise ValueError(f"the recording's origin is already {self.origin.tolist()}")
+        self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        rr = self._rr
+        self.stream.log(self.prefix, rr.Transform3D(translation=self.origin.astype(np.float32)), static=True)
+        self.stream.log(self.prefix, rr.AnyValues(origin_x=np.array([self.origin[0]], dtype=np.float64),
+                                                  origin_y=np.array([self.origin[1]], dtype=np.float64),
+                                                  origin_z=np.array([self.origin[2]], dtype=np.float64)),
+                        static=True)
+        for path, matrix in self._frames.items():
+            if matrix is not None:
+                self._log_frame(path, matrix)
+
+    def _positions(self, entity: str, xyz) -> np.ndarray:
+        """float32 positions to log at `entity`: relative to the survey origin unless in a frame of its own."""
+        xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+        if self._local(entity):
+            return xyz.astype(np.float32)
+        if self.origin is None:
+            finite = xyz[np.isfinite(xyz).all(axis=1)]
+            if len(finite) == 0:
+                return xyz.astype(np.float32)
+            self.set_origin(survey_origin(finite))
+        return (xyz - self.origin).astype(np.float32)
+
+    def _seen(self, entity: str, kind: str) -> str:
+        self._logged.setdefault(entity, kind)
+        return entity
+
+    # ------------------------------------------------------------------ timelines
+    def set_stage(self, index: int, name: str) -> None:
+        """The `stage` timeline; a stage's data sit at frame 0 until it sets a frame, so that what is not
+        per frame (clouds, outlines) is there all along the `frame` timeline."""
+        self.stream.set_time("stage", sequence=index)
+        self.stream.set_time("frame", sequence=0)
+        self.stream.log(self._seen(f"{self.prefix}/log", "TextLog"),
+                        self._rr.TextLog(f"stage {index}: {name}", level="INFO"))
+
+    def set_frame(self, frame: int | str) -> None:
+        """The `frame` timeline: a video frame index, or a frame's name (digits: its number)."""
+        if isinstance(frame, str) and not frame.strip().isdigit():
+            frame = self._frame_ids.setdefault(frame, len(self._frame_ids))
         self.stream.set_time("frame", sequence=int(frame))
+
+    # ------------------------------------------------------------------ what stages log
+    def frame(self, path: str, matrix=None) -> None:
+        """Entities under `path` are in a frame of their own; `matrix` (4x4, may scale) maps it into the world."""
+        entity = self._entity(path)
+        self._frames.setdefault(entity, None)
+        if matrix is not None:
+            self._frames[entity] = np.asarray(matrix, dtype=np.float64)
+            self._log_frame(entity, self._frames[entity])
+
+    def _log_frame(self, entity: str, matrix: np.ndarray) -> None:
+        translation = matrix[:3, 3] - (self.origin if self.origin is not None else 0.0)
+        self.stream.log(self._seen(entity, "Transform3D"),
+                        self._rr.Transform3D(translation=translation, mat3x3=matrix[:3, :3]), static=True)
 
     def points(self, path, xyz, colors=None, radii=None, labels=None) -> None:
         xyz = np.asarray(xyz)
@@ -51,38 +130,254 @@ class RerunRecorder:
             self.text(f"{path}/note", f"{len(xyz)} points, logged every {step}th")
             xyz, colors, radii, labels = (v if v is None or np.ndim(v) == 0 or len(v) != len(xyz) else v[::step]
                                           for v in (xyz, colors, radii, labels))
-        self.stream.log(self._entity(path), self._rr.Points3D(np.asarray(xyz, dtype=np.float32), colors=colors,
-                                                              radii=radii, labels=labels))
+        entity = self._seen(self._entity(path), "Points3D")
+        self.stream.log(entity, self._rr.Points3D(self._positions(entity, xyz), colors=colors, radii=radii,
+                                                  labels=labels))
 
     def boxes3d(self, path, centers, half_sizes, quaternions_xyzw=None, labels=None, colors=None) -> None:
         quats = None if quaternions_xyzw is None else [self._rr.Quaternion(xyzw=q) for q in np.asarray(quaternions_xyzw)]
-        self.stream.log(self._entity(path), self._rr.Boxes3D(centers=centers, half_sizes=half_sizes,
-                                                             quaternions=quats, labels=labels, colors=colors))
+        entity = self._seen(self._entity(path), "Boxes3D")
+        self.stream.log(entity, self._rr.Boxes3D(centers=self._positions(entity, centers), half_sizes=half_sizes,
+                                                 quaternions=quats, labels=labels, colors=colors))
 
     def boxes2d(self, path, xyxy, labels=None, colors=None) -> None:
-        self.stream.log(self._entity(path), self._rr.Boxes2D(array=np.asarray(xyxy, dtype=np.float32),
-                                                             array_format=self._rr.Box2DFormat.XYXY,
-                                                             labels=labels, colors=colors))
+        entity = self._seen(self._entity(path), "Boxes2D")
+        self.stream.log(entity, self._rr.Boxes2D(array=np.asarray(xyxy, dtype=np.float32).reshape(-1, 4),
+                                                 array_format=self._rr.Box2DFormat.XYXY, labels=labels,
+                                                 colors=colors))
 
-    def lines3d(self, path, strips, colors=None, radii=None) -> None:
-        self.stream.log(self._entity(path), self._rr.LineStrips3D(strips, colors=colors, radii=radii))
+    def lines3d(self, path, strips, colors=None, radii=None, labels=None) -> None:
+        entity = self._seen(self._entity(path), "LineStrips3D")
+        strips = [self._positions(entity, s) for s in strips]
+        self.stream.log(entity, self._rr.LineStrips3D(strips, colors=colors, radii=radii, labels=labels))
 
     def mesh(self, path, vertices, triangles, colors=None) -> None:
-        self.stream.log(self._entity(path), self._rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles,
-                                                            vertex_colors=colors))
+        """A mesh; `colors` one RGB(A) for the whole mesh or one per vertex."""
+        entity = self._seen(self._entity(path), "Mesh3D")
+        vertices = self._positions(entity, vertices)
+        colors = None if colors is None else np.asarray(colors)
+        single = colors is not None and colors.ndim == 1
+        self.stream.log(entity, self._rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles,
+                                                vertex_colors=None if single else colors,
+                                                albedo_factor=colors if single else None))
 
     def image(self, path, image) -> None:
-        self.stream.log(self._entity(path), self._rr.Image(np.asarray(image)))
+        entity = self._seen(self._entity(path), "Image")
+        self.stream.log(entity, self._rr.Image(np.asarray(image)))
 
     def depth(self, path, depth, meter: float = 1.0) -> None:
-        self.stream.log(self._entity(path), self._rr.DepthImage(np.asarray(depth, dtype=np.float32), meter=meter))
+        entity = self._seen(self._entity(path), "DepthImage")
+        self.stream.log(entity, self._rr.DepthImage(np.asarray(depth, dtype=np.float32), meter=meter))
+
+    def camera(self, path, K, cam_from_world, resolution=None, image=None, depth=None, depth_meter: float = 1.0
+               ) -> None:
+        """One camera at the current `frame`: its pose at `path`, pinhole and image at `path/image`, depth at
+        `path/image/depth`. `cam_from_world` is a 4x4 or (R, t) with x_cam = R x + t (x right, y down, z
+        forward); `image` an array or an encoded image file; 2D marks on the image go under `path/image/`."""
+        rr = self._rr
+        entity = self._seen(self._entity(path), "Transform3D")
+        if isinstance(cam_from_world, tuple):
+            R, t = (np.asarray(v, dtype=np.float64) for v in cam_from_world)
+        else:
+            m = np.asarray(cam_from_world, dtype=np.float64)
+            R, t = m[:3, :3], m[:3, 3]
+        centre = -R.T @ t.reshape(3)
+        self.stream.log(entity, rr.Transform3D(translation=self._positions(entity, centre[None])[0], mat3x3=R.T))
+        rgb = _read_image(image) if image is not None else None
+        K = np.asarray(K, dtype=np.float64).copy()
+        pixels = rgb if rgb is not None else depth
+        if pixels is not None:  # the pinhole is in the logged image's pixels, downsampled to max_image_width
+            h, w = np.shape(pixels)[:2]
+            if resolution is not None:
+                K[:2] *= w / float(resolution[0])
+        else:
+            w, h = resolution
+        scale = min(1.0, self.max_image_width / float(w))
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        K[:2] *= size[0] / float(w)
+        K[2] = [0.0, 0.0, 1.0]
+        image_entity = self._seen(f"{entity}/image", "Pinhole")
+        self.stream.log(image_entity, rr.Pinhole(image_from_camera=K, resolution=list(size),
+                                                 camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=1.0))
+        if rgb is not None:
+            self._images.add(image_entity)
+            self.stream.log(image_entity, rr.EncodedImage(contents=_jpeg(rgb, size), media_type="image/jpeg"))
+        if depth is not None:
+            self.stream.log(self._seen(f"{image_entity}/depth", "DepthImage"),
+                            rr.DepthImage(_resize_nearest(np.asarray(depth, dtype=np.float32), size),
+                                          meter=depth_meter, colormap="Turbo"))
+
+    def heatmap(self, path, values, limit: float, unit: str = "mm") -> None:
+        """A grid of signed values (rows: y upwards) as a diverging colour image, blue -limit .. red +limit
+        (NaN: grey), with the limit and unit beside it."""
+        entity = self._seen(self._entity(path), "Image")
+        self.stream.log(entity, self._rr.Image(diverging(np.asarray(values, dtype=np.float64)[::-1], limit)))
+        self.stream.log(entity, self._rr.AnyValues(colour_range=f"blue -{limit:g} {unit} .. red +{limit:g} {unit}"))
+
+    def values(self, path, values: dict) -> None:
+        """Named values on an entity (shown when it is selected): a pothole's measures, a sign's fit."""
+        entity = self._seen(self._entity(path), self._logged.get(self._entity(path), "AnyValues"))
+        self.stream.log(entity, self._rr.AnyValues(**{k: _any_value(v) for k, v in values.items()}))
+
+    def table(self, path, rows: list[dict], title: str = "") -> None:
+        """Rows as a markdown table document."""
+        entity = self._seen(self._entity(path), "TextDocument")
+        self.stream.log(entity, self._rr.TextDocument(markdown_table(rows, title), media_type="text/markdown"))
+
+    def hide(self, path) -> None:
+        """Leave `path` (and what is under it) hidden in the default layout; it stays in the recording."""
+        self._hidden.add(self._entity(path))
 
     def text(self, path, message: str, level: str = "INFO") -> None:
-        self.stream.log(self._entity(path), self._rr.TextLog(message, level=level))
+        entity = self._seen(self._entity(path), "TextLog")
+        self.stream.log(entity, self._rr.TextLog(message, level=level))
 
     def close(self) -> None:
+        if self.origin is None:
+            self.set_origin(np.zeros(3))
+        self.stream.send_blueprint(default_blueprint(self._logged, self._hidden, self._images, self.prefix,
+                                                       self.title))
         self.stream.flush()
         self.stream.disconnect()
+
+
+def survey_origin(xyz: np.ndarray) -> np.ndarray:
+    """The origin positions are logged relative to: zero near zero, else their centre in whole metres
+    (rounded further where float32 cannot hold whole metres), exact as float32."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if np.abs(xyz).max() < 1024.0:
+        return np.zeros(3)
+    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    return np.round((lo + hi) / 2).astype(np.float32).astype(np.float64)
+
+
+def diverging(values: np.ndarray, limit: float) -> np.ndarray:
+    """RGB uint8 of signed values: blue at -limit, white at 0, red at +limit; NaN grey."""
+    limit = float(limit) if limit and limit > 0 else 1.0
+    v = np.clip(np.nan_to_num(values, nan=0.0) / limit, -1.0, 1.0)[..., None]
+    blue, white, red = np.array([33, 102, 172.0]), np.array([247, 247, 247.0]), np.array([178, 24, 43.0])
+    rgb = np.where(v < 0, white + (blue - white) * -v, white + (red - white) * v)
+    rgb[~np.isfinite(values)] = 200
+    return rgb.astype(np.uint8)
+
+
+def markdown_table(rows: list[dict], title: str = "") -> str:
+    def cell(v) -> str:
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    lines = [f"## {title}", ""] if title else []
+    if not rows:
+        return "\n".join([*lines, "(none)"])
+    cols = list(rows[0])
+    lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(cell(r.get(c, "")) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _any_value(v):
+    if isinstance(v, bool | np.bool_):
+        return np.array([bool(v)])
+    if isinstance(v, int | np.integer):
+        return np.array([int(v)], dtype=np.int64)
+    if isinstance(v, float | np.floating):
+        return np.array([float(v)], dtype=np.float64)
+    return str(v)
+
+
+def _read_image(image) -> np.ndarray:
+    if isinstance(image, str | os.PathLike):
+        from PIL import Image
+
+        with Image.open(image) as im:
+            return np.asarray(im.convert("RGB"))
+    arr = np.asarray(image)
+    return np.repeat(arr[..., None], 3, axis=2) if arr.ndim == 2 else arr[..., :3]
+
+
+def _jpeg(rgb: np.ndarray, size: tuple[int, int], quality: int = 80) -> bytes:
+    import io
+
+    from PIL import Image
+
+    im = Image.fromarray(np.ascontiguousarray(rgb.astype(np.uint8)))
+    if im.size != size:
+        im = im.resize(size, Image.BILINEAR)
+    buf = io.BytesIO()
+    im.save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def _resize_nearest(a: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    h, w = a.shape[:2]
+    if (w, h) == size:
+        return a
+    rows = np.minimum((np.arange(size[1]) + 0.5) * h / size[1], h - 1).astype(int)
+    cols = np.minimum((np.arange(size[0]) + 0.5) * w / size[0], w - 1).astype(int)
+    return a[rows][:, cols]
+
+_3D = {"Points3D", "LineStrips3D", "Boxes3D", "Mesh3D", "Transform3D"}
+
+
+def _under(entity: str, root: str) -> bool:
+    return entity == root or entity.startswith(root + "/")
+
+
+def default_hidden(logged: dict[str, str], prefix: str) -> list[str]:
+    """What the default 3D view hides: every stage's cloud but the last (the final road), the SfM frame's
+    clouds, the tiles' inlier samples."""
+    clouds = [e for e, kind in logged.items() if kind == "Points3D" and e.startswith(f"{prefix}/cloud/")]
+    return [*clouds[:-1], *(e for e in logged if e.startswith(f"{prefix}/sfm/cloud/")),
+            *(e for e in logged if e.startswith(f"{prefix}/tiles/") and e.endswith("/points"))]
+
+
+def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str], prefix: str, title: str = ""):
+    """The layout a recording opens to, from what was logged: a 3D view per world (the final road, the
+    potholes' outlines, the tile planes, the cameras), the camera images with their 2D marks and depth maps
+    on the `frame` timeline, the heatmap, the tables and the stage log. A fixed handful of views, however
+    many frames, tiles or potholes there are."""
+    import rerun.blueprint as rrb
+
+    pinholes = [e for e, kind in logged.items() if kind == "Pinhole"]
+    flat = [e for e, kind in logged.items() if kind in ("Image", "DepthImage", "TextDocument", "TextLog", "AnyValues")
+            and not any(_under(e, p) for p in pinholes)]
+    roots = [f"{prefix}"] if any(k in _3D and _under(e, prefix) for e, k in logged.items()) else []
+    roots += sorted({e.split("/")[0] for e, k in logged.items() if k in _3D and not _under(e, prefix)})
+    off = [*default_hidden(logged, prefix), *sorted(hidden)]
+    views3d = [rrb.Spatial3DView(origin=f"/{root}", name=f"3D {root}",
+                                 contents=["$origin/**", *(f"- /{e}" for e in flat if _under(e, root))],
+                                 overrides={f"/{e}": rrb.EntityBehavior(visible=False) for e in off if _under(e, root)})
+               for root in roots]
+    cams = []
+    for p in pinholes:
+        depth = [e for e in logged if e == f"{p}/depth"]
+        if p in images:
+            cams.append(rrb.Spatial2DView(origin=f"/{p}", name=f"camera {p.rsplit('/', 2)[-2]}",
+                                          contents=["$origin/**", *(f"- /{d}" for d in depth)]))
+        if depth:
+            cams.append(rrb.Spatial2DView(origin=f"/{p}", name=f"depth {p.rsplit('/', 2)[-2]}",
+                                          contents=[f"/{d}" for d in depth]))
+    maps = [rrb.Spatial2DView(origin=f"/{e}", name=e.rsplit("/", 1)[-1]) for e in flat if logged[e] == "Image"]
+    maps += [rrb.Spatial2DView(origin=f"/{e}", name=e.rsplit("/", 1)[-1]) for e in flat if logged[e] == "DepthImage"]
+    docs = [rrb.TextDocumentView(origin=f"/{e}", name=e.rsplit("/", 2)[-2]) for e in flat if logged[e] == "TextDocument"]
+    logs = [rrb.TextLogView(origin="/", name="stage log")] if any(k == "TextLog" for k in logged.values()) else []
+    side = [v for v in (_tabs(cams), _tabs(maps)) if v is not None]
+    bottom = _tabs([*docs, *logs])
+    main = [*views3d, *([bottom] if bottom is not None else [])]
+    if not main and not side:
+        return rrb.Blueprint(rrb.TextLogView(origin="/", name=title or "log"))
+    left = rrb.Vertical(*main, row_shares=[3] * len(views3d) + [1] * (bottom is not None)) if len(main) > 1 \
+        else main[0] if main else None
+    right = (rrb.Vertical(*side) if len(side) > 1 else side[0]) if side else None
+    parts = [v for v in (left, right) if v is not None]
+    root = rrb.Horizontal(*parts, column_shares=[3, 2][:len(parts)], name=title or None) if len(parts) > 1 else parts[0]
+    timeline = "frame" if images else "stage"
+    return rrb.Blueprint(root, rrb.TimePanel(state="collapsed", timeline=timeline), collapse_panels=False)
+
+
+def _tabs(views: list):
+    import rerun.blueprint as rrb
+
+    return None if not views else views[0] if len(views) == 1 else rrb.Tabs(*views)
 
 
 def read_recording(path: str | os.PathLike) -> dict[str, list]:
@@ -96,14 +391,47 @@ def read_recording(path: str | os.PathLike) -> dict[str, list]:
 
 
 def entity_summary(path: str | os.PathLike) -> dict[str, dict[str, int]]:
-    """Entity path -> {component column: total number of values}: what a test or audit checks."""
+    """Entity path -> {component: total number of values}: what a test or audit checks."""
     summary: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
     for entity, batches in read_recording(path).items():
         for batch in batches:
-            for name, column in zip(batch.schema.names, batch.columns):
-                if ":" not in name:  # index/row-id columns
+            for field, column in zip(batch.schema, batch.columns):
+                if (field.metadata or {}).get(b"rerun:kind") != b"data":  # index/row-id columns
                     continue
-                short = name.split(":")[-1]
+                short = field.name.split(":")[-1]
                 values = column.flatten() if hasattr(column, "flatten") else column
                 summary[entity][short] += len(values)
     return {k: dict(v) for k, v in summary.items()}
+
+
+def logged_values(path: str | os.PathLike, entity: str, component: str) -> list:
+    """Every value of one component of one entity, in the order logged (e.g. "Points3D:positions")."""
+    out: list = []
+    for batch in read_recording(path).get(entity, []):
+        for field, column in zip(batch.schema, batch.columns):
+            if field.name == component:
+                for row in column.to_pylist():
+                    out.extend(row or [])
+    return out
+
+
+def blueprint_views(path: str | os.PathLike) -> list[dict]:
+    """The views of the layout sent with an .rrd: [{"class": "3D", "origin": ..., "name": ...}, ...]."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    views: dict[str, dict] = defaultdict(dict)
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store):
+            entity = str(chunk.entity_path)
+            if not entity.startswith("/view/") or entity.count("/") != 2:
+                continue
+            batch = chunk.to_record_batch()
+            for name, column in zip(batch.schema.names, batch.columns):
+                key = {"ViewBlueprint:class_identifier": "class", "ViewBlueprint:space_origin": "origin",
+                       "ViewBlueprint:display_name": "name"}.get(name)
+                if key:
+                    values = [v for v in column.flatten().to_pylist() if v is not None]
+                    if values:
+                        views[entity][key] = values[-1]
+    return list(views.values())
