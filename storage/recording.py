@@ -416,22 +416,29 @@ def logged_values(path: str | os.PathLike, entity: str, component: str) -> list:
 
 
 def blueprint_views(path: str | os.PathLike) -> list[dict]:
-    """The views of the layout sent with an .rrd: [{"class": "3D", "origin": ..., "name": ...}, ...]."""
+    """The views of the layout sent with an .rrd: [{"class": "3D", "origin": ..., "name": ..., "hidden":
+    [entities the view hides]}, ...]."""
     from rerun.chunk import RrdReader
 
     reader = RrdReader(str(path))
-    views: dict[str, dict] = defaultdict(dict)
+    views: dict[str, dict] = defaultdict(lambda: {"hidden": []})
+    names = {"ViewBlueprint:class_identifier": "class", "ViewBlueprint:space_origin": "origin",
+             "ViewBlueprint:display_name": "name"}
     for store in reader.blueprints():
         for chunk in reader.stream(store=store):
             entity = str(chunk.entity_path)
-            if not entity.startswith("/view/") or entity.count("/") != 2:
+            parts = entity.split("/")
+            if len(parts) < 3 or parts[1] != "view":
                 continue
+            view = views["/".join(parts[:3])]
             batch = chunk.to_record_batch()
             for name, column in zip(batch.schema.names, batch.columns):
-                key = {"ViewBlueprint:class_identifier": "class", "ViewBlueprint:space_origin": "origin",
-                       "ViewBlueprint:display_name": "name"}.get(name)
-                if key:
-                    values = [v for v in column.flatten().to_pylist() if v is not None]
-                    if values:
-                        views[entity][key] = values[-1]
-    return list(views.values())
+                if name not in names and name != "EntityBehavior:visible":
+                    continue
+                values = [v for v in column.flatten().to_pylist() if v is not None]
+                if name in names and len(parts) == 3 and values:
+                    view[names[name]] = values[-1]
+                elif name == "EntityBehavior:visible" and values and not values[-1]:
+                    over = entity.split("/ViewContents/overrides/", 1)[-1].removesuffix("/visualizers")
+                    view["hidden"].append("/" + over)
+    return [v for v in views.values() if "class" in v]

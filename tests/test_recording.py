@@ -6,7 +6,7 @@ import numpy as np
 
 from stages.potholes import pointcloud_import
 from storage.pointcloud import Cloud, read_cloud, write_las
-from storage.recording import logged_values
+from storage.recording import blueprint_views, entity_summary, logged_values
 from storage.runner import Session
 
 
@@ -34,3 +34,45 @@ def test_utm_cloud_reads_back_within_a_millimetre(tmp_path):
     assert np.array_equal(np.array(translation[-1]), origin)  # the viewer's transform holds the origin exactly
     distinct = len(np.unique(laz[:, 1]))
     assert len(np.unique(logged[:, 1])) >= 0.99 * distinct > 100 * len(np.unique(laz[:, 1].astype(np.float32)))
+
+
+UTM = np.array([580_000.0, 4_550_000.0, 200.0])
+
+
+def test_pothole_job_recording_opens_on_the_road_and_outlines(tmp_path):
+    from potholes_fixture import BOWLS, road_patch
+
+    from flows import pipelines
+    from flows.pipelines import POTHOLES
+    from storage.catalog import Catalog
+
+    xyz, matrix = road_patch(n=80_000)
+    level_xy = ((xyz - matrix[:3, 3]) @ matrix[:3, :3])[:, :2]
+    weak = BOWLS[2]  # seen by one view only: rejected, with its reason
+    views = np.where(np.hypot(*(level_xy - [weak.x, weak.y]).T) < 2 * weak.radius, 1, 3).astype(np.uint8)
+    src = write_las(tmp_path / "utm.laz", Cloud(xyz + UTM, extra={"views_agreeing": views}, meta={"input_units": "m"}))
+    with Session.open(tmp_path / "store", survey_id="p1") as s:
+        pipelines.run(s, POTHOLES, {"input": src}, {"pointcloud_import": {"units": "m"}})
+    path = s.recording_path
+    summary = entity_summary(path)
+    potholes = Catalog(tmp_path / "store" / "catalog.duckdb").rows(
+        "SELECT pothole_id, x, y, max_depth_m FROM potholes WHERE survey_id = 'p1'")
+    assert len(potholes) >= 2
+    origin = _origin(path, "/world/p1")
+    for p in potholes:
+        entity = f"/world/p1/potholes/{p['pothole_id']}"
+        assert summary[entity]["strips"] == 1 and summary[entity]["labels"] == 1, summary.get(entity)
+        assert f"{1000 * p['max_depth_m']:.0f} mm" in logged_values(path, entity, "LineStrips3D:labels")[0]
+        assert logged_values(path, entity, "max_depth_m") == [p["max_depth_m"]]
+        ring = np.array(logged_values(path, entity, "LineStrips3D:strips")[0]) + origin
+        assert np.hypot(*(ring[:, :2].mean(axis=0) - [p["x"], p["y"]])) < 0.3  # the outline is around it
+    assert any("one_view" in label for label in logged_values(path, "/world/p1/potholes/rejected",
+                                                                  "LineStrips3D:labels"))
+    views = {v["class"]: v for v in blueprint_views(path)}
+    assert {"3D", "2D", "TextDocument"} <= set(views)
+    hidden = set(views["3D"]["hidden"])
+    assert {"/world/p1/cloud/imported", "/world/p1/cloud/clean", "/world/p1/potholes/rejected"} <= hidden
+    assert "/world/p1/cloud/road" not in hidden
+    plane = next(e for e in summary if e.endswith("/plane"))
+    assert summary[plane]["albedo_factor"] == 1  # coloured by its residual, not white
+    assert len(blueprint_views(path)) <= 6

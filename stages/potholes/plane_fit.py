@@ -122,8 +122,12 @@ def plane_fit(io: StageIO, params: PlaneFitParams) -> None:
                          "seconds": dt})
         back = invert(matrix)
         io.rec.points(f"tiles/{tile['tile_id']}/points", apply(back, pts[fits[0].inliers][::20]))
+        residual = min(1.0, fits[0].rms / max(params.max_distance_m, 1e-9))  # green: tight fit .. red: loose
         io.rec.mesh(f"tiles/{tile['tile_id']}/plane", apply(back, plane_quad(fits[0], pts)),
-                    np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32))
+                    np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32),
+                    colors=np.array([int(255 * residual), int(200 * (1 - residual)), 60, 110], dtype=np.uint8))
+        io.rec.values(f"tiles/{tile['tile_id']}/plane", {"rms_m": fits[0].rms, "n_inliers": int(fits[0].inliers.sum()),
+                                                          "n_points": len(pts)})
     if not rows:
         raise StageError(f"plane_fit: no tile has the {params.min_points} points a plane fit needs")
     if skipped:

@@ -429,9 +429,44 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
     io.metric("rejected", sorted(rejects, key=lambda r: -r["max_depth_m"])[:50])
     io.metric("cell_m", g.cell)
     io.metric("n_pothole_points", int(sel.sum()))
-    for r in rows:
-        io.rec.points(f"potholes/{r['pothole_id']}", pts.xyz[point_owner[sel] == rows.index(r)],
-                      labels=[f"{r['pothole_id']} {1000 * r['max_depth_m']:.0f} mm"])
+    _record(io, rows, [m for m in found if not m["rejected"]], [m for m in found if m["rejected"]], back,
+            pts, point_owner[sel])
+
+
+SEVERITY_RGB = {"none": (150, 150, 150), "low": (240, 200, 0), "medium": (255, 120, 0), "high": (220, 0, 0)}
+
+
+def _record(io: StageIO, rows: list[dict], kept: list[dict], rejected: list[dict], back: np.ndarray,
+            pts: Cloud, owner: np.ndarray) -> None:
+    """Each pothole as an outline on the road coloured by ASTM severity, labelled with its id and depth, its
+    measures on the outline; a table of them; rejected candidates (hidden) with their reasons."""
+    def ring(m: dict) -> np.ndarray:
+        xy = m["outline_level"]
+        closed = np.column_stack([xy, np.full(len(xy), m["z_level"])])[[*range(len(xy)), 0] if len(xy) else []]
+        return apply(back, closed.reshape(-1, 3))
+
+    table, views = [], pts.extra.get("views_agreeing")
+    for k, (r, m) in enumerate(zip(rows, kept)):
+        rgb = SEVERITY_RGB.get(r["severity_astm"], (255, 0, 255))
+        why = (f"{1000 * r['max_depth_m']:.0f} mm deep over {r['area_m2']:.2f} m2, {r['coverage']:.0%} covered, "
+               f"density {r['density_ratio']:.2f} of the road's, confidence {r['confidence']:.2f}")
+        io.rec.lines3d(f"potholes/{r['pothole_id']}", [ring(m)], colors=[rgb], radii=[0.01],
+                       labels=[f"{r['pothole_id']} {1000 * r['max_depth_m']:.0f} mm"])
+        io.rec.values(f"potholes/{r['pothole_id']}", {
+            **{c: r[c] for c in ("max_depth_m", "mean_depth_m", "area_m2", "volume_m3", "diameter_m", "severity_fhwa",
+                                 "severity_astm", "coverage", "density_ratio", "confidence", "n_points", "tile_id")},
+            "views_agreeing": float(np.mean(views[owner == k])) if views is not None and (owner == k).any()
+            else float("nan"), "why_kept": why})
+        io.rec.points(f"potholes/{r['pothole_id']}/points", pts.xyz[owner == k], colors=[rgb], radii=[0.004])
+        table.append({"id": r["pothole_id"], "depth_mm": round(1000 * r["max_depth_m"], 1),
+                      "area_m2": r["area_m2"], "volume_l": round(1000 * r["volume_m3"], 2),
+                      "fhwa": r["severity_fhwa"], "astm": r["severity_astm"], "coverage": r["coverage"],
+                      "confidence": r["confidence"], "s_m": r["s_m"], "t_m": r["t_m"]})
+    io.rec.table("potholes/table", table, title=f"{len(rows)} potholes")
+    if rejected:
+        io.rec.lines3d("potholes/rejected", [ring(m) for m in rejected], colors=[(120, 120, 255)], radii=[0.005],
+                       labels=[f"rejected: {m['rejected']} ({1000 * m['max_depth_m']:.0f} mm)" for m in rejected])
+        io.rec.hide("potholes/rejected")
 
 
 STAGE = Stage(name="potholes", fn=pothole_detect, params=PotholeParams,
