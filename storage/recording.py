@@ -350,12 +350,12 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
     cams = []
     for p in pinholes:
         depth = [e for e in logged if e == f"{p}/depth"]
+        camera = p.removesuffix("/image").removeprefix(prefix + "/")
         if p in images:
-            cams.append(rrb.Spatial2DView(origin=f"/{p}", name=f"camera {p.rsplit('/', 2)[-2]}",
+            cams.append(rrb.Spatial2DView(origin=f"/{p}", name=camera,
                                           contents=["$origin/**", *(f"- /{d}" for d in depth)]))
         if depth:
-            cams.append(rrb.Spatial2DView(origin=f"/{p}", name=f"depth {p.rsplit('/', 2)[-2]}",
-                                          contents=[f"/{d}" for d in depth]))
+            cams.append(rrb.Spatial2DView(origin=f"/{p}", name=f"{camera} depth", contents=[f"/{d}" for d in depth]))
     maps = [rrb.Spatial2DView(origin=f"/{e}", name=e.rsplit("/", 1)[-1]) for e in flat if logged[e] == "Image"]
     maps += [rrb.Spatial2DView(origin=f"/{e}", name=e.rsplit("/", 1)[-1]) for e in flat if logged[e] == "DepthImage"]
     docs = [rrb.TextDocumentView(origin=f"/{e}", name=e.rsplit("/", 2)[-2]) for e in flat if logged[e] == "TextDocument"]

@@ -157,3 +157,36 @@ def test_road_plane_guarded_by_the_drives_camera_height():
     view, pts, up = _plane_scene(n_road=200, n_car=40)
     _, found = dense.local_road_plane(view, pts, up, expected=1.45)
     assert abs(found - 1.5) < 0.01  # a road band near the expected height is measured, not replaced
+
+
+def test_survey_recording_has_one_camera_entity_in_the_metric_frame(drive, reconstruction, tmp_path):
+    """sfm, dense and scale logging into one real .rrd: one camera entity with a pinhole and an image per
+    keyframe on the frame timeline, the SfM frame tied to the metric one, entities not per frame."""
+    from storage.recording import RerunRecorder, blueprint_views, entity_summary, logged_values
+
+    frames = reconstruction["ingest"].outputs["frames"]
+    rec = RerunRecorder(tmp_path / "survey.rrd", "rid", "world/sv")
+    rec.set_stage(1, "sfm")
+    s = run_plain(sfm.STAGE, sfm.SfmParams(), {"frames": frames}, tmp_path / "sfm", rec=rec)
+    cams, sparse = s.outputs["cameras"], s.outputs["sparse"]
+    rec.set_stage(2, "dense")
+    d = run_plain(dense.STAGE, dense.DenseParams(ref_stride=2, n_planes=24, fine_planes=7, threads=1),
+                  {"frames": frames, "cameras": cams, "sparse": sparse}, tmp_path / "dense", rec=rec)
+    rec.set_stage(3, "scale")
+    io = run_plain(scale.STAGE, scale.ScaleParams(), {"cloud": d.outputs["cloud"], "cameras": cams, "frames": frames},
+                   tmp_path / "scale", rec=rec)
+    rec.close()
+    path = tmp_path / "survey.rrd"
+    summary = entity_summary(path)
+    cams = read_rows(io.outputs["cameras"])
+    assert summary["/world/sv/camera"]["translation"] == len(cams) >= 10
+    assert summary["/world/sv/camera/image"]["image_from_camera"] == len(cams)
+    assert summary["/world/sv/camera/image"]["blob"] == len(cams)  # the keyframe, downsampled
+    assert summary["/world/sv/sfm/camera/image/depth"]["buffer"] == d.metrics["reference_views"]
+    assert len(summary) <= 16 and not any(any(part.isdigit() for part in e.split("/")) for e in summary)
+    # the SfM frame's transform maps its camera path onto the metric one
+    T = np.array(table_meta(io.outputs["cameras"])["sfm_to_metric"])
+    mat = np.array(logged_values(path, "/world/sv/sfm", "Transform3D:mat3x3")[0]).reshape(3, 3).T
+    assert np.allclose(mat, T[:3, :3], atol=1e-4)
+    views = {v["name"]: v for v in blueprint_views(path)}
+    assert views["camera"]["origin"] == "/world/sv/camera/image" and "sfm/camera depth" in views

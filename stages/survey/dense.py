@@ -326,7 +326,7 @@ def dense(io: StageIO, params: DenseParams) -> None:
         raise StageError(f"dense: SfM model {params.model} has {len(views)} registered keyframe(s); need 2")
     sparse = read_cloud(io.input("sparse"))
     sparse_xyz = sparse.xyz[sparse.extra["model"] == params.model] if "model" in sparse.extra else sparse.xyz
-    depths, confs, neighbours, units = _depth_maps(views, sparse_xyz, params, device, io.rec)
+    depths, confs, neighbours, units = _depth_maps(views, sparse_xyz, params, device)
     if not depths:
         raise StageError("dense: no reference keyframe had enough sparse points to set up the sweep")
     points, colors, conf, support, n_depth_px = _consistent_points(views, depths, confs, neighbours, params)
@@ -343,10 +343,15 @@ def dense(io: StageIO, params: DenseParams) -> None:
     io.metric("consistent_fraction", len(points) / max(n_depth_px, 1))
     io.metric("dense_points", len(cloud))
     io.metric("device", device.type)
-    io.rec.points("cloud/dense", cloud.xyz, cloud.rgb)
+    io.rec.frame("sfm")  # tied to the metric road frame by the scale stage
+    io.rec.points("sfm/cloud/dense", cloud.xyz, cloud.rgb)
+    frame_of = {r["keyframe"]: r["frame_index"] for r in read_rows(frames_path)}
+    for i, depth in depths.items():
+        io.rec.set_frame(frame_of.get(views[i].keyframe, views[i].keyframe))
+        io.rec.camera("sfm/camera", views[i].K, (views[i].R, views[i].t), depth=depth)
 
 
-def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, device, rec
+def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, device
                 ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, list[int]], list[float]]:
     """Plane-sweep depth and confidence for every `ref_stride`-th view, with the neighbours each used and
     its scene unit; views without neighbours, sweep hypotheses or road pixels are skipped."""
@@ -375,8 +380,6 @@ def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, 
         depth, conf = np.where(keep, depth, 0), np.where(keep, conf, 0)
         depths[i], confs[i], neighbours[i] = depth, conf, nb
         units.append(unit)
-        rec.set_frame(views[i].keyframe)
-        rec.depth("camera/depth", depth)
     return depths, confs, neighbours, units
 
 

@@ -238,6 +238,7 @@ def scale(io: StageIO, params: ScaleParams) -> None:
     T = _sfm_to_metric(cloud.xyz, centres, h_sfm, normals, ok, unit, s)
     _write_metric(io, cloud, cams, mats, T, s, method, rel_unc)
     io.metric("cameras_with_plane", int(ok.sum()))
+    _record_cameras(io, T, frames_path)
 
 
 def _resolve_method(method: str, height_m: float, ok: np.ndarray, baseline_m: float, pairs) -> str:
@@ -280,6 +281,22 @@ def _write_metric(io: StageIO, cloud, cams: list[dict], mats, T: np.ndarray, s: 
     io.metric("scale_method", method)
     io.metric("scale_rel_uncertainty", rel_unc)
     io.rec.points("cloud/metric", metric.xyz, metric.rgb)
+
+
+def _record_cameras(io: StageIO, T: np.ndarray, frames_path) -> None:
+    """The SfM frame tied to the metric one, the metric camera path, and one camera entity with each
+    keyframe's pose, pinhole and image on the `frame` timeline."""
+    io.rec.frame("sfm", T)
+    cams = read_rows(io.outputs["cameras"])
+    io.rec.lines3d("camera/path", [np.array([[r["cx"], r["cy"], r["cz"]] for r in cams])], colors=[(0, 160, 255)])
+    frames = {r["keyframe"]: r for r in read_rows(frames_path)} if frames_path else {}
+    for row in cams:
+        if row["keyframe"] in frames:
+            frame = frames[row["keyframe"]]
+            K, R, t = camera_matrices(row)
+            io.rec.set_frame(frame["frame_index"])
+            io.rec.camera("camera", K, (R, t), (row["width"], row["height"]),
+                          image=frames_path.parent / frame["image"])
 
 
 def _transform_cameras(cams: list[dict], mats, T: np.ndarray, s: float) -> list[dict]:

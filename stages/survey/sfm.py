@@ -354,8 +354,9 @@ def _write_outputs(io: StageIO, ordered: list, cam_rows: list[dict], pose_init: 
     if len(ordered) > 1:
         io.warn(f"SfM split into {len(ordered)} models ({registered}); model 0 (largest) is used downstream")
     centres = np.array([[r["cx"], r["cy"], r["cz"]] for r in cam_rows if r["model"] == 0])
-    io.rec.lines3d("camera/path", [centres])
-    io.rec.points("cloud/sparse", sparse.xyz, sparse.rgb)
+    io.rec.frame("sfm")  # tied to the metric road frame by the scale stage
+    io.rec.lines3d("sfm/camera/path", [centres])
+    io.rec.points("sfm/cloud/sparse", sparse.xyz, sparse.rgb)
 
 
 def _camera_rows(model_index: int, model, keyframe_of: dict) -> list[dict]:
