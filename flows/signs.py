@@ -94,8 +94,6 @@ def cmd_run(args) -> int:
         if "sign_eval" in results:
             shutil.copyfile(final.outputs["eval"].path, args.out / "eval.parquet")
         rows = read_rows(args.out / "sign_boxes.parquet")
-        for frame in sorted({r["frame"] for r in rows}):
-            session.recorder.image(f"/signs/{frame}/image", ds.image(frame, 2)[..., ::-1])
         images = draw_boxes(ds, rows, args.out / "images")
         summary = session.summary()
         warnings = [(r.stage, w) for r in session.results for w in r.warnings]

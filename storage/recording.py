@@ -51,6 +51,8 @@ class RerunRecorder:
         self._hidden: set[str] = set()
         self._frame_ids: dict[str, int] = {}
         self._images: set[str] = set()
+        self._pixel_scale: dict[str, float] = {}  # camera image entity -> logged pixels per source pixel
+        self._roots: set[str] = {self.prefix}  # roots whose view coordinates are logged
         self.stream.log(self.prefix, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
     # ------------------------------------------------------------------ paths and the survey origin
@@ -141,8 +143,10 @@ class RerunRecorder:
                                                  quaternions=quats, labels=labels, colors=colors))
 
     def boxes2d(self, path, xyxy, labels=None, colors=None) -> None:
+        """Boxes in pixels; under a camera's image, in the source image's pixels (scaled as the image was)."""
         entity = self._seen(self._entity(path), "Boxes2D")
-        self.stream.log(entity, self._rr.Boxes2D(array=np.asarray(xyxy, dtype=np.float32).reshape(-1, 4),
+        scale = next((f for e, f in self._pixel_scale.items() if entity.startswith(e + "/")), 1.0)
+        self.stream.log(entity, self._rr.Boxes2D(array=scale * np.asarray(xyxy, dtype=np.float32).reshape(-1, 4),
                                                  array_format=self._rr.Box2DFormat.XYXY, labels=labels,
                                                  colors=colors))
 
@@ -176,6 +180,10 @@ class RerunRecorder:
         forward); `image` an array or an encoded image file; 2D marks on the image go under `path/image/`."""
         rr = self._rr
         entity = self._seen(self._entity(path), "Transform3D")
+        root = entity.split("/")[0]
+        if root not in self._roots:  # a camera's own world (e.g. stereo frames without poses): x right, y down
+            self._roots.add(root)
+            self.stream.log(root, rr.ViewCoordinates.RDF, static=True)
         if isinstance(cam_from_world, tuple):
             R, t = (np.asarray(v, dtype=np.float64) for v in cam_from_world)
         else:
@@ -197,6 +205,7 @@ class RerunRecorder:
         K[:2] *= size[0] / float(w)
         K[2] = [0.0, 0.0, 1.0]
         image_entity = self._seen(f"{entity}/image", "Pinhole")
+        self._pixel_scale[image_entity] = size[0] / float(w)
         self.stream.log(image_entity, rr.Pinhole(image_from_camera=K, resolution=list(size),
                                                  camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=1.0))
         if rgb is not None:

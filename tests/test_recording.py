@@ -76,3 +76,27 @@ def test_pothole_job_recording_opens_on_the_road_and_outlines(tmp_path):
     plane = next(e for e in summary if e.endswith("/plane"))
     assert summary[plane]["albedo_factor"] == 1  # coloured by its residual, not white
     assert len(blueprint_views(path)) <= 6
+
+
+def test_sign_job_recording_has_one_camera_with_its_boxes_on_the_frame_timeline(tmp_path):
+    from flows.cli import main
+    from stages.synth.signs import SignSceneParams, make_sign_scenes
+
+    scenes = tmp_path / "scenes"
+    make_sign_scenes(SignSceneParams(n_frames=3, seed=3, max_range_m=25.0, width=621, height=188, fx=360.77,
+                                     supersample=1), scenes)
+    store = tmp_path / "store"
+    assert main(["signs", str(scenes), "--out", str(tmp_path / "out"), "--store", str(store),
+                 "--detections", str(scenes / "label_2"), "--survey", "k1"]) == 0
+    path = next((store / "recordings" / "k1").glob("*.rrd"))
+    summary = entity_summary(path)
+    assert summary["/signs/camera"]["translation"] == 3  # one camera entity, a pose per frame
+    assert summary["/signs/camera/image"]["image_from_camera"] == 3 and summary["/signs/camera/image"]["blob"] == 3
+    assert summary["/signs/camera/image/depth"]["buffer"] == 3
+    for marks in ("detections", "tight", "refined"):
+        assert summary[f"/signs/camera/image/{marks}"]["centers"] >= 3, marks
+    assert summary["/signs/boxes3d"]["centers"] >= 3 and summary["/signs/points"]["positions"] > 100
+    assert not any(part.isdigit() for e in summary for part in e.split("/"))  # nothing per frame in the paths
+    views = {v["name"]: v for v in blueprint_views(path)}
+    assert views["signs/camera"]["class"] == "2D" and views["signs/camera depth"]["class"] == "2D"
+    assert views["3D signs"]["origin"] == "/signs" and len(views) <= 6

@@ -196,9 +196,9 @@ def sign_detect(io: StageIO, params: SignDetectParams) -> None:
         io.metric("source", "torchscript" if scripted else "builtin")
     for frame in frames:
         boxes = [[r["u1"], r["v1"], r["u2"], r["v2"]] for r in rows if r["frame"] == frame]
-        if boxes:
-            io.rec.boxes2d(f"/signs/{frame}/boxes2d/detections", np.array(boxes),
-                           labels=[r["cls"] for r in rows if r["frame"] == frame])
+        io.rec.set_frame(frame)
+        io.rec.boxes2d("/signs/camera/image/detections", np.array(boxes).reshape(-1, 4),
+                       labels=[r["cls"] for r in rows if r["frame"] == frame], colors=[(255, 200, 0)])
     write_detections(io.output("detections", "detections.parquet", kind="table"), rows)
     io.metric("n_detections", len(rows))
 

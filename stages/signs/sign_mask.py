@@ -156,7 +156,9 @@ def sign_mask(io: StageIO, params: SignMaskParams) -> None:
             out[f"mask_{i}"] = mask
             out[f"origin_{i}"] = np.array(origin)
             out[f"poly_{i}"] = poly
-        io.rec.boxes2d(f"/signs/{frame}/boxes2d/tight", np.array([tight[k] for k in idxs]).reshape(-1, 4))
+        io.rec.set_frame(frame)
+        io.rec.boxes2d("/signs/camera/image/tight", np.array([tight[k] for k in idxs]).reshape(-1, 4),
+                       colors=[(0, 200, 255)])
     out["frame"] = np.array([d["frame"] for d in dets], dtype=str)
     out["cls"] = np.array([d["cls"] for d in dets], dtype=str)
     out["score"] = np.array([d["score"] for d in dets], dtype=np.float64)

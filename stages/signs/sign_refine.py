@@ -398,6 +398,7 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
     rng = np.random.default_rng(params.seed)
     kept, out = 0, []
     cache: dict = {}
+    points: dict[str, list] = {}
     for r, box in zip(rows, boxes_in):
         frame = r["frame"]
         calib = ds.calib(frame)
@@ -422,7 +423,7 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
                              thickness=box[5], shape=shape, tight2d=box2d, pair=pair)
         xyz = backproject(calib, pts[:, 0], pts[:, 1], calib.fx * calib.baseline / pts[:, 2]) \
             if params.source == "stereo" else pts
-        io.rec.points(f"/signs/{frame}/points/{r['sign_id']}", xyz)
+        points.setdefault(frame, []).append(xyz)
         row = dict(r)
         if refined is None:
             new_box, info = box, {"plane_angle_deg": float("nan"), "n_points": int(len(pts)), "n_inliers": 0,
@@ -438,17 +439,27 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
     write_table(io.output("boxes", "sign_boxes_refined.parquet", kind="sign_boxes"), out)
     io.metric("n_refined", kept)
     io.metric("n_kept_previous", len(out) - kept)
-    _record(io, out)
+    _record(io, out, points)
 
 
-def _record(io: StageIO, rows: list[dict]) -> None:
+def _record(io: StageIO, rows: list[dict], points: dict[str, list]) -> None:
+    """Per frame, in the left camera's reference frame: the signs' points and 3D boxes, and the boxes' 2D
+    extents (RLN's and refined) on the image."""
     for frame in sorted({r["frame"] for r in rows}):
         fr = [r for r in rows if r["frame"] == frame]
         b = boxes_of(fr)
         yaw_half = b[:, 6] / 2  # rotation about the camera y-axis as a quaternion (x, y, z, w)
         quats = np.stack([np.zeros(len(b)), np.sin(yaw_half), np.zeros(len(b)), np.cos(yaw_half)], -1)
-        io.rec.boxes3d(f"/signs/{frame}/boxes3d", b[:, :3], b[:, 3:6] / 2, quaternions_xyzw=quats,
-                       labels=[r["cls"] for r in fr])
+        io.rec.set_frame(frame)
+        io.rec.boxes3d("/signs/boxes3d", b[:, :3], b[:, 3:6] / 2, quaternions_xyzw=quats,
+                       labels=[f"{r['cls']} {r['z']:.1f} m" if "z" in r else r["cls"] for r in fr])
+        io.rec.points("/signs/points", np.concatenate([np.reshape(p, (-1, 3)) for p in points.get(frame, [])]
+                                                      or [np.zeros((0, 3))]), radii=[0.02])
+        for name, colour in (("rln", (255, 0, 255)), ("refined", (0, 255, 0))):
+            if f"{name}_ru1" in fr[0]:
+                io.rec.boxes2d(f"/signs/camera/image/{name}",
+                               [[r[f"{name}_{k}"] for k in ("ru1", "rv1", "ru2", "rv2")] for r in fr],
+                               labels=[r["cls"] for r in fr], colors=[colour])
 
 
 STAGE = Stage(name="sign_refine", fn=sign_refine, params=SignRefineParams, inputs=("stereo", "boxes"),

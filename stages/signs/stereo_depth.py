@@ -209,7 +209,9 @@ def stereo_depth(io: StageIO, params: StereoDepthParams) -> None:
         arrays[f"disp_{frame}"] = disp.astype(np.float32)
         arrays[f"valid_{frame}"] = valid
         valid_frac.append(float(valid.mean()))
-        io.rec.depth(f"/signs/{frame}/depth", disparity_to_depth(disp, calib), meter=1.0)
+        io.rec.set_frame(frame)
+        io.rec.camera("/signs/camera", calib.K, (np.eye(3), calib.t2), image=left[..., ::-1],
+                      depth=disparity_to_depth(disp, calib))
     np.savez_compressed(io.output("depth", "depth.npz", kind="depth"), **arrays)
     io.metric("n_frames", len(valid_frac))
     io.metric("valid_fraction", float(np.mean(valid_frac)) if valid_frac else 0.0)
