@@ -109,21 +109,43 @@ def cmd_lineage(args) -> int:
 
 
 def cmd_open(args) -> int:
+    """Print a survey's latest recording(s) and open the viewer on them: native with a screen, the web viewer
+    with --web; with --pothole, every survey of the pothole's track, the 3D view focused on it in each."""
     from storage.store import Store
 
-    rows = _catalog(args.store).latest_recordings(args.survey, 1 if not args.all else 1000)
-    if not rows:
-        raise StageError(f"no recording for survey {args.survey!r} in {args.store}")
-    paths = [str(Store(args.store).resolve(r)) for r in rows]
+    cat = _catalog(args.store)
+    sightings = cat.pothole_track(args.survey, args.pothole) if args.pothole else []
+    if args.pothole and not sightings:
+        raise StageError(f"no pothole {args.pothole!r} in survey {args.survey!r}")
+    surveys = [r["survey_id"] for r in sightings] or [args.survey]
+    paths = []
+    for survey in surveys:
+        rows = cat.latest_recordings(survey, 1 if not args.all else 1000)
+        if not rows and survey == args.survey:
+            raise StageError(f"no recording for survey {args.survey!r} in {args.store}")
+        paths += [str(Store(args.store).resolve(r)) for r in rows]
+    if sightings:
+        from storage.recording import focus_blueprint
+
+        paths.append(str(focus_blueprint(sightings, paths)))
+        for r in sightings:
+            print(f"{r['survey_id']}:{r['pothole_id']}  {r['survey_date'] or ''}  "
+                  f"{1000 * r['max_depth_m']:.0f} mm at ({r['x']:.3f}, {r['y']:.3f})")
     print("\n".join(paths))
-    viewer = shutil.which("rerun")
-    has_screen = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform == "darwin"
     if args.no_viewer:
         return 0
-    if viewer and has_screen:
+    viewer = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    has_screen = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform == "darwin"
+    if not Path(viewer).exists():
+        print(f"(no rerun viewer here; on a machine with one: rerun {' '.join(paths)})")
+    elif args.web:
+        print("web viewer on http://localhost:9090 (Ctrl-C stops it)")
+        return subprocess.call([viewer, "--web-viewer", *paths])
+    elif has_screen:
         subprocess.Popen([viewer, *paths])
     else:
-        print(f"(no screen or no viewer here; on a machine with one: rerun {' '.join(paths)})")
+        print(f"(no screen here: roadhealth open {args.survey} --web, or on a machine with one: "
+              f"rerun {' '.join(paths)})")
     return 0
 
 
@@ -183,10 +205,12 @@ def register(sub) -> None:
     store_option(p)
     p.set_defaults(func=cmd_lineage)
 
-    p = sub.add_parser("open", help="print a survey's latest recording and open the rerun viewer if present")
+    p = sub.add_parser("open", help="open a survey's latest recording in the rerun viewer (native or --web)")
     p.add_argument("survey")
     p.add_argument("--all", action="store_true", help="all recordings of the survey")
-    p.add_argument("--no-viewer", action="store_true")
+    p.add_argument("--pothole", metavar="ID", help="every survey of this pothole's track, focused on it")
+    p.add_argument("--web", action="store_true", help="the web viewer (http://localhost:9090) instead of a window")
+    p.add_argument("--no-viewer", action="store_true", help="print the paths only")
     store_option(p)
     p.set_defaults(func=cmd_open)
 

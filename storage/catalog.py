@@ -433,6 +433,16 @@ class Catalog:
                          [survey_id])
         return rows[0]["pothole_id"] if rows else None
 
+    def pothole_track(self, survey_id: str, pothole_id: str) -> list[dict]:
+        """The pothole and every sighting of its track (one row per survey, oldest first): survey_id,
+        pothole_id, x, y, z, max_depth_m, survey_date, track_id."""
+        rows = self.rows("""SELECT h.track_id, h.survey_id, h.pothole_id, h.x, h.y, h.z, h.max_depth_m, h.survey_date
+                            FROM pothole_history h WHERE h.track_id = (SELECT track_id FROM pothole_tracks
+                                 WHERE survey_id = ? AND pothole_id = ? LIMIT 1)
+                            ORDER BY h.survey_date, h.survey_id""", [survey_id, pothole_id])
+        return rows or self.rows("""SELECT NULL AS track_id, survey_id, pothole_id, x, y, z, max_depth_m, NULL AS survey_date
+                                    FROM potholes WHERE survey_id = ? AND pothole_id = ?""", [survey_id, pothole_id])
+
     def pothole_growth_report(self, survey_id: str) -> tuple[list[str], list[tuple]]:
         """The survey's tracked potholes with their change since the previous survey (mm, m², litres)."""
         return self.query(

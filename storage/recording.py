@@ -1,9 +1,9 @@
-"""Rerun recordings: the `Recorder` that stages log through, and reading .rrd files back.
+"""Rerun recordings: the `Recorder` that stages log through, its default layout, and reading .rrd files back.
 
-Conventions, shared by every stage so that all of a flow's stages line up in one viewer:
-right-handed, z up, metres; relative entity paths go under `world/<survey>/`, paths starting
-with "/" are absolute (e.g. `/signs/<frame>/image`); timelines `stage` (stage order within a
-flow run) and `frame` (video frame index).
+Conventions, shared by every stage so that all of a flow's stages line up in one viewer (docs/architecture.md,
+Recordings): right-handed, z up, metres; relative entity paths go under `world/<survey>/` in the survey's
+coordinates, logged relative to a survey origin; paths starting with "/" are absolute (e.g. `/signs/camera`);
+timelines `stage` (stage order within a flow run) and `frame` (video frame index); one entity per camera.
 """
 
 from __future__ import annotations
@@ -451,3 +451,31 @@ def blueprint_views(path: str | os.PathLike) -> list[dict]:
                     over = entity.split("/ViewContents/overrides/", 1)[-1].removesuffix("/visualizers")
                     view["hidden"].append("/" + over)
     return [v for v in views.values() if "class" in v]
+
+
+def focus_blueprint(sightings: list[dict], recordings: list[str], path: str | os.PathLike | None = None) -> Path:
+    """A layout (.rbl) with one 3D view per sighting of a pothole (survey_id, pothole_id, x, y, z), looking at
+    it from a few metres away in its survey's recording; written to `path` or a temporary file."""
+    import tempfile
+
+    import rerun.blueprint as rrb
+
+    origins = {}
+    for rec in recordings:
+        for entity in read_recording(rec):
+            if entity.startswith("/world/") and entity.count("/") == 2:
+                values = [logged_values(rec, entity, f"origin_{a}") for a in "xyz"]
+                if all(values):
+                    origins[entity] = np.array([v[-1] for v in values])
+    views = []
+    for r in sightings:
+        root = f"/world/{r['survey_id']}"
+        target = np.array([r["x"], r["y"], r["z"]], dtype=np.float64) - origins.get(root, np.zeros(3))
+        views.append(rrb.Spatial3DView(
+            origin=root, name=f"{r['survey_id']}:{r['pothole_id']}",
+            contents=["$origin/cloud/road", "$origin/potholes/**", "$origin/camera/**"],
+            eye_controls=rrb.EyeControls3D(position=target + [-2.5, -2.5, 2.0], look_target=target, eye_up=[0, 0, 1])))
+    blueprint = rrb.Blueprint(rrb.Tabs(*views) if len(views) > 1 else views[0], collapse_panels=False)
+    out = Path(path) if path else Path(tempfile.mkdtemp(prefix="roadhealth-open-")) / "focus.rbl"
+    blueprint.save("roadhealth", str(out))
+    return out

@@ -39,7 +39,7 @@ def test_utm_cloud_reads_back_within_a_millimetre(tmp_path):
 UTM = np.array([580_000.0, 4_550_000.0, 200.0])
 
 
-def test_pothole_job_recording_opens_on_the_road_and_outlines(tmp_path):
+def test_pothole_job_recording_opens_on_the_road_and_outlines(tmp_path, capsys):
     from potholes_fixture import BOWLS, road_patch
 
     from flows import pipelines
@@ -76,6 +76,16 @@ def test_pothole_job_recording_opens_on_the_road_and_outlines(tmp_path):
     plane = next(e for e in summary if e.endswith("/plane"))
     assert summary[plane]["albedo_factor"] == 1  # coloured by its residual, not white
     assert len(blueprint_views(path)) <= 6
+
+    from flows.cli import main
+
+    capsys.readouterr()
+    assert main(["open", "p1", "--pothole", potholes[0]["pothole_id"], "--no-viewer", "--store",
+                 str(tmp_path / "store")]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[-2] == str(path) and printed[-1].endswith(".rbl")
+    (focus,) = blueprint_views(printed[-1])
+    assert focus["class"] == "3D" and focus["origin"] == "/world/p1"
 
 
 def test_sign_job_recording_has_one_camera_with_its_boxes_on_the_frame_timeline(tmp_path):
