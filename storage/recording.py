@@ -125,8 +125,12 @@ class RerunRecorder:
         self.stream.log(self._seen(entity, "Transform3D"),
                         self._rr.Transform3D(translation=translation, mat3x3=matrix[:3, :3]), static=True)
 
-    def points(self, path, xyz, colors=None, radii=None, labels=None) -> None:
+    def points(self, path, xyz, colors=None, radii=None, labels=None, values=None, limit=None) -> None:
+        """Points; with `values` (one per point) coloured red (-limit) .. white .. blue (+limit) instead."""
         xyz = np.asarray(xyz)
+        if values is not None:
+            colors = diverging(np.asarray(values, dtype=np.float64), limit or np.nanmax(np.abs(values)))
+            self.values(path, {"colour_range": f"red -{limit:g} .. white 0 .. blue +{limit:g}"})
         if len(xyz) > self.max_points:
             step = -(-len(xyz) // self.max_points)
             self.text(f"{path}/note", f"{len(xyz)} points, logged every {step}th")
@@ -217,15 +221,15 @@ class RerunRecorder:
                                           meter=depth_meter, colormap="Turbo"))
 
     def heatmap(self, path, values, limit: float, unit: str = "mm") -> None:
-        """A grid of signed values (rows: y upwards) as a diverging colour image, blue -limit .. red +limit
+        """A grid of signed values (rows: y upwards) as a diverging colour image, red -limit .. blue +limit
         (NaN: grey), with the limit and unit beside it."""
         entity = self._seen(self._entity(path), "Image")
         self.stream.log(entity, self._rr.Image(diverging(np.asarray(values, dtype=np.float64)[::-1], limit)))
-        self.stream.log(entity, self._rr.AnyValues(colour_range=f"blue -{limit:g} {unit} .. red +{limit:g} {unit}"))
+        self.stream.log(entity, self._rr.AnyValues(colour_range=f"red -{limit:g} {unit} .. blue +{limit:g} {unit}"))
 
     def values(self, path, values: dict) -> None:
         """Named values on an entity (shown when it is selected): a pothole's measures, a sign's fit."""
-        entity = self._seen(self._entity(path), self._logged.get(self._entity(path), "AnyValues"))
+        entity = self._entity(path)
         self.stream.log(entity, self._rr.AnyValues(**{k: _any_value(v) for k, v in values.items()}))
 
     def table(self, path, rows: list[dict], title: str = "") -> None:
@@ -261,11 +265,12 @@ def survey_origin(xyz: np.ndarray) -> np.ndarray:
 
 
 def diverging(values: np.ndarray, limit: float) -> np.ndarray:
-    """RGB uint8 of signed values: blue at -limit, white at 0, red at +limit; NaN grey."""
+    """RGB uint8 of signed values as the heatmap PNG draws them (matplotlib's RdBu): red at -limit (a
+    pothole below the road surface), white at 0, blue at +limit; NaN grey."""
     limit = float(limit) if limit and limit > 0 else 1.0
     v = np.clip(np.nan_to_num(values, nan=0.0) / limit, -1.0, 1.0)[..., None]
     blue, white, red = np.array([33, 102, 172.0]), np.array([247, 247, 247.0]), np.array([178, 24, 43.0])
-    rgb = np.where(v < 0, white + (blue - white) * -v, white + (red - white) * v)
+    rgb = np.where(v < 0, white + (red - white) * -v, white + (blue - white) * v)
     rgb[~np.isfinite(values)] = 200
     return rgb.astype(np.uint8)
 

@@ -71,8 +71,10 @@ def test_pothole_job_recording_opens_on_the_road_and_outlines(tmp_path, capsys):
     views = {v["class"]: v for v in blueprint_views(path)}
     assert {"3D", "2D", "TextDocument"} <= set(views)
     hidden = set(views["3D"]["hidden"])
-    assert {"/world/p1/cloud/imported", "/world/p1/cloud/clean", "/world/p1/potholes/rejected"} <= hidden
-    assert "/world/p1/cloud/road" not in hidden
+    assert {"/world/p1/cloud/imported", "/world/p1/cloud/clean", "/world/p1/cloud/road",
+            "/world/p1/potholes/rejected"} <= hidden
+    assert "/world/p1/cloud/elevation" not in hidden  # the final road, coloured by elevation to its surface
+    assert summary["/world/p1/cloud/elevation"]["colors"] == summary["/world/p1/cloud/road"]["positions"]
     plane = next(e for e in summary if e.endswith("/plane"))
     assert summary[plane]["albedo_factor"] == 1  # coloured by its residual, not white
     assert len(blueprint_views(path)) <= 6

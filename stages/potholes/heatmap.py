@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages.potholes.road_grid import colour_limit_mm
 from storage.atomic import atomic_path
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
@@ -31,12 +32,6 @@ def load_grid(path) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]
     return np.where(counts > 0, elevation, np.nan), counts, (float(g[0]), float(g[1]), float(g[2]))
 
 
-def colour_limit_mm(potholes: list[dict], params: HeatmapParams) -> float:
-    """The colour range +- in mm: the param, else the deepest pothole's depth (20 to 150 mm)."""
-    deepest = max([p["max_depth_m"] * 1000 for p in potholes], default=0.0)
-    return params.range_mm if params.range_mm > 0 else max(20.0, min(deepest, 150.0))
-
-
 def render(elevation: np.ndarray, origin: tuple[float, float, float], potholes: list[dict], params: HeatmapParams,
            path) -> None:
     import matplotlib
@@ -50,7 +45,7 @@ def render(elevation: np.ndarray, origin: tuple[float, float, float], potholes: 
     n_panels = max(1, math.ceil(length / params.panel_length_m - 1e-9))
     span = length / n_panels
     mm = elevation * 1000.0
-    vmax = colour_limit_mm(potholes, params)
+    vmax = colour_limit_mm([p["max_depth_m"] for p in potholes], params.range_mm)
     width = ny * cell
     panel_in = 0.6 + 10.5 * width / span  # the panels keep the map's aspect on a 12-inch-wide page
     fig, axes = plt.subplots(n_panels, 1, figsize=(12, max(2.5, 0.6 + n_panels * panel_in)), squeeze=False,
@@ -85,7 +80,8 @@ def heatmap(io: StageIO, params: HeatmapParams) -> None:
     path = io.output("heatmap", "heatmap.png", kind="image")
     render(elevation, origin, potholes, params, path)
     io.metric("grid_shape", list(elevation.shape))
-    io.rec.heatmap("heatmap/elevation_mm", elevation * 1000.0, colour_limit_mm(potholes, params), unit="mm")
+    io.rec.heatmap("heatmap/elevation_mm", elevation * 1000.0,
+                   colour_limit_mm([p["max_depth_m"] for p in potholes], params.range_mm), unit="mm")
     from PIL import Image
 
     io.rec.image("heatmap/png", np.asarray(Image.open(path).convert("RGB")))

@@ -41,7 +41,7 @@ from scipy import ndimage
 from stages.geometry.msac import fit_plane
 from stages.geometry.transform import apply, invert
 from stages.potholes.plane_fit import second_plane_points, tile_planes
-from stages.potholes.road_grid import Grid, masked_smooth, read_transform, robust_surface
+from stages.potholes.road_grid import Grid, colour_limit_mm, masked_smooth, read_transform, robust_surface
 from stages.potholes.severity import severity_astm, severity_fhwa
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO
@@ -429,8 +429,11 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
     io.metric("rejected", sorted(rejects, key=lambda r: -r["max_depth_m"])[:50])
     io.metric("cell_m", g.cell)
     io.metric("n_pothole_points", int(sel.sum()))
+    elevation = height - surf.surface.reshape(-1)[surf.grid.flat_index(levelled[:, :2])]
     _record(io, rows, [m for m in found if not m["rejected"]], [m for m in found if m["rejected"]], back,
             pts, point_owner[sel])
+    io.rec.points("cloud/elevation", cloud.xyz, values=1000 * elevation,
+                  limit=colour_limit_mm([r["max_depth_m"] for r in rows]))
 
 
 SEVERITY_RGB = {"none": (150, 150, 150), "low": (240, 200, 0), "medium": (255, 120, 0), "high": (220, 0, 0)}

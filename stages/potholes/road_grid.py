@@ -16,6 +16,12 @@ from scipy import ndimage
 from storage.atomic import atomic_path
 
 
+def colour_limit_mm(depths_m, range_mm: float = 0.0) -> float:
+    """The +- colour range (mm) of elevation pictures: `range_mm`, else the deepest depth (20 to 150 mm)."""
+    deepest = 1000.0 * max(depths_m, default=0.0)
+    return range_mm if range_mm > 0 else max(20.0, min(deepest, 150.0))
+
+
 def write_transform(path: Path, info: dict) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
