@@ -26,14 +26,14 @@ class RerunRecorder:
     Subtrees declared with `frame(path, matrix)` are in a frame of their own (e.g. the SfM frame),
     tied to the world by the transform logged there.
 
-    Clouds above `max_points` are logged as an even subsample (and say so), and camera images and
-    depth maps are downsampled to `max_image_width`, so years of nightly recordings stay a size one can
-    keep; the full data are artifacts in the store. `close()` sends the default layout (a blueprint)
-    drawn from what was logged.
+    Clouds above `max_points` are logged as an even subsample (and say so), camera images downsampled to
+    `max_image_width` (JPEG), depth maps without an image to `max_depth_width` (float16), so years of
+    nightly recordings stay a size one can keep; the full data are artifacts in the store. `close()`
+    sends the default layout (a blueprint) drawn from what was logged.
     """
 
     def __init__(self, path: str | os.PathLike, recording_id: str, world_prefix: str, max_points: int = 1_000_000,
-                 max_image_width: int = 480, title: str = ""):
+                 max_image_width: int = 480, max_depth_width: int = 320, title: str = ""):
         import rerun as rr
 
         self._rr = rr
@@ -44,6 +44,7 @@ class RerunRecorder:
         self.prefix = world_prefix.strip("/") or "world"
         self.max_points = max_points
         self.max_image_width = max_image_width
+        self.max_depth_width = max_depth_width
         self.title = title
         self.origin: np.ndarray | None = None
         self._frames: dict[str, np.ndarray | None] = {}  # local frame subtree -> its matrix into the world
@@ -204,7 +205,7 @@ class RerunRecorder:
                 K[:2] *= w / float(resolution[0])
         else:
             w, h = resolution
-        scale = min(1.0, self.max_image_width / float(w))
+        scale = min(1.0, (self.max_image_width if rgb is not None else self.max_depth_width) / float(w))
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
         K[:2] *= size[0] / float(w)
         K[2] = [0.0, 0.0, 1.0]
@@ -217,7 +218,7 @@ class RerunRecorder:
             self.stream.log(image_entity, rr.EncodedImage(contents=_jpeg(rgb, size), media_type="image/jpeg"))
         if depth is not None:
             self.stream.log(self._seen(f"{image_entity}/depth", "DepthImage"),
-                            rr.DepthImage(_resize_nearest(np.asarray(depth, dtype=np.float32), size),
+                            rr.DepthImage(_resize_nearest(np.asarray(depth, dtype=np.float16), size),
                                           meter=depth_meter, colormap="Turbo"))
 
     def heatmap(self, path, values, limit: float, unit: str = "mm") -> None:
