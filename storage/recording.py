@@ -338,11 +338,11 @@ def _under(entity: str, root: str) -> bool:
 
 
 def default_hidden(logged: dict[str, str], prefix: str) -> list[str]:
-    """What the default 3D view hides: every stage's cloud but the last (the final road), the SfM frame's
-    clouds, the tiles' inlier samples."""
+    """What the default 3D view hides: every stage's cloud but the last (the final road), the SfM frame
+    (its clouds, path and depth maps, placed by a similarity only), the tiles' inlier samples."""
     clouds = [e for e, kind in logged.items() if kind == "Points3D" and e.startswith(f"{prefix}/cloud/")]
-    return [*clouds[:-1], *(e for e in logged if e.startswith(f"{prefix}/sfm/cloud/")),
-            *(e for e in logged if e.startswith(f"{prefix}/tiles/") and e.endswith("/points"))]
+    sfm = [f"{prefix}/sfm"] if any(_under(e, f"{prefix}/sfm") for e in logged) else []
+    return [*clouds[:-1], *sfm, *(e for e in logged if e.startswith(f"{prefix}/tiles/") and e.endswith("/points"))]
 
 
 def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str], prefix: str, title: str = ""):

@@ -111,7 +111,7 @@ class Session:
             self.recording_path = store.recording_path(survey_id, self.flow_run_id)
             self._recording_part = self.recording_path.with_name(self.recording_path.name + ".part")
             self.recorder = RerunRecorder(self._recording_part, recording_id=self.flow_run_id,
-                                          world_prefix=f"world/{survey_id}")
+                                          world_prefix=f"world/{survey_id}", title=f"{flow} {survey_id}")
 
     @classmethod
     @contextlib.contextmanager

@@ -190,3 +190,4 @@ def test_survey_recording_has_one_camera_entity_in_the_metric_frame(drive, recon
     assert np.allclose(mat, T[:3, :3], atol=1e-4)
     views = {v["name"]: v for v in blueprint_views(path)}
     assert views["camera"]["origin"] == "/world/sv/camera/image" and "sfm/camera depth" in views
+    assert "/world/sv/sfm" in views["3D world/sv"]["hidden"]  # the metric cloud and cameras are the default
