@@ -459,6 +459,21 @@ def blueprint_views(path: str | os.PathLike) -> list[dict]:
     return [v for v in views.values() if "class" in v]
 
 
+def survey_origins(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """`/world/<survey>` -> its float64 origin, for each survey world in an .rrd (one pass, origins only)."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, np.ndarray] = {}
+    for chunk in RrdReader(str(path)).stream():
+        entity = str(chunk.entity_path)
+        if not (entity.startswith("/world/") and entity.count("/") == 2):
+            continue
+        batch = chunk.to_record_batch()
+        if "origin_x" in batch.schema.names:
+            out[entity] = np.array([batch.column(f"origin_{a}").to_pylist()[-1][-1] for a in "xyz"], dtype=np.float64)
+    return out
+
+
 def focus_blueprint(sightings: list[dict], recordings: list[str], path: str | os.PathLike | None = None) -> Path:
     """A layout (.rbl) with one 3D view per sighting of a pothole (survey_id, pothole_id, x, y, z), looking at
     it from a few metres away in its survey's recording; written to `path` or a temporary file."""
@@ -466,13 +481,7 @@ def focus_blueprint(sightings: list[dict], recordings: list[str], path: str | os
 
     import rerun.blueprint as rrb
 
-    origins = {}
-    for rec in recordings:
-        for entity in read_recording(rec):
-            if entity.startswith("/world/") and entity.count("/") == 2:
-                values = [logged_values(rec, entity, f"origin_{a}") for a in "xyz"]
-                if all(values):
-                    origins[entity] = np.array([v[-1] for v in values])
+    origins = {k: v for rec in recordings for k, v in survey_origins(rec).items()}
     views = []
     for r in sightings:
         root = f"/world/{r['survey_id']}"

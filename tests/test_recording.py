@@ -6,13 +6,14 @@ import numpy as np
 
 from stages.potholes import pointcloud_import
 from storage.pointcloud import Cloud, read_cloud, write_las
-from storage.recording import blueprint_views, entity_summary, logged_values
+from storage.recording import blueprint_views, entity_summary, logged_values, survey_origins
 from storage.runner import Session
 
 
 def _origin(path, entity: str) -> np.ndarray:
     values = [logged_values(path, entity, f"origin_{axis}") for axis in "xyz"]
     assert all(len(v) == 1 for v in values), values
+    assert np.array_equal(survey_origins(path)[entity], [v[0] for v in values])
     return np.array([v[0] for v in values], dtype=np.float64)
 
 
