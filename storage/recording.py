@@ -186,8 +186,8 @@ class RerunRecorder:
         rr = self._rr
         entity = self._seen(self._entity(path), "Transform3D")
         root = entity.split("/")[0]
-        if root not in self._roots:  # a camera's own world (e.g. stereo frames without poses): x right, y down
-            self._roots.add(root)
+        if not _under(entity, self.prefix) and root not in self._roots:
+            self._roots.add(root)  # a camera's own world (stereo frames without poses): x right, y down
             self.stream.log(root, rr.ViewCoordinates.RDF, static=True)
         if isinstance(cam_from_world, tuple):
             R, t = (np.asarray(v, dtype=np.float64) for v in cam_from_world)

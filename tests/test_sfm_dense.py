@@ -183,6 +183,7 @@ def test_survey_recording_has_one_camera_entity_in_the_metric_frame(drive, recon
     assert summary["/world/sv/camera/image"]["image_from_camera"] == len(cams)
     assert summary["/world/sv/camera/image"]["blob"] == len(cams)  # the keyframe, downsampled
     assert summary["/world/sv/sfm/camera/image/depth"]["buffer"] == d.metrics["reference_views"]
+    assert "/world" not in summary and summary["/world/sv"]["xyz"] == 1  # z up, as the world
     assert len(summary) <= 16 and not any(any(part.isdigit() for part in e.split("/")) for e in summary)
     # the SfM frame's transform maps its camera path onto the metric one
     T = np.array(table_meta(io.outputs["cameras"])["sfm_to_metric"])
