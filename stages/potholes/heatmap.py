@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages.potholes.road_grid import colour_limit_mm
 from storage.atomic import atomic_path
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
@@ -44,8 +45,7 @@ def render(elevation: np.ndarray, origin: tuple[float, float, float], potholes: 
     n_panels = max(1, math.ceil(length / params.panel_length_m - 1e-9))
     span = length / n_panels
     mm = elevation * 1000.0
-    deepest = max([p["max_depth_m"] * 1000 for p in potholes], default=0.0)
-    vmax = params.range_mm if params.range_mm > 0 else max(20.0, min(deepest, 150.0))
+    vmax = colour_limit_mm([p["max_depth_m"] for p in potholes], params.range_mm)
     width = ny * cell
     panel_in = 0.6 + 10.5 * width / span  # the panels keep the map's aspect on a 12-inch-wide page
     fig, axes = plt.subplots(n_panels, 1, figsize=(12, max(2.5, 0.6 + n_panels * panel_in)), squeeze=False,
@@ -80,7 +80,8 @@ def heatmap(io: StageIO, params: HeatmapParams) -> None:
     path = io.output("heatmap", "heatmap.png", kind="image")
     render(elevation, origin, potholes, params, path)
     io.metric("grid_shape", list(elevation.shape))
-    io.rec.depth("heatmap/elevation_mm", np.nan_to_num(elevation * 1000.0).astype(np.float32), meter=1.0)
+    io.rec.heatmap("heatmap/elevation_mm", elevation * 1000.0,
+                   colour_limit_mm([p["max_depth_m"] for p in potholes], params.range_mm), unit="mm")
     from PIL import Image
 
     io.rec.image("heatmap/png", np.asarray(Image.open(path).convert("RGB")))
