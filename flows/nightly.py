@@ -29,7 +29,7 @@ def discover(inbox: Path) -> list[Path]:
     for d in drives:
         try:
             drive = read_drive(d, require_json=True)
-        except (StageError, ValueError):
+        except Exception:
             dated.append(("", d.name, d))  # surfaces as a failure when processed
             continue
         dated.append((str(drive.survey_date or ""), drive.survey_id, d))
@@ -42,7 +42,13 @@ def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
     from storage.drive import read_drive
     from storage.runner import Session
 
-    drive = read_drive(drive_dir, require_json=True)
+    from storage.runner import record_failed_flow_run
+
+    try:
+        drive = read_drive(drive_dir, require_json=True)
+    except Exception as exc:  # no session yet: the failure still gets its flow run
+        record_failed_flow_run(store, "nightly", None, {"drive": str(drive_dir)}, exc)
+        raise
     if drive.cloud:
         pipeline, sources = pipelines.POTHOLES, {"input": drive.cloud}
         # the drive's own word on its units, unless -p says otherwise
@@ -61,6 +67,7 @@ def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
 
 
 def cmd_nightly(args) -> int:
+    from storage.errors import one_line
     from storage.stage import StageError
     from storage.store import Store
 
@@ -74,9 +81,11 @@ def cmd_nightly(args) -> int:
         t0 = time.perf_counter()
         try:
             out = process_drive(store, drive, params)
-        except (StageError, ValueError, OSError) as exc:
+        except Exception as exc:  # whatever one drive causes is that drive's failure, recorded on its flow run
             failures += 1
-            print(f"FAILED {drive.name}: {str(exc).splitlines()[0]}", file=sys.stderr)
+            expected = isinstance(exc, StageError | ValueError | OSError | LookupError)
+            print(f"FAILED {drive.name}: {'' if expected else type(exc).__name__ + ': '}{one_line(exc)}",
+                  file=sys.stderr)
             continue
         stages = [r.status for r in out.get("results", [])]
         line = f"ok     {drive.name}: {len(stages)} stages ({stages.count('cached')} cached) in {time.perf_counter() - t0:.1f} s"

@@ -3,6 +3,9 @@
 DuckDB allows one writing process at a time, so every write holds an exclusive file lock for
 the few milliseconds of its transaction and closes the connection; readers take a shared lock.
 Two pipelines writing to one store therefore queue instead of failing or corrupting the file.
+A connection DuckDB itself refuses (someone else's `duckdb.connect(..., read_only=True)` held
+open) is retried with backoff for the same timeout, then a one-line `CatalogBusy`; a full or
+read-only disk is a one-line `StoreError`, never a DuckDB traceback.
 The schema is versioned; `migrate` brings an older store up to date on open.
 """
 
@@ -13,13 +16,16 @@ import fcntl
 import importlib
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import duckdb
 
-SCHEMA_VERSION = 3
+from storage.errors import StoreError, one_line
+
+SCHEMA_VERSION = 4
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -82,6 +88,10 @@ MIGRATIONS: list[list[str]] = [
         "ALTER TABLE artifacts ADD COLUMN collected_at TIMESTAMP",
         "ALTER TABLE flow_runs ADD COLUMN recording_collected_at TIMESTAMP",
     ],
+    [  # 3 -> 4: flow runs say which process runs them, so the next run can close the dead ones
+        "ALTER TABLE flow_runs ADD COLUMN host VARCHAR",
+        "ALTER TABLE flow_runs ADD COLUMN pid INTEGER",
+    ],
 ]
 
 
@@ -121,8 +131,17 @@ def index_domain_rows(con: duckdb.DuckDBPyConnection, kind: str, survey_id: str,
     return con.execute(f"SELECT count(*) FROM {table} WHERE survey_id = ?", [survey_id]).fetchone()[0]
 
 
-class CatalogBusy(RuntimeError):
+class CatalogBusy(StoreError):
     """Another process held the catalog longer than we were willing to wait."""
+
+
+# How long a writer waits for the catalog (our lock, or a reader's DuckDB lock) before failing.
+DEFAULT_TIMEOUT_S = 120.0
+TIMEOUT_ENV = "ROADHEALTH_CATALOG_TIMEOUT_S"
+
+
+def _lock_conflict(exc: duckdb.Error) -> bool:
+    return isinstance(exc, duckdb.IOException) and "lock" in str(exc).lower()
 
 
 def packaged_extension(name: str) -> Path | None:
@@ -158,18 +177,41 @@ def install_extensions(names: tuple[str, ...] = ("spatial", "ducklake")) -> list
 
 
 class Catalog:
-    def __init__(self, path: str | os.PathLike, timeout_s: float = 120.0):
+    def __init__(self, path: str | os.PathLike, timeout_s: float | None = None, read_only: bool = False):
+        """`read_only` opens an existing catalog for queries only: no migration, and a store on a
+        read-only disk (or whose lock file cannot be written) is still readable."""
         self.path = Path(path)
         self.lock_path = self.path.with_name(self.path.name + ".lock")
-        self.timeout_s = timeout_s
+        self.timeout_s = timeout_s if timeout_s is not None else float(os.environ.get(TIMEOUT_ENV, DEFAULT_TIMEOUT_S))
+        self.read_only = read_only
+        if read_only:
+            if not self.path.exists():
+                raise StoreError(f"{self.path}: no catalog")
+            return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.migrate()
 
+    def _open_lock_file(self):
+        try:
+            return open(self.lock_path, "a+")
+        except OSError:
+            if not self.read_only:
+                raise
+        try:
+            return open(self.lock_path)  # a shared flock needs no write access
+        except OSError:
+            return None  # nothing can write a store whose folder we cannot write either
+
     @contextlib.contextmanager
-    def _locked(self, exclusive: bool) -> Iterator[None]:
-        with open(self.lock_path, "a+") as fh:
+    def _locked(self, exclusive: bool) -> Iterator[float]:
+        """Hold our file lock; yields the monotonic deadline the rest of the operation keeps to."""
+        deadline = time.monotonic() + self.timeout_s
+        fh = self._open_lock_file()
+        if fh is None:
+            yield deadline
+            return
+        with fh:
             mode = fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
-            deadline = time.monotonic() + self.timeout_s
             while True:
                 try:
                     fcntl.flock(fh, mode | fcntl.LOCK_NB)
@@ -179,31 +221,53 @@ class Catalog:
                         raise CatalogBusy(f"{self.path}: catalog busy for {self.timeout_s:.0f}s") from None
                     time.sleep(0.02)
             try:
-                yield
+                yield deadline
             finally:
                 fcntl.flock(fh, fcntl.LOCK_UN)
+
+    def _connect(self, read_only: bool, deadline: float) -> duckdb.DuckDBPyConnection:
+        """A DuckDB connection, waiting with backoff while another process's connection holds the file."""
+        pause = 0.02
+        while True:
+            try:
+                return duckdb.connect(str(self.path), read_only=read_only)
+            except duckdb.Error as exc:
+                if not _lock_conflict(exc):
+                    raise StoreError(f"{self.path}: {one_line(exc)}") from None
+                if time.monotonic() + pause > deadline:
+                    holder = str(exc).split("Conflicting lock is held in", 1)[-1].split(".", 1)[0].strip()
+                    raise CatalogBusy(f"{self.path}: catalog held open by another process ({holder}) for "
+                                      f"{self.timeout_s:.0f}s; close it, or read a snapshot "
+                                      f"(roadhealth snapshot)") from None
+                time.sleep(pause)
+                pause = min(pause * 2, 1.0)
 
     @contextlib.contextmanager
     def write(self) -> Iterator[duckdb.DuckDBPyConnection]:
         """One write transaction under the exclusive lock; rolled back if the block raises."""
-        with self._locked(exclusive=True):
-            con = duckdb.connect(str(self.path))
+        if self.read_only:
+            raise StoreError(f"{self.path}: opened read-only")
+        with self._locked(exclusive=True) as deadline:
+            con = self._connect(False, deadline)
             try:
                 con.execute("BEGIN TRANSACTION")
                 yield con
                 con.execute("COMMIT")
-            except BaseException:
+            except BaseException as exc:
                 with contextlib.suppress(duckdb.Error):
                     con.execute("ROLLBACK")
+                if isinstance(exc, duckdb.IOException):  # disk full, file gone: not the caller's bug
+                    raise StoreError(f"{self.path}: {one_line(exc)}") from None
                 raise
             finally:
-                con.close()
+                with contextlib.suppress(duckdb.Error):
+                    con.close()
 
     @contextlib.contextmanager
     def read(self, spatial: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
         """A read-only connection; `spatial` loads ST_* functions (0.5 s, so only for user queries)."""
-        with self._locked(exclusive=False):
-            con = duckdb.connect(str(self.path), read_only=True)
+        with self._locked(exclusive=False) as deadline:
+            con = self._connect(True, deadline)
             try:
                 if spatial:
                     load_spatial(con)
@@ -211,11 +275,30 @@ class Catalog:
             finally:
                 con.close()
 
+    def snapshot(self, dest: str | os.PathLike) -> Path:
+        """A consistent copy of the catalog (under the shared lock) that any tool may hold open."""
+        dest = Path(dest)
+        tmp = dest.with_name(f".{dest.name}.{os.getpid()}.part")
+        with self._locked(exclusive=False) as deadline:
+            self._connect(True, deadline).close()  # waits out a foreign writer
+            try:
+                shutil.copyfile(self.path, tmp)
+                wal = self.path.with_name(self.path.name + ".wal")
+                if wal.exists():
+                    shutil.copyfile(wal, tmp.with_name(tmp.name + ".wal"))
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+        if tmp.with_name(tmp.name + ".wal").exists():
+            os.replace(tmp.with_name(tmp.name + ".wal"), dest.with_name(dest.name + ".wal"))
+        os.replace(tmp, dest)
+        return dest
+
     def schema_version(self) -> int:
-        with self._locked(exclusive=False):
+        with self._locked(exclusive=False) as deadline:
             if not self.path.exists():
                 return 0
-            con = duckdb.connect(str(self.path), read_only=True)
+            con = self._connect(True, deadline)
             try:
                 return _version(con)
             finally:
@@ -261,6 +344,11 @@ class Catalog:
                 con.execute("INSERT INTO surveys (route_id, survey_date, source_path, source_sha256, camera, meta,"
                             " survey_id) VALUES (?,?,?,?,?,?,?)", values + [survey_id])
 
+    def survey_source(self, survey_id: str) -> dict | None:
+        """The survey's source_path and source_sha256, None when there is no such survey."""
+        rows = self.rows("SELECT source_path, source_sha256 FROM surveys WHERE survey_id = ?", [survey_id])
+        return rows[0] if rows else None
+
     def previous_survey(self, survey_id: str) -> str | None:
         """The latest earlier survey of the same route that has a pothole result (even an empty one)."""
         rows = self.rows(
@@ -271,10 +359,15 @@ class Catalog:
         return rows[0]["survey_id"] if rows else None
 
     # ------------------------------------------------------------------ flow runs
-    def insert_flow_run(self, flow_run_id: str, flow: str, survey_id: str, args: dict, started_at) -> None:
+    def insert_flow_run(self, flow_run_id: str, flow: str, survey_id: str | None, args: dict, started_at,
+                        host: str | None = None, pid: int | None = None, status: str = "running",
+                        error: str | None = None) -> None:
+        """A flow run's row; a run that failed before it could start is inserted finished."""
+        finished = None if status == "running" else started_at
         with self.write() as con:
-            con.execute("INSERT INTO flow_runs (flow_run_id, flow, survey_id, args, started_at, status) "
-                        "VALUES (?, ?, ?, ?, ?, 'running')", [flow_run_id, flow, survey_id, to_json(args), started_at])
+            con.execute("INSERT INTO flow_runs (flow_run_id, flow, survey_id, args, started_at, status, host, pid, "
+                        "error, finished_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        [flow_run_id, flow, survey_id, to_json(args), started_at, status, host, pid, error, finished])
 
     def finish_flow_run(self, flow_run_id: str, status: str, error: str | None, finished_at,
                         recording_path: str | None) -> None:
@@ -294,10 +387,10 @@ class Catalog:
         with self.write() as con:
             _insert_row(con, "runs", row)
 
-    def fail_run(self, run_id: str, error: str, finished_at, seconds: float) -> None:
+    def fail_run(self, run_id: str, error: str, finished_at, seconds: float, status: str = "failed") -> None:
         with self.write() as con:
-            con.execute("UPDATE runs SET status='failed', error=?, finished_at=?, seconds=? WHERE run_id=?",
-                        [error, finished_at, seconds, run_id])
+            con.execute("UPDATE runs SET status=?, error=?, finished_at=?, seconds=? WHERE run_id=?",
+                        [status, error, finished_at, seconds, run_id])
 
     def finish_run(self, run_id: str, survey_id: str, stage: str, outputs: dict[str, dict],
                    input_ids: dict[str, str], finished_at, seconds: float, metrics: dict, warnings: list) -> None:
@@ -347,15 +440,19 @@ class Catalog:
             _index_domain(con, survey_id, row["run_id"], [(kind, aid, file) for _, aid, kind, file in outputs])
 
     def mark_dead_runs(self, host: str, alive: Callable[[int], bool]) -> list[str]:
-        """Runs of `host` left 'running' whose process is gone (per `alive(pid)`) become 'killed'."""
-        rows = self.rows("SELECT run_id, pid FROM runs WHERE status='running' AND host=?", [host])
-        dead = [r["run_id"] for r in rows if r["pid"] is None or not alive(int(r["pid"]))]
+        """Stage runs and flow runs of `host` left 'running' whose process is gone (per `alive(pid)`)
+        become 'killed'. Returns the ids closed."""
+        rows = self.rows("SELECT run_id AS id, pid, 'runs' AS t FROM runs WHERE status='running' AND host=? UNION ALL "
+                         "SELECT flow_run_id, pid, 'flow_runs' FROM flow_runs WHERE status='running' AND host=?",
+                         [host, host])
+        dead = [r for r in rows if r["pid"] is None or not alive(int(r["pid"]))]
         if dead:
             with self.write() as con:
-                for run_id in dead:
-                    con.execute("UPDATE runs SET status='killed', error='process died before finishing' "
-                                "WHERE run_id=?", [run_id])
-        return dead
+                for r in dead:
+                    key = "run_id" if r["t"] == "runs" else "flow_run_id"
+                    con.execute(f"UPDATE {r['t']} SET status='killed', error='process died before finishing' "
+                                f"WHERE {key}=? AND status='running'", [r["id"]])
+        return [r["id"] for r in dead]
 
     def run(self, run_id: str) -> dict | None:
         rows = self.rows("SELECT * FROM runs WHERE run_id = ?", [run_id])

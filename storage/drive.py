@@ -42,6 +42,7 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,8 @@ DRIVE_JSON = "drive.json"
 GNSS_CSV = "gnss.csv"
 
 _STRINGS = ("survey_id", "route_id", "survey_date", "source", "gnss", "cloud", "units")
+_UNITS = ("auto", "m", "cm", "mm", "ft", "us-ft")
+_SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 _NUMBERS = ("camera_height_m", "camera_pitch_deg", "stereo_baseline_m", "fps")
 # The keys that become columns of the catalog's survey row.
 SURVEY_KEYS = ("route_id", "survey_date", "camera_height_m")
@@ -178,6 +181,15 @@ def _validate(json_path: Path, meta: dict) -> None:
             raise bad("survey_date", "a date YYYY-MM-DD") from None
         if len(meta["survey_date"]) != 10:
             raise bad("survey_date", "a date YYYY-MM-DD")
+    if meta.get("survey_id") is not None and not _SAFE_ID.match(meta["survey_id"]):
+        raise bad("survey_id", "letters, digits, '.', '_' or '-' (max 128, starting with a letter or digit)")
+    if meta.get("units") is not None and meta["units"] not in _UNITS:
+        raise bad("units", "one of " + " | ".join(_UNITS))
+    if meta.get("cloud"):
+        cloud = json_path.parent / meta["cloud"]
+        if not cloud.is_file():
+            raise bad("cloud", "a point-cloud file in the drive folder" + (" (that is a folder)" if cloud.is_dir()
+                                                                            else " (no such file)"))
     intr = meta.get("intrinsics")
     if intr is not None:
         if not isinstance(intr, dict) or any(isinstance(v, bool) or not isinstance(v, int | float)

@@ -12,6 +12,16 @@ class StageError(RuntimeError):
     """A stage could not do its job; the message is one line for the user."""
 
 
+class StoreError(StageError):
+    """The store or its catalog could not be read or written now (busy, full, read-only)."""
+
+
+def one_line(exc: BaseException) -> str:
+    """The first line of an exception's message, or its type when it has none."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 @dataclass
 class ExitStatus:
     code: int = 0
@@ -24,8 +34,7 @@ def user_errors() -> Iterator[ExitStatus]:
     try:
         yield status
     except (StageError, ValueError, OSError, LookupError) as exc:
-        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"error: {message}", file=sys.stderr)
+        print(f"error: {one_line(exc)}", file=sys.stderr)
         status.code = 1
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -25,6 +26,7 @@ from storage import provenance
 from storage.artifact import Artifact, StageResult
 from storage.atomic import atomic_dir, sha256_path
 from storage.catalog import to_json
+from storage.errors import StoreError, one_line
 from storage.stage import NullRecorder, Stage, StageError, StageIO, canonical_json, params_dict
 from storage.store import Store, artifact_stats
 
@@ -47,6 +49,29 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+# A throwaway workspace is named after its process, so the next one can remove it if that process died.
+_WORKSPACE_PREFIX = "roadhealth-"
+_WORKSPACE_NAME = re.compile(rf"^{_WORKSPACE_PREFIX}(\d+)-")
+
+
+def sweep_dead_workspaces(tmpdir: str | os.PathLike | None = None) -> list[Path]:
+    """Remove throwaway workspaces whose process is gone (killed runs without a store)."""
+    removed = []
+    root = Path(tmpdir or tempfile.gettempdir())
+    with contextlib.suppress(OSError):
+        for path in root.glob(f"{_WORKSPACE_PREFIX}*"):
+            m = _WORKSPACE_NAME.match(path.name)
+            if m and path.is_dir() and int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))):
+                shutil.rmtree(path, ignore_errors=True)
+                removed.append(path)
+    return removed
+
+
+def _closing_status(exc: BaseException) -> str:
+    """How a flow run that raised ends: interrupted or asked to exit is 'killed', the rest 'failed'."""
+    return "killed" if isinstance(exc, KeyboardInterrupt | SystemExit) else "failed"
 
 
 def _run_row(run_id: str, session: Session, stage: str, key: CacheKey, **columns) -> dict:
@@ -97,14 +122,20 @@ class Session:
         self.recorder: Any = NullRecorder()
         self.recording_path: Path | None = None
         if store is None:
-            self._tmp = Path(tempfile.mkdtemp(prefix="roadhealth-"))
+            sweep_dead_workspaces()
+            self._tmp = Path(tempfile.mkdtemp(prefix=f"{_WORKSPACE_PREFIX}{os.getpid()}-"))
             return
         self.catalog = store.catalog
         self._flows_lock = store.flows_lock(exclusive=False)
         self._flows_lock.__enter__()
-        # Runs left 'running' by a killed process on this host become 'killed' (their temp dirs are ignored).
-        self.catalog.mark_dead_runs(provenance.host(), _pid_alive)
-        self.catalog.insert_flow_run(self.flow_run_id, flow, survey_id, args or {}, _now())
+        try:
+            # Runs left 'running' by a killed process on this host become 'killed' (their temp dirs are ignored).
+            self.catalog.mark_dead_runs(provenance.host(), _pid_alive)
+            self.catalog.insert_flow_run(self.flow_run_id, flow, survey_id, args or {}, _now(),
+                                         host=provenance.host(), pid=os.getpid())
+        except BaseException:
+            self._flows_lock.__exit__(None, None, None)
+            raise
         if recording:
             from storage.recording import RerunRecorder
 
@@ -117,15 +148,27 @@ class Session:
     @contextlib.contextmanager
     def open(cls, store: str | os.PathLike | Store | None, survey_id: str, survey_meta: dict | None = None,
              flow: str = "adhoc", args: dict | None = None, recording: bool = True):
-        """Context manager; registers the survey, marks the flow run ok/failed on exit."""
+        """Context manager; registers the survey, marks the flow run ok/failed/killed on exit.
+
+        A survey that cannot be registered (a bad id, another source under this id) still leaves a
+        failed flow run, so every attempt shows in `flow_runs`.
+        """
         st = store if isinstance(store, Store) or store is None else Store(store)
         if st is not None:
-            st.register_survey(survey_id, survey_meta or {})
+            try:
+                st.register_survey(survey_id, survey_meta or {})
+            except Exception as exc:
+                record_failed_flow_run(st, flow, survey_id, args, exc)
+                raise
         session = cls(st, survey_id, flow, args, recording)
         try:
             yield session
         except BaseException as exc:
-            session.close("failed", f"{type(exc).__name__}: {exc}")
+            # Closing must not hide why the run ended; if the catalog cannot take the row now (busy,
+            # full disk), the next run on this host marks it 'killed'.
+            with contextlib.suppress(Exception):
+                session.close(_closing_status(exc), f"{type(exc).__name__}: {one_line(exc)}",
+                              catalog=not isinstance(exc, StoreError))
             raise
         session.close("ok")
 
@@ -191,11 +234,14 @@ class Session:
         return _Outputs(artifacts, stats, io.metrics, io.warnings)
 
     def _record_failure(self, stage: Stage, run_id: str, exc: BaseException, seconds: float) -> None:
-        """Mark the run failed with the error and a short trace; expected errors become one-line StageErrors."""
-        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        self.catalog.fail_run(run_id, f"{type(exc).__name__}: {message}\n{traceback.format_exc(limit=8)}",
-                              _now(), seconds)
-        if isinstance(exc, StageError | ValueError | OSError):
+        """Mark the run failed (killed when interrupted) with the error and a short trace; expected
+        errors become one-line StageErrors. If the catalog cannot take the row now, the next run does."""
+        message = one_line(exc)
+        if not isinstance(exc, StoreError):
+            with contextlib.suppress(Exception):
+                self.catalog.fail_run(run_id, f"{type(exc).__name__}: {message}\n{traceback.format_exc(limit=8)}",
+                                      _now(), seconds, status=_closing_status(exc))
+        if isinstance(exc, StageError | ValueError | OSError) and not isinstance(exc, StoreError):
             raise StageError(f"{stage.name}: {message}") from exc
 
     def _record_success(self, stage: Stage, run_id: str, key: CacheKey, out: _Outputs, seconds: float) -> StageResult:
@@ -261,18 +307,25 @@ class Session:
         return result
 
     # ------------------------------------------------------------------ bookkeeping
-    def close(self, status: str, error: str | None = None) -> None:
+    def close(self, status: str, error: str | None = None, catalog: bool = True) -> None:
+        """Finish the recording and the flow run's row; `catalog=False` leaves the row to the next run."""
         if self.store is None:
             if self._tmp is not None:
                 shutil.rmtree(self._tmp, ignore_errors=True)
             return
-        rec_rel = None
-        if self.recording_path is not None:
-            self.recorder.close()
-            os.replace(self._recording_part, self.recording_path)
-            rec_rel = self.store.relative(self.recording_path)
         try:
-            self.catalog.finish_flow_run(self.flow_run_id, status, error, _now(), rec_rel)
+            rec_rel = None
+            if self.recording_path is not None:
+                try:
+                    self.recorder.close()
+                    os.replace(self._recording_part, self.recording_path)
+                    rec_rel = self.store.relative(self.recording_path)
+                except OSError as exc:  # a full disk loses the recording, not the run's row
+                    self._recording_part.unlink(missing_ok=True)
+                    error = error or f"recording lost: {one_line(exc)}"
+                    status = "failed"
+            if catalog:
+                self.catalog.finish_flow_run(self.flow_run_id, status, error, _now(), rec_rel)
         finally:
             self._flows_lock.__exit__(None, None, None)
 
@@ -281,3 +334,15 @@ class Session:
         for r in self.results:
             lines.append(f"{r.stage:<20} {r.status:<7} {r.seconds:>8.2f}  {r.run_id}")
         return "\n".join(lines)
+
+
+def record_failed_flow_run(store: Store, flow: str, survey_id: str | None, args: dict | None,
+                           exc: BaseException) -> str | None:
+    """A flow run that failed before its session could start (bad drive, bad survey id), as a row."""
+    flow_run_id = _new_id("flow")
+    try:
+        store.catalog.insert_flow_run(flow_run_id, flow, survey_id, args or {}, _now(), host=provenance.host(),
+                                      pid=os.getpid(), status="failed", error=f"{type(exc).__name__}: {one_line(exc)}")
+    except Exception:
+        return None  # the catalog itself is what failed; the error still reaches the user
+    return flow_run_id

@@ -41,7 +41,9 @@ def test_folder_and_its_files_read_the_same_drive(tmp_path):
 
 
 def test_cloud_drive_and_missing_drive_json(tmp_path):
-    folder = _folder(tmp_path, {"survey_id": "c1", "cloud": "scan.laz", "units": "mm"}, "cloud")
+    folder = _folder(tmp_path, None, "cloud")
+    (folder / "scan.laz").write_bytes(b"LASF")
+    (folder / "drive.json").write_text(json.dumps({"survey_id": "c1", "cloud": "scan.laz", "units": "mm"}))
     d = read_drive(folder)
     assert d.cloud == folder / "scan.laz" and d.units == "mm" and d.gnss_csv is None
     assert d.survey_meta() == {"source_path": str(folder / "scan.laz")}
@@ -64,6 +66,13 @@ def test_cloud_drive_and_missing_drive_json(tmp_path):
     ({"camera_pitch_deg": True}, "camera_pitch_deg must be a number"),
     ({"intrinsics": [200, 200, 160, 90]}, "intrinsics must be an object of numbers"),
     ({"stereo_pairs": [0, 1]}, "stereo_pairs must be a list of"),
+    ({"survey_date": "2026-02-00"}, "survey_date must be a date YYYY-MM-DD, got '2026-02-00'"),
+    ({"cloud": 123}, "cloud must be a string, got 123"),
+    ({"survey_id": 20260201}, "survey_id must be a string, got 20260201"),
+    ({"survey_id": "../other"}, "survey_id must be letters, digits"),
+    ({"units": "furlong"}, "units must be one of auto"),
+    ({"cloud": "missing.laz"}, r"cloud must be a point-cloud file in the drive folder \(no such file\)"),
+    ({"cloud": "."}, r"cloud must be a point-cloud file in the drive folder \(that is a folder\)"),
 ])
 def test_bad_types_are_one_line_errors(tmp_path, meta, message):
     folder = _folder(tmp_path, meta)
