@@ -213,7 +213,8 @@ def bench_real(path: Path, folder: Path) -> None:
     if not path.exists():
         print(f"\n## Real scan: {path} not found, skipped")
         return
-    params = {"road_isolate": {"cell_m": 0.01, "surface_sigma_m": 0.1, "close_m": 0.03, "min_area_m2": 0.05},
+    params = {"pointcloud_import": {"units": "mm"},  # a mould-sized patch: by its shape alone it could be cm
+              "road_isolate": {"cell_m": 0.01, "surface_sigma_m": 0.1, "close_m": 0.03, "min_area_m2": 0.05},
               "potholes": {"min_diameter_m": 0.02, "ring_m": 0.01, "max_growth_m": 0.02, "surface_sigma_m": 0.05}}
     source = read_cloud(path)
     with Session.open(None, survey_id="stagakis") as session:

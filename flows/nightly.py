@@ -40,9 +40,7 @@ def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
     """The drive's pipeline in one Session (one recording), then the comparison with the route's last survey."""
     from flows.compare import compare_surveys, previous_survey
     from storage.drive import read_drive
-    from storage.runner import Session
-
-    from storage.runner import record_failed_flow_run
+    from storage.runner import Session, record_failed_flow_run
 
     try:
         drive = read_drive(drive_dir, require_json=True)

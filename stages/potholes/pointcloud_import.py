@@ -2,10 +2,15 @@
 
 The unit decision is made here, once, and written into the cloud's meta so every later stage
 and report can say which unit was assumed and how to map results back to the input file.
+Without a unit in the file or from the user, the unit is inferred from the point spacing and the
+road's width (m, cm, mm or ft); when two units fit about equally well the import refuses and
+asks for --units, because a wrong guess gives a silent wrong answer (0 potholes, or a failure
+far downstream that does not mention units).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,12 +29,40 @@ class ImportParams:
     min_points: int = 100
 
 
-def guess_units(xyz: np.ndarray, sample: int = 4000, seed: int = 0) -> str:
-    """Guess metres vs millimetres from the median nearest-neighbour spacing.
+# What a road cloud looks like in metres: a width (second principal extent) around 8 m and a
+# point spacing around 12 mm, each within a factor of 3 for one standard deviation; most
+# clouds are in metres. Another unit must fit this much better to be chosen (CLEAR_RATIO), and
+# no unit is taken whose fit is beyond about 4 standard deviations (MAX_SCORE).
+_ROAD_WIDTH_M, _ROAD_SPACING_M, _SIGMA = 8.0, 0.012, math.log(3.0)
+_PRIOR = {"m": 0.85, "cm": 0.05, "mm": 0.05, "ft": 0.05}
+CLEAR_RATIO = 5.0
+MAX_SCORE = 16.0
 
-    Road clouds from photogrammetry or LiDAR have point spacing of millimetres to a few
-    centimetres; a spacing of 0.5 to 500 units is only plausible if the unit is the millimetre.
-    """
+
+@dataclass(frozen=True)
+class UnitGuess:
+    """The inferred unit, how clearly it won, and the measurements it rests on (file units)."""
+
+    best: str
+    runner_up: str
+    ratio: float  # posterior of the best over the runner-up
+    score: float  # the best unit's squared distance from a typical road, in standard deviations
+    spacing: float  # median nearest-neighbour spacing
+    width: float  # second principal extent (2nd-98th percentile)
+    length: float
+
+    @property
+    def units(self) -> str | None:
+        """The best unit if it wins clearly and looks like a road at all, else None."""
+        return self.best if self.score <= MAX_SCORE and self.ratio >= CLEAR_RATIO else None
+
+    def describe(self, unit: str) -> str:
+        f = UNIT_TO_M[unit]
+        return f"as {unit}: {self.length * f:.3g} m long, {self.width * f:.3g} m wide, {self.spacing * f * 1000:.3g} mm spacing"
+
+
+def cloud_shape(xyz: np.ndarray, sample: int = 4000, seed: int = 0) -> tuple[float, float, float]:
+    """(median nearest-neighbour spacing, width, length) in the file's units; robust to outliers."""
     from scipy.spatial import cKDTree
 
     rng = np.random.default_rng(seed)
@@ -38,7 +71,30 @@ def guess_units(xyz: np.ndarray, sample: int = 4000, seed: int = 0) -> str:
     probe = pts[rng.choice(len(pts), min(sample, len(pts)), replace=False)]
     dist, _ = tree.query(probe, k=2)
     spacing = float(np.median(dist[:, 1]))
-    return "mm" if 0.5 <= spacing <= 500.0 else "m"
+    centred = pts - np.median(pts, axis=0)
+    _, _, vt = np.linalg.svd(centred[rng.choice(len(centred), min(20_000, len(centred)), replace=False)],
+                             full_matrices=False)
+    proj = centred @ vt.T
+    extent = np.percentile(proj, 98, axis=0) - np.percentile(proj, 2, axis=0)
+    return spacing, float(extent[1]), float(extent[0])
+
+
+def guess_units(xyz: np.ndarray) -> UnitGuess:
+    """The unit under which the cloud looks most like a road (width and point spacing)."""
+    spacing, width, length = cloud_shape(xyz)
+
+    def score(unit: str) -> float:
+        f = UNIT_TO_M[unit]
+        if not (spacing > 0 and width > 0):
+            return math.inf
+        return ((math.log(width * f / _ROAD_WIDTH_M) / _SIGMA) ** 2
+                + (math.log(spacing * f / _ROAD_SPACING_M) / _SIGMA) ** 2)
+
+    scores = {u: score(u) for u in _PRIOR}
+    post = {u: _PRIOR[u] * math.exp(-0.5 * min(scores[u], 1400)) for u in _PRIOR}
+    best, second = sorted(post, key=post.get, reverse=True)[:2]
+    ratio = post[best] / post[second] if post[second] > 0 else math.inf
+    return UnitGuess(best, second, ratio, scores[best], spacing, width, length)
 
 
 def import_cloud(io: StageIO, params: ImportParams) -> None:
@@ -66,13 +122,21 @@ def import_cloud(io: StageIO, params: ImportParams) -> None:
     guessed = guess_units(cloud.xyz)
     if params.units != "auto":
         units, how = params.units, "given"
-        if units == "m" and guessed == "mm":
-            io.warn(f"{source.name}: given as metres but its point spacing looks like millimetres; "
-                    "pass units=mm if so")
+        if guessed.units and guessed.units != units and UNIT_TO_M[guessed.units] != UNIT_TO_M[units]:
+            io.warn(f"{source.name}: given as {units} but its point spacing and width look like "
+                    f"{_UNIT_NAMES.get(guessed.units, guessed.units)} ({guessed.describe(guessed.units)}); "
+                    f"pass units={guessed.units} if so")
     elif header_units:
         units, how = header_units, "las_header"
+    elif guessed.units is None:
+        raise StageError(f"{source.name}: cannot tell the unit of its coordinates ({guessed.describe(guessed.best)}"
+                         f"; {guessed.describe(guessed.runner_up)}); pass --units "
+                         f"(-p pointcloud_import.units=...) with one of {', '.join(UNIT_TO_M)}")
     else:
-        units, how = guessed, "point_spacing"
+        units, how = guessed.units, "point_spacing"
+        if guessed.ratio < 50:
+            io.warn(f"{source.name}: units inferred as {units} ({guessed.describe(units)}) but "
+                    f"{guessed.runner_up} also fits ({guessed.describe(guessed.runner_up)}); pass --units if wrong")
     factor = UNIT_TO_M[units]
     meta = dict(cloud.meta)
     meta.update({"units": "m", "input_units": units, "units_source": how, "input_to_m": factor,
@@ -86,6 +150,9 @@ def import_cloud(io: StageIO, params: ImportParams) -> None:
     io.metric("units_source", how)
     io.metric("extent_m", np.ptp(out.xyz, axis=0).round(3).tolist())
     io.rec.points("cloud/imported", out.xyz, colors=out.rgb)
+
+
+_UNIT_NAMES = {"m": "metres", "cm": "centimetres", "mm": "millimetres", "ft": "feet"}
 
 
 STAGE = Stage(name="pointcloud_import", fn=import_cloud, params=ImportParams, inputs=("source",),
