@@ -119,7 +119,14 @@ def _read_las(path: Path) -> Cloud:
     try:
         las = laspy.read(path)
     except Exception as exc:  # laspy raises many types for truncated/garbage files
-        raise CloudError(f"{path}: not a readable LAS/LAZ file ({type(exc).__name__}: {exc})") from None
+        hint = " (truncated?)" if "fill whole buffer" in str(exc) or "multiple of element size" in str(exc) else ""
+        raise CloudError(f"{path}: not a readable LAS/LAZ file{hint} ({type(exc).__name__}: "
+                         f"{str(exc).strip().splitlines()[0] if str(exc).strip() else ''})") from None
+    # A file cut on a point-record boundary reads without error as a part of the cloud: refuse it,
+    # since half a road would become the survey's result and its potholes would look repaired.
+    if len(las.points) != las.header.point_count:
+        raise CloudError(f"{path}: truncated: the header promises {las.header.point_count} points, the file holds "
+                         f"{len(las.points)}; copy it again")
     xyz = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(np.float64)
     dims = set(las.point_format.dimension_names)
     rgb = None
@@ -160,13 +167,72 @@ def _las_crs_units(header) -> str | None:
     return None
 
 
+_PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+              "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _header_points(path: Path) -> tuple[int | None, int | None]:
+    """(points the PLY/PCD header promises, points the rest of the file can hold) as far as the header
+    tells; None where it cannot tell (ascii layouts, list properties)."""
+    with open(path, "rb") as f:
+        head = f.read(65536)
+    end = head.find(b"end_header\n") if path.suffix.lower() == ".ply" else head.find(b"\nDATA ")
+    if end < 0:
+        return None, None
+    lines = head[:end].decode("ascii", "replace").splitlines()
+    size = path.stat().st_size
+    if path.suffix.lower() == ".ply":
+        data_start = end + len(b"end_header\n")
+        binary = any(ln.startswith("format binary") for ln in lines)
+        count, record, element = None, 0, None
+        for ln in lines:
+            words = ln.split()
+            if words[:1] == ["element"]:
+                element = words[1] if len(words) > 1 else None
+                if element == "vertex" and len(words) > 2 and words[2].isdigit():
+                    count = int(words[2])
+            elif words[:1] == ["property"] and element == "vertex":
+                if len(words) < 3 or words[1] == "list" or words[1] not in _PLY_SIZES:
+                    return count, None
+                record += _PLY_SIZES[words[1]]
+        if count is None:
+            return None, None
+        if not binary:
+            return count, _count_lines(path, data_start)
+        return count, (size - data_start) // record if record else None
+    fields = dict(ln.split(None, 1) for ln in lines if " " in ln and not ln.startswith("#"))
+    points = int(fields["POINTS"]) if fields.get("POINTS", "").strip().isdigit() else None
+    data_line_end = head.find(b"\n", end + 1)
+    if points is not None and head[end + 1:data_line_end].strip() == b"DATA ascii":
+        return points, _count_lines(path, data_line_end + 1)
+    return points, None
+
+
+def _count_lines(path: Path, start: int) -> int:
+    """Lines from byte `start` on (a last line without a newline counts): an ascii cloud's records."""
+    n, last = 0, b"\n"
+    with open(path, "rb") as f:
+        f.seek(start)
+        while block := f.read(1 << 20):
+            n += block.count(b"\n")
+            last = block[-1:]
+    return n + (last != b"\n")
+
+
 def _read_open3d(path: Path) -> Cloud:
     import open3d as o3d
 
+    promised, room = _header_points(path)
+    if promised is not None and room is not None and room < promised:
+        raise CloudError(f"{path}: truncated: the header promises {promised} points, the file holds {room}; "
+                         "copy it again")
     pcd = o3d.io.read_point_cloud(str(path), format="auto", print_progress=False)
     xyz = np.asarray(pcd.points, dtype=np.float64)
     if len(xyz) == 0:
         raise CloudError(f"{path}: no points could be read (empty, truncated or not a {path.suffix} cloud)")
+    if promised is not None and len(xyz) != promised:
+        raise CloudError(f"{path}: truncated: the header promises {promised} points, {len(xyz)} could be read; "
+                         "copy it again")
     rgb = (np.asarray(pcd.colors) * 255.0 + 0.5).astype(np.uint8) if pcd.has_colors() else None
     return Cloud(xyz=xyz, rgb=rgb)
 
