@@ -84,6 +84,23 @@ def test_corrupt_and_truncated_video(tmp_path):
         _ingest(tmp_path, tmp_path / "cut.mp4")
 
 
+def test_video_cut_behind_its_index_is_refused(tmp_path):
+    import av
+
+    with av.open(str(tmp_path / "v.mp4"), mode="w", format="mp4", options={"movflags": "faststart"}) as out:
+        stream = out.add_stream("libx264", rate=20)
+        stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
+        for rgb in [*_moving(60), None]:
+            for packet in stream.encode(None if rgb is None else av.VideoFrame.from_ndarray(rgb, format="rgb24")):
+                out.mux(packet)
+    data = (tmp_path / "v.mp4").read_bytes()
+    assert 0 <= data.find(b"moov") < data.find(b"mdat")  # the index is at the front
+    assert _ingest(tmp_path, tmp_path / "v.mp4").metrics["frames_read"] == 60
+    (tmp_path / "cut.mp4").write_bytes(data[: int(len(data) * 0.6)])
+    with pytest.raises(StageError, match=r"truncated video: its index promises 60 frames, only \d+ could be read"):
+        _ingest(tmp_path, tmp_path / "cut.mp4")
+
+
 def test_zero_decodable_frames(tmp_path):
     folder = tmp_path / "frames"
     folder.mkdir()

@@ -94,16 +94,26 @@ def _video_frames(path: Path) -> Iterator[tuple[float, np.ndarray | None]]:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
         t0 = None
+        n_seen = 0
         for packet in container.demux(stream):
             try:
                 frames = packet.decode()
             except av.error.FFmpegError:
+                n_seen += 1
                 yield (t0 or 0.0), None
                 continue
             for frame in frames:
                 t = float(frame.time) if frame.time is not None else 0.0
                 t0 = t if t0 is None else t0
+                n_seen += 1
                 yield t - t0, frame.to_ndarray(format="rgb24")
+        # A cut file whose index sits at the front decodes its first part without an error: refuse
+        # it, since a part of the drive would pass for the whole road.
+        promised = stream.frames or (round(float(stream.duration * stream.time_base * stream.average_rate))
+                                     if stream.duration and stream.average_rate else 0)
+        if promised and n_seen < promised - 1:
+            raise StageError(f"{path}: truncated video: its index promises {promised} frames, only {n_seen} could "
+                             "be read; copy it again")
 
 
 def _folder_frames(path: Path) -> Iterator[tuple[float, np.ndarray | None]]:
