@@ -55,7 +55,7 @@ def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
     else:
         pipeline, sources = pipelines.SURVEY, {"drive": drive_dir}
     with Session.open(store, survey_id=drive.survey_id, survey_meta=drive.survey_meta(), flow="nightly",
-                      args={"drive": str(drive_dir)}) as session:
+                      args={"drive": str(drive_dir)}, replace_source=True) as session:  # drive.json names the id
         pipelines.run(session, pipeline, sources, params)
     out = {"results": session.results, "recording": session.recording_path,
            "previous": previous_survey(store, drive.survey_id)}

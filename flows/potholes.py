@@ -41,7 +41,7 @@ def cmd_potholes(args) -> int:
         raise StageError(f"{args.input}: no such file")
     survey = args.survey or Path(args.input).stem
     with Session.open(requested_store(args), survey_id=survey, flow="potholes",
-                      survey_meta={"source_path": str(args.input)},
+                      survey_meta={"source_path": str(args.input)}, replace_source=bool(args.survey or args.replace),
                       args={"input": str(args.input), "param": shorthand_params(args) + args.param}) as session:
         results = pipelines.run(session, POTHOLES, {"input": Path(args.input)}, params)
         args.out.mkdir(parents=True, exist_ok=True)
@@ -72,7 +72,9 @@ def register(subparsers) -> None:
                    help="plane fit: our MSAC (default), the report's pcfitplane-twice procedure, or Open3D; "
                         "= -p plane_fit.method=...")
     p.add_argument("--tiling", default=None, choices=["static", "sliding"], help="= -p tiles.mode=...")
-    p.add_argument("--survey", default=None, help="survey id (default: the input's file name)")
+    p.add_argument("--survey", default=None, help="survey id (default: the input's file name; a different file "
+                                                   "under an existing id is refused unless --survey or --replace)")
+    p.add_argument("--replace", action="store_true", help="let this file replace the source of the survey of that id")
     param_option(p, "E.g. -p tiles.length_m=3 -p plane_fit.max_distance_m=0.071.")
     store_option(p)
     p.set_defaults(func=cmd_potholes)

@@ -14,13 +14,14 @@ from flows.cli import store_option
 from storage.errors import StageError
 
 
-def _catalog(store: Path):
+def _catalog(store: Path, read_only: bool = True):
+    """The store's catalog; for queries read-only, so a store on a read-only disk answers too."""
     from storage.catalog import Catalog
 
     path = Path(store) / "catalog.duckdb"
     if not path.exists():
         raise StageError(f"no catalog at {path}; run a flow with --store {store} first")
-    return Catalog(path)
+    return Catalog(path, read_only=read_only)
 
 
 def cmd_import(args) -> int:
@@ -28,8 +29,11 @@ def cmd_import(args) -> int:
     from storage.runner import Session
 
     params = pointcloud_import.STAGE.make_params({"units": args.units, "nan_policy": args.nan_policy})
-    with Session.open(args.store, survey_id=args.survey, flow="import",
-                      survey_meta={"source_path": str(args.input)}, args={"input": str(args.input)}) as session:
+    if not Path(args.input).is_file():
+        raise StageError(f"{args.input}: {'is a folder, not a point cloud file' if Path(args.input).is_dir() else 'no such file'}")
+    with Session.open(args.store, survey_id=args.survey or "adhoc", flow="import",
+                      survey_meta={"source_path": str(args.input)}, args={"input": str(args.input)},
+                      replace_source=bool(args.survey or args.replace)) as session:
         result = session.run(pointcloud_import.STAGE, params, {"source": args.input})
     art = result.outputs["cloud"]
     print(f"{result.status}: {art.path}  ({result.metrics.get('n_points')} points, "
@@ -55,6 +59,8 @@ def format_table(cols: list[str], rows: list[tuple], max_width: int = 48) -> str
 def cmd_sql(args) -> int:
     import duckdb
 
+    if not args.query.strip().strip(";").strip():
+        raise StageError("SQL: empty query; e.g. roadhealth sql \"SELECT * FROM potholes\"")
     try:
         cols, rows = _catalog(args.store).query(args.query, spatial=True)
     except duckdb.Error as exc:
@@ -101,6 +107,14 @@ def lineage_chain(catalog, ident: str) -> list[str]:
     for hit in hits:
         walk(hit, 0)
     return lines
+
+
+def cmd_snapshot(args) -> int:
+    """A copy of the catalog to hold open as long as one likes (a notebook, a viewer) without
+    keeping running flows from writing."""
+    out = _catalog(args.store).snapshot(args.out)
+    print(f"catalog snapshot at {out}; open it with duckdb.connect({str(out)!r}, read_only=True)")
+    return 0
 
 
 def cmd_lineage(args) -> int:
@@ -155,7 +169,7 @@ def cmd_gc(args) -> int:
     import storage.gc
     from storage.store import Store
 
-    _catalog(args.store)
+    _catalog(args.store, read_only=False)
     policy = storage.gc.GcPolicy(keep_runs=args.keep_runs, intermediates_days=args.intermediates_days)
     collect_garbage(Store(args.store), policy, dry_run=args.dry_run)
     return 0
@@ -164,7 +178,9 @@ def cmd_gc(args) -> int:
 def register(sub) -> None:
     p = sub.add_parser("import", help="import a LAS/LAZ/PLY/PCD cloud into the store")
     p.add_argument("input", type=Path)
-    p.add_argument("--survey", default="adhoc", help="survey id (default adhoc)")
+    p.add_argument("--survey", default=None, help="survey id (default adhoc; a different file under an existing "
+                                                   "id is refused unless --survey or --replace)")
+    p.add_argument("--replace", action="store_true", help="let this file replace the source of the survey of that id")
     p.add_argument("--units", default="auto", help="auto | m | cm | mm | ft | us-ft")
     p.add_argument("--nan-policy", default="drop", choices=("drop", "refuse"))
     store_option(p)
@@ -177,6 +193,12 @@ def register(sub) -> None:
     fmt.add_argument("--json", action="store_true")
     store_option(p)
     p.set_defaults(func=cmd_sql)
+
+    p = sub.add_parser("snapshot", help="copy the catalog for long-running readers (notebooks, viewers)",
+                       description=cmd_snapshot.__doc__)
+    p.add_argument("out", type=Path, help="the copy to write (a .duckdb file)")
+    store_option(p)
+    p.set_defaults(func=cmd_snapshot)
 
     p = sub.add_parser("lineage", help="trace an artifact, run or pothole back to its source drive")
     p.add_argument("id", help="artifact id (or prefix), run id, or pothole id (SURVEY:POTHOLE)")

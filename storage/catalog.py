@@ -252,7 +252,10 @@ class Catalog:
             try:
                 con.execute("BEGIN TRANSACTION")
                 yield con
-                con.execute("COMMIT")
+                try:
+                    con.execute("COMMIT")
+                except duckdb.Error as exc:  # a full disk shows here (as a TransactionException)
+                    raise StoreError(f"{self.path}: {one_line(exc)}") from None
             except BaseException as exc:
                 with contextlib.suppress(duckdb.Error):
                     con.execute("ROLLBACK")

@@ -9,6 +9,7 @@ flows have a single code path whether or not the user asked for a catalog.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import os
 import re
@@ -25,7 +26,7 @@ from typing import Any
 from storage import provenance
 from storage.artifact import Artifact, StageResult
 from storage.atomic import atomic_dir, sha256_path
-from storage.catalog import to_json
+from storage.catalog import CatalogBusy, to_json
 from storage.errors import StoreError, one_line
 from storage.stage import NullRecorder, Stage, StageError, StageIO, canonical_json, params_dict
 from storage.store import Store, artifact_stats
@@ -67,6 +68,10 @@ def sweep_dead_workspaces(tmpdir: str | os.PathLike | None = None) -> list[Path]
                 shutil.rmtree(path, ignore_errors=True)
                 removed.append(path)
     return removed
+
+
+def _disk_full(exc: BaseException) -> bool:
+    return (isinstance(exc, OSError) and exc.errno == errno.ENOSPC) or "No space left on device" in str(exc)
 
 
 def _closing_status(exc: BaseException) -> str:
@@ -118,6 +123,7 @@ class Session:
         self.flow_run_id = _new_id("flow")
         self.results: list[StageResult] = []
         self._stage_index = 0
+        self._open_run: str | None = None  # a stage run whose row is 'running'
         self._tmp: Path | None = None
         self.recorder: Any = NullRecorder()
         self.recording_path: Path | None = None
@@ -147,16 +153,17 @@ class Session:
     @classmethod
     @contextlib.contextmanager
     def open(cls, store: str | os.PathLike | Store | None, survey_id: str, survey_meta: dict | None = None,
-             flow: str = "adhoc", args: dict | None = None, recording: bool = True):
+             flow: str = "adhoc", args: dict | None = None, recording: bool = True, replace_source: bool = False):
         """Context manager; registers the survey, marks the flow run ok/failed/killed on exit.
 
         A survey that cannot be registered (a bad id, another source under this id) still leaves a
-        failed flow run, so every attempt shows in `flow_runs`.
+        failed flow run, so every attempt shows in `flow_runs`. `replace_source` lets another source
+        file take over an existing survey id (the user named the id, or asked to replace).
         """
         st = store if isinstance(store, Store) or store is None else Store(store)
         if st is not None:
             try:
-                st.register_survey(survey_id, survey_meta or {})
+                st.register_survey(survey_id, survey_meta or {}, replace_source=replace_source)
             except Exception as exc:
                 record_failed_flow_run(st, flow, survey_id, args, exc)
                 raise
@@ -164,11 +171,12 @@ class Session:
         try:
             yield session
         except BaseException as exc:
-            # Closing must not hide why the run ended; if the catalog cannot take the row now (busy,
-            # full disk), the next run on this host marks it 'killed'.
+            # Closing must not hide why the run ended; if the catalog cannot take the row now (held
+            # by another process: not worth a second wait; a disk still full), the next run on this
+            # host marks it 'killed'.
             with contextlib.suppress(Exception):
                 session.close(_closing_status(exc), f"{type(exc).__name__}: {one_line(exc)}",
-                              catalog=not isinstance(exc, StoreError))
+                              catalog=not isinstance(exc, CatalogBusy), discard_recording=_disk_full(exc))
             raise
         session.close("ok")
 
@@ -188,6 +196,7 @@ class Session:
             return self._record_cache_hit(stage, hit, key)
         run_id = _new_id("run")
         self.catalog.insert_run(_run_row(run_id, self, stage.name, key, status="running"))
+        self._open_run = run_id
         t0 = time.perf_counter()
         try:
             out = self._execute(stage, params, resolved, key)
@@ -237,10 +246,11 @@ class Session:
         """Mark the run failed (killed when interrupted) with the error and a short trace; expected
         errors become one-line StageErrors. If the catalog cannot take the row now, the next run does."""
         message = one_line(exc)
-        if not isinstance(exc, StoreError):
+        if not isinstance(exc, CatalogBusy):
             with contextlib.suppress(Exception):
                 self.catalog.fail_run(run_id, f"{type(exc).__name__}: {message}\n{traceback.format_exc(limit=8)}",
                                       _now(), seconds, status=_closing_status(exc))
+                self._open_run = None
         if isinstance(exc, StageError | ValueError | OSError) and not isinstance(exc, StoreError):
             raise StageError(f"{stage.name}: {message}") from exc
 
@@ -253,6 +263,7 @@ class Session:
                           "format": fmt, "bytes": nbytes, "n_rows": n_rows, "n_points": n_points, "file": art.path}
         self.catalog.finish_run(run_id, self.survey_id, stage.name, rows, key.input_ids, _now(), seconds,
                                 out.metrics, out.warnings)
+        self._open_run = None
         result = StageResult(stage.name, run_id, "ok", out.artifacts, out.metrics, out.warnings, seconds)
         self.results.append(result)
         return result
@@ -307,15 +318,22 @@ class Session:
         return result
 
     # ------------------------------------------------------------------ bookkeeping
-    def close(self, status: str, error: str | None = None, catalog: bool = True) -> None:
-        """Finish the recording and the flow run's row; `catalog=False` leaves the row to the next run."""
+    def close(self, status: str, error: str | None = None, catalog: bool = True,
+              discard_recording: bool = False) -> None:
+        """Finish the recording and the flow run's row (and a stage run's still open); `catalog=False`
+        leaves the rows to the next run. `discard_recording` frees a full disk for the rows first."""
         if self.store is None:
             if self._tmp is not None:
                 shutil.rmtree(self._tmp, ignore_errors=True)
             return
         try:
             rec_rel = None
-            if self.recording_path is not None:
+            if self.recording_path is not None and discard_recording:
+                with contextlib.suppress(Exception):
+                    self.recorder.close()
+                self._recording_part.unlink(missing_ok=True)
+                error = f"{error}; its recording was discarded to free the disk"
+            elif self.recording_path is not None:
                 try:
                     self.recorder.close()
                     os.replace(self._recording_part, self.recording_path)
@@ -325,6 +343,9 @@ class Session:
                     error = error or f"recording lost: {one_line(exc)}"
                     status = "failed"
             if catalog:
+                if self._open_run is not None:
+                    self.catalog.fail_run(self._open_run, error or status, _now(), 0.0, status=status)
+                    self._open_run = None
                 self.catalog.finish_flow_run(self.flow_run_id, status, error, _now(), rec_rel)
         finally:
             self._flows_lock.__exit__(None, None, None)

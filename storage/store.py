@@ -17,12 +17,17 @@ from pathlib import Path
 from storage.artifact import Artifact
 from storage.atomic import sha256_file, sha256_path
 from storage.catalog import Catalog
+from storage.errors import StageError, StoreError
 
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
 
-class StoreBusy(RuntimeError):
+class StoreBusy(StoreError):
     """The store is locked by another process for something that needs it alone."""
+
+
+class SurveyConflict(StageError):
+    """A survey id already names a survey of another source."""
 
 
 def check_id(kind: str, value: str) -> str:
@@ -87,11 +92,21 @@ class Store:
         p = Path(stored_path)
         return p if p.is_absolute() else self.root / p
 
-    def register_survey(self, survey_id: str, meta: dict) -> None:
-        """Insert or update the survey row (route, date, source, camera)."""
+    def register_survey(self, survey_id: str, meta: dict, replace_source: bool = False) -> None:
+        """Insert or update the survey row (route, date, source, camera).
+
+        A different source file (by content) under an existing survey id is refused unless
+        `replace_source`: ids that default to a file's name would otherwise merge two roads.
+        """
         check_id("survey id", survey_id)
         source = meta.get("source_path")
         sha = meta.get("source_sha256") or (sha256_file(source) if source and Path(source).is_file() else None)
+        known = self.catalog.survey_source(survey_id) if sha else None
+        if known and known["source_sha256"] and known["source_sha256"] != sha and not replace_source:
+            raise SurveyConflict(
+                f"survey {survey_id!r} already holds another source ({known['source_path']}, sha256 "
+                f"{known['source_sha256'][:12]}); {source} differs (sha256 {sha[:12]}): name a new survey "
+                f"(--survey ID) or pass --replace to make this its source")
         extra = {k: v for k, v in meta.items()
                  if k not in ("route_id", "survey_date", "source_path", "source_sha256", "camera")}
         self.catalog.register_survey(survey_id, meta.get("route_id"), meta.get("survey_date"),

@@ -123,7 +123,7 @@ def import_cloud(io: StageIO, params: ImportParams) -> None:
     if params.units != "auto":
         units, how = params.units, "given"
         if guessed.units and guessed.units != units and UNIT_TO_M[guessed.units] != UNIT_TO_M[units]:
-            io.warn(f"{source.name}: given as {units} but its point spacing and width look like "
+            io.warn(f"{source.name}: given as {units} but by its point spacing and width it looks like "
                     f"{_UNIT_NAMES.get(guessed.units, guessed.units)} ({guessed.describe(guessed.units)}); "
                     f"pass units={guessed.units} if so")
     elif header_units:
