@@ -29,7 +29,7 @@ def discover(inbox: Path) -> list[Path]:
     for d in drives:
         try:
             drive = read_drive(d, require_json=True)
-        except (StageError, ValueError):
+        except Exception:
             dated.append(("", d.name, d))  # surfaces as a failure when processed
             continue
         dated.append((str(drive.survey_date or ""), drive.survey_id, d))
@@ -40,9 +40,13 @@ def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
     """The drive's pipeline in one Session (one recording), then the comparison with the route's last survey."""
     from flows.compare import compare_surveys, previous_survey
     from storage.drive import read_drive
-    from storage.runner import Session
+    from storage.runner import Session, record_failed_flow_run
 
-    drive = read_drive(drive_dir, require_json=True)
+    try:
+        drive = read_drive(drive_dir, require_json=True)
+    except Exception as exc:  # no session yet: the failure still gets its flow run
+        record_failed_flow_run(store, "nightly", None, {"drive": str(drive_dir)}, exc)
+        raise
     if drive.cloud:
         pipeline, sources = pipelines.POTHOLES, {"input": drive.cloud}
         # the drive's own word on its units, unless -p says otherwise
@@ -51,7 +55,7 @@ def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
     else:
         pipeline, sources = pipelines.SURVEY, {"drive": drive_dir}
     with Session.open(store, survey_id=drive.survey_id, survey_meta=drive.survey_meta(), flow="nightly",
-                      args={"drive": str(drive_dir)}) as session:
+                      args={"drive": str(drive_dir)}, replace_source=True) as session:  # drive.json names the id
         pipelines.run(session, pipeline, sources, params)
     out = {"results": session.results, "recording": session.recording_path,
            "previous": previous_survey(store, drive.survey_id)}
@@ -61,6 +65,7 @@ def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
 
 
 def cmd_nightly(args) -> int:
+    from storage.errors import one_line
     from storage.stage import StageError
     from storage.store import Store
 
@@ -74,9 +79,11 @@ def cmd_nightly(args) -> int:
         t0 = time.perf_counter()
         try:
             out = process_drive(store, drive, params)
-        except (StageError, ValueError, OSError) as exc:
+        except Exception as exc:  # whatever one drive causes is that drive's failure, recorded on its flow run
             failures += 1
-            print(f"FAILED {drive.name}: {str(exc).splitlines()[0]}", file=sys.stderr)
+            expected = isinstance(exc, StageError | ValueError | OSError | LookupError)
+            print(f"FAILED {drive.name}: {'' if expected else type(exc).__name__ + ': '}{one_line(exc)}",
+                  file=sys.stderr)
             continue
         stages = [r.status for r in out.get("results", [])]
         line = f"ok     {drive.name}: {len(stages)} stages ({stages.count('cached')} cached) in {time.perf_counter() - t0:.1f} s"

@@ -9,8 +9,10 @@ flows have a single code path whether or not the user asked for a catalog.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -24,7 +26,8 @@ from typing import Any
 from storage import provenance
 from storage.artifact import Artifact, StageResult
 from storage.atomic import atomic_dir, sha256_path
-from storage.catalog import to_json
+from storage.catalog import CatalogBusy, to_json
+from storage.errors import StoreError, one_line
 from storage.stage import NullRecorder, Stage, StageError, StageIO, canonical_json, params_dict
 from storage.store import Store, artifact_stats
 
@@ -47,6 +50,33 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+# A throwaway workspace is named after its process, so the next one can remove it if that process died.
+_WORKSPACE_PREFIX = "roadhealth-"
+_WORKSPACE_NAME = re.compile(rf"^{_WORKSPACE_PREFIX}(\d+)-")
+
+
+def sweep_dead_workspaces(tmpdir: str | os.PathLike | None = None) -> list[Path]:
+    """Remove throwaway workspaces whose process is gone (killed runs without a store)."""
+    removed = []
+    root = Path(tmpdir or tempfile.gettempdir())
+    with contextlib.suppress(OSError):
+        for path in root.glob(f"{_WORKSPACE_PREFIX}*"):
+            m = _WORKSPACE_NAME.match(path.name)
+            if m and path.is_dir() and int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))):
+                shutil.rmtree(path, ignore_errors=True)
+                removed.append(path)
+    return removed
+
+
+def _disk_full(exc: BaseException) -> bool:
+    return (isinstance(exc, OSError) and exc.errno == errno.ENOSPC) or "No space left on device" in str(exc)
+
+
+def _closing_status(exc: BaseException) -> str:
+    """How a flow run that raised ends: interrupted or asked to exit is 'killed', the rest 'failed'."""
+    return "killed" if isinstance(exc, KeyboardInterrupt | SystemExit) else "failed"
 
 
 def _run_row(run_id: str, session: Session, stage: str, key: CacheKey, **columns) -> dict:
@@ -93,18 +123,25 @@ class Session:
         self.flow_run_id = _new_id("flow")
         self.results: list[StageResult] = []
         self._stage_index = 0
+        self._open_run: str | None = None  # a stage run whose row is 'running'
         self._tmp: Path | None = None
         self.recorder: Any = NullRecorder()
         self.recording_path: Path | None = None
         if store is None:
-            self._tmp = Path(tempfile.mkdtemp(prefix="roadhealth-"))
+            sweep_dead_workspaces()
+            self._tmp = Path(tempfile.mkdtemp(prefix=f"{_WORKSPACE_PREFIX}{os.getpid()}-"))
             return
         self.catalog = store.catalog
         self._flows_lock = store.flows_lock(exclusive=False)
         self._flows_lock.__enter__()
-        # Runs left 'running' by a killed process on this host become 'killed' (their temp dirs are ignored).
-        self.catalog.mark_dead_runs(provenance.host(), _pid_alive)
-        self.catalog.insert_flow_run(self.flow_run_id, flow, survey_id, args or {}, _now())
+        try:
+            # Runs left 'running' by a killed process on this host become 'killed' (their temp dirs are ignored).
+            self.catalog.mark_dead_runs(provenance.host(), _pid_alive)
+            self.catalog.insert_flow_run(self.flow_run_id, flow, survey_id, args or {}, _now(),
+                                         host=provenance.host(), pid=os.getpid())
+        except BaseException:
+            self._flows_lock.__exit__(None, None, None)
+            raise
         if recording:
             from storage.recording import RerunRecorder
 
@@ -116,16 +153,30 @@ class Session:
     @classmethod
     @contextlib.contextmanager
     def open(cls, store: str | os.PathLike | Store | None, survey_id: str, survey_meta: dict | None = None,
-             flow: str = "adhoc", args: dict | None = None, recording: bool = True):
-        """Context manager; registers the survey, marks the flow run ok/failed on exit."""
+             flow: str = "adhoc", args: dict | None = None, recording: bool = True, replace_source: bool = False):
+        """Context manager; registers the survey, marks the flow run ok/failed/killed on exit.
+
+        A survey that cannot be registered (a bad id, another source under this id) still leaves a
+        failed flow run, so every attempt shows in `flow_runs`. `replace_source` lets another source
+        file take over an existing survey id (the user named the id, or asked to replace).
+        """
         st = store if isinstance(store, Store) or store is None else Store(store)
         if st is not None:
-            st.register_survey(survey_id, survey_meta or {})
+            try:
+                st.register_survey(survey_id, survey_meta or {}, replace_source=replace_source)
+            except Exception as exc:
+                record_failed_flow_run(st, flow, survey_id, args, exc)
+                raise
         session = cls(st, survey_id, flow, args, recording)
         try:
             yield session
         except BaseException as exc:
-            session.close("failed", f"{type(exc).__name__}: {exc}")
+            # Closing must not hide why the run ended; if the catalog cannot take the row now (held
+            # by another process: not worth a second wait; a disk still full), the next run on this
+            # host marks it 'killed'.
+            with contextlib.suppress(Exception):
+                session.close(_closing_status(exc), f"{type(exc).__name__}: {one_line(exc)}",
+                              catalog=not isinstance(exc, CatalogBusy), discard_recording=_disk_full(exc))
             raise
         session.close("ok")
 
@@ -145,6 +196,7 @@ class Session:
             return self._record_cache_hit(stage, hit, key)
         run_id = _new_id("run")
         self.catalog.insert_run(_run_row(run_id, self, stage.name, key, status="running"))
+        self._open_run = run_id
         t0 = time.perf_counter()
         try:
             out = self._execute(stage, params, resolved, key)
@@ -191,11 +243,15 @@ class Session:
         return _Outputs(artifacts, stats, io.metrics, io.warnings)
 
     def _record_failure(self, stage: Stage, run_id: str, exc: BaseException, seconds: float) -> None:
-        """Mark the run failed with the error and a short trace; expected errors become one-line StageErrors."""
-        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        self.catalog.fail_run(run_id, f"{type(exc).__name__}: {message}\n{traceback.format_exc(limit=8)}",
-                              _now(), seconds)
-        if isinstance(exc, StageError | ValueError | OSError):
+        """Mark the run failed (killed when interrupted) with the error and a short trace; expected
+        errors become one-line StageErrors. If the catalog cannot take the row now, the next run does."""
+        message = one_line(exc)
+        if not isinstance(exc, CatalogBusy):
+            with contextlib.suppress(Exception):
+                self.catalog.fail_run(run_id, f"{type(exc).__name__}: {message}\n{traceback.format_exc(limit=8)}",
+                                      _now(), seconds, status=_closing_status(exc))
+                self._open_run = None
+        if isinstance(exc, StageError | ValueError | OSError) and not isinstance(exc, StoreError):
             raise StageError(f"{stage.name}: {message}") from exc
 
     def _record_success(self, stage: Stage, run_id: str, key: CacheKey, out: _Outputs, seconds: float) -> StageResult:
@@ -207,6 +263,7 @@ class Session:
                           "format": fmt, "bytes": nbytes, "n_rows": n_rows, "n_points": n_points, "file": art.path}
         self.catalog.finish_run(run_id, self.survey_id, stage.name, rows, key.input_ids, _now(), seconds,
                                 out.metrics, out.warnings)
+        self._open_run = None
         result = StageResult(stage.name, run_id, "ok", out.artifacts, out.metrics, out.warnings, seconds)
         self.results.append(result)
         return result
@@ -261,18 +318,35 @@ class Session:
         return result
 
     # ------------------------------------------------------------------ bookkeeping
-    def close(self, status: str, error: str | None = None) -> None:
+    def close(self, status: str, error: str | None = None, catalog: bool = True,
+              discard_recording: bool = False) -> None:
+        """Finish the recording and the flow run's row (and a stage run's still open); `catalog=False`
+        leaves the rows to the next run. `discard_recording` frees a full disk for the rows first."""
         if self.store is None:
             if self._tmp is not None:
                 shutil.rmtree(self._tmp, ignore_errors=True)
             return
-        rec_rel = None
-        if self.recording_path is not None:
-            self.recorder.close()
-            os.replace(self._recording_part, self.recording_path)
-            rec_rel = self.store.relative(self.recording_path)
         try:
-            self.catalog.finish_flow_run(self.flow_run_id, status, error, _now(), rec_rel)
+            rec_rel = None
+            if self.recording_path is not None and discard_recording:
+                with contextlib.suppress(Exception):
+                    self.recorder.close()
+                self._recording_part.unlink(missing_ok=True)
+                error = f"{error}; its recording was discarded to free the disk"
+            elif self.recording_path is not None:
+                try:
+                    self.recorder.close()
+                    os.replace(self._recording_part, self.recording_path)
+                    rec_rel = self.store.relative(self.recording_path)
+                except OSError as exc:  # a full disk loses the recording, not the run's row
+                    self._recording_part.unlink(missing_ok=True)
+                    error = error or f"recording lost: {one_line(exc)}"
+                    status = "failed"
+            if catalog:
+                if self._open_run is not None:
+                    self.catalog.fail_run(self._open_run, error or status, _now(), 0.0, status=status)
+                    self._open_run = None
+                self.catalog.finish_flow_run(self.flow_run_id, status, error, _now(), rec_rel)
         finally:
             self._flows_lock.__exit__(None, None, None)
 
@@ -281,3 +355,15 @@ class Session:
         for r in self.results:
             lines.append(f"{r.stage:<20} {r.status:<7} {r.seconds:>8.2f}  {r.run_id}")
         return "\n".join(lines)
+
+
+def record_failed_flow_run(store: Store, flow: str, survey_id: str | None, args: dict | None,
+                           exc: BaseException) -> str | None:
+    """A flow run that failed before its session could start (bad drive, bad survey id), as a row."""
+    flow_run_id = _new_id("flow")
+    try:
+        store.catalog.insert_flow_run(flow_run_id, flow, survey_id, args or {}, _now(), host=provenance.host(),
+                                      pid=os.getpid(), status="failed", error=f"{type(exc).__name__}: {one_line(exc)}")
+    except Exception:
+        return None  # the catalog itself is what failed; the error still reaches the user
+    return flow_run_id
