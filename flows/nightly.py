@@ -46,8 +46,8 @@ def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
     if drive.cloud:
         pipeline, sources = pipelines.POTHOLES, {"input": drive.cloud}
         # the drive's own word on its units, unless -p says otherwise
-        params = {**(params or {}), "pointcloud_import": {"units": drive.units,
-                                                          **(params or {}).get("pointcloud_import", {})}}
+        own = {"units": drive.units, **({"crs": drive.crs} if drive.crs else {})}
+        params = {**(params or {}), "pointcloud_import": {**own, **(params or {}).get("pointcloud_import", {})}}
     else:
         pipeline, sources = pipelines.SURVEY, {"drive": drive_dir}
     with Session.open(store, survey_id=drive.survey_id, survey_meta=drive.survey_meta(), flow="nightly",

@@ -17,7 +17,8 @@ from flows.pipelines import POTHOLES
 EXPORTS = {"potholes.parquet": "potholes.potholes", "potholes.laz": "potholes.cloud", "road.laz": "road_isolate.cloud",
            "plane_fits.parquet": "plane_fit.planes", "heatmap.png": "heatmap.heatmap"}
 # shorthands some users know from the report's tools, written into the -p language
-SHORTHANDS = {"units": "pointcloud_import.units", "method": "plane_fit.method", "tiling": "tiles.mode"}
+SHORTHANDS = {"units": "pointcloud_import.units", "crs": "pointcloud_import.crs", "method": "plane_fit.method",
+              "tiling": "tiles.mode"}
 
 
 def detect_potholes(session, cloud, params: dict | None = None) -> dict:
@@ -51,6 +52,7 @@ def cmd_potholes(args) -> int:
     print(summary)
     imported, found = results["pointcloud_import"].metrics, results["potholes"].metrics
     print(f"units assumed: {imported.get('units_assumed')} ({imported.get('units_source')}); "
+          f"CRS {imported.get('crs') or 'none'}; "
           f"road area {results['road_isolate'].metrics.get('road_area_m2', 0):.1f} m^2; "
           f"{found.get('n_potholes')} pothole(s); rejected {found.get('n_rejected')}")
     for r in session.results:
@@ -58,6 +60,12 @@ def cmd_potholes(args) -> int:
             print(f"warning ({r.stage}): {w}")
     print(f"wrote {', '.join(EXPORTS)} to {args.out}")
     return 0
+
+
+def crs_option(p) -> None:
+    p.add_argument("--crs", default=None, metavar="CRS",
+                   help="coordinate reference system of the input (EPSG:32633, WKT; default: what the LAS/LAZ "
+                        "names; none: drop it); gives lat/lon; = -p pointcloud_import.crs=...")
 
 
 def register(subparsers) -> None:
@@ -68,6 +76,7 @@ def register(subparsers) -> None:
     p.add_argument("--units", default=None, choices=["auto", "m", "cm", "mm", "ft", "us-ft"],
                    help="unit of the input coordinates (default auto: LAS header, else point spacing); "
                         "= -p pointcloud_import.units=...")
+    crs_option(p)
     p.add_argument("--method", default=None, choices=["msac", "report", "open3d"],
                    help="plane fit: our MSAC (default), the report's pcfitplane-twice procedure, or Open3D; "
                         "= -p plane_fit.method=...")

@@ -27,13 +27,15 @@ def cmd_import(args) -> int:
     from stages.potholes import pointcloud_import
     from storage.runner import Session
 
-    params = pointcloud_import.STAGE.make_params({"units": args.units, "nan_policy": args.nan_policy})
+    params = pointcloud_import.STAGE.make_params({"units": args.units, "nan_policy": args.nan_policy,
+                                                  "crs": args.crs or ""})
     with Session.open(args.store, survey_id=args.survey, flow="import",
                       survey_meta={"source_path": str(args.input)}, args={"input": str(args.input)}) as session:
         result = session.run(pointcloud_import.STAGE, params, {"source": args.input})
     art = result.outputs["cloud"]
     print(f"{result.status}: {art.path}  ({result.metrics.get('n_points')} points, "
-          f"units {result.metrics.get('units_assumed')} from {result.metrics.get('units_source')})")
+          f"units {result.metrics.get('units_assumed')} from {result.metrics.get('units_source')}, "
+          f"CRS {result.metrics.get('crs') or 'none'})")
     print(f"artifact {art.artifact_id}   recording {session.recording_path}")
     return 0
 
@@ -167,6 +169,7 @@ def register(sub) -> None:
     p.add_argument("--survey", default="adhoc", help="survey id (default adhoc)")
     p.add_argument("--units", default="auto", help="auto | m | cm | mm | ft | us-ft")
     p.add_argument("--nan-policy", default="drop", choices=("drop", "refuse"))
+    p.add_argument("--crs", default=None, help="CRS of the input (EPSG:..., WKT; default: what the LAS/LAZ names)")
     store_option(p)
     p.set_defaults(func=cmd_import)
 

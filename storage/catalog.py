@@ -19,7 +19,7 @@ from pathlib import Path
 
 import duckdb
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -81,6 +81,10 @@ MIGRATIONS: list[list[str]] = [
     [  # 2 -> 3: garbage collection keeps the rows and says when the bytes went
         "ALTER TABLE artifacts ADD COLUMN collected_at TIMESTAMP",
         "ALTER TABLE flow_runs ADD COLUMN recording_collected_at TIMESTAMP",
+    ],
+    [  # 3 -> 4: WGS 84 position of each pothole (NULL when its survey has no CRS); pothole_history's p.* has them
+        "ALTER TABLE potholes ADD COLUMN lat DOUBLE",
+        "ALTER TABLE potholes ADD COLUMN lon DOUBLE",
     ],
 ]
 

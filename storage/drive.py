@@ -28,6 +28,8 @@ drive.json keys (all optional unless said; a key set to null counts as absent):
     cloud             string   point-cloud file in the folder (LAS/LAZ/PLY/PCD): a cloud drive, whose
                                job imports the cloud and finds potholes instead of reconstructing
     units             string   units of the cloud: auto (default) | m | cm | mm | ft | us-ft
+    crs               string   coordinate reference system of the cloud (EPSG:32633, WKT); default:
+                               what the LAS/LAZ names; gives the potholes' lat/lon
     stereo_baseline_m number   calibrated stereo baseline, metres (scale by stereo_baseline)
     stereo_pairs      array    [left, right] input frame index pairs for that baseline
     fps               number   frame rate of the video
@@ -51,7 +53,7 @@ from storage.stage import StageError
 DRIVE_JSON = "drive.json"
 GNSS_CSV = "gnss.csv"
 
-_STRINGS = ("survey_id", "route_id", "survey_date", "source", "gnss", "cloud", "units")
+_STRINGS = ("survey_id", "route_id", "survey_date", "source", "gnss", "cloud", "units", "crs")
 _NUMBERS = ("camera_height_m", "camera_pitch_deg", "stereo_baseline_m", "fps")
 # The keys that become columns of the catalog's survey row.
 SURVEY_KEYS = ("route_id", "survey_date", "camera_height_m")
@@ -108,6 +110,11 @@ class Drive:
     @property
     def units(self) -> str:
         return self._get("units") or "auto"
+
+    @property
+    def crs(self) -> str:
+        """The cloud's CRS as drive.json gives it, "" for the one its file names (if any)."""
+        return self._get("crs") or ""
 
     @property
     def stereo_baseline_m(self) -> float | None:

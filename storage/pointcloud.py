@@ -2,6 +2,11 @@
 
 A `Cloud` is plain numpy arrays plus a small JSON `meta` dict (units, frame, transforms) that
 travels inside the LAS file as a VLR, so a stored cloud says what frame and unit it is in.
+
+Map coordinates: reading a LAS/LAZ puts the CRS its WKT VLR or GeoTIFF keys name into
+`meta["crs"]` (an authority code such as "EPSG:32633", else WKT2) with `meta["crs_source"]`.
+Writing a cloud whose meta has a `crs` and whose coordinates are in that CRS's units
+(`input_to_m` is 1 or absent) adds the OGC WKT VLR, so GIS tools place the stored clouds.
 """
 
 from __future__ import annotations
@@ -83,6 +88,7 @@ def write_las(path: str | os.PathLike, cloud: Cloud) -> Path:
     for name, col in cloud.extra.items():
         dtype = col.dtype if col.dtype != np.bool_ else np.uint8
         header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=np.dtype(dtype)))
+    _add_crs(header, cloud.meta)
     header.vlrs.append(
         laspy.VLR(
             user_id=META_USER_ID,
@@ -103,6 +109,15 @@ def write_las(path: str | os.PathLike, cloud: Cloud) -> Path:
         with open(tmp, "wb") as f:
             las.write(f, do_compress=compressed, laz_backend=laspy.LazBackend.Lazrs if compressed else None)
     return path
+
+
+def _add_crs(header, meta: dict) -> None:
+    """The OGC WKT VLR of meta's CRS, when the coordinates are in its units (not rescaled on import)."""
+    if not meta.get("crs") or abs(float(meta.get("input_to_m", 1.0)) - 1.0) > 1e-12:
+        return
+    from storage.crs import parse_crs
+
+    header.add_crs(parse_crs(meta["crs"]))
 
 
 def _json_default(obj):
@@ -134,30 +149,46 @@ def _read_las(path: Path) -> Cloud:
     for vlr in las.header.vlrs:
         if vlr.user_id == META_USER_ID and vlr.record_id == META_RECORD_ID:
             meta = json.loads(bytes(vlr.record_data).decode() or "{}")
+    crs, source = las_crs(las.header) if not {"crs", "units"} <= meta.keys() else (None, None)
+    if crs is not None and "crs" not in meta:
+        from storage.crs import crs_string
+
+        meta["crs"], meta["crs_source"] = crs_string(crs), source
     if "units" not in meta:
-        unit = _las_crs_units(las.header)
+        unit = _las_crs_units(crs)
         if unit:
             meta["units"] = unit
             meta["units_source"] = "las_crs"
     return Cloud(xyz=xyz, rgb=rgb, extra=extra, meta=meta)
 
 
-def _las_crs_units(header) -> str | None:
-    """Linear unit named by the LAS CRS (WKT/GeoTIFF keys), if any."""
-    try:
-        crs = header.parse_crs()
-    except Exception:
-        return None
+def las_crs(header) -> tuple[object | None, str | None]:
+    """The pyproj CRS a LAS header names (its WKT VLR first, else its GeoTIFF keys) and which it was."""
+    from laspy.vlrs.known import GeoKeyDirectoryVlr, WktCoordinateSystemVlr
+
+    vlrs = [*header.vlrs, *(header.evlrs or [])]
+    for kind, source in ((WktCoordinateSystemVlr, "las_wkt"), (GeoKeyDirectoryVlr, "las_geotiff")):
+        for vlr in vlrs:
+            if isinstance(vlr, kind):
+                try:
+                    crs = vlr.parse_crs()
+                except Exception:  # a CRS record pyproj cannot read counts as none
+                    crs = None
+                if crs is not None:
+                    return crs, source
+    return None, None
+
+
+def _las_crs_units(crs) -> str | None:
+    """Linear unit named by the LAS CRS (WKT/GeoTIFF keys), if it is one we know."""
     if crs is None:
         return None
+    from storage.crs import unit_name
+
     try:
-        name = crs.axis_info[0].unit_name.lower()
+        return unit_name(crs)
     except Exception:
         return None
-    for key, unit in (("metre", "m"), ("meter", "m"), ("foot", "ft"), ("millimetre", "mm")):
-        if key in name:
-            return unit
-    return None
 
 
 def _read_open3d(path: Path) -> Cloud:

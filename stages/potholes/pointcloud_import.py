@@ -2,6 +2,10 @@
 
 The unit decision is made here, once, and written into the cloud's meta so every later stage
 and report can say which unit was assumed and how to map results back to the input file.
+So is the coordinate reference system: the one the LAS/LAZ names (WKT VLR or GeoTIFF keys), or
+`crs` given (an EPSG code or WKT: for PLY/PCD, or a LAS without one, or one that is wrong); it
+goes into the meta as `crs` and from there onto every later cloud and the pothole table, whose
+lat/lon it gives. A CRS in angles (lon/lat degrees) is refused: the pipeline measures in metres.
 """
 
 from __future__ import annotations
@@ -10,11 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from storage.crs import LINEAR_UNITS
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
 
-UNIT_TO_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "ft": 0.3048, "us-ft": 1200.0 / 3937.0}
+UNIT_TO_M = LINEAR_UNITS
 
 
 @dataclass(frozen=True)
@@ -22,6 +27,7 @@ class ImportParams:
     units: str = "auto"  # auto (LAS header, else point spacing) | m | cm | mm | ft | us-ft
     nan_policy: str = "drop"  # drop: remove non-finite points and count them | refuse: fail
     min_points: int = 100
+    crs: str = ""  # "" = the CRS the input file names, if any | EPSG:xxxx or WKT (overrides) | none
 
 
 def guess_units(xyz: np.ndarray, sample: int = 4000, seed: int = 0) -> str:
@@ -49,6 +55,7 @@ def import_cloud(io: StageIO, params: ImportParams) -> None:
         raise StageError(f"nan_policy must be drop or refuse, got {params.nan_policy!r}")
     source = io.input("source")
     cloud = read_cloud(source)
+    crs_unit = _apply_crs(cloud.meta, params.crs, source.name)
     n_read = len(cloud)
     finite = np.isfinite(cloud.xyz).all(axis=1)
     n_bad = int(n_read - finite.sum())
@@ -63,6 +70,8 @@ def import_cloud(io: StageIO, params: ImportParams) -> None:
         raise StageError(f"{source.name}: only {len(cloud)} usable points; at least {params.min_points} needed")
 
     header_units = cloud.meta.get("units") if cloud.meta.get("units") in UNIT_TO_M else None
+    if crs_unit and cloud.meta.get("crs_source") == "given":
+        header_units = crs_unit
     guessed = guess_units(cloud.xyz)
     if params.units != "auto":
         units, how = params.units, "given"
@@ -85,7 +94,34 @@ def import_cloud(io: StageIO, params: ImportParams) -> None:
     io.metric("units_assumed", units)
     io.metric("units_source", how)
     io.metric("extent_m", np.ptp(out.xyz, axis=0).round(3).tolist())
+    io.metric("crs", _short(meta.get("crs")))
+    io.metric("crs_source", meta.get("crs_source"))
     io.rec.points("cloud/imported", out.xyz, colors=out.rgb)
+
+
+def _apply_crs(meta: dict, given: str, name: str) -> str | None:
+    """Settle the cloud's CRS in `meta` (the given one wins over the file's); its linear unit, if known."""
+    if given.strip().lower() == "none":
+        meta.pop("crs", None)
+        meta.pop("crs_source", None)
+        return None
+    if given.strip():
+        from storage.crs import crs_string, parse_crs
+
+        meta["crs"], meta["crs_source"] = crs_string(parse_crs(given.strip())), "given"
+    if not meta.get("crs"):
+        return None
+    from storage.crs import linear_unit_to_m, parse_crs, unit_name
+
+    crs = parse_crs(meta["crs"])
+    if linear_unit_to_m(crs) is None:
+        raise StageError(f"{name}: CRS {_short(meta['crs'])} is in degrees; reproject the cloud to a projected "
+                         "(metric) CRS first, or give pointcloud_import.crs")
+    return unit_name(crs)
+
+
+def _short(crs: str | None) -> str | None:
+    return crs if crs is None or len(crs) <= 40 else crs.split('"')[1] if '"' in crs else crs[:40]
 
 
 STAGE = Stage(name="pointcloud_import", fn=import_cloud, params=ImportParams, inputs=("source",),

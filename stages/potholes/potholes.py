@@ -52,7 +52,7 @@ SURFACES = ("local", "plane")
 _STRINGS = {"pothole_id", "severity_fhwa", "severity_astm", "tile_id", "outline_wkt", "units_assumed"}
 COLUMNS = ("pothole_id", "x", "y", "z", "max_depth_m", "mean_depth_m", "area_m2", "volume_m3", "diameter_m",
            "length_m", "width_m", "severity_fhwa", "severity_astm", "n_points", "tile_id", "confidence",
-           "outline_wkt", "s_m", "t_m", "coverage", "density_ratio", "rim_rms_m", "units_assumed")
+           "outline_wkt", "s_m", "t_m", "coverage", "density_ratio", "rim_rms_m", "units_assumed", "lat", "lon")
 SCHEMA = pa.schema([(c, pa.string() if c in _STRINGS else pa.int64() if c == "n_points" else pa.float64())
                     for c in COLUMNS])
 
@@ -329,6 +329,19 @@ def wkt_polygon(xy: np.ndarray) -> str:
     return "POLYGON ((" + ", ".join(f"{x:.4f} {y:.4f}" for x, y in ring) + "))"
 
 
+def add_lonlat(rows: list[dict], meta: dict) -> None:
+    """WGS 84 lat/lon of each pothole's centre when the cloud has a CRS (meta `crs`), else None."""
+    if not meta.get("crs") or not rows:
+        for r in rows:
+            r["lat"] = r["lon"] = None
+        return
+    from stages.geometry.geo import lonlat
+
+    lon, lat = lonlat(meta["crs"], [r["x"] for r in rows], [r["y"] for r in rows], float(meta.get("input_to_m", 1.0)))
+    for r, a, b in zip(rows, lat, lon):
+        r["lat"], r["lon"] = float(a), float(b)
+
+
 def detect(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, report_points: np.ndarray | None = None,
            views: np.ndarray | None = None) -> tuple[Surface, list[dict], np.ndarray, np.ndarray]:
     """(surface grid, measured candidates (accepted and rejected), per-point pothole index (-1 none),
@@ -409,8 +422,10 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
             "coverage": m["coverage"], "density_ratio": m["density_ratio"], "rim_rms_m": m["rim_rms_m"],
             "units_assumed": units,
         })
+    add_lonlat(rows, cloud.meta)
     meta = {"units_assumed": units, "units_source": cloud.meta.get("units_source", "unknown"), "method": method,
-            "surface": params.surface, "cell_m": surf.grid.cell, "input_to_level": matrix.tolist()}
+            "surface": params.surface, "cell_m": surf.grid.cell, "input_to_level": matrix.tolist(),
+            **{k: cloud.meta[k] for k in ("crs", "crs_source", "input_to_m") if k in cloud.meta}}
     write_table(io.output("potholes", "potholes.parquet", kind="potholes"),
                 rows, meta=meta, schema=SCHEMA)
     sel = point_owner >= 0
