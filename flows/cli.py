@@ -22,6 +22,7 @@ FLOW_MODULES = (
     "flows.survey",
     "flows.nightly",
     "flows.compare",
+    "flows.export",
     "flows.signs",
     "flows.synth",
     "flows.demo",

@@ -452,6 +452,18 @@ class Catalog:
                       round(area_change_m2, 3) AS area_change_m2, days_between
                FROM pothole_growth WHERE survey_id = ? ORDER BY depth_change_m DESC NULLS LAST""", [survey_id])
 
+    def pothole_export(self, route_id: str | None = None, since=None) -> list[dict]:
+        """Every current pothole (of one route, of surveys on or after `since`) with its survey, track and the
+        path of the pothole table it came from (whose metadata names the CRS), oldest survey first."""
+        return self.rows(
+            """SELECT h.track_id, h.route_id, h.survey_id, h.survey_date, h.pothole_id, h.lat, h.lon, h.x, h.y, h.z,
+                      h.max_depth_m, h.mean_depth_m, h.area_m2, h.volume_m3, h.diameter_m, h.length_m, h.width_m,
+                      h.severity_fhwa, h.severity_astm, h.confidence, h.n_points, h.outline_wkt, h.artifact_id,
+                      a.path AS artifact_path
+               FROM pothole_history h LEFT JOIN artifacts a USING (artifact_id)
+               WHERE (?::VARCHAR IS NULL OR h.route_id = ?) AND (?::DATE IS NULL OR h.survey_date >= ?)
+               ORDER BY h.route_id, h.survey_date, h.survey_id, h.pothole_id""", [route_id, route_id, since, since])
+
     # ------------------------------------------------------------------ garbage collection
     def lineage_edges(self) -> list[tuple[str, str]]:
         """Every (artifact_id, input_artifact_id) pair."""
