@@ -18,6 +18,7 @@ BENCHES = {
     "compare": "bench.compare",
     "survey": "bench.survey",
     "real": "bench.real",
+    "fleet": "bench.fleet",
 }
 
 

@@ -68,6 +68,8 @@ class RayCluster:
             raise ValueError("--executor ray needs the ray package (pip install ray; `make setup` installs it)") from None
         self._ray = ray
         self._started = not ray.is_initialized()
+        if address:
+            _reachable(address)
         if self._started:
             here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
             env = {"env_vars": {"PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}}
@@ -93,6 +95,19 @@ class RayCluster:
     def close(self) -> None:
         if self._started:
             self._ray.shutdown()
+
+
+def _reachable(address: str, timeout_s: float = 5.0) -> None:
+    """A one-line error now for a HOST:PORT (or ray://HOST:PORT) nothing answers at, instead of Ray's long retries."""
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return  # "auto", "local": Ray finds the cluster itself
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ValueError(f"--ray-address {address}: no Ray cluster answers there ({exc.strerror or exc})") from None
 
 
 @contextlib.contextmanager

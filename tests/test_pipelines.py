@@ -151,7 +151,7 @@ def test_help_lists_params_and_piped_output_ends_quietly():
 
 def test_help_needs_no_stage_libraries():
     code = ("import sys; from flows.cli import build_parser; build_parser().format_help(); "
-            "heavy = sorted(m for m in ('torch', 'open3d', 'pycolmap', 'cv2', 'duckdb', 'scipy') if m in sys.modules); "
+            "heavy = sorted(m for m in ('torch', 'open3d', 'pycolmap', 'cv2', 'duckdb', 'scipy', 'pyproj', 'ray', 'laspy') if m in sys.modules); "
             "print(heavy)")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert proc.stdout.strip() == "[]"
