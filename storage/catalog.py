@@ -82,9 +82,51 @@ MIGRATIONS: list[list[str]] = [
         "ALTER TABLE artifacts ADD COLUMN collected_at TIMESTAMP",
         "ALTER TABLE flow_runs ADD COLUMN recording_collected_at TIMESTAMP",
     ],
-    [  # 3 -> 4: WGS 84 position of each pothole (NULL when its survey has no CRS); pothole_history's p.* has them
+    [  # 3 -> 4: WGS 84 position of each pothole (NULL when its survey has no CRS; pothole_history's p.* has them),
+        # growth per 30 days, and each track's status
         "ALTER TABLE potholes ADD COLUMN lat DOUBLE",
         "ALTER TABLE potholes ADD COLUMN lon DOUBLE",
+        """CREATE OR REPLACE VIEW pothole_growth AS
+            SELECT track_id, route_id, survey_id, survey_date, pothole_id, lat, lon,
+                   max_depth_m, area_m2, volume_m3, severity_astm,
+                   lag(survey_date) OVER w AS previous_date,
+                   lag(severity_astm) OVER w AS previous_severity_astm,
+                   max_depth_m - lag(max_depth_m) OVER w AS depth_change_m,
+                   area_m2 - lag(area_m2) OVER w AS area_change_m2,
+                   volume_m3 - lag(volume_m3) OVER w AS volume_change_m3,
+                   date_diff('day', lag(survey_date) OVER w, survey_date) AS days_between,
+                   (max_depth_m - lag(max_depth_m) OVER w) * 30.0
+                       / nullif(date_diff('day', lag(survey_date) OVER w, survey_date), 0) AS depth_change_m_per_30d,
+                   (area_m2 - lag(area_m2) OVER w) * 30.0
+                       / nullif(date_diff('day', lag(survey_date) OVER w, survey_date), 0) AS area_change_m2_per_30d,
+                   (volume_m3 - lag(volume_m3) OVER w) * 30.0
+                       / nullif(date_diff('day', lag(survey_date) OVER w, survey_date), 0) AS volume_change_m3_per_30d
+            FROM pothole_history WHERE track_id IS NOT NULL
+            WINDOW w AS (PARTITION BY track_id ORDER BY survey_date)""",
+        # a track is active while its route's latest survey with a pothole result still has it, not_seen when
+        # one later survey did not find it, repaired when two or more did not
+        """CREATE VIEW pothole_track_status AS
+            WITH surveyed AS (
+                SELECT DISTINCT s.route_id, s.survey_id, s.survey_date FROM surveys s
+                JOIN runs r ON r.survey_id = s.survey_id AND r.status IN ('ok', 'cached')
+                JOIN run_outputs o ON o.run_id = r.run_id
+                JOIN artifacts a ON a.artifact_id = o.artifact_id AND a.kind = 'potholes'
+                WHERE s.route_id IS NOT NULL AND s.survey_date IS NOT NULL),
+            tracks AS (
+                SELECT track_id, route_id, min(survey_date) AS first_seen, max(survey_date) AS last_seen,
+                       count(*) AS n_surveys_seen, arg_max(survey_id, survey_date) AS last_survey_id,
+                       arg_max(pothole_id, survey_date) AS last_pothole_id, arg_max(lat, survey_date) AS lat,
+                       arg_max(lon, survey_date) AS lon, arg_max(max_depth_m, survey_date) AS max_depth_m,
+                       arg_max(area_m2, survey_date) AS area_m2, arg_max(severity_astm, survey_date) AS severity_astm
+                FROM pothole_history WHERE track_id IS NOT NULL GROUP BY track_id, route_id),
+            missed AS (
+                SELECT t.track_id, count(s.survey_id) AS surveys_missed FROM tracks t
+                LEFT JOIN surveyed s ON s.route_id = t.route_id AND s.survey_date > t.last_seen
+                GROUP BY t.track_id)
+            SELECT t.*, m.surveys_missed,
+                   CASE WHEN m.surveys_missed = 0 THEN 'active' WHEN m.surveys_missed = 1 THEN 'not_seen'
+                        ELSE 'repaired' END AS status
+            FROM tracks t JOIN missed m USING (track_id)""",
     ],
 ]
 

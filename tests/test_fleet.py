@@ -122,3 +122,28 @@ def test_geojson_export_has_every_pothole_in_lon_lat(serial, tmp_path, cli):
                      "WHERE ST_Within(ST_Point(lon, lat), geometry)", "--json", "--store", store,
                      check=True)
     assert json.loads(out)[0]["n"] == len(potholes)  # GeoParquet WKB outlines hold their centres
+
+
+def test_history_views_and_the_readme_queries(serial, cli):
+    import re
+    import shlex
+
+    from conftest import ROOT
+
+    store, _ = serial
+    cat = Catalog(store / "catalog.duckdb")
+    status = cat.rows("SELECT track_id, route_id, last_survey_id, status, surveys_missed FROM pothole_track_status")
+    assert status and {s["status"] for s in status} <= {"active", "not_seen"}
+    for s in status:  # two surveys a route: seen in the second is active, seen only in the first is not seen
+        assert s["status"] == ("active" if s["last_survey_id"].endswith(DATES[1]) else "not_seen")
+    grown = cat.rows("SELECT depth_change_m, depth_change_m_per_30d, days_between FROM pothole_growth "
+                     "WHERE depth_change_m IS NOT NULL")
+    assert grown and all(g["days_between"] == 42 and abs(g["depth_change_m_per_30d"] - g["depth_change_m"] * 30 / 42)
+                         < 1e-12 for g in grown)
+    readme = (ROOT / "README.md").read_text()
+    queries = [shlex.split(line)[2] for line in re.findall(r"^roadhealth sql \"SELECT.*\"$", readme, re.M)]
+    assert len(queries) >= 4
+    for q in queries:
+        cli("sql", q, "--store", store, check=True)
+    rc, out, _ = cli("sql", queries[2], "--json", "--store", store, check=True)  # the README's track exists here
+    assert len(json.loads(out)) == 2
