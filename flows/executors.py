@@ -49,13 +49,25 @@ class Processes:
         import multiprocessing
 
         self.workers = workers
-        self._pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        self._pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_share_cores, initargs=(threads,))
 
     def submit(self, fn: Callable, *args) -> cf.Future:
         return self._pool.submit(fn, *args)
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _share_cores(threads: int) -> None:
+    """In a fresh worker, before numpy or torch load: their thread pools split the cores among the workers
+    instead of each taking them all (a variable the user set wins)."""
+    for name in THREAD_VARIABLES:
+        os.environ.setdefault(name, str(threads))
 
 
 class RayCluster:
