@@ -24,18 +24,14 @@ EXECUTORS = ("local", "ray")
 
 
 class InProcess:
-    """Runs each task at once, in this process: the serial schedule."""
+    """Runs each task at once, in this process: the serial schedule. A task's unexpected error is raised
+    here, with its trace, as it always was in the serial run."""
 
     workers = 1
 
     def submit(self, fn: Callable, *args) -> cf.Future:
         future: cf.Future = cf.Future()
-        try:
-            future.set_result(fn(*args))
-        except BaseException as exc:  # the caller sees it through the future, as with the pools
-            if isinstance(exc, KeyboardInterrupt | SystemExit):
-                raise
-            future.set_exception(exc)
+        future.set_result(fn(*args))
         return future
 
     def close(self) -> None:

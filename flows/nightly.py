@@ -146,6 +146,8 @@ def run_night(ex, store_root: Path, drives: list[Path], params: dict | None, rep
     """
     import concurrent.futures as cf
 
+    from flows.executors import InProcess
+
     jobs, chains = plan(drives)
     root = str(store_root)
     running: dict[cf.Future, tuple[str, DriveJob]] = {}
@@ -155,13 +157,23 @@ def run_night(ex, store_root: Path, drives: list[Path], params: dict | None, rep
     heads = {key: 0 for key in chains}  # the next drive of each chain to compare
     comparing: set[object] = set()
 
+    def submit(fn, *task_args):
+        if isinstance(ex, InProcess):
+            return ex.submit(fn, *task_args)
+        try:
+            return ex.submit(fn, *task_args)
+        except Exception as exc:  # a pool that lost a worker takes no more tasks: each fails with its reason
+            future = cf.Future()
+            future.set_exception(exc)
+            return future
+
     def start_pipelines():
         for job in list(waiting):
             if job.survey_id is None or job.survey_id not in busy_surveys:
                 waiting.remove(job)
                 if job.survey_id is not None:
                     busy_surveys.add(job.survey_id)
-                running[ex.submit(drive_task, root, str(job.folder), params)] = ("drive", job)
+                running[submit(drive_task, root, str(job.folder), params)] = ("drive", job)
 
     def advance(key):
         chain = chains[key]
@@ -172,7 +184,7 @@ def run_night(ex, store_root: Path, drives: list[Path], params: dict | None, rep
                 finish(job, piped[id(job)])
                 continue
             comparing.add(key)
-            running[ex.submit(compare_task, root, job.survey_id, params)] = ("compare", job)
+            running[submit(compare_task, root, job.survey_id, params)] = ("compare", job)
 
     def finish(job, outcome):
         job.outcome = outcome
@@ -187,7 +199,10 @@ def run_night(ex, store_root: Path, drives: list[Path], params: dict | None, rep
         done, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
         for future in done:
             what, job = running.pop(future)
-            outcome = future.result()
+            try:
+                outcome = future.result()
+            except Exception as exc:  # the worker itself failed (died, lost its node): this drive fails alone
+                outcome = {"error": f"worker failed: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}"}
             key = key_of[id(job)]
             if what == "drive":
                 busy_surveys.discard(job.survey_id)
