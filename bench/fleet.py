@@ -75,14 +75,22 @@ def make_inbox(folder: Path, routes: int, surveys: int, points: int) -> dict[str
     return truth
 
 
-def nightly(inbox: Path, store: Path, extra: list[str]) -> tuple[float, str]:
-    t0 = time.perf_counter()
+def _children_cpu() -> float:
+    import resource
+
+    use = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return use.ru_utime + use.ru_stime
+
+
+def nightly(inbox: Path, store: Path, extra: list[str]) -> tuple[float, float, str]:
+    """Wall seconds, CPU seconds of the reaped processes (the job and its local workers; not Ray's) and stdout."""
+    t0, cpu0 = time.perf_counter(), _children_cpu()
     proc = subprocess.run([sys.executable, "-m", "flows.cli", "nightly", str(inbox), "--store", str(store), *extra],
                           cwd=ROOT, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
     if proc.returncode != 0:
         raise RuntimeError(f"nightly {' '.join(extra)} failed:\n{proc.stderr[-2000:]}")
-    return seconds, proc.stdout
+    return seconds, cpu, proc.stdout
 
 
 def results(store: Path) -> tuple[list, list]:
@@ -130,14 +138,17 @@ def main(argv: list[str] | None = None) -> int:
         rows, reference = [], None
         for k, (name, extra) in enumerate(modes):
             store = folder / f"store{k}"
-            seconds, _ = nightly(folder / "inbox", store, extra)
+            load = os.getloadavg()[0]
+            seconds, cpu, _ = nightly(folder / "inbox", store, extra)
             got = results(store)
             reference = reference or got
             rows.append((name, n, len(got[0]), len(got[1]), round(seconds, 1), round(seconds / rows[0][4], 2)
-                         if rows else 1.0, "yes" if got == reference else "NO"))
+                         if rows else 1.0, round(cpu, 1) if "ray" not in name else "n/a", round(load, 1),
+                         "yes" if got == reference else "NO"))
         print(f"{n} cloud drives on {args.routes} routes, {args.points} points each, {os.cpu_count()} CPUs; "
-              "wall time of the whole `roadhealth nightly` command")
-        print(format_table(["run", "drives", "potholes", "track rows", "wall_s", "vs serial", "same result"], rows))
+              "wall time of the whole `roadhealth nightly` command; load: 1-min load average at its start")
+        print(format_table(["run", "drives", "potholes", "track rows", "wall_s", "vs serial", "cpu_s", "load",
+                            "same result"], rows))
         errors = lat_lon_errors(folder / "store0", truth)
         geojson = folder / "potholes.geojson"
         subprocess.run([sys.executable, "-m", "flows.cli", "export", "--geojson", str(geojson), "--store",

@@ -88,7 +88,7 @@ def drive_task(store_root: str, drive_dir: str, params: dict | None) -> dict:
     try:
         out = run_drive(Store(store_root), Path(drive_dir), params)
     except (StageError, ValueError, OSError) as exc:
-        return {"error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__}
+        return {"error": _first_line(exc)}
     return {"survey_id": out["survey_id"], "stages": [r.status for r in out["results"]],
             "seconds": time.perf_counter() - t0}
 
@@ -101,10 +101,15 @@ def compare_task(store_root: str, survey_id: str, params: dict | None) -> dict:
     try:
         out = compare_drive(Store(store_root), survey_id, params)
     except (StageError, ValueError, OSError) as exc:
-        return {"error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__}
+        return {"error": _first_line(exc)}
     metrics = out["comparison"]["result"].metrics if out.get("comparison") else None
     return {"previous": out["previous"], "seconds": time.perf_counter() - t0,
             "metrics": {k: metrics[k] for k in ("n_matched", "n_new", "n_gone")} if metrics else None}
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 @dataclass
@@ -202,7 +207,7 @@ def run_night(ex, store_root: Path, drives: list[Path], params: dict | None, rep
             try:
                 outcome = future.result()
             except Exception as exc:  # the worker itself failed (died, lost its node): this drive fails alone
-                outcome = {"error": f"worker failed: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}"}
+                outcome = {"error": f"worker failed: {type(exc).__name__}: {_first_line(exc)}"}
             key = key_of[id(job)]
             if what == "drive":
                 busy_surveys.discard(job.survey_id)
