@@ -28,7 +28,8 @@ def cmd_import(args) -> int:
     from stages.potholes import pointcloud_import
     from storage.runner import Session
 
-    params = pointcloud_import.STAGE.make_params({"units": args.units, "nan_policy": args.nan_policy})
+    params = pointcloud_import.STAGE.make_params({"units": args.units, "nan_policy": args.nan_policy,
+                                                  "crs": args.crs or ""})
     if not Path(args.input).is_file():
         raise StageError(f"{args.input}: {'is a folder, not a point cloud file' if Path(args.input).is_dir() else 'no such file'}")
     with Session.open(args.store, survey_id=args.survey or "adhoc", flow="import",
@@ -37,7 +38,8 @@ def cmd_import(args) -> int:
         result = session.run(pointcloud_import.STAGE, params, {"source": args.input})
     art = result.outputs["cloud"]
     print(f"{result.status}: {art.path}  ({result.metrics.get('n_points')} points, "
-          f"units {result.metrics.get('units_assumed')} from {result.metrics.get('units_source')})")
+          f"units {result.metrics.get('units_assumed')} from {result.metrics.get('units_source')}, "
+          f"CRS {result.metrics.get('crs') or 'none'})")
     print(f"artifact {art.artifact_id}   recording {session.recording_path}")
     return 0
 
@@ -205,6 +207,7 @@ def register(sub) -> None:
     p.add_argument("--replace", action="store_true", help="let this file replace the source of the survey of that id")
     p.add_argument("--units", default="auto", help="auto | m | cm | mm | ft | us-ft")
     p.add_argument("--nan-policy", default="drop", choices=("drop", "refuse"))
+    p.add_argument("--crs", default=None, help="CRS of the input (EPSG:..., WKT; default: what the LAS/LAZ names)")
     store_option(p)
     p.set_defaults(func=cmd_import)
 

@@ -52,7 +52,7 @@ def test_shorthand_choices_are_the_stages_own():
 
     parser = __import__("flows.cli", fromlist=["build_parser"]).build_parser()
     sub = next(a for a in parser._actions if a.dest == "command").choices["potholes"]
-    choices = {a.dest: set(a.choices) for a in sub._actions if a.dest in SHORTHANDS}
+    choices = {a.dest: set(a.choices) for a in sub._actions if a.dest in SHORTHANDS and a.choices}
     assert choices == {"units": {"auto", *pointcloud_import.UNIT_TO_M}, "method": set(plane_fit.METHODS),
                        "tiling": set(tiles.MODES)}
 
@@ -151,7 +151,7 @@ def test_help_lists_params_and_piped_output_ends_quietly():
 
 def test_help_needs_no_stage_libraries():
     code = ("import sys; from flows.cli import build_parser; build_parser().format_help(); "
-            "heavy = sorted(m for m in ('torch', 'open3d', 'pycolmap', 'cv2', 'duckdb', 'scipy') if m in sys.modules); "
+            "heavy = sorted(m for m in ('torch', 'open3d', 'pycolmap', 'cv2', 'duckdb', 'scipy', 'pyproj', 'ray', 'laspy') if m in sys.modules); "
             "print(heavy)")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert proc.stdout.strip() == "[]"
