@@ -183,6 +183,12 @@ def test_survey_recording_has_one_camera_entity_in_the_metric_frame(drive, recon
     assert summary["/world/sv/camera/image"]["image_from_camera"] == len(cams)
     assert summary["/world/sv/camera/image"]["blob"] == len(cams)  # the keyframe, downsampled
     assert summary["/world/sv/sfm/camera/image/depth"]["buffer"] == d.metrics["reference_views"]
+    centres = np.array(logged_values(path, "/world/sv/camera", "Transform3D:translation"))
+    assert np.allclose(centres, [[c["cx"], c["cy"], c["cz"]] for c in cams], atol=1e-4)  # the metric poses
+    K = np.array(logged_values(path, "/world/sv/camera/image", "Pinhole:image_from_camera")[0]).reshape(3, 3).T
+    w = logged_values(path, "/world/sv/camera/image", "Pinhole:resolution")[0][0]
+    f = w / cams[0]["width"]  # the pinhole is in the logged image's pixels
+    assert np.isclose(K[0, 0], cams[0]["fx"] * f) and np.isclose(K[0, 2], cams[0]["ppx"] * f)
     assert "/world" not in summary and summary["/world/sv"]["xyz"] == 1  # z up, as the world
     assert len(summary) <= 16 and not any(any(part.isdigit() for part in e.split("/")) for e in summary)
     # the SfM frame's transform maps its camera path onto the metric one
