@@ -113,3 +113,4 @@ def test_sign_job_recording_has_one_camera_with_its_boxes_on_the_frame_timeline(
     views = {v["name"]: v for v in blueprint_views(path)}
     assert views["signs/camera"]["class"] == "2D" and views["signs/camera depth"]["class"] == "2D"
     assert views["3D signs"]["origin"] == "/signs" and len(views) <= 6
+    assert summary["/signs/table"]["text"] == 3 and views["signs"]["class"] == "TextDocument"  # a table per frame

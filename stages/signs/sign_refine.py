@@ -443,8 +443,8 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
 
 
 def _record(io: StageIO, rows: list[dict], points: dict[str, list]) -> None:
-    """Per frame, in the left camera's reference frame: the signs' points and 3D boxes, and the boxes' 2D
-    extents (RLN's and refined) on the image."""
+    """Per frame, in the left camera's reference frame: the signs' points and 3D boxes, a table of their
+    measures, and the boxes' 2D extents (RLN's and refined) on the image."""
     for frame in sorted({r["frame"] for r in rows}):
         fr = [r for r in rows if r["frame"] == frame]
         b = boxes_of(fr)
@@ -455,6 +455,10 @@ def _record(io: StageIO, rows: list[dict], points: dict[str, list]) -> None:
                        labels=[f"{r['cls']} {r['z']:.1f} m" if "z" in r else r["cls"] for r in fr])
         io.rec.points("/signs/points", np.concatenate([np.reshape(p, (-1, 3)) for p in points.get(frame, [])]
                                                       or [np.zeros((0, 3))]), radii=[0.02])
+        io.rec.table("/signs/table", [{"sign": r["sign_id"], "class": r["cls"], "range_m": r["z"], "w_m": r["w"],
+                                       "h_m": r["h"], "yaw_deg": float(np.degrees(r["yaw"])),
+                                       "refined": r["refined_ok"], "inliers": r.get("n_inliers", "")} for r in fr],
+                     title=f"frame {frame}: {len(fr)} sign(s)")
         for name, colour in (("rln", (255, 0, 255)), ("refined", (0, 255, 0))):
             if f"{name}_ru1" in fr[0]:
                 io.rec.boxes2d(f"/signs/camera/image/{name}",
