@@ -31,7 +31,10 @@ from storage.pointcloud import Cloud
 
 LABELS = {0: "road", 1: "curb", 2: "verge", 3: "pothole", 4: "dip", 5: "patch", 6: "water", 7: "car",
           8: "pole", 9: "vegetation", 10: "cone", 11: "outlier"}
-LABEL_IDS = {v: k for k, v in LABELS.items()}
+# labels of the distresses a road has only when asked for (so the labels of other clouds stay as they were)
+MORE_LABELS = {12: "manhole", 13: "rut", 14: "depression"}
+OPTIONAL_COUNTS = ("n_manholes", "n_ruts", "n_depressions")
+LABEL_IDS = {v: k for k, v in {**LABELS, **MORE_LABELS}.items()}
 _OBJECT_LABEL = {"car": 7, "pole": 8, "bush": 9, "tree": 9, "cone": 10}
 UNIT_SCALE = {"m": 1.0, "cm": 100.0, "mm": 1000.0, "ft": 1.0 / 0.3048}
 CURB_BAND_M = 0.2
@@ -117,7 +120,7 @@ def ground_labels(scene: RoadScene, s: np.ndarray, t: np.ndarray, ids: np.ndarra
     e = np.abs(t) - scene.half_width
     label = np.where(e <= 0, 0, np.where(e < CURB_BAND_M, 1, 2)).astype(np.uint8)
     if scene.potholes:
-        kind_label = {"pothole": 3, "dip": 4, "patch": 5}
+        kind_label = {"pothole": 3, "dip": 4, "patch": 5, "manhole": 12, "rut": 13, "depression": 14}
         by_id = np.zeros(max(f.pothole_id for f in scene.potholes) + 1, dtype=np.uint8)
         for f in scene.potholes:
             by_id[f.pothole_id] = kind_label[f.kind]
@@ -495,8 +498,11 @@ def sample_cloud(scene: RoadScene, params: CloudParams | None = None) -> Cloud:
         "camera_height": params.camera_height_m * UNIT_SCALE[params.units] * params.scale,
         "truth_world_from_cloud": np.linalg.inv(T).tolist(),
         "truth_cloud_from_world": T.tolist(),
-        "labels": {str(k): v for k, v in LABELS.items()},
-        "generator": {"name": "roadhealth.synth", "road": asdict(scene.params), "cloud": asdict(params)},
+        "labels": {str(k): v for k, v in LABELS.items()} | {str(k): v for k, v in MORE_LABELS.items()
+                                                             if any(f.kind == v for f in scene.potholes)},
+        "generator": {"name": "roadhealth.synth", "road": {k: v for k, v in asdict(scene.params).items()
+                                                            if not (k in OPTIONAL_COUNTS and v == 0)},
+                      "cloud": asdict(params)},
     }
     if params.frame != "sfm":
         meta["camera_path_xy"] = np.round(path_c[:, :2], 6).tolist()

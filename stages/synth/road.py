@@ -114,6 +114,11 @@ class RoadParams:
     n_dips: int = 3  # depressions shallower than 13 mm: not potholes
     n_patches: int = 2  # saw-cut patches, raised or flush
     n_water: int = 1  # potholes filled with standing water (flat surface hides the depth)
+    # other distresses and fixtures, drawn from a stream of their own after everything above, so a
+    # road without them is bit for bit the road it always was
+    n_manholes: int = 0  # utility lids: 0.6-0.7 m discs or squares, flat, sharp-edged, sunk/flush/raised
+    n_ruts: int = 0  # wheel-path ruts along the road: 6-15 mm deep, 0.5-0.7 m wide, 8-14 m long
+    n_depressions: int = 0  # wide (1.2-3 m), shallow (6-22 mm), smooth sags of intact pavement
     n_parked_cars: int = 2
     n_bushes: int = 10
     n_trees: int = 4
@@ -140,7 +145,7 @@ class RoadParams:
         if abs(self.curvature_per_m) * CURVE_PEAK * (self.width_m / 2 + self.verge_width_m + 3) > 0.3:
             raise ValueError("curvature_per_m too large for this width: the road coordinates would fold")
         counts = ("n_potholes", "n_low_severity", "n_clustered", "n_edge", "n_dips", "n_patches", "n_water",
-                  "n_parked_cars", "n_bushes", "n_trees", "n_cones")
+                  "n_parked_cars", "n_bushes", "n_trees", "n_cones", "n_manholes", "n_ruts", "n_depressions")
         for name in counts:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
@@ -154,10 +159,11 @@ class RoadParams:
 
 @dataclass(frozen=True)
 class PotholeTruth:
-    """One surface feature: a pothole or dip (irregular bowl) or a patch (bevelled rectangle)."""
+    """One surface feature: a pothole, dip or depression (irregular bowl), a patch (bevelled rectangle),
+    a manhole lid (flat disc or square, sharp edge) or a rut (a long trough along the road)."""
 
     pothole_id: int
-    kind: str  # "pothole" | "dip" | "patch"
+    kind: str  # "pothole" | "dip" | "patch" | "depression" | "manhole" | "rut"
     x: float  # shape centre, world (the area centroid is in the truth row)
     y: float
     angle: float  # orientation of the feature's local u axis in the world (rad)
@@ -173,18 +179,30 @@ class PotholeTruth:
     half_length_m: float = 0.0  # patches: half size along local u
     half_width_m: float = 0.0  # patches: half size along local v
     raise_m: float = 0.0  # patches: height above the undamaged surface (0 = flush)
-    bevel_m: float = 0.03
+    bevel_m: float = 0.03  # patches and lids: edge width; ruts: taper length at either end
+    disc: bool = False  # manholes: a disc of radius_m (else a square of half size half_length_m)
 
     @property
     def is_bowl(self) -> bool:
-        return self.kind in ("pothole", "dip")
+        return self.kind in ("pothole", "dip", "depression")
+
+    @property
+    def is_disc(self) -> bool:
+        return self.kind == "manhole" and self.disc
 
     @property
     def bound_radius(self) -> float:
         """A radius around (x, y) that contains the whole footprint."""
         if self.is_bowl:
             return self.radius_m * (1.0 + sum(abs(a) for _, a, _ in self.harmonics))
+        if self.is_disc:
+            return self.radius_m
         return math.hypot(self.half_length_m, self.half_width_m)
+
+    @property
+    def rut_depth_m(self) -> float:
+        """Ruts: the mean over the rut's length of the depth under a straightedge laid across it (ASTM D6433)."""
+        return self.depth_m * (2.0 * self.half_length_m - self.bevel_m) / (2.0 * self.half_length_m)
 
     def rim_radius(self, phi: np.ndarray) -> np.ndarray:
         r = np.ones_like(phi, dtype=np.float64)
@@ -211,7 +229,16 @@ class PotholeTruth:
             out = np.zeros_like(u)
             out[inside] = self.depth_m * prof
             return out
+        if self.kind == "rut":
+            across = np.clip(1.0 - (v / self.half_width_m) ** 2, 0.0, None) ** 2
+            along = np.clip((self.half_length_m - np.abs(u)) / self.bevel_m, 0.0, 1.0)
+            return self.depth_m * across * along * along * (3.0 - 2.0 * along)
+        if self.is_disc:
+            inner = self.radius_m - np.hypot(u, v)
+            return self.depth_m * np.clip(inner / self.bevel_m, 0.0, 1.0)
         inner = np.minimum(self.half_length_m - np.abs(u), self.half_width_m - np.abs(v))
+        if self.kind == "manhole":
+            return self.depth_m * np.clip(inner / self.bevel_m, 0.0, 1.0)
         ramp = np.clip(inner / self.bevel_m, 0.0, 1.0) if self.bevel_m > 0 else (inner > 0).astype(np.float64)
         return -self.raise_m * ramp
 
@@ -220,6 +247,8 @@ class PotholeTruth:
         u, v = self._local(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
         if self.is_bowl:
             return np.hypot(u, v) < self.rim_radius(np.arctan2(v, u))
+        if self.is_disc:
+            return np.hypot(u, v) < self.radius_m
         return (np.abs(u) < self.half_length_m) & (np.abs(v) < self.half_width_m)
 
     def rim_polygon(self, n: int = N_RIM_ANGLES) -> np.ndarray:
@@ -229,6 +258,9 @@ class PotholeTruth:
             phi = np.arange(n) * (2.0 * math.pi / n)
             r = self.rim_radius(phi)
             u, v = r * np.cos(phi), r * np.sin(phi)
+        elif self.is_disc:
+            phi = np.arange(n) * (2.0 * math.pi / n)
+            u, v = self.radius_m * np.cos(phi), self.radius_m * np.sin(phi)
         else:
             a, b = self.half_length_m, self.half_width_m
             u, v = np.array([a, -a, -a, a]), np.array([b, b, -b, -b])
@@ -253,6 +285,24 @@ class PotholeTruth:
             max_depth = self.depth_m * g_star
             r_star = rho_star * float(self.rim_radius(np.array([self.tilt_dir]))[0])
             du, dv = r_star * math.cos(self.tilt_dir), r_star * math.sin(self.tilt_dir)
+        elif self.kind == "rut":
+            a, bb, taper = self.half_length_m, self.half_width_m, self.bevel_m
+            area = 4.0 * a * bb
+            volume = self.depth_m * (16.0 / 15.0) * bb * (2.0 * a - taper)
+            cu = cv = du = dv = 0.0
+            max_depth = self.depth_m
+        elif self.kind == "manhole":
+            w, h = self.bevel_m, self.depth_m
+            if self.disc:
+                r = self.radius_m
+                area = math.pi * r * r
+                volume = h * math.pi * (r * r - r * w + w * w / 3.0)
+            else:
+                a = bb = self.half_length_m
+                area = 4.0 * a * bb
+                volume = (4.0 * h / w) * (a * bb * w - (a + bb) * w * w / 2.0 + w**3 / 3.0)
+            cu = cv = du = dv = 0.0
+            max_depth = h
         else:
             a, bb, w, h = self.half_length_m, self.half_width_m, self.bevel_m, self.raise_m
             area = 4.0 * a * bb
@@ -715,6 +765,10 @@ class RoadScene:
                 continue
             if f.kind == "patch":
                 rgb[on] = (52.0 + 10.0 * grain[on])[:, None] * np.array([1.0, 1.0, 1.03])
+            elif f.kind == "manhole":  # cast iron with a cast grid pattern
+                u, v = f._local(x[on], y[on])
+                bars = (np.mod(u, 0.06) < 0.015) | (np.mod(v, 0.06) < 0.015)
+                rgb[on] = (62.0 + 8.0 * grain[on] + 14.0 * bars)[:, None] * np.array([1.0, 1.0, 1.06])
             elif f.kind == "pothole":
                 dd = np.clip(depth[on] / max(f.depth_m, 1e-6), 0, 1)
                 base = 105.0 + 30.0 * grain[on] - 35.0 * dd
@@ -858,7 +912,7 @@ def make_bowl(rng: np.random.Generator, pothole_id: int, kind: str, x: float, y:
     """An irregular bowl whose rim area equals that of a circle of `diameter_m`, of depth scale `depth_m`."""
     harm = _harmonics(rng, 1.0 if kind == "pothole" else 0.5)
     r0 = diameter_m / 2.0 / math.sqrt(1.0 + 0.5 * sum(a * a for _, a, _ in harm))
-    if kind == "dip":
+    if kind in ("dip", "depression"):
         p, q, tilt = 2.0, 2.0, 0.0
     elif steep:
         p, q, tilt = float(rng.uniform(4.0, 10.0)), float(rng.uniform(0.3, 0.8)), float(rng.uniform(0.0, 0.3))
@@ -1053,12 +1107,64 @@ def make_road(params: RoadParams) -> RoadScene:
         features.append(PotholeTruth(pothole_id=next_id, kind="patch", x=pos[0], y=pos[1],
                                      angle=float(scene.heading(s_p)[0]), half_length_m=a, half_width_m=b, raise_m=raise_m))
         next_id += 1
+    features += _more_distresses(scene, params, placer.taken, next_id)
     scene = RoadScene(params=params, potholes=features, objects=objects, shape=scene.shape)
     wet_candidates = [f for f in features if f.kind == "pothole" and f.depth_m > 0.025]
     wet = rng.permutation(len(wet_candidates))[: params.n_water]
     wet_ids = {wet_candidates[i].pothole_id for i in wet}
     fills = {pid: float(rng.uniform(0.55, 0.85)) for pid in sorted(wet_ids)}
     return with_water(scene, fills)
+
+
+def _more_distresses(scene: RoadScene, params: RoadParams, taken: list, next_id: int) -> list[PotholeTruth]:
+    """Ruts, lids and depressions, placed around what is already there with a random stream of their own."""
+    rng = np.random.default_rng(np.random.SeedSequence([params.seed, 5]))
+    placer = _Placer(scene, rng, taken)
+    L, hw = params.length_m, scene.half_width
+    lanes = max(params.lanes, 1)
+    out: list[PotholeTruth] = []
+    for _ in range(params.n_ruts):
+        length, width = float(rng.uniform(8.0, 14.0)), float(rng.uniform(0.5, 0.7))
+        length = min(length, L - 2.0)
+        for _try in range(200):
+            lane = int(rng.integers(lanes))
+            t_lane = -hw + (lane + 0.5) * params.width_m / lanes
+            t = t_lane + (1.0 if rng.uniform() < 0.5 else -1.0) * 0.85 + float(rng.normal(0.0, 0.05))
+            s = float(rng.uniform(1.0 + length / 2, max(L - 1.0 - length / 2, 1.0 + length / 2 + 1e-6)))
+            if abs(t) + width / 2 > hw - 0.1:
+                continue
+            ss = np.arange(s - length / 2, s + length / 2 + 1e-9, 0.25)
+            xs, ys = scene.to_world(ss, np.full_like(ss, t))
+            r = width / 2 + 0.05
+            if all(placer.free(float(a), float(b), r) for a, b in zip(xs, ys)):
+                placer.taken += [(float(a), float(b), r) for a, b in zip(xs, ys)]
+                x, y = scene.to_world(np.array([s]), np.array([t]))
+                out.append(PotholeTruth(pothole_id=next_id, kind="rut", x=float(x[0]), y=float(y[0]),
+                                        angle=float(scene.heading(np.array([s]))[0]), half_length_m=length / 2,
+                                        half_width_m=width / 2, depth_m=float(rng.uniform(0.006, 0.015)), bevel_m=0.5))
+                next_id += 1
+                break
+    for _ in range(params.n_manholes):
+        size = float(rng.uniform(0.6, 0.7))
+        disc = bool(rng.uniform() < 0.6)
+        u = rng.uniform()
+        offset = float(rng.uniform(0.010, 0.020)) if u < 0.5 else (0.0 if u < 0.75 else -float(rng.uniform(0.005, 0.012)))
+        pos = placer.place(size / 2 * (1.0 if disc else math.sqrt(2.0)) + 0.1, (1.0, L - 1.0), (-hw + 0.3, hw - 0.3))
+        if pos is None:
+            continue
+        s_p, _ = scene.to_road(np.array([pos[0]]), np.array([pos[1]]))
+        out.append(PotholeTruth(pothole_id=next_id, kind="manhole", x=pos[0], y=pos[1],
+                                angle=float(scene.heading(s_p)[0]), radius_m=size / 2 if disc else 0.0,
+                                half_length_m=0.0 if disc else size / 2, half_width_m=0.0 if disc else size / 2,
+                                depth_m=offset, bevel_m=0.005, disc=disc))
+        next_id += 1
+    for _ in range(params.n_depressions):
+        dia = float(rng.uniform(1.2, 3.0))
+        pos = placer.place(0.5 * dia * 1.2, (1.0, L - 1.0), (-hw, hw))
+        if pos is not None:
+            out.append(make_bowl(rng, next_id, "depression", pos[0], pos[1], dia, float(rng.uniform(0.006, 0.022)), False))
+            next_id += 1
+    return out
 
 
 def with_water(scene: RoadScene, fills: dict[int, float]) -> RoadScene:
