@@ -76,7 +76,10 @@ def _pothole_steps(cloud: str, cameras: str | None = None) -> tuple[Step, ...]:
         Step("stages.potholes.tiles", road),
         Step("stages.potholes.plane_fit", {**road, "tiles": "tiles.tiles"}),
         Step("stages.potholes.potholes", {**road, "tiles": "tiles.tiles", "planes": "plane_fit.planes"}),
-        Step("stages.potholes.heatmap", {"grid": "potholes.grid", "potholes": "potholes.potholes"}),
+        Step("stages.potholes.distresses", {"grid": "potholes.grid", "potholes": "potholes.potholes",
+                                            "transform": "level.transform"}),
+        Step("stages.potholes.heatmap", {"grid": "potholes.grid", "potholes": "distresses.potholes",
+                                         "distresses": "distresses.distresses"}),
     )
 
 

@@ -1,7 +1,7 @@
 """`roadhealth potholes CLOUD`: potholes from any road point cloud, through the `potholes` pipeline.
 
 pointcloud_import (units) -> clean -> level -> road_isolate -> tiles -> plane_fit -> potholes ->
-heatmap, each step a stage run through a Session (cached, recorded and indexed with --store; a
+distresses -> heatmap, each step a stage run through a Session (cached, recorded and indexed with --store; a
 throwaway workspace without).
 """
 
@@ -14,7 +14,8 @@ from flows.cli import param_option, requested_store, store_option
 from flows.pipelines import POTHOLES
 
 # what the job copies to --out: file name -> the step output it is
-EXPORTS = {"potholes.parquet": "potholes.potholes", "potholes.laz": "potholes.cloud", "road.laz": "road_isolate.cloud",
+EXPORTS = {"potholes.parquet": "distresses.potholes", "distresses.parquet": "distresses.distresses",
+           "potholes.laz": "potholes.cloud", "road.laz": "road_isolate.cloud",
            "plane_fits.parquet": "plane_fit.planes", "heatmap.png": "heatmap.heatmap"}
 # shorthands some users know from the report's tools, written into the -p language
 SHORTHANDS = {"units": "pointcloud_import.units", "method": "plane_fit.method", "tiling": "tiles.mode"}
@@ -52,7 +53,8 @@ def cmd_potholes(args) -> int:
     imported, found = results["pointcloud_import"].metrics, results["potholes"].metrics
     print(f"units assumed: {imported.get('units_assumed')} ({imported.get('units_source')}); "
           f"road area {results['road_isolate'].metrics.get('road_area_m2', 0):.1f} m^2; "
-          f"{found.get('n_potholes')} pothole(s); rejected {found.get('n_rejected')}")
+          f"{results['distresses'].metrics.get('n_potholes')} pothole(s); rejected {found.get('n_rejected')}; "
+          f"distresses {results['distresses'].metrics.get('n_distresses')}")
     for r in session.results:
         for w in r.warnings:
             print(f"warning ({r.stage}): {w}")

@@ -36,8 +36,9 @@ def cmd_survey(args: argparse.Namespace) -> int:
         r = results[name]
         shown = {k: v for k, v in r.metrics.items() if not isinstance(v, list | dict)}
         print(f"{name:7s} {r.status:6s} {r.seconds:7.1f} s  {json.dumps(shown)}")
-    if "potholes" in results:
-        print(f"potholes: {results['potholes'].outputs['potholes'].path}")
+    if "distresses" in results:
+        print(f"potholes: {results['distresses'].outputs['potholes'].path}")
+        print(f"distresses: {results['distresses'].outputs['distresses'].path}")
     return 0
 
 

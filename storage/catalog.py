@@ -19,7 +19,7 @@ from pathlib import Path
 
 import duckdb
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -82,11 +82,17 @@ MIGRATIONS: list[list[str]] = [
         "ALTER TABLE artifacts ADD COLUMN collected_at TIMESTAMP",
         "ALTER TABLE flow_runs ADD COLUMN recording_collected_at TIMESTAMP",
     ],
+    [  # 3 -> 4: every distress on the road surface (potholes, ruts, depressions, patches, lids, water)
+        """CREATE TABLE distresses (
+            survey_id VARCHAR, run_id VARCHAR, artifact_id VARCHAR, distress_id VARCHAR, kind VARCHAR,
+            x DOUBLE, y DOUBLE, z DOUBLE, depth_m DOUBLE, length_m DOUBLE, width_m DOUBLE, area_m2 DOUBLE,
+            severity_astm VARCHAR, confidence DOUBLE, outline_wkt VARCHAR, pothole_id VARCHAR, reason VARCHAR)""",
+    ],
 ]
 
 
 # Artifact kinds whose rows are indexed into a domain table: the current result per survey.
-DOMAIN_TABLES = {"potholes": "potholes", "sign_boxes": "sign_boxes"}
+DOMAIN_TABLES = {"potholes": "potholes", "sign_boxes": "sign_boxes", "distresses": "distresses"}
 # Rows that depend on a survey's domain rows and go stale when those are replaced.
 DEPENDENT_ROWS = {"potholes": ("pothole_tracks",)}
 # The pothole tables stage runs produced or reused, with the survey and finish time of the run.

@@ -1,4 +1,5 @@
-"""Elevation heatmap: a top view of the road's height relative to its fitted surface, potholes labelled.
+"""Elevation heatmap: a top view of the road's height relative to its fitted surface, potholes labelled
+(and, given the distress table, every other distress by its kind).
 
 The grid is the one the pothole stage measured on (height above the tile planes minus the smooth local
 surface), so what the picture shows is what the numbers were computed from. Long roads are split into
@@ -31,8 +32,12 @@ def load_grid(path) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]
     return np.where(counts > 0, elevation, np.nan), counts, (float(g[0]), float(g[1]), float(g[2]))
 
 
+KIND_COLOURS = {"rut": "darkorange", "depression": "royalblue", "patch": "dimgrey", "manhole": "purple",
+                "water": "teal"}
+
+
 def render(elevation: np.ndarray, origin: tuple[float, float, float], potholes: list[dict], params: HeatmapParams,
-           path) -> None:
+           path, distresses: list[dict] = ()) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -62,6 +67,11 @@ def render(elevation: np.ndarray, origin: tuple[float, float, float], potholes: 
                 ax.annotate(f"{p['pothole_id']}\n{p['max_depth_m'] * 1000:.0f} mm", (p["s_m"], p["t_m"]),
                             fontsize=7, ha="center", va="bottom", xytext=(0, 6), textcoords="offset points",
                             arrowprops={"arrowstyle": "-", "lw": 0.5})
+        for d in distresses:  # the other distresses, by kind (potholes are labelled above)
+            if d["kind"] != "pothole" and x0 + c0 * cell <= d["s_m"] < x0 + c1 * cell:
+                ax.annotate(d["kind"], (d["s_m"], d["t_m"]), fontsize=6, ha="center", va="top", xytext=(0, -6),
+                            textcoords="offset points", color=KIND_COLOURS.get(d["kind"], "black"),
+                            arrowprops={"arrowstyle": "-", "lw": 0.5, "color": KIND_COLOURS.get(d["kind"], "black")})
     axes[-1, 0].set_xlabel("s along the road (m)")
     axes[0, 0].set_title("elevation relative to the fitted road surface (grey: no data)")
     bar = fig.colorbar(image, ax=axes[:, 0].tolist(), shrink=min(0.9, 3.0 / n_panels + 0.2), pad=0.01)
@@ -77,8 +87,9 @@ def heatmap(io: StageIO, params: HeatmapParams) -> None:
     if not np.isfinite(elevation).any():
         raise StageError("heatmap: the surface grid has no data")
     potholes = read_rows(io.input("potholes"))
+    distresses = read_rows(io.inputs["distresses"]) if "distresses" in io.inputs else []
     path = io.output("heatmap", "heatmap.png", kind="image")
-    render(elevation, origin, potholes, params, path)
+    render(elevation, origin, potholes, params, path, distresses)
     io.metric("grid_shape", list(elevation.shape))
     io.rec.depth("heatmap/elevation_mm", np.nan_to_num(elevation * 1000.0).astype(np.float32), meter=1.0)
     from PIL import Image
@@ -87,7 +98,7 @@ def heatmap(io: StageIO, params: HeatmapParams) -> None:
 
 
 STAGE = Stage(name="heatmap", fn=heatmap, params=HeatmapParams, inputs=("grid", "potholes"), outputs=("heatmap",),
-              doc="Elevation heatmap PNG with pothole ids.")
+              optional_inputs=("distresses",), doc="Elevation heatmap PNG with pothole ids and the other distresses by kind.")
 
 if __name__ == "__main__":
     raise SystemExit(stage_main(STAGE))

@@ -411,7 +411,8 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
         })
     meta = {"units_assumed": units, "units_source": cloud.meta.get("units_source", "unknown"), "method": method,
             "surface": params.surface, "cell_m": surf.grid.cell, "input_to_level": matrix.tolist()}
-    write_table(io.output("potholes", "potholes.parquet", kind="potholes"),
+    # the candidates: the distress classifier after this stage keeps the potholes among them (kind potholes)
+    write_table(io.output("potholes", "potholes.parquet", kind="pothole_candidates"),
                 rows, meta=meta, schema=SCHEMA)
     sel = point_owner >= 0
     pts = cloud.subset(sel)
@@ -420,9 +421,18 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
                                        "pothole": (point_owner[sel] + 1).astype(np.uint16)}, meta={**cloud.meta, **meta}))
     g = surf.grid
     grid_path = io.output("grid", "surface_grid.npz", kind="grid")
+    # the levelled heights and, when the cloud has colour, the mean colour per cell: what the distress
+    # classifier after this stage measures on, so it need not read the cloud again
+    layers = {"height": surf.height.astype(np.float32)}
+    if cloud.rgb is not None:
+        flat = g.flat_index(levelled[:, :2])
+        n_all = g.counts(flat)
+        layers["rgb"] = np.stack([g.mean(flat, cloud.rgb[:, k].astype(np.float64), n_all) for k in range(3)],
+                                 axis=-1).astype(np.float32)
     with open(grid_path, "wb") as f:
         np.savez_compressed(f, elevation=(surf.height - surf.surface).astype(np.float32),
-                            counts=surf.counts.astype(np.int32), grid=np.array([g.x0, g.y0, g.cell, g.nx, g.ny]))
+                            counts=surf.counts.astype(np.int32), grid=np.array([g.x0, g.y0, g.cell, g.nx, g.ny]),
+                            **layers)
     io.metric("units_assumed", units)
     io.metric("n_potholes", len(rows))
     io.metric("n_rejected", rejected)

@@ -118,7 +118,7 @@ class RoadParams:
     # road without them is bit for bit the road it always was
     n_manholes: int = 0  # utility lids: 0.6-0.7 m discs or squares, flat, sharp-edged, sunk/flush/raised
     n_ruts: int = 0  # wheel-path ruts along the road: 6-15 mm deep, 0.5-0.7 m wide, 8-14 m long
-    n_depressions: int = 0  # wide (1.2-3 m), shallow (6-22 mm), smooth sags of intact pavement
+    n_depressions: int = 0  # wide (1.2-2.5 m), shallow (6-22 mm), smooth sags of intact pavement
     n_parked_cars: int = 2
     n_bushes: int = 10
     n_trees: int = 4
@@ -1159,7 +1159,7 @@ def _more_distresses(scene: RoadScene, params: RoadParams, taken: list, next_id:
                                 depth_m=offset, bevel_m=0.005, disc=disc))
         next_id += 1
     for _ in range(params.n_depressions):
-        dia = float(rng.uniform(1.2, 3.0))
+        dia = float(rng.uniform(1.2, 2.5))
         pos = placer.place(0.5 * dia * 1.2, (1.0, L - 1.0), (-hw, hw))
         if pos is not None:
             out.append(make_bowl(rng, next_id, "depression", pos[0], pos[1], dia, float(rng.uniform(0.006, 0.022)), False))

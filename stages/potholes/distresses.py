@@ -1,0 +1,622 @@
+"""Distresses: what a pavement inspector would call each depression or bump on the road surface.
+
+The pothole stage finds candidates and measures them against their local surface; this stage decides
+what each one is and finds the distresses a pothole detector is blind to, on the surface grid the
+pothole stage measured on (levelled heights and mean colour per cell, resampled to `cell_m`):
+
+* Straightedges, as ASTM D6433 measures: at every cell the gap under a straightedge centred there,
+  resting on the surface (the upper concave envelope of the profile within half its length either
+  side). A 3 m straightedge along the road and one across it: a pit shows under both, a rut (long
+  along the road) only under the transverse one, the crown and grade under neither. Bumps are the
+  same gaps under the surface turned upside down.
+* Ruts: cells whose gap under a 1.2 m transverse straightedge is at least `rut_min_depth_m` while
+  the longitudinal one sees nothing, grouped along the road; at least `rut_min_length_m` long and
+  `rut_min_elongation` times longer than wide. Depth: the mean over the rut's length of the deepest
+  straightedge gap in each cross-section (ASTM's mean rut depth).
+* Colour, when the cloud has it: cells much darker than the road around them (lids, patches).
+* Holes in the data enclosed by the road, whose shoreline lies below the road around them: water.
+
+Every region (pothole candidate, pit, bump, dark area, hole) gets one kind, with the reason logged:
+
+  manhole     a disc or square of 0.5-0.85 m (its outline fills the best disc or square), flat floor or
+              top, at, below or above the road; darker than the road when there is colour
+  rut         elongated along the road axis (see above); also a pothole candidate lying on one
+  patch       a raised or flush area with a sharp, nearly rectangular outline (dark or raised)
+  depression  wide, shallow, smooth: no sharp rim, depth/diameter small, same colour as the road
+  water       a hole in the data bounded like a puddle
+  pothole     every other pothole candidate (potholes keep the pothole stage's measures)
+
+The potholes among the candidates are written as this stage's `potholes` table (the catalog's
+`potholes`), so a lid is never a pothole; every distress is a row of `distresses`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+from scipy import ndimage
+
+from stages.geometry.transform import apply, invert
+from stages.potholes.potholes import SCHEMA as POTHOLE_SCHEMA
+from stages.potholes.road_grid import masked_smooth, read_transform
+from storage.stage import Stage, StageError, StageIO
+from storage.stage_cli import stage_main
+from storage.tables import read_rows, table_meta, write_table
+
+KINDS = ("pothole", "rut", "depression", "patch", "manhole", "water")
+_STRINGS = {"distress_id", "kind", "severity_astm", "outline_wkt", "pothole_id", "reason"}
+COLUMNS = ("distress_id", "kind", "x", "y", "z", "depth_m", "length_m", "width_m", "area_m2", "severity_astm",
+           "confidence", "outline_wkt", "s_m", "t_m", "pothole_id", "reason")
+SCHEMA = pa.schema([(c, pa.string() if c in _STRINGS else pa.float64()) for c in COLUMNS])
+COLOURS = {"pothole": (230, 40, 30), "rut": (250, 160, 20), "depression": (60, 120, 230), "patch": (120, 120, 120),
+           "manhole": (200, 40, 200), "water": (30, 200, 230)}
+
+
+@dataclass(frozen=True)
+class DistressParams:
+    cell_m: float = 0.05  # the grid the classifier measures on (the pothole grid is block-averaged to it)
+    coarse_m: float = 0.1  # the grid of the straightedge gaps
+    long_straightedge_m: float = 4.0  # pits and bumps under straightedges this long both ways (ASTM's 3 m and more)
+    rut_straightedge_m: float = 1.2  # ASTM D6433's transverse straightedge for ruts
+    rut_min_depth_m: float = 0.003
+    rut_min_length_m: float = 4.0
+    rut_min_width_m: float = 0.2
+    rut_min_elongation: float = 4.0
+    rut_max_width_m: float = 1.2
+    rut_bridge_m: float = 3.0  # gaps of up to this along a rut (occlusions, holes) are bridged
+    rut_smooth_m: float = 0.25  # heights are averaged along the road over this sigma for the rut gaps
+    pit_min_depth_m: float = 0.004  # pits and bumps: at least this deep/high under both straightedges
+    min_area_m2: float = 0.08
+    lid_min_size_m: float = 0.5
+    lid_max_size_m: float = 0.85
+    lid_min_sharpness: float = 0.6  # cells at 70% of the offset / cells at 25% of it: a lid's edge is a step
+    lid_min_fill: float = 0.82  # outline against the best disc or square: intersection over union
+    lid_max_floor_rms: float = 0.25  # floor/top rms about its median, as a fraction of the offset (+2 mm)
+    dark_levels: float = 18.0  # darker than the road around it by this many grey levels: a lid or a patch
+    patch_min_fill: float = 0.8  # patches: region area / its minimum rectangle
+    depression_max_depth_m: float = 0.025
+    depression_min_diameter_m: float = 0.8
+    depression_max_ratio: float = 0.02  # without colour: depth / diameter at most this
+    depression_max_ratio_colour: float = 0.04  # with colour: and the interior looks like the road around it
+    colour_shift: float = 0.06  # potholes: interior chroma or brightness differs from the road by this much
+    water_min_drop_m: float = 0.003  # a hole's shoreline at least this far below the road around it
+
+
+# ------------------------------------------------------------------------------------------ grid
+@dataclass
+class Field:
+    """The road on the classifier's grid, levelled frame: arrays (ny, nx)."""
+
+    x0: float
+    y0: float
+    cell: float
+    height: np.ndarray  # mean levelled height, NaN without data
+    counts: np.ndarray
+    grey: np.ndarray | None  # mean grey level, NaN without data; None without colour
+    chroma: np.ndarray | None  # (R - B) / grey
+    road: np.ndarray  # cells on the road (with data, or holes enclosed by data)
+    smooth: np.ndarray | None = None  # heights lightly smoothed (one cell)
+
+    def centres(self) -> tuple[np.ndarray, np.ndarray]:
+        ny, nx = self.height.shape
+        return np.meshgrid(self.x0 + (np.arange(nx) + 0.5) * self.cell, self.y0 + (np.arange(ny) + 0.5) * self.cell)
+
+
+def load_field(path, cell_m: float) -> Field:
+    """The pothole stage's surface grid, block-averaged (count-weighted) to about `cell_m`."""
+    with np.load(path) as z:
+        if "height" not in z:
+            raise StageError("distresses: the surface grid has no heights (written by an older pothole stage)")
+        counts, height, g = z["counts"].astype(np.float64), z["height"].astype(np.float64), z["grid"]
+        rgb = z["rgb"].astype(np.float64) if "rgb" in z else None
+    x0, y0, cell = float(g[0]), float(g[1]), float(g[2])
+    f = max(1, int(round(cell_m / cell)))
+    ny, nx = counts.shape
+    py, px = -ny % f, -nx % f
+
+    def block(a):
+        a = np.pad(a, ((0, py), (0, px)))
+        return a.reshape(a.shape[0] // f, f, a.shape[1] // f, f).sum(axis=(1, 3))
+
+    w = np.where(np.isfinite(height), counts, 0.0)
+    n = block(w)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        h = np.where(n > 0, block(np.nan_to_num(height) * w) / np.maximum(n, 1e-9), np.nan)
+        grey = chroma = None
+        if rgb is not None:
+            wc = np.where(np.isfinite(rgb[..., 0]), counts, 0.0)
+            nc = block(wc)
+            ch = [np.where(nc > 0, block(np.nan_to_num(rgb[..., k]) * wc) / np.maximum(nc, 1e-9), np.nan) for k in range(3)]
+            grey = (ch[0] + ch[1] + ch[2]) / 3.0
+            if np.nanstd(grey) < 1.0:  # a constant colour is no colour
+                grey = None
+            else:
+                chroma = (ch[0] - ch[2]) / np.maximum(grey, 1.0)
+    valid = n > 0
+    road = ndimage.binary_fill_holes(ndimage.binary_closing(valid, structure=np.ones((3, 3))))
+    return Field(x0, y0, cell * f, h, n, grey, chroma, road, np.where(valid, masked_smooth(h, valid.astype(float), 1.0),
+                                                                       np.nan))
+
+
+def straightedge_gap(h: np.ndarray, axis: int, half_cells: int, step: int = 1) -> np.ndarray:
+    """Per cell, the gap under a straightedge of 2 x half_cells cells centred there along `axis`, resting
+    on the profile: max over supports a < i < b of the chord h(a)..h(b) at i, minus h(i). NaN where the
+    straightedge finds no support on one side."""
+    a = np.moveaxis(h, axis, -1)
+    n = a.shape[-1]
+    k = half_cells
+    pad = np.full(a.shape[:-1] + (k,), np.nan)
+    p = np.concatenate([pad, a, pad], axis=-1)
+    best = np.full(a.shape, -np.inf)
+    for da in range(1, k + 1, step):
+        left = p[..., k - da:k - da + n]
+        for db in range(1, k + 1, step):
+            right = p[..., k + db:k + db + n]
+            np.fmax(best, left + (right - left) * (da / (da + db)), out=best)
+    with np.errstate(invalid="ignore"):
+        gap = np.where(np.isfinite(best) & np.isfinite(a), best - a, np.nan)
+    return np.moveaxis(gap, -1, axis)
+
+
+# ------------------------------------------------------------------------------------------ shapes
+def shape_fill(mask: np.ndarray) -> tuple[float, float, float]:
+    """(IoU with the best disc, IoU with the best square over 18 orientations, area / minimum rectangle)."""
+    yy, xx = np.nonzero(mask)
+    if len(xx) < 5:
+        return 0.0, 0.0, 0.0
+    cx, cy = xx.mean() + 0.5, yy.mean() + 0.5
+    area = float(len(xx))
+    u, v = xx + 0.5 - cx, yy + 0.5 - cy
+    ny, nx = mask.shape
+    gy, gx = np.mgrid[0:ny, 0:nx]
+    gu, gv = gx + 0.5 - cx, gy + 0.5 - cy
+    r = math.sqrt(area / math.pi)
+    disc = np.hypot(gu, gv) <= r
+    iou_disc = float((disc & mask).sum() / max((disc | mask).sum(), 1))
+    best_sq, best_rect = 0.0, 0.0
+    half = math.sqrt(area) / 2
+    for ang in np.radians(np.arange(0, 90, 5)):
+        c, s = math.cos(ang), math.sin(ang)
+        pu, pv = c * gu + s * gv, -s * gu + c * gv
+        sq = (np.abs(pu) <= half) & (np.abs(pv) <= half)
+        best_sq = max(best_sq, float((sq & mask).sum() / max((sq | mask).sum(), 1)))
+        ru, rv = c * u + s * v, -s * u + c * v
+        best_rect = max(best_rect, area / max((np.ptp(ru) + 1) * (np.ptp(rv) + 1), 1.0))
+    return iou_disc, best_sq, best_rect
+
+
+def outline_xy(mask: np.ndarray, x0: float, y0: float, cell: float) -> np.ndarray:
+    """The region's outline as a closed polygon (levelled x, y), from its 0.5 contour."""
+    import contourpy
+
+    lines = contourpy.contour_generator(z=np.pad(mask.astype(np.float64), 1)).lines(0.5)
+    if not lines:
+        return np.zeros((0, 2))
+    ln = max(lines, key=len) - 1.0
+    return np.column_stack([x0 + (ln[:, 0] + 0.5) * cell, y0 + (ln[:, 1] + 0.5) * cell])
+
+
+def wkt(xy: np.ndarray) -> str:
+    if len(xy) < 3:
+        return "POLYGON EMPTY"
+    ring = np.vstack([xy, xy[:1]]) if not np.allclose(xy[0], xy[-1]) else xy
+    return "POLYGON ((" + ", ".join(f"{x:.4f} {y:.4f}" for x, y in ring) + "))"
+
+
+def parse_wkt(text: str) -> np.ndarray:
+    inner = text.strip()
+    if not inner.upper().startswith("POLYGON") or "EMPTY" in inner.upper():
+        return np.zeros((0, 2))
+    body = inner[inner.index("((") + 2:inner.index(")")]
+    return np.array([[float(v) for v in p.split()[:2]] for p in body.split(",")])
+
+
+# ------------------------------------------------------------------------------------------ severity
+def severity(kind: str, depth_m: float) -> str:
+    """ASTM D6433 severity of a rut (distress 15), depression (6) or patch (11, by its ride step)."""
+    d = abs(depth_m)
+    if kind == "rut":
+        return "none" if d < 0.006 else "low" if d <= 0.013 else "medium" if d <= 0.025 else "high"
+    if kind == "depression":
+        return "none" if d < 0.003 else "low" if d <= 0.025 else "medium" if d <= 0.051 else "high"
+    if kind == "patch":
+        return "low" if d < 0.013 else "medium" if d <= 0.025 else "high"
+    return "none"
+
+
+# ------------------------------------------------------------------------------------------ classify
+@dataclass
+class Region:
+    mask: np.ndarray  # bool over the whole grid
+    source: str  # candidate | pit | bump | dark | hole | rut
+    candidate: dict | None = None
+
+
+def regions_from(mask: np.ndarray, min_cells: int, source: str) -> list[Region]:
+    labels, n = ndimage.label(mask, structure=np.ones((3, 3)))
+    if n == 0:
+        return []
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    return [Region(labels == k, source) for k in range(1, n + 1) if sizes[k] >= min_cells]
+
+
+def candidate_mask(row: dict, f: Field, matrix: np.ndarray) -> np.ndarray:
+    from matplotlib.path import Path as MplPath
+
+    ring = parse_wkt(row.get("outline_wkt") or "")
+    out = np.zeros(f.height.shape, bool)
+    if len(ring) < 3:
+        return out
+    lev = apply(matrix, np.column_stack([ring, np.full(len(ring), row.get("z") or 0.0)]))[:, :2]
+    i0 = max(int((lev[:, 0].min() - f.x0) / f.cell) - 1, 0)
+    i1 = min(int((lev[:, 0].max() - f.x0) / f.cell) + 2, out.shape[1])
+    j0 = max(int((lev[:, 1].min() - f.y0) / f.cell) - 1, 0)
+    j1 = min(int((lev[:, 1].max() - f.y0) / f.cell) + 2, out.shape[0])
+    if i1 <= i0 or j1 <= j0:
+        return out
+    X, Y = np.meshgrid(f.x0 + (np.arange(i0, i1) + 0.5) * f.cell, f.y0 + (np.arange(j0, j1) + 0.5) * f.cell)
+    inside = MplPath(lev).contains_points(np.column_stack([X.ravel(), Y.ravel()])).reshape(X.shape)
+    out[j0:j1, i0:i1] = inside
+    if not out.any():  # smaller than a cell: the cell of its centre
+        j, i = int((row["t_m"] - f.y0) / f.cell), int((row["s_m"] - f.x0) / f.cell)
+        if 0 <= j < out.shape[0] and 0 <= i < out.shape[1]:
+            out[j, i] = True
+    return out
+
+
+def ring_of(mask: np.ndarray, inner: int, outer: int) -> np.ndarray:
+    return ndimage.binary_dilation(mask, iterations=outer) & ~ndimage.binary_dilation(mask, iterations=inner)
+
+
+def classify(f: Field, candidates: list[dict], matrix: np.ndarray, p: DistressParams) -> list[dict]:
+    """Every distress on the grid: kind, measures, confidence and the reason for the call (levelled frame)."""
+    cell = f.cell
+    valid = f.counts > 0
+    # the straightedge gaps are smooth on the scale of their straightedges: computed on a grid about
+    # `coarse_m` and carried back to the classifier's grid
+    c = max(1, int(round(p.coarse_m / cell)))
+    hc, vc = _block(f.height, f.counts, c)
+    hs = np.where(vc, masked_smooth(hc, vc.astype(float), 1.0), np.nan)
+    k_long = max(2, int(round(p.long_straightedge_m / 2 / (cell * c))))
+    pit_xc = straightedge_gap(hs, 1, k_long)
+    pit_c = np.fmin(pit_xc, straightedge_gap(hs, 0, k_long))
+    bump_c = np.fmin(straightedge_gap(-hs, 1, k_long), straightedge_gap(-hs, 0, k_long))
+    # ruts: heights averaged along the road, a transverse straightedge, nothing under the longitudinal one
+    hr = np.where(vc, _smooth(hc, vc, (0.5, max(p.rut_smooth_m / (cell * c), 0.5))), np.nan)
+    rut_c = straightedge_gap(hr, 0, max(2, int(round(p.rut_straightedge_m / 2 / (cell * c)))))
+    shape = f.height.shape
+    pit, pit_x, bump, rut_gap = (_unblock(a, c, shape) for a in (pit_c, pit_xc, bump_c, rut_c))
+    inner_road = ndimage.binary_erosion(f.road, iterations=max(1, int(round(0.3 / cell))))
+    rut_cells = inner_road & (np.nan_to_num(rut_gap) >= p.rut_min_depth_m) & \
+        (np.nan_to_num(pit_x) < 0.5 * np.nan_to_num(rut_gap))
+    min_cells = max(3, int(p.min_area_m2 / cell**2))
+    out: list[dict] = []
+    taken = np.zeros(f.height.shape, bool)
+    # pothole candidates first: each is classified, ruts among them later joined with their rut
+    cand_regions = [Region(candidate_mask(r, f, matrix), "candidate", r) for r in candidates]
+    ruts = _ruts(rut_cells, rut_gap, f, p)
+    for reg in cand_regions:
+        on_rut = next((r for r in ruts if (r["mask"] & reg.mask).sum() >= 0.5 * max(reg.mask.sum(), 1)), None)
+        if on_rut is not None:
+            on_rut.setdefault("pothole_ids", []).append(reg.candidate["pothole_id"])
+            taken |= reg.mask
+            continue
+        d = _judge(reg, f, pit, bump, valid, p)
+        out.append(d)
+        taken |= reg.mask
+    for r in ruts:
+        taken |= r["mask"]
+        out.append(_rut_row(r, f, p))
+    # pits, bumps and dark areas the pothole stage did not report
+    grow = ndimage.binary_dilation(taken, iterations=2)
+    extra = []
+    extra += regions_from(f.road & valid & (np.nan_to_num(pit) >= p.pit_min_depth_m) & ~grow, min_cells, "pit")
+    extra += regions_from(f.road & valid & (np.nan_to_num(bump) >= p.pit_min_depth_m) & ~grow, min_cells, "bump")
+    if f.grey is not None:
+        dark = _dark(f, valid, p) & ~grow
+        extra += regions_from(dark, min_cells, "dark")
+    merged = _merge(extra, f.height.shape)
+    for reg in merged:
+        d = _judge(reg, f, pit, bump, valid, p)
+        if d is not None:
+            out.append(d)
+    # holes in the data
+    holes = f.road & ~valid & ~ndimage.binary_dilation(taken, iterations=1)
+    for reg in regions_from(holes, max(3, int(0.03 / cell**2)), "hole"):
+        d = _water(reg, f, valid, p)
+        if d is not None:
+            out.append(d)
+    return out
+
+
+def _block(values: np.ndarray, counts: np.ndarray, c: int) -> tuple[np.ndarray, np.ndarray]:
+    """Count-weighted block means of c x c cells, and which blocks have data."""
+    if c == 1:
+        return values, counts > 0
+    ny, nx = values.shape
+    w = np.pad(np.where(np.isfinite(values), counts, 0.0), ((0, -ny % c), (0, -nx % c)))
+    v = np.pad(np.nan_to_num(values), ((0, -ny % c), (0, -nx % c)))
+    shape = (w.shape[0] // c, c, w.shape[1] // c, c)
+    n = w.reshape(shape).sum(axis=(1, 3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, (v * w).reshape(shape).sum(axis=(1, 3)) / np.maximum(n, 1e-9), np.nan), n > 0
+
+
+def _unblock(a: np.ndarray, c: int, shape: tuple[int, int]) -> np.ndarray:
+    """A block grid carried back to the fine grid (bilinear between block centres, NaN kept where all are NaN)."""
+    if c == 1:
+        return a
+    iy = (np.arange(shape[0]) + 0.5) / c - 0.5
+    ix = (np.arange(shape[1]) + 0.5) / c - 0.5
+    coords = np.meshgrid(iy, ix, indexing="ij")
+    known = np.isfinite(a)
+    num = ndimage.map_coordinates(np.where(known, a, 0.0), coords, order=1, mode="nearest")
+    den = ndimage.map_coordinates(known.astype(np.float64), coords, order=1, mode="nearest")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0.5, num / np.maximum(den, 1e-9), np.nan)
+
+
+def _smooth(values: np.ndarray, valid: np.ndarray, sigma: tuple[float, float]) -> np.ndarray:
+    w = valid.astype(np.float64)
+    num = ndimage.gaussian_filter(np.where(valid, np.nan_to_num(values), 0.0) * w, sigma, mode="nearest", truncate=3.0)
+    den = ndimage.gaussian_filter(w, sigma, mode="nearest", truncate=3.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 1e-6, num / den, np.nan)
+
+
+def _dark(f: Field, valid: np.ndarray, p: DistressParams) -> np.ndarray:
+    """Cells much darker than the road around them (the road's grey from a wide robust average)."""
+    grey = np.where(valid, f.grey, np.nan)
+    sig = 1.0 / f.cell
+    ref = masked_smooth(grey, valid.astype(float), sig)
+    for _ in range(2):
+        use = valid & (np.abs(grey - ref) < p.dark_levels * 0.6)
+        ref = masked_smooth(grey, use.astype(float), sig)
+    g1 = masked_smooth(grey, valid.astype(float), 1.0)
+    drop = np.nan_to_num(ref - g1)
+    seeds = ndimage.binary_opening(valid & (drop >= p.dark_levels), iterations=1)
+    # out to where the contrast halves: the outline of a uniform dark area at its edge, not inside it
+    return ndimage.binary_propagation(seeds, mask=ndimage.binary_closing(valid & (drop >= 0.5 * p.dark_levels)))
+
+
+def _merge(regions: list[Region], shape) -> list[Region]:
+    """Overlapping or touching regions of different sources become one (a sunk dark lid: pit + dark)."""
+    if not regions:
+        return []
+    lab = np.zeros(shape, np.int32)
+    union = np.zeros(shape, bool)
+    for reg in regions:
+        union |= reg.mask
+    labels, n = ndimage.label(ndimage.binary_dilation(union, iterations=1), structure=np.ones((3, 3)))
+    out = []
+    for k in range(1, n + 1):
+        m = (labels == k) & union
+        srcs = sorted({r.source for r in regions if (r.mask & m).any()})
+        dark = np.zeros(shape, bool)
+        for r in regions:
+            if r.source == "dark" and (r.mask & m).any():
+                dark |= r.mask
+        # a colour outline is sharper than a straightedge's: it is the region's shape where there is one
+        out.append(Region(ndimage.binary_fill_holes(dark & m) if dark.any() else m, "+".join(srcs)))
+    del lab
+    return out
+
+
+def _ruts(cells: np.ndarray, gap: np.ndarray, f: Field, p: DistressParams) -> list[dict]:
+    """Rut cells grouped along the road (gaps along it bridged), long and narrow ones kept."""
+    along = max(1, int(round(p.rut_bridge_m / 2 / f.cell)))
+    bridged = ndimage.binary_closing(cells, structure=np.ones((1, 2 * along + 1)))
+    labels, n = ndimage.label(bridged, structure=np.ones((3, 3)))
+    out = []
+    for k in range(1, n + 1):
+        m = (labels == k) & cells
+        cols = np.flatnonzero(m.any(axis=0))
+        if len(cols) == 0:
+            continue
+        length = (cols[-1] - cols[0] + 1) * f.cell
+        width = m.sum() * f.cell / max(len(cols), 1)
+        if length < p.rut_min_length_m or length < p.rut_min_elongation * width or not \
+                p.rut_min_width_m <= width <= p.rut_max_width_m:
+            continue
+        g = np.where(m, np.nan_to_num(gap), 0.0)
+        per_col = g.max(axis=0)[cols]
+        per_col = per_col[per_col > 0]
+        out.append({"mask": m, "depth": float(per_col.mean()), "length": float(length), "width": float(width)})
+    return out
+
+
+def _rut_row(r: dict, f: Field, p: DistressParams) -> dict:
+    X, Y = f.centres()
+    m = r["mask"]
+    depth = r["depth"]
+    ids = ",".join(r.get("pothole_ids", []))
+    reason = (f"rut: {r['length']:.1f} m along the road x {r['width']:.2f} m, mean {1000 * depth:.1f} mm under a "
+              f"{p.rut_straightedge_m:g} m transverse straightedge, none under the {p.long_straightedge_m:g} m "
+              f"longitudinal one" + (f"; includes pothole candidate(s) {ids}" if ids else ""))
+    conf = min(1.0, r["length"] / (2 * p.rut_min_length_m)) * (1 - math.exp(-depth / 0.003))
+    return {"kind": "rut", "s_m": float(X[m].mean()), "t_m": float(Y[m].mean()), "z_level": float(np.nanmean(f.height[m])),
+            "depth_m": depth, "length_m": r["length"], "width_m": r["width"], "area_m2": float(m.sum() * f.cell**2),
+            "severity_astm": severity("rut", depth), "confidence": float(conf), "mask": m, "pothole_id": ids or None,
+            "reason": reason}
+
+
+def _colour(reg: Region, f: Field, valid: np.ndarray) -> tuple[float, float] | None:
+    """(interior grey minus the road's around it, interior chroma minus the road's), None without colour."""
+    if f.grey is None:
+        return None
+    inner = ndimage.binary_erosion(reg.mask, iterations=1) & valid
+    if inner.sum() < 2:
+        inner = reg.mask & valid
+    ring = ring_of(reg.mask, 2, 5) & valid & f.road
+    if inner.sum() == 0 or ring.sum() == 0:
+        return None
+    return (float(np.nanmedian(f.grey[inner]) - np.nanmedian(f.grey[ring])),
+            float(np.nanmedian(f.chroma[inner]) - np.nanmedian(f.chroma[ring])))
+
+
+def _judge(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, valid: np.ndarray, p: DistressParams) -> dict | None:
+    cell = f.cell
+    X, Y = f.centres()
+    m = reg.mask
+    area = float(m.sum()) * cell**2
+    cand = reg.candidate
+    size = math.sqrt(area)
+    inner = ndimage.binary_erosion(m, iterations=2) & valid
+    if inner.sum() < 3:
+        inner = m & valid
+    # offset below (+) or above (-) the road around it: a plane through the ring just outside
+    ring = ring_of(m, 2, 5) & valid
+    local = np.zeros(m.shape)
+    win = np.ix_(*(np.flatnonzero(ndimage.binary_dilation(m, iterations=6).any(axis=a)) for a in (1, 0)))
+    if ring.sum() >= 6:
+        a = np.column_stack([X[ring], Y[ring], np.ones(ring.sum())])
+        coef, *_ = np.linalg.lstsq(a, f.smooth[ring], rcond=None)
+        local[win] = X[win] * coef[0] + Y[win] * coef[1] + coef[2] - f.smooth[win]
+    local = np.where(valid, local, np.nan)
+    d_in = np.nan_to_num(local[inner])
+    offset = float(np.median(d_in)) if d_in.size else 0.0
+    floor_rms = float(np.sqrt(np.mean((d_in - offset) ** 2))) if d_in.size else 0.0
+    near = ndimage.binary_dilation(m, iterations=2) & valid
+    g_near = np.nan_to_num(local[near]) * (1.0 if offset >= 0 else -1.0)
+    peak = abs(offset)
+    sharp = float((g_near >= 0.7 * peak).sum() / max((g_near >= 0.25 * peak).sum(), 1)) if peak > 0 else 0.0
+    disc, square, rect = shape_fill(m[np.ix_(m.any(axis=1), m.any(axis=0))])
+    colour = _colour(reg, f, valid)
+    dark = colour is not None and colour[0] <= -0.6 * p.dark_levels  # with a lid's shape, less contrast will do
+    lid_size = p.lid_min_size_m <= size * (2 / math.sqrt(math.pi) if disc >= square else 1.0) <= p.lid_max_size_m
+    flat = floor_rms <= p.lid_max_floor_rms * abs(offset) + 0.001 and (abs(offset) < 0.003 or sharp >= p.lid_min_sharpness)
+    lid_shape = max(disc, square) >= p.lid_min_fill
+    centre = (float(X[m].mean()), float(Y[m].mean()))
+    z = float(np.nanmean(f.height[m])) if (m & valid).any() else 0.0
+    shape_txt = f"{'disc' if disc >= square else 'square'} fill {max(disc, square):.2f}"
+    base = {"s_m": centre[0], "t_m": centre[1], "z_level": z, "mask": m,
+            "pothole_id": cand["pothole_id"] if cand else None}
+    cols = np.flatnonzero(m.any(axis=0))
+    rows_ = np.flatnonzero(m.any(axis=1))
+    length = (cols[-1] - cols[0] + 1) * cell if len(cols) else 0.0
+    width = (rows_[-1] - rows_[0] + 1) * cell if len(rows_) else 0.0
+    colour_txt = "no colour" if colour is None else f"grey {colour[0]:+.0f}, chroma {colour[1]:+.2f} vs the road"
+    if lid_size and lid_shape and flat and (dark if colour is not None else abs(offset) >= 0.005):
+        where = "sunk" if offset > 0.003 else "raised" if offset < -0.003 else "flush"
+        conf = max(disc, square) * (0.9 if dark or colour is None else 0.7)
+        return base | {"kind": "manhole", "depth_m": offset, "length_m": length, "width_m": width, "area_m2": area,
+                       "severity_astm": "none", "confidence": float(conf),
+                       "reason": f"manhole: {shape_txt}, {size:.2f} m, flat (rms {1000 * floor_rms:.1f} mm), edge sharpness {sharp:.2f}, {where} "
+                                 f"{1000 * abs(offset):.0f} mm, {colour_txt}"}
+    if cand is not None:
+        depth, dia = float(cand["max_depth_m"]), float(cand["diameter_m"])
+        ratio = depth / max(dia, cell)
+        if colour is not None:
+            same = abs(colour[1]) < p.colour_shift and abs(colour[0]) < 100 * p.colour_shift
+            smooth_wide = same and ratio <= p.depression_max_ratio_colour
+        else:
+            smooth_wide = depth <= p.depression_max_depth_m and dia >= p.depression_min_diameter_m and \
+                ratio <= p.depression_max_ratio
+        if smooth_wide:
+            return base | {"kind": "depression", "depth_m": depth, "length_m": float(cand["length_m"]),
+                           "width_m": float(cand["width_m"]), "area_m2": float(cand["area_m2"]),
+                           "severity_astm": severity("depression", depth), "confidence": 0.6,
+                           "reason": f"depression: {1000 * depth:.0f} mm over {dia:.2f} m (depth/diameter {ratio:.3f}), "
+                                     f"the road's own surface: {colour_txt}"}
+        why = [f"{1000 * depth:.0f} mm deep, {dia:.2f} m across"]
+        if not lid_size or not lid_shape:
+            why.append(f"not a lid ({shape_txt}, {size:.2f} m)")
+        elif not flat:
+            why.append(f"not a lid (floor rms {1000 * floor_rms:.1f} mm)")
+        else:
+            why.append(f"not a lid ({colour_txt})")
+        return base | {"kind": "pothole", "depth_m": depth, "length_m": float(cand["length_m"]),
+                       "width_m": float(cand["width_m"]), "area_m2": float(cand["area_m2"]),
+                       "severity_astm": cand["severity_astm"], "confidence": float(cand["confidence"]),
+                       "reason": "pothole: " + "; ".join(why) + f"; {colour_txt}"}
+    # a region the pothole stage did not report
+    differs = colour is not None and abs(colour[0]) >= p.dark_levels
+    looks_patch = differs if colour is not None else offset < -0.002
+    if looks_patch and rect >= p.patch_min_fill and area >= 2 * p.min_area_m2:
+        conf = rect * (0.9 if dark else 0.6)
+        return base | {"kind": "patch", "depth_m": offset, "length_m": length, "width_m": width, "area_m2": area,
+                       "severity_astm": severity("patch", offset), "confidence": float(conf),
+                       "reason": f"patch: {area:.2f} m2, rectangle fill {rect:.2f}, "
+                                 f"{'raised' if offset < -0.002 else 'flush'} {1000 * abs(offset):.0f} mm, {colour_txt}"}
+    if offset >= p.pit_min_depth_m and area >= 0.3 and not differs:
+        depth = float(np.nanmax(np.where(m, pit, np.nan)))
+        return base | {"kind": "depression", "depth_m": depth, "length_m": length, "width_m": width, "area_m2": area,
+                       "severity_astm": severity("depression", depth), "confidence": float(min(1.0, depth / 0.01)),
+                       "reason": f"depression: {1000 * depth:.0f} mm under a {p.long_straightedge_m:g} m straightedge "
+                                 f"both ways, {area:.2f} m2, not reported as a pothole, {colour_txt}"}
+    return None
+
+
+def _water(reg: Region, f: Field, valid: np.ndarray, p: DistressParams) -> dict | None:
+    """A hole in the data whose shoreline lies below the road further out: standing water."""
+    X, Y = f.centres()
+    m = reg.mask
+    shore = ring_of(m, 0, 1) & valid
+    outer = ring_of(m, 4, 8) & valid
+    if shore.sum() < 4 or outer.sum() < 8:
+        return None
+    a = np.column_stack([X[outer], Y[outer], np.ones(outer.sum())])
+    coef, *_ = np.linalg.lstsq(a, f.height[outer], rcond=None)
+    drop = float(np.median(np.column_stack([X[shore], Y[shore], np.ones(shore.sum())]) @ coef - f.height[shore]))
+    if drop < p.water_min_drop_m:
+        return None
+    area = float(m.sum()) * f.cell**2
+    cols, rows_ = np.flatnonzero(m.any(axis=0)), np.flatnonzero(m.any(axis=1))
+    return {"kind": "water", "s_m": float(X[m].mean()), "t_m": float(Y[m].mean()),
+            "z_level": float(np.nanmean(f.height[shore])), "depth_m": drop, "length_m": (cols[-1] - cols[0] + 1) * f.cell,
+            "width_m": (rows_[-1] - rows_[0] + 1) * f.cell, "area_m2": area, "severity_astm": "none",
+            "confidence": float(min(1.0, drop / 0.01)), "mask": m, "pothole_id": None,
+            "reason": f"water: a hole in the data of {area:.2f} m2 whose shoreline is {1000 * drop:.0f} mm below the road "
+                      "around it"}
+
+
+# ------------------------------------------------------------------------------------------ stage
+def distress_classify(io: StageIO, params: DistressParams) -> None:
+    """Classify the pothole candidates and the road's other depressions and bumps; write both tables."""
+    if params.cell_m <= 0:
+        raise StageError(f"distresses: cell_m must be > 0, got {params.cell_m}")
+    matrix = read_transform(io.input("transform"))
+    f = load_field(io.input("grid"), params.cell_m)
+    if not (f.counts > 0).any():
+        raise StageError("distresses: the surface grid has no data")
+    cand_path = io.input("potholes")
+    candidates = read_rows(cand_path)
+    found = classify(f, candidates, matrix, params)
+    found.sort(key=lambda d: (d["s_m"], d["t_m"]))
+    back = invert(matrix)
+    rows = []
+    counts = {k: 0 for k in KINDS}
+    for d in found:
+        counts[d["kind"]] += 1
+        centre = apply(back, np.array([[d["s_m"], d["t_m"], d["z_level"]]]))[0]
+        ring = outline_xy(d["mask"], f.x0, f.y0, f.cell)
+        ring3 = apply(back, np.column_stack([ring, np.full(len(ring), d["z_level"])])) if len(ring) else np.zeros((0, 3))
+        did = f"D{len(rows) + 1:04d}"
+        rows.append({"distress_id": did, "kind": d["kind"], "x": float(centre[0]), "y": float(centre[1]),
+                     "z": float(centre[2]), "depth_m": float(d["depth_m"]), "length_m": float(d["length_m"]),
+                     "width_m": float(d["width_m"]), "area_m2": float(d["area_m2"]), "severity_astm": d["severity_astm"],
+                     "confidence": float(d["confidence"]), "outline_wkt": wkt(ring3[:, :2]), "s_m": d["s_m"],
+                     "t_m": d["t_m"], "pothole_id": d["pothole_id"], "reason": d["reason"]})
+        if len(ring3):
+            io.rec.lines3d(f"distresses/{d['kind']}/{did}", [np.vstack([ring3, ring3[:1]])], colors=[COLOURS[d["kind"]]])
+        io.rec.text(f"distresses/{d['kind']}/{did}/why", f"{did} {d['reason']}")
+    keep = {r["pothole_id"] for r in rows if r["kind"] == "pothole"}
+    potholes = [r for r in candidates if r["pothole_id"] in keep]
+    meta = table_meta(cand_path)
+    write_table(io.output("potholes", "potholes.parquet", kind="potholes"), potholes, meta=meta, schema=POTHOLE_SCHEMA)
+    write_table(io.output("distresses", "distresses.parquet", kind="distresses"), rows,
+                meta={**meta, "cell_m": f.cell}, schema=SCHEMA)
+    io.metric("n_distresses", counts)
+    io.metric("n_potholes", len(potholes))
+    io.metric("not_potholes", sorted({r["pothole_id"] for r in candidates} - keep))
+
+
+STAGE = Stage(name="distresses", fn=distress_classify, params=DistressParams,
+              inputs=("grid", "potholes", "transform"), outputs=("potholes", "distresses"),
+              doc="Each depression or bump as a distress (pothole rut depression patch manhole water); potholes only.")
+
+if __name__ == "__main__":
+    raise SystemExit(stage_main(STAGE))
