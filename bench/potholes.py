@@ -2,7 +2,7 @@
 and the real semi-synthetic scan. Prints tables of figures; it does not pass or fail.
 
     .venv/bin/python -m bench.potholes [--seeds 0 1 2] [--points 2000000] [--speed-points 5000000]
-                                             [--skip-speed] [--real PATH]
+                                             [--skip-speed] [--skip-detection] [--skip-distresses] [--real PATH]
 """
 
 from __future__ import annotations
@@ -151,6 +151,94 @@ def bench_detection(seeds: list[int], n_points: int, folder: Path, verbose: bool
               f"{s['water_found']}/{s['water']} | {s['small_or_shallow_found']}/{s['small_or_shallow']}")
 
 
+DISTRESS_ROAD = {"n_manholes": 4, "n_ruts": 3, "n_depressions": 2}
+
+
+def bench_distresses(seeds: list[int], n_points: int, folder: Path) -> None:
+    """Generated roads that also carry lids, ruts and depressions: each kind against its truth."""
+    from stages.synth.cloud import CloudParams, sample_cloud
+    from stages.synth.road import RoadParams, make_road
+
+    tally: dict = {}
+    speed = []
+
+    def add(key, value=1):
+        tally[key] = tally.get(key, 0) + value if not isinstance(value, list) else tally.get(key, []) + value
+
+    for seed in seeds:
+        scene = make_road(RoadParams(seed=seed, **DISTRESS_ROAD))
+        cloud = sample_cloud(scene, CloudParams(n_points=n_points, seed=seed, water="hole"))
+        path = write_las(folder / f"distress_{seed}.laz", cloud)
+        truth = scene.truth_table()
+        with Session.open(None, survey_id=f"distress{seed}") as session:
+            res = pipelines.run(session, POTHOLES, {"input": path})
+            rows = read_rows(res["distresses"].outputs["distresses"].path)
+            potholes = read_rows(res["distresses"].outputs["potholes"].path)
+            candidates = read_rows(res["potholes"].outputs["potholes"].path)
+            speed.append((res["potholes"].seconds, res["distresses"].seconds))
+        pothole_truth = [t for t in truth if t["kind"] in ("pothole", "dip", "patch")]
+        for label, found in (("candidates", candidates), ("potholes", potholes)):
+            sc = score(match(found, pothole_truth))
+            add(f"{label}_targets", sc["targets"])
+            add(f"{label}_found", sc["targets_found"])
+            add(f"{label}_det", sc["detections"])
+            add(f"{label}_true", sc["true_detections"])
+        for t in truth:
+            kind = t["kind"]
+            feat = scene.feature(t["pothole_id"])
+            near = [(math.hypot(r["x"] - t["x"], r["y"] - t["y"]), r) for r in rows]
+            near = [(d, r) for d, r in near if d <= (1.0 if kind == "rut" else max(0.5 * t["diameter_m"], 0.2))]
+            hit = min(near, key=lambda p: p[0])[1] if near else None
+            as_pothole = any(math.hypot(r["x"] - t["x"], r["y"] - t["y"]) <= max(0.5 * t["diameter_m"], 0.2)
+                             for r in potholes)
+            if kind == "rut":
+                add("ruts")
+                if hit is not None and hit["kind"] == "rut":
+                    add("ruts_found")
+                    add("rut_depth_err_mm", [1000 * abs(hit["depth_m"] - feat.rut_depth_m)])
+                    add("rut_centre_m", [min(near, key=lambda p: p[0])[0]])
+            elif kind == "manhole":
+                add("lids")
+                add("lids_found", int(hit is not None and hit["kind"] == "manhole"))
+                add("lids_as_potholes", int(as_pothole))
+            elif kind == "patch":
+                add("patches")
+                if hit is not None and hit["kind"] == "patch":
+                    add("patches_found")
+                    add("patch_area_err", [abs(hit["area_m2"] - t["area_m2"]) / t["area_m2"]])
+            elif kind in ("depression", "dip"):
+                add(f"{kind}s")
+                add(f"{kind}s_found", int(hit is not None and hit["kind"] == "depression"))
+        water = [t for t in truth if t["water_filled"]]
+        add("water", len(water))
+        add("water_found", sum(any(r["kind"] == "water" and math.hypot(r["x"] - t["x"], r["y"] - t["y"]) <= max(
+            0.5 * t["diameter_m"], 0.2) for r in rows) for t in water))
+        for r in rows:
+            add(f"called_{r['kind']}")
+    t = tally
+    print(f"\n## Distresses vs truth ({len(seeds)} generated 60 m drives with {DISTRESS_ROAD}, {n_points:,} points, "
+          "water as holes)")
+    print("potholes table | recall (targets) | precision")
+    print("--- | --- | ---")
+    for label in ("candidates", "potholes"):
+        print(f"{'pothole stage (candidates)' if label == 'candidates' else 'after the classifier'} | "
+              f"{t[label + '_found'] / max(t[label + '_targets'], 1):.3f} ({t[label + '_found']}/{t[label + '_targets']}) | "
+              f"{t[label + '_true'] / max(t[label + '_det'], 1):.3f} ({t[label + '_true']}/{t[label + '_det']})")
+    print("\nkind | found as that kind | measure")
+    print("--- | --- | ---")
+    print(f"rut (6-15 mm) | {t.get('ruts_found', 0)}/{t.get('ruts', 0)} | mean depth err {med(t.get('rut_depth_err_mm', [])):.1f} mm"
+          f" (max {max(t.get('rut_depth_err_mm', [float('nan')])):.1f}), centre off max "
+          f"{max(t.get('rut_centre_m', [float('nan')])):.2f} m")
+    print(f"manhole | {t.get('lids_found', 0)}/{t.get('lids', 0)} | reported as potholes: {t.get('lids_as_potholes', 0)}")
+    print(f"patch | {t.get('patches_found', 0)}/{t.get('patches', 0)} | area err med "
+          f"{med(t.get('patch_area_err', [])):.1%}, max {max(t.get('patch_area_err', [float('nan')])):.1%}")
+    print(f"depression (6-22 mm, 1.2-2.5 m) | {t.get('depressions_found', 0)}/{t.get('depressions', 0)} | -")
+    print(f"dip (3-11 mm, the old generator's) | {t.get('dips_found', 0)}/{t.get('dips', 0)} | -")
+    print(f"water (hole) | {t.get('water_found', 0)}/{t.get('water', 0)} | -")
+    print("calls: " + ", ".join(f"{k[7:]} {v}" for k, v in sorted(t.items()) if k.startswith("called_")))
+    print("seconds (potholes stage, distresses stage): " + ", ".join(f"{a:.1f}/{b:.1f}" for a, b in speed))
+
+
 def speed_worker(path: Path) -> None:
     """Child process of bench_speed: the CLI's stages on one cloud; prints per-stage JSON."""
     with Session.open(None, survey_id="speed") as session:
@@ -249,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--speed-points", type=int, default=5_000_000)
     parser.add_argument("--skip-speed", action="store_true")
     parser.add_argument("--skip-detection", action="store_true")
+    parser.add_argument("--skip-distresses", action="store_true")
     parser.add_argument("--real", type=Path, default=REAL.resolve())
     parser.add_argument("--verbose", action="store_true", help="list every match")
     parser.add_argument("--speed-worker", type=Path, help=argparse.SUPPRESS)
@@ -261,6 +350,8 @@ def main(argv: list[str] | None = None) -> int:
         bench_real(args.real, folder)
         if not args.skip_detection:
             bench_detection(args.seeds, args.points, folder, args.verbose)
+        if not args.skip_distresses:
+            bench_distresses(args.seeds, args.points, folder)
         if not args.skip_speed:
             speed_path = bench_speed(args.speed_points, folder)
             bench_msac_vs_open3d(speed_path)

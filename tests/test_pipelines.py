@@ -83,7 +83,7 @@ def test_make_reruns_only_stale_stages_and_shares_the_jobs_cache(tmp_path, cli):
     changed = _make(store, "potholes", f"INPUT={cloud}", "SURVEY=mk", "P=plane_fit.seed=7 dense.depth_width=9")
     assert changed.returncode == 0, changed.stderr
     later, _ = _keys(store, "make-")
-    assert [s for s, _ in later[len(made):]] == ["plane_fit", "potholes", "heatmap"]
+    assert [s for s, _ in later[len(made):]] == ["plane_fit", "potholes", "distresses", "heatmap"]
 
     rc, _, err = cli("potholes", cloud, "--out", tmp_path / "out", "--survey", "mk", "--store", store)
     assert rc == 0, err

@@ -73,7 +73,7 @@ class DistressParams:
     lid_min_size_m: float = 0.5
     lid_max_size_m: float = 0.85
     lid_min_sharpness: float = 0.6  # cells at 70% of the offset / cells at 25% of it: a lid's edge is a step
-    lid_min_fill: float = 0.82  # outline against the best disc or square: intersection over union
+    lid_min_fill: float = 0.75  # outline against the best disc or square: intersection over union
     lid_max_floor_rms: float = 0.25  # floor/top rms about its median, as a fraction of the offset (+2 mm)
     dark_levels: float = 18.0  # darker than the road around it by this many grey levels: a lid or a patch
     patch_min_fill: float = 0.8  # patches: region area / its minimum rectangle
@@ -240,7 +240,14 @@ def regions_from(mask: np.ndarray, min_cells: int, source: str) -> list[Region]:
     if n == 0:
         return []
     sizes = np.bincount(labels.ravel(), minlength=n + 1)
-    return [Region(labels == k, source) for k in range(1, n + 1) if sizes[k] >= min_cells]
+    out = []
+    for k, win in enumerate(ndimage.find_objects(labels), start=1):
+        if win is None or sizes[k] < min_cells:
+            continue
+        m = np.zeros(mask.shape, bool)
+        m[win] = labels[win] == k
+        out.append(Region(m, source))
+    return out
 
 
 def candidate_mask(row: dict, f: Field, matrix: np.ndarray) -> np.ndarray:
@@ -290,7 +297,16 @@ def classify(f: Field, candidates: list[dict], matrix: np.ndarray, p: DistressPa
     shape = f.height.shape
     pit, pit_x, bump, rut_gap = (_unblock(a, c, shape) for a in (pit_c, pit_xc, bump_c, rut_c))
     inner_road = ndimage.binary_erosion(f.road, iterations=max(1, int(round(0.3 / cell))))
-    rut_cells = inner_road & (np.nan_to_num(rut_gap) >= p.rut_min_depth_m) & \
+    # beside a bump (a raised lid or patch) a transverse straightedge rests on the bump: no rut there
+    bumps = np.zeros(shape, bool)
+    for reg in regions_from(np.nan_to_num(bump) >= p.pit_min_depth_m, max(3, int(p.min_area_m2 / cell**2)), "bump"):
+        # a straightedge from below rests in a sunk lid or a pothole beside it: no bump of its own
+        beside_pit = (ndimage.binary_dilation(reg.mask, iterations=max(1, int(round(0.3 / cell))))
+                      & (np.nan_to_num(pit) >= p.pit_min_depth_m)).any()
+        if not beside_pit and np.ptp(np.flatnonzero(reg.mask.any(axis=0))) * cell <= p.long_straightedge_m:
+            bumps |= reg.mask
+    near_bump = ndimage.binary_dilation(bumps, iterations=max(1, int(round(0.5 * p.rut_straightedge_m / cell))))
+    rut_cells = inner_road & ~near_bump & (np.nan_to_num(rut_gap) >= p.rut_min_depth_m) & \
         (np.nan_to_num(pit_x) < 0.5 * np.nan_to_num(rut_gap))
     min_cells = max(3, int(p.min_area_m2 / cell**2))
     out: list[dict] = []
@@ -375,11 +391,13 @@ def _dark(f: Field, valid: np.ndarray, p: DistressParams) -> np.ndarray:
     for _ in range(2):
         use = valid & (np.abs(grey - ref) < p.dark_levels * 0.6)
         ref = masked_smooth(grey, use.astype(float), sig)
-    g1 = masked_smooth(grey, valid.astype(float), 1.0)
+    g1 = masked_smooth(grey, valid.astype(float), 1.5)
     drop = np.nan_to_num(ref - g1)
     seeds = ndimage.binary_opening(valid & (drop >= p.dark_levels), iterations=1)
-    # out to where the contrast halves: the outline of a uniform dark area at its edge, not inside it
-    return ndimage.binary_propagation(seeds, mask=ndimage.binary_closing(valid & (drop >= 0.5 * p.dark_levels)))
+    # out to where most of the contrast is gone: the outline of a uniform dark area at its edge, not
+    # inside it; the road's own grain (a few cells of dark stones) is cut off by an opening
+    grown = ndimage.binary_propagation(seeds, mask=ndimage.binary_closing(valid & (drop >= 0.6 * p.dark_levels)))
+    return ndimage.binary_opening(grown, iterations=2)
 
 
 def _merge(regions: list[Region], shape) -> list[Region]:
@@ -457,7 +475,37 @@ def _colour(reg: Region, f: Field, valid: np.ndarray) -> tuple[float, float] | N
             float(np.nanmedian(f.chroma[inner]) - np.nanmedian(f.chroma[ring])))
 
 
+def _window(mask: np.ndarray, pad: int) -> tuple[slice, slice]:
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    ny, nx = mask.shape
+    return (slice(max(rows[0] - pad, 0), min(rows[-1] + pad + 1, ny)),
+            slice(max(cols[0] - pad, 0), min(cols[-1] + pad + 1, nx)))
+
+
+def _crop(f: Field, win: tuple[slice, slice]) -> Field:
+    sy, sx = win
+
+    def c(a):
+        return None if a is None else a[win]
+
+    return Field(f.x0 + sx.start * f.cell, f.y0 + sy.start * f.cell, f.cell, f.height[win], f.counts[win], c(f.grey),
+                 c(f.chroma), f.road[win], c(f.smooth))
+
+
 def _judge(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, valid: np.ndarray, p: DistressParams) -> dict | None:
+    """The kind of one region, measured in a window around it."""
+    if not reg.mask.any():
+        return None
+    win = _window(reg.mask, 10)
+    full = reg.mask
+    d = _judge_window(Region(reg.mask[win], reg.source, reg.candidate), _crop(f, win), pit[win], bump[win], valid[win], p)
+    if d is not None:
+        d["mask"] = full
+    return d
+
+
+def _judge_window(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, valid: np.ndarray,
+                  p: DistressParams) -> dict | None:
     cell = f.cell
     X, Y = f.centres()
     m = reg.mask
@@ -473,19 +521,25 @@ def _judge(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, valid: np.n
     win = np.ix_(*(np.flatnonzero(ndimage.binary_dilation(m, iterations=6).any(axis=a)) for a in (1, 0)))
     if ring.sum() >= 6:
         a = np.column_stack([X[ring], Y[ring], np.ones(ring.sum())])
-        coef, *_ = np.linalg.lstsq(a, f.smooth[ring], rcond=None)
+        z = f.smooth[ring]
+        use = np.ones(len(z), bool)
+        for _ in range(2):  # robust: a neighbour's rim or a marking in the ring does not tilt it
+            coef, *_ = np.linalg.lstsq(a[use], z[use], rcond=None)
+            res = z - a @ coef
+            use = np.abs(res - np.median(res)) <= max(3.0 * 1.4826 * np.median(np.abs(res - np.median(res))), 1e-4)
         local[win] = X[win] * coef[0] + Y[win] * coef[1] + coef[2] - f.smooth[win]
     local = np.where(valid, local, np.nan)
     d_in = np.nan_to_num(local[inner])
     offset = float(np.median(d_in)) if d_in.size else 0.0
-    floor_rms = float(np.sqrt(np.mean((d_in - offset) ** 2))) if d_in.size else 0.0
+    floor_rms = float(1.4826 * np.median(np.abs(d_in - offset))) if d_in.size else 0.0  # robust spread
     near = ndimage.binary_dilation(m, iterations=2) & valid
     g_near = np.nan_to_num(local[near]) * (1.0 if offset >= 0 else -1.0)
     peak = abs(offset)
     sharp = float((g_near >= 0.7 * peak).sum() / max((g_near >= 0.25 * peak).sum(), 1)) if peak > 0 else 0.0
     disc, square, rect = shape_fill(m[np.ix_(m.any(axis=1), m.any(axis=0))])
     colour = _colour(reg, f, valid)
-    dark = colour is not None and colour[0] <= -0.6 * p.dark_levels  # with a lid's shape, less contrast will do
+    # with a lid's shape less contrast will do; iron or concrete is grey, loose aggregate and soil are not
+    dark = colour is not None and colour[0] <= -0.6 * p.dark_levels and abs(colour[1]) < p.colour_shift
     lid_size = p.lid_min_size_m <= size * (2 / math.sqrt(math.pi) if disc >= square else 1.0) <= p.lid_max_size_m
     flat = floor_rms <= p.lid_max_floor_rms * abs(offset) + 0.001 and (abs(offset) < 0.003 or sharp >= p.lid_min_sharpness)
     lid_shape = max(disc, square) >= p.lid_min_fill
@@ -504,7 +558,7 @@ def _judge(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, valid: np.n
         conf = max(disc, square) * (0.9 if dark or colour is None else 0.7)
         return base | {"kind": "manhole", "depth_m": offset, "length_m": length, "width_m": width, "area_m2": area,
                        "severity_astm": "none", "confidence": float(conf),
-                       "reason": f"manhole: {shape_txt}, {size:.2f} m, flat (rms {1000 * floor_rms:.1f} mm), edge sharpness {sharp:.2f}, {where} "
+                       "reason": f"manhole: {shape_txt}, {size:.2f} m, flat (spread {1000 * floor_rms:.1f} mm), edge sharpness {sharp:.2f}, {where} "
                                  f"{1000 * abs(offset):.0f} mm, {colour_txt}"}
     if cand is not None:
         depth, dia = float(cand["max_depth_m"]), float(cand["diameter_m"])
@@ -525,7 +579,7 @@ def _judge(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, valid: np.n
         if not lid_size or not lid_shape:
             why.append(f"not a lid ({shape_txt}, {size:.2f} m)")
         elif not flat:
-            why.append(f"not a lid (floor rms {1000 * floor_rms:.1f} mm)")
+            why.append(f"not a lid (floor spread {1000 * floor_rms:.1f} mm, edge sharpness {sharp:.2f})")
         else:
             why.append(f"not a lid ({colour_txt})")
         return base | {"kind": "pothole", "depth_m": depth, "length_m": float(cand["length_m"]),
@@ -552,6 +606,14 @@ def _judge(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, valid: np.n
 
 def _water(reg: Region, f: Field, valid: np.ndarray, p: DistressParams) -> dict | None:
     """A hole in the data whose shoreline lies below the road further out: standing water."""
+    win = _window(reg.mask, 10)
+    d = _water_window(Region(reg.mask[win], reg.source), _crop(f, win), valid[win], p)
+    if d is not None:
+        d["mask"] = reg.mask
+    return d
+
+
+def _water_window(reg: Region, f: Field, valid: np.ndarray, p: DistressParams) -> dict | None:
     X, Y = f.centres()
     m = reg.mask
     shore = ring_of(m, 0, 1) & valid
