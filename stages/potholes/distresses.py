@@ -668,7 +668,11 @@ def distress_classify(io: StageIO, params: DistressParams) -> None:
     keep = {r["pothole_id"] for r in rows if r["kind"] == "pothole"}
     potholes = [r for r in candidates if r["pothole_id"] in keep]
     meta = table_meta(cand_path)
-    write_table(io.output("potholes", "potholes.parquet", kind="potholes"), potholes, meta=meta, schema=POTHOLE_SCHEMA)
+    # the meta says which candidates were something else, so this table is never byte-identical to (and never
+    # the same artifact as) the candidates, even when every candidate was a pothole
+    not_potholes = {r["pothole_id"]: r["kind"] for r in rows if r["pothole_id"] and r["kind"] != "pothole"}
+    write_table(io.output("potholes", "potholes.parquet", kind="potholes"), potholes,
+                meta={**meta, "classified_by": "distresses", "not_potholes": not_potholes}, schema=POTHOLE_SCHEMA)
     write_table(io.output("distresses", "distresses.parquet", kind="distresses"), rows,
                 meta={**meta, "cell_m": f.cell}, schema=SCHEMA)
     io.metric("n_distresses", counts)
