@@ -309,6 +309,7 @@ def bench_real(path: Path, folder: Path) -> None:
         rows = read_rows(results["potholes"].outputs["potholes"].path)
         found = read_cloud(results["potholes"].outputs["cloud"].path).xyz
         scale = results["pointcloud_import"].metrics.get("units_assumed")
+        kinds = read_rows(results["distresses"].outputs["distresses"].path)
     factor = pointcloud_import.UNIT_TO_M[scale]
     from scipy.spatial import cKDTree
 
@@ -327,6 +328,10 @@ def bench_real(path: Path, folder: Path) -> None:
     area = sum(r["area_m2"] for r in rows)
     print(f"{len(rows)} | {tp / max(predicted.sum(), 1):.3f} | {tp / truth.sum():.3f} | {1000 * depth:.1f} | "
           f"{1000 * true_depth:.1f} | {area:.5f}")
+    print("\ndistress classifier on the same run: kind | depth mm | area m2 | why")
+    print("--- | --- | --- | ---")
+    for d in kinds:
+        print(f"{d['kind']} | {1000 * d['depth_m']:.1f} | {d['area_m2']:.5f} | {d['reason']}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -386,11 +386,13 @@ def _smooth(values: np.ndarray, valid: np.ndarray, sigma: tuple[float, float]) -
 def _dark(f: Field, valid: np.ndarray, p: DistressParams) -> np.ndarray:
     """Cells much darker than the road around them (the road's grey from a wide robust average)."""
     grey = np.where(valid, f.grey, np.nan)
-    sig = 1.0 / f.cell
-    ref = masked_smooth(grey, valid.astype(float), sig)
-    for _ in range(2):
+    c = max(1, int(round(0.2 / f.cell)))  # the road's grey varies slowly: a 1 m average on 20 cm blocks
+    sig = 1.0 / (f.cell * c)
+    use = valid
+    for _ in range(3):
+        gb, vb = _block(np.where(use, grey, np.nan), f.counts * use, c)
+        ref = _unblock(masked_smooth(gb, vb.astype(float), sig), c, grey.shape)
         use = valid & (np.abs(grey - ref) < p.dark_levels * 0.6)
-        ref = masked_smooth(grey, use.astype(float), sig)
     g1 = masked_smooth(grey, valid.astype(float), 1.5)
     drop = np.nan_to_num(ref - g1)
     seeds = ndimage.binary_opening(valid & (drop >= p.dark_levels), iterations=1)
