@@ -209,8 +209,12 @@ def bench_distresses(seeds: list[int], n_points: int, folder: Path) -> None:
             elif kind in ("depression", "dip"):
                 add(f"{kind}s")
                 add(f"{kind}s_found", int(hit is not None and hit["kind"] == "depression"))
+                if kind == "depression":
+                    add("depression_missed", [] if hit is not None and hit["kind"] == "depression" else [
+                        f"{1000 * t['max_depth_m']:.0f} mm/{t['diameter_m']:.1f} m ({hit['kind'] if hit else 'nothing'})"])
         water = [t for t in truth if t["water_filled"]]
         add("water", len(water))
+        add("water_sizes", [f"{t['diameter_m']:.2f} m" for t in water])
         add("water_found", sum(any(r["kind"] == "water" and math.hypot(r["x"] - t["x"], r["y"] - t["y"]) <= max(
             0.5 * t["diameter_m"], 0.2) for r in rows) for t in water))
         for r in rows:
@@ -232,9 +236,11 @@ def bench_distresses(seeds: list[int], n_points: int, folder: Path) -> None:
     print(f"manhole | {t.get('lids_found', 0)}/{t.get('lids', 0)} | reported as potholes: {t.get('lids_as_potholes', 0)}")
     print(f"patch | {t.get('patches_found', 0)}/{t.get('patches', 0)} | area err med "
           f"{med(t.get('patch_area_err', [])):.1%}, max {max(t.get('patch_area_err', [float('nan')])):.1%}")
-    print(f"depression (6-22 mm, 1.2-2.5 m) | {t.get('depressions_found', 0)}/{t.get('depressions', 0)} | -")
+    print(f"depression (6-22 mm, 1.2-2.5 m) | {t.get('depressions_found', 0)}/{t.get('depressions', 0)} | missed: "
+          f"{', '.join(t.get('depression_missed', [])) or '-'}")
     print(f"dip (3-11 mm, the old generator's) | {t.get('dips_found', 0)}/{t.get('dips', 0)} | -")
-    print(f"water (hole) | {t.get('water_found', 0)}/{t.get('water', 0)} | -")
+    print(f"water (hole) | {t.get('water_found', 0)}/{t.get('water', 0)} | water-filled potholes of "
+          f"{', '.join(t.get('water_sizes', [])) or '-'}")
     print("calls: " + ", ".join(f"{k[7:]} {v}" for k, v in sorted(t.items()) if k.startswith("called_")))
     print("seconds (potholes stage, distresses stage): " + ", ".join(f"{a:.1f}/{b:.1f}" for a, b in speed))
 
