@@ -572,8 +572,14 @@ def _judge_window(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, vali
             smooth_wide = depth <= p.depression_max_depth_m and dia >= p.depression_min_diameter_m and \
                 ratio <= p.depression_max_ratio
         if smooth_wide:
-            return base | {"kind": "depression", "depth_m": depth, "length_m": float(cand["length_m"]),
-                           "width_m": float(cand["width_m"]), "area_m2": float(cand["area_m2"]),
+            # a depression is measured as ASTM does: its extent and depth under the straightedges
+            pits = np.nan_to_num(pit) >= max(0.75 * p.pit_min_depth_m, 0.2 * depth)
+            sag = ndimage.binary_propagation(m & pits, mask=pits) | m
+            base["mask"] = sag
+            depth = max(depth, float(np.nanmax(np.where(sag, pit, np.nan))))
+            cols, rows_ = np.flatnonzero(sag.any(axis=0)), np.flatnonzero(sag.any(axis=1))
+            return base | {"kind": "depression", "depth_m": depth, "length_m": float(np.ptp(cols) + 1) * cell,
+                           "width_m": float(np.ptp(rows_) + 1) * cell, "area_m2": float(sag.sum()) * cell**2,
                            "severity_astm": severity("depression", depth), "confidence": 0.6,
                            "reason": f"depression: {1000 * depth:.0f} mm over {dia:.2f} m (depth/diameter {ratio:.3f}), "
                                      f"the road's own surface: {colour_txt}"}
