@@ -77,6 +77,10 @@ class DistressParams:
     lid_max_floor_rms: float = 0.25  # floor/top rms about its median, as a fraction of the offset (+2 mm)
     dark_levels: float = 18.0  # darker than the road around it by this many grey levels: a lid or a patch
     patch_min_fill: float = 0.8  # patches: region area / its minimum rectangle
+    # a sag the pothole stage did not report is a depression from this deep and wide (the road's own
+    # unevenness makes 6-8 mm sags under a 4 m straightedge on generated roads)
+    depression_min_depth_m: float = 0.008
+    depression_min_area_m2: float = 0.3
     depression_max_depth_m: float = 0.025
     depression_min_diameter_m: float = 0.8
     depression_max_ratio: float = 0.02  # without colour: depth / diameter at most this
@@ -275,7 +279,9 @@ def candidate_mask(row: dict, f: Field, matrix: np.ndarray) -> np.ndarray:
 
 
 def ring_of(mask: np.ndarray, inner: int, outer: int) -> np.ndarray:
-    return ndimage.binary_dilation(mask, iterations=outer) & ~ndimage.binary_dilation(mask, iterations=inner)
+    """Cells more than `inner` and at most `outer` dilations away from the mask."""
+    core = ndimage.binary_dilation(mask, iterations=inner) if inner > 0 else mask  # 0 iterations: until it fills
+    return ndimage.binary_dilation(mask, iterations=outer) & ~core
 
 
 def classify(f: Field, candidates: list[dict], matrix: np.ndarray, p: DistressParams) -> list[dict]:
@@ -603,8 +609,10 @@ def _judge_window(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, vali
                        "severity_astm": severity("patch", offset), "confidence": float(conf),
                        "reason": f"patch: {area:.2f} m2, rectangle fill {rect:.2f}, "
                                  f"{'raised' if offset < -0.002 else 'flush'} {1000 * abs(offset):.0f} mm, {colour_txt}"}
-    if offset >= p.pit_min_depth_m and area >= 0.3 and not differs:
-        depth = float(np.nanmax(np.where(m, pit, np.nan)))
+    depth = float(np.nanmax(np.where(m, pit, np.nan))) if (m & np.isfinite(pit)).any() else 0.0
+    under = float(np.median(np.nan_to_num(pit[inner]))) if inner.any() else 0.0  # sunk under the straightedges
+    if under >= p.pit_min_depth_m and depth >= p.depression_min_depth_m and area >= p.depression_min_area_m2 \
+            and not differs:
         return base | {"kind": "depression", "depth_m": depth, "length_m": length, "width_m": width, "area_m2": area,
                        "severity_astm": severity("depression", depth), "confidence": float(min(1.0, depth / 0.01)),
                        "reason": f"depression: {1000 * depth:.0f} mm under a {p.long_straightedge_m:g} m straightedge "
