@@ -25,7 +25,7 @@ import duckdb
 
 from storage.errors import StoreError, one_line
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -138,11 +138,17 @@ MIGRATIONS: list[list[str]] = [
                         ELSE 'repaired' END AS status
             FROM tracks t JOIN missed m USING (track_id)""",
     ],
+    [  # 5 -> 6: every distress on the road surface (potholes, ruts, depressions, patches, lids, water)
+        """CREATE TABLE distresses (
+            survey_id VARCHAR, run_id VARCHAR, artifact_id VARCHAR, distress_id VARCHAR, kind VARCHAR,
+            x DOUBLE, y DOUBLE, z DOUBLE, depth_m DOUBLE, length_m DOUBLE, width_m DOUBLE, area_m2 DOUBLE,
+            severity_astm VARCHAR, confidence DOUBLE, outline_wkt VARCHAR, pothole_id VARCHAR, reason VARCHAR)""",
+    ],
 ]
 
 
 # Artifact kinds whose rows are indexed into a domain table: the current result per survey.
-DOMAIN_TABLES = {"potholes": "potholes", "sign_boxes": "sign_boxes"}
+DOMAIN_TABLES = {"potholes": "potholes", "sign_boxes": "sign_boxes", "distresses": "distresses"}
 # Rows that depend on a survey's domain rows and go stale when those are replaced.
 DEPENDENT_ROWS = {"potholes": ("pothole_tracks",)}
 # The pothole tables stage runs produced or reused, with the survey and finish time of the run.
