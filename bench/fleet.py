@@ -10,11 +10,10 @@ pothole centre put through pyproj, and `roadhealth export --geojson` is counted 
 
     python -m bench.fleet [--routes 3] [--surveys 2] [--points 400000] [--workers 2]
 
-Wall times mean something on an otherwise idle machine only. Where other jobs keep the cores busy
-and the kernel shares CPU between sessions (CFS autogroup, /proc/sys/kernel/sched_autogroup_enabled),
-the local workers share the one session's slice that the serial run had, while Ray starts its
-workers in sessions of their own and so gets more slices: cpu_s (the CPU the job and its local
-workers used) and load (the load average) say how far a row can be read as speed.
+Wall times mean something on an otherwise idle machine only: where other jobs keep the cores busy,
+each run gets what share of them the scheduler leaves it, which changes from run to run. cpu_s
+(the CPU the job and its local workers used: Ray's workers are not counted) and load (the load
+average at the start) say how far a row can be read as speed.
 """
 
 from __future__ import annotations
