@@ -52,9 +52,10 @@ def test_shorthand_choices_are_the_stages_own():
 
     parser = __import__("flows.cli", fromlist=["build_parser"]).build_parser()
     sub = next(a for a in parser._actions if a.dest == "command").choices["potholes"]
-    choices = {a.dest: set(a.choices) for a in sub._actions if a.dest in SHORTHANDS}
+    choices = {a.dest: set(a.choices) for a in sub._actions if a.dest in SHORTHANDS and a.choices is not None}
     assert choices == {"units": {"auto", *pointcloud_import.UNIT_TO_M}, "method": set(plane_fit.METHODS),
                        "tiling": set(tiles.MODES)}
+    assert SHORTHANDS["crs"] == "pointcloud_import.crs"  # free text: EPSG:..., WKT or none
 
 
 def _make(store, *args):
