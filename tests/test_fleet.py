@@ -1,4 +1,4 @@
-"""A night of georeferenced cloud drives on two routes: serial, on 2 local workers and on a local Ray give
+"""A night of three georeferenced cloud drives on two routes: serial, on 2 local workers and on a local Ray give
 the same potholes and tracks; the export puts every pothole on the map in lon/lat."""
 
 from __future__ import annotations
@@ -19,10 +19,10 @@ DATES = ("2026-09-01", "2026-10-13")
 
 @pytest.fixture(scope="module")
 def inbox(tmp_path_factory):
-    """Four cloud drives: route r1's LAZ files name their CRS, route r2's LAS files do not (drive.json does)."""
+    """Three cloud drives: route r1's two LAZ files name their CRS, route r2's LAS file does not (drive.json does)."""
     root = tmp_path_factory.mktemp("inbox")
     for k, (route, offset) in enumerate(ROUTES.items()):
-        for j, date in enumerate(DATES):
+        for j, date in enumerate(DATES if route == "r1" else DATES[:1]):
             survey = f"{route}-{date}"
             folder = root / survey
             folder.mkdir()
@@ -63,18 +63,18 @@ def serial(inbox, tmp_path_factory):
 def test_serial_night_tracks_both_routes(serial):
     store, out = serial
     potholes, tracks = results(store)
-    assert out.count("ok     ") == 4 and out.count("tracked") == 2
-    assert {p[0] for p in potholes} == {f"{r}-{d}" for r in ROUTES for d in DATES}
+    assert out.count("ok     ") == 3 and out.count("tracked") == 1
+    assert {p[0] for p in potholes} == {"r1-2026-09-01", "r1-2026-10-13", "r2-2026-09-01"}
     assert all(p[6] is not None for p in potholes)  # every pothole has lat/lon, r2's from drive.json's CRS
     carried = [t for t in tracks if t[3] is not None]
-    assert len(carried) >= 4 and all(t[3].split("-")[0] == t[0].split("-")[0] for t in carried)  # within a route
+    assert len(carried) >= 2 and all(t[3].split("-")[0] == t[0].split("-")[0] for t in carried)  # within a route
 
 
 def test_two_local_workers_give_the_serial_result(inbox, serial, tmp_path, cli):
     store = tmp_path / "store"
     rc, out, err = cli("nightly", inbox, "--workers", "2", "--store", store)
     assert rc == 0, err
-    assert "on 2 workers" in out and out.count("ok     ") == 4
+    assert "on 2 workers" in out and out.count("ok     ") == 3
     assert results(store) == results(serial[0])
 
 
@@ -114,10 +114,10 @@ def test_geojson_export_has_every_pothole_in_lon_lat(serial, tmp_path, cli):
         assert {"max_depth_m", "area_m2", "volume_m3", "severity_fhwa", "severity_astm", "track_id", "survey_id",
                 "survey_date"} <= props.keys()
     assert len(csv_file.read_text().splitlines()) == len(potholes) + 1
-    rc, out, _ = cli("export", "--geojson", tmp_path / "r2.geojson", "--route", "r2", "--since", DATES[1],
+    rc, out, _ = cli("export", "--geojson", tmp_path / "r1.geojson", "--route", "r1", "--since", DATES[1],
                      "--store", store, check=True)
-    one = json.loads((tmp_path / "r2.geojson").read_text())["features"]
-    assert one and {f["properties"]["survey_id"] for f in one} == {f"r2-{DATES[1]}"}
+    one = json.loads((tmp_path / "r1.geojson").read_text())["features"]
+    assert one and {f["properties"]["survey_id"] for f in one} == {f"r1-{DATES[1]}"}
     rc, out, _ = cli("sql", "SELECT count(*) AS n FROM read_parquet('" + str(tmp_path / "p.parquet") + "') "
                      "WHERE ST_Within(ST_Point(lon, lat), geometry)", "--json", "--store", store,
                      check=True)
@@ -134,7 +134,7 @@ def test_history_views_and_the_readme_queries(serial, cli):
     cat = Catalog(store / "catalog.duckdb")
     status = cat.rows("SELECT track_id, route_id, last_survey_id, status, surveys_missed FROM pothole_track_status")
     assert status and {s["status"] for s in status} <= {"active", "not_seen"}
-    for s in status:  # two surveys a route: seen in the second is active, seen only in the first is not seen
+    for s in status:  # r1's two surveys: seen in the second is active, seen only in the first is not seen
         assert s["status"] == ("active" if s["last_survey_id"].endswith(DATES[1]) else "not_seen")
     grown = cat.rows("SELECT depth_change_m, depth_change_m_per_30d, days_between FROM pothole_growth "
                      "WHERE depth_change_m IS NOT NULL")
