@@ -9,6 +9,11 @@ and tracks are the serial run's. Then every found pothole's lat/lon is scored ag
 pothole centre put through pyproj, and `roadhealth export --geojson` is counted against the catalog.
 
     python -m bench.fleet [--routes 3] [--surveys 2] [--points 400000] [--workers 2]
+
+Wall times mean something on an otherwise idle machine only: where other jobs keep the cores busy,
+each run gets what share of them the scheduler leaves it, which changes from run to run. cpu_s
+(the CPU the job and its local workers used: Ray's workers are not counted) and load (the load
+average at the start) say how far a row can be read as speed.
 """
 
 from __future__ import annotations
