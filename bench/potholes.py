@@ -200,6 +200,9 @@ def bench_distresses(seeds: list[int], n_points: int, folder: Path) -> None:
             elif kind == "manhole":
                 add("lids")
                 add("lids_found", int(hit is not None and hit["kind"] == "manhole"))
+                if hit is None or hit["kind"] != "manhole":
+                    add("lid_missed", [f"seed {seed} {'sunk' if t['max_depth_m'] > 0.003 else 'raised' if t['max_depth_m'] < -0.003 else 'flush'}"
+                                       f" {1000 * abs(t['max_depth_m']):.0f} mm ({hit['kind'] if hit else 'nothing'})"])
                 add("lids_as_potholes", int(as_pothole))
             elif kind == "patch":
                 add("patches")
@@ -233,7 +236,8 @@ def bench_distresses(seeds: list[int], n_points: int, folder: Path) -> None:
     print(f"rut (6-15 mm) | {t.get('ruts_found', 0)}/{t.get('ruts', 0)} | mean depth err {med(t.get('rut_depth_err_mm', [])):.1f} mm"
           f" (max {max(t.get('rut_depth_err_mm', [float('nan')])):.1f}), centre off max "
           f"{max(t.get('rut_centre_m', [float('nan')])):.2f} m")
-    print(f"manhole | {t.get('lids_found', 0)}/{t.get('lids', 0)} | reported as potholes: {t.get('lids_as_potholes', 0)}")
+    print(f"manhole | {t.get('lids_found', 0)}/{t.get('lids', 0)} | reported as potholes: {t.get('lids_as_potholes', 0)}; "
+          f"missed: {', '.join(t.get('lid_missed', [])) or '-'}")
     print(f"patch | {t.get('patches_found', 0)}/{t.get('patches', 0)} | area err med "
           f"{med(t.get('patch_area_err', [])):.1%}, max {max(t.get('patch_area_err', [float('nan')])):.1%}")
     print(f"depression (6-22 mm, 1.2-2.5 m) | {t.get('depressions_found', 0)}/{t.get('depressions', 0)} | missed: "

@@ -314,6 +314,9 @@ def classify(f: Field, candidates: list[dict], matrix: np.ndarray, p: DistressPa
     near_bump = ndimage.binary_dilation(bumps, iterations=max(1, int(round(0.5 * p.rut_straightedge_m / cell))))
     rut_cells = inner_road & ~near_bump & (np.nan_to_num(rut_gap) >= p.rut_min_depth_m) & \
         (np.nan_to_num(pit_x) < 0.5 * np.nan_to_num(rut_gap))
+    dark = _dark(f, valid, p) if f.grey is not None else None
+    if dark is not None:  # a rut is the road's own surface worn down: dark lids and patches are not part of one
+        rut_cells &= ~ndimage.binary_dilation(dark, iterations=2)
     min_cells = max(3, int(p.min_area_m2 / cell**2))
     out: list[dict] = []
     taken = np.zeros(f.height.shape, bool)
@@ -321,13 +324,12 @@ def classify(f: Field, candidates: list[dict], matrix: np.ndarray, p: DistressPa
     cand_regions = [Region(candidate_mask(r, f, matrix), "candidate", r) for r in candidates]
     ruts = _ruts(rut_cells, rut_gap, f, p)
     for reg in cand_regions:
-        on_rut = next((r for r in ruts if (r["mask"] & reg.mask).sum() >= 0.5 * max(reg.mask.sum(), 1)), None)
-        if on_rut is not None:
-            on_rut.setdefault("pothole_ids", []).append(reg.candidate["pothole_id"])
-            taken |= reg.mask
-            continue
         d = _judge(reg, f, pit, bump, valid, p)
-        out.append(d)
+        on_rut = next((r for r in ruts if (r["mask"] & reg.mask).sum() >= 0.5 * max(reg.mask.sum(), 1)), None)
+        if on_rut is not None and d["kind"] != "manhole":
+            on_rut.setdefault("pothole_ids", []).append(reg.candidate["pothole_id"])
+        else:
+            out.append(d)
         taken |= reg.mask
     for r in ruts:
         taken |= r["mask"]
@@ -337,9 +339,8 @@ def classify(f: Field, candidates: list[dict], matrix: np.ndarray, p: DistressPa
     extra = []
     extra += regions_from(f.road & valid & (np.nan_to_num(pit) >= p.pit_min_depth_m) & ~grow, min_cells, "pit")
     extra += regions_from(f.road & valid & (np.nan_to_num(bump) >= p.pit_min_depth_m) & ~grow, min_cells, "bump")
-    if f.grey is not None:
-        dark = _dark(f, valid, p) & ~grow
-        extra += regions_from(dark, min_cells, "dark")
+    if dark is not None:
+        extra += regions_from(dark & ~grow, min_cells, "dark")
     merged = _merge(extra, f.height.shape)
     for reg in merged:
         d = _judge(reg, f, pit, bump, valid, p)
@@ -409,25 +410,34 @@ def _dark(f: Field, valid: np.ndarray, p: DistressParams) -> np.ndarray:
 
 
 def _merge(regions: list[Region], shape) -> list[Region]:
-    """Overlapping or touching regions of different sources become one (a sunk dark lid: pit + dark)."""
+    """Dark areas are regions of their own (a colour outline is sharper than a straightedge's, and two lids
+    a metre apart stay two); the pits and bumps around them join them; other touching pits and bumps
+    become one region (a sag with the straightedge's artefacts at its sides)."""
     if not regions:
         return []
-    lab = np.zeros(shape, np.int32)
-    union = np.zeros(shape, bool)
-    for reg in regions:
-        union |= reg.mask
-    labels, n = ndimage.label(ndimage.binary_dilation(union, iterations=1), structure=np.ones((3, 3)))
     out = []
-    for k in range(1, n + 1):
-        m = (labels == k) & union
-        srcs = sorted({r.source for r in regions if (r.mask & m).any()})
-        dark = np.zeros(shape, bool)
-        for r in regions:
-            if r.source == "dark" and (r.mask & m).any():
-                dark |= r.mask
-        # a colour outline is sharper than a straightedge's: it is the region's shape where there is one
-        out.append(Region(ndimage.binary_fill_holes(dark & m) if dark.any() else m, "+".join(srcs)))
-    del lab
+    used = np.zeros(shape, bool)
+    others = [r for r in regions if r.source != "dark"]
+    for d in (r for r in regions if r.source == "dark"):
+        win = _window(d.mask, 4)
+        near = np.zeros(shape, bool)
+        near[win] = ndimage.binary_dilation(d.mask[win], iterations=3)
+        srcs = {"dark"} | {o.source for o in others if (o.mask[win] & near[win]).any()}
+        out.append(Region(ndimage.binary_fill_holes(d.mask), "+".join(sorted(srcs))))
+        used |= near
+    union = np.zeros(shape, bool)
+    for r in others:
+        union |= r.mask
+    union &= ~used
+    labels, n = ndimage.label(ndimage.binary_dilation(union, iterations=1), structure=np.ones((3, 3)))
+    for k, win in enumerate(ndimage.find_objects(labels), start=1):
+        if win is None:
+            continue
+        m = np.zeros(shape, bool)
+        m[win] = (labels[win] == k) & union[win]
+        if m.any():
+            srcs = sorted({r.source for r in others if (r.mask[win] & m[win]).any()})
+            out.append(Region(m, "+".join(srcs)))
     return out
 
 
