@@ -19,7 +19,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from stages.synth.render import RenderParams, camera_poses, intrinsics, render_frames, write_video
+from stages.synth.render import (
+    RenderParams,
+    camera_poses,
+    intrinsics,
+    render_frames,
+    video_intrinsics,
+    write_video,
+)
 from storage.atomic import write_bytes_atomic
 from storage.mcap_io import GnssFix, local_to_gnss, write_drive_mcap
 from storage.tables import write_table
@@ -128,7 +135,7 @@ def write_drive(scene, out_dir: str | Path, p: DriveParams | None = None) -> dic
     write_table(out / "truth_potholes.parquet", scene.truth_table())
     drive = {"survey_id": p.survey_id, "route_id": p.route_id, "survey_date": p.survey_date,
              "camera_height_m": p.render.camera_height_m, "camera_pitch_deg": p.render.pitch_deg,
-             "intrinsics": intrinsics(p.render),
+             "intrinsics": video_intrinsics(p.render),
              "fps": p.render.fps, "source": "video.mp4", "mcap": "drive.mcap" if p.write_mcap else None,
              "gnss": "gnss.csv", "gnss_origin": {"lat": p.origin_lat, "lon": p.origin_lon, "alt": p.origin_alt},
              "truth": {"poses": "poses.parquet", "potholes": "truth_potholes.parquet"},

@@ -45,6 +45,10 @@ class RenderParams:
     texture_ahead_m: float = 40.0  # the raster covers the drive and this far beyond it
     crf: int = 16
     seed: int = 0
+    # traps of real footage, all off by default (the drives rendered before are unchanged):
+    backdrop: bool = False  # a city skyline at infinity on the horizon: strong corners that never move
+    letterbox_px: int = 0  # black bars of this height above and below the picture (the video is taller)
+    watermark: str = ""  # text burnt in at a fixed place: in the lower bar when letterboxed, else bottom right
 
 
 def intrinsics(p: RenderParams) -> dict:
@@ -52,6 +56,51 @@ def intrinsics(p: RenderParams) -> dict:
     fx = p.width / 2 / np.tan(np.radians(p.hfov_deg) / 2)
     return {"fx": float(fx), "fy": float(fx), "cx": p.width / 2, "cy": p.height / 2,
             "width": p.width, "height": p.height}
+
+
+def video_intrinsics(p: RenderParams) -> dict:
+    """Intrinsics of the video frame as written (the picture's, moved down by a letterbox bar)."""
+    intr = intrinsics(p)
+    if p.letterbox_px:
+        intr.update(cy=intr["cy"] + p.letterbox_px, height=p.height + 2 * p.letterbox_px)
+    return intr
+
+
+def _skyline(direction: np.ndarray) -> np.ndarray:
+    """Colours of a city skyline at infinity along world ray directions (N, 3); NaN above the roofs.
+
+    Blocks of buildings over 360 degrees of azimuth, up to ~4 degrees above the horizon, with a
+    grid of lit windows: high-contrast corners whose image position depends on the camera's
+    rotation only, never on where it is.
+    """
+    az = np.arctan2(direction[:, 1], direction[:, 0])
+    el = np.arcsin(np.clip(direction[:, 2] / np.linalg.norm(direction, axis=1), -1, 1))
+    block = np.floor((az + np.pi) / np.radians(2.5)).astype(np.int64)
+    roof = np.radians(1.0 + 3.0 * ((block * 7919) % 97) / 96.0)
+    col = np.full((len(az), 3), np.nan, np.float32)
+    inside = (el < roof) & (el > -np.radians(2.0))
+    shade = 60.0 + 60.0 * ((block * 104729) % 5) / 4.0
+    win = ((np.floor(el / np.radians(0.35)) % 2 == 0)
+           & (np.floor((az + np.pi) / np.radians(0.3)) % 3 == 1))
+    grey = np.where(win, 235.0, shade)
+    col[inside] = np.column_stack([grey, grey * 0.95, grey * 0.85])[inside]
+    return col
+
+
+def overlay(img: np.ndarray, p: RenderParams) -> np.ndarray:
+    """The rendered picture as a badly prepared clip shows it: letterbox bars and a static watermark."""
+    if p.letterbox_px:
+        img = np.pad(img, ((p.letterbox_px, p.letterbox_px), (0, 0), (0, 0)))
+    if p.watermark:  # white text with a dark outline, as broadcasters and dash cams burn them in
+        h, w = img.shape[:2]
+        scale = max(0.45, w / 1000)
+        (tw, th), _ = cv2.getTextSize(p.watermark, cv2.FONT_HERSHEY_SIMPLEX, scale, 2)
+        y = h - max(3, (p.letterbox_px - th) // 2) if p.letterbox_px else h - 10
+        img = np.ascontiguousarray(img)
+        for colour, thickness in (((20, 20, 20), 5), ((235, 235, 235), 2)):
+            cv2.putText(img, p.watermark, (w - tw - 12, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thickness,
+                        cv2.LINE_AA)
+    return img
 
 
 def n_frames(p: RenderParams) -> int:
@@ -155,11 +204,16 @@ class Renderer:
         lit = normals[:, 0] * SUN[0] + normals[:, 1] * SUN[1] + normals[:, 2] * SUN[2]
         shade = 0.55 + 0.45 * np.clip(lit, 0, 1)
         img = self.sky.copy()
+        if p.backdrop:
+            sky = np.flatnonzero(~np.isfinite(t_hit))
+            far = _skyline(rays[sky, 3:])
+            seen = np.isfinite(far[:, 0])
+            img[sky[seen]] = far[seen]
         img[hit] = col * shade[:, None]
         if p.noise_sigma > 0:
             rng = np.random.default_rng([p.seed, int(pose.get("frame", 0))])  # per frame: order-free
             img += p.noise_sigma * rng.standard_normal(img.shape, dtype=np.float32)
-        img = np.clip(img, 0, 255).astype(np.uint8).reshape(p.height, p.width, 3)
+        img = overlay(np.clip(img, 0, 255).astype(np.uint8).reshape(p.height, p.width, 3), p)
         with self._lock:
             self.timings["raycast_s"] += t1 - t0
             self.timings["shade_s"] += time.perf_counter() - t1
