@@ -15,6 +15,14 @@ from flows import pipelines
 from flows.cli import param_option, store_option
 from flows.pipelines import SURVEY
 
+# what a bare video needs to say about its camera, as shorthands written into the -p language
+SHORTHANDS = {"camera_height": "scale.camera_height_m", "camera_pitch": "sfm.camera_pitch_deg",
+              "focal_px": "sfm.focal_px"}
+
+
+def shorthand_params(args) -> list[str]:
+    return [f"{SHORTHANDS[k]}={getattr(args, k)}" for k in SHORTHANDS if getattr(args, k, None) is not None]
+
 
 def run_survey(session, drive: Path, params: dict | None = None, until: str | None = None) -> dict:
     """The survey pipeline on one drive (up to `until`); results by step name."""
@@ -26,10 +34,11 @@ def cmd_survey(args: argparse.Namespace) -> int:
     from storage.runner import Session
 
     drive = read_drive(Path(args.drive))
-    params = pipelines.parse_params(SURVEY, args.param)
+    given = shorthand_params(args) + args.param
+    params = pipelines.parse_params(SURVEY, given)
     survey_id = args.survey or drive.survey_id or Path(args.drive).stem
     with Session.open(args.store, survey_id=survey_id, survey_meta=drive.survey_meta(), flow="survey",
-                      args={"drive": str(args.drive), "param": args.param}) as session:
+                      args={"drive": str(args.drive), "param": given}) as session:
         results = run_survey(session, Path(args.drive), params, until="scale" if args.no_potholes else None)
         print(session.summary())
     for name in ("ingest", "sfm", "dense", "scale"):
@@ -47,6 +56,16 @@ def register(subparsers) -> None:
     p.add_argument("drive", help="drive folder (drive.json + video.mp4 | drive.mcap | frames/), a video or an MCAP; "
                                  "the folder format is in the README")
     p.add_argument("--survey", help="survey id (default: drive.json survey_id or the folder name)")
+    p.add_argument("--camera-height", type=float, default=None, metavar="M",
+                   help="camera height above the road in metres: the metric scale of a bare video "
+                        "(= -p scale.camera_height_m=M; default drive.json camera_height_m)")
+    p.add_argument("--camera-pitch", type=float, default=None, metavar="DEG",
+                   help="mounting pitch in degrees, negative looks down (-15: the optical axis 15 degrees below "
+                        "the horizon); with GNSS and a focal length it gives SfM its initial poses "
+                        "(= -p sfm.camera_pitch_deg=DEG; default drive.json camera_pitch_deg)")
+    p.add_argument("--focal-px", type=float, default=None, metavar="F",
+                   help="focal length in pixels of the video as decoded, principal point at the picture's centre "
+                        "(= -p sfm.focal_px=F; default drive.json intrinsics, else estimated by SfM)")
     param_option(p, "E.g. -p dense.depth_width=320 -p scale.camera_height_m=1.2.")
     p.add_argument("--no-potholes", action="store_true", help="stop after the metric dense cloud")
     store_option(p)

@@ -20,6 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from storage.errors import StageError
+from storage.progress import Progress, StderrProgress
 
 
 class Recorder(Protocol):
@@ -45,11 +46,12 @@ class NullRecorder:
 
 @dataclass
 class StageIO:
-    """What a stage function is handed: input paths, an output directory, metrics, a recorder."""
+    """What a stage function is handed: input paths, an output directory, metrics, a recorder, progress."""
 
     inputs: dict[str, Path]
     outdir: Path
     rec: Recorder = field(default_factory=NullRecorder)
+    progress: Progress = field(default_factory=StderrProgress)
     metrics: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     outputs: dict[str, Path] = field(default_factory=dict)

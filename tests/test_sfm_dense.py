@@ -157,3 +157,47 @@ def test_road_plane_guarded_by_the_drives_camera_height():
     view, pts, up = _plane_scene(n_road=200, n_car=40)
     _, found = dense.local_road_plane(view, pts, up, expected=1.45)
     assert abs(found - 1.5) < 0.01  # a road band near the expected height is measured, not replaced
+
+
+@pytest.fixture(scope="module")
+def trap_drive(tmp_path_factory):
+    """Real-footage traps in one rendered drive: a skyline at infinity (strong corners that never move while
+    the camera drives straight on), letterbox bars and a watermark burnt into the lower bar."""
+    root = tmp_path_factory.mktemp("trap")
+    render = RenderParams(width=320, height=180, fps=15, duration_s=2.0, backdrop=True, letterbox_px=24,
+                          watermark="(c) RoadCam 2026")
+    write_drive(make_road(SCENE), root / "drive", DriveParams(render=render, write_mcap=False))
+    return root
+
+
+def test_forward_motion_under_a_static_horizon_makes_keyframes(trap_drive):
+    drive = trap_drive / "drive"
+    io = run_plain(ingest.STAGE, ingest.IngestParams(), {"drive": drive}, trap_drive / "ingest")
+    meta = table_meta(io.outputs["frames"])
+    assert meta["crop"] == [0, 26, 320, 176] and (meta["width"], meta["height"]) == (320, 176)  # bars and their edge
+    assert io.metrics["frames_kept"] >= 10, io.metrics
+    # the strongest corners alone (the rule before) sit on the skyline and do not move: hardly a keyframe
+    with pytest.raises(StageError, match="moved .* m by GNSS but the images gave 1 keyframe"):
+        run_plain(ingest.STAGE, ingest.IngestParams(parallax_factor=0, gnss_spacing_m=0, mask_overlays=False),
+                  {"drive": drive}, trap_drive / "old")
+    # GNSS alone keeps a camera that travels from being 'still'
+    io = run_plain(ingest.STAGE, ingest.IngestParams(parallax_factor=0, mask_overlays=False), {"drive": drive},
+                   trap_drive / "gnss")
+    assert io.metrics["frames_kept"] >= 4, io.metrics
+
+
+def test_sfm_on_the_cropped_trap_drive(trap_drive):
+    frames = run_plain(ingest.STAGE, ingest.IngestParams(), {"drive": trap_drive / "drive"},
+                       trap_drive / "ingest2").outputs["frames"]
+    io = run_plain(sfm.STAGE, sfm.SfmParams(), {"frames": frames}, trap_drive / "sfm")
+    assert io.metrics["registered_fraction"] >= 0.95 and io.metrics["n_models"] == 1, io.metrics
+    cams = read_rows(io.outputs["cameras"])
+    # drive.json gives the letterboxed frame's intrinsics; the crop moved the principal point with the picture
+    assert all(abs(c["ppy"] - (90 + 24 - 26)) < 1e-6 and abs(c["fx"] - 228.5) < 0.1 for c in cams)
+    truth = {r["frame"]: r for r in read_rows(trap_drive / "drive" / "poses.parquet")}
+    rows = read_rows(frames)
+    s, R, t = align_to_truth(cams, truth, rows, with_scale=True)
+    frame_of = {f["keyframe"]: f["frame_index"] for f in rows}
+    est = s * np.array([[c["cx"], c["cy"], c["cz"]] for c in cams]) @ R.T + t
+    true = np.array([[truth[frame_of[c["keyframe"]]][k] for k in ("cx", "cy", "cz")] for c in cams])
+    assert np.sqrt(np.mean(np.sum((est - true) ** 2, axis=1))) < 0.05 * np.linalg.norm(np.diff(true, axis=0), axis=1).sum()

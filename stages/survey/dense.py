@@ -34,7 +34,7 @@ from stages.survey.sfm import camera_matrices, read_cameras, road_up_vectors
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
-from storage.tables import read_rows
+from storage.tables import read_rows, table_meta
 
 
 @dataclass(frozen=True)
@@ -72,6 +72,7 @@ class View:
     t: np.ndarray
     grey: np.ndarray  # float32 (H, W), grey level - 128 (zero-centred for exact running sums)
     rgb: np.ndarray  # uint8 (H, W, 3)
+    scene: np.ndarray | None = None  # bool (H, W): False on ingest's static overlays (watermark, bonnet)
 
     @property
     def centre(self) -> np.ndarray:
@@ -82,6 +83,8 @@ def load_views(frames_path, cameras_path, p: DenseParams) -> list[View]:
     """Undistorted, rescaled keyframes with their poses, in keyframe order."""
     frames = {r["keyframe"]: r for r in read_rows(frames_path)}
     root = frames_path.parent
+    mask_name = table_meta(frames_path).get("mask")
+    mask = cv2.imread(str(root / mask_name), cv2.IMREAD_GRAYSCALE) if mask_name else None
     views = []
     for row in read_cameras(cameras_path, p.model):
         K, R, t = camera_matrices(row)
@@ -100,7 +103,9 @@ def load_views(frames_path, cameras_path, p: DenseParams) -> list[View]:
         Ks[0] *= size[0] / w
         Ks[1] *= size[1] / h
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        views.append(View(row["keyframe"], Ks, R, t, cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32) - 128, rgb))
+        scene = None if mask is None else cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST) > 0
+        views.append(View(row["keyframe"], Ks, R, t, cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32) - 128, rgb,
+                          scene))
     return views
 
 
@@ -326,7 +331,7 @@ def dense(io: StageIO, params: DenseParams) -> None:
         raise StageError(f"dense: SfM model {params.model} has {len(views)} registered keyframe(s); need 2")
     sparse = read_cloud(io.input("sparse"))
     sparse_xyz = sparse.xyz[sparse.extra["model"] == params.model] if "model" in sparse.extra else sparse.xyz
-    depths, confs, neighbours, units = _depth_maps(views, sparse_xyz, params, device, io.rec)
+    depths, confs, neighbours, units = _depth_maps(views, sparse_xyz, params, device, io.rec, io.progress)
     if not depths:
         raise StageError("dense: no reference keyframe had enough sparse points to set up the sweep")
     points, colors, conf, support, n_depth_px = _consistent_points(views, depths, confs, neighbours, params)
@@ -346,10 +351,11 @@ def dense(io: StageIO, params: DenseParams) -> None:
     io.rec.points("cloud/dense", cloud.xyz, cloud.rgb)
 
 
-def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, device, rec
+def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, device, rec, progress
                 ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, list[int]], list[float]]:
     """Plane-sweep depth and confidence for every `ref_stride`-th view, with the neighbours each used and
-    its scene unit; views without neighbours, sweep hypotheses or road pixels are skipped."""
+    its scene unit; views without neighbours, sweep hypotheses or road pixels are skipped, and so are the
+    pixels of static overlays."""
     refs = list(range(0, len(views), max(1, params.ref_stride)))
     ups = road_up_vectors([v.R for v in views], np.array([v.centre for v in views]))
     depths: dict[int, np.ndarray] = {}
@@ -360,13 +366,16 @@ def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, 
     if params.mode == "road":  # the camera height over the whole drive guards each view's road plane
         planes = [local_road_plane(views[i], sparse_xyz, ups[i]) for i in refs]
         expected = float(np.median([pl[1] for pl in planes if pl is not None])) if any(planes) else None
-    for i in refs:
+    for n_done, i in enumerate(refs):
+        progress.update("dense: reference views", n_done, len(refs))
         nb = [i + o for o in params.source_offsets if 0 <= i + o < len(views)]
         hyp = hypotheses(views[i], ups[i], sparse_xyz, params, expected)
         if not nb or hyp is None:
             continue
         normal, offsets, unit = hyp
         keep = _road_mask(views[i], normal, float(offsets[len(offsets) // 2]), unit, params)
+        if views[i].scene is not None:
+            keep &= views[i].scene
         rows_used = np.flatnonzero(keep.any(1))
         if len(rows_used) == 0:
             continue
@@ -377,6 +386,7 @@ def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, 
         units.append(unit)
         rec.set_frame(views[i].keyframe)
         rec.depth("camera/depth", depth)
+    progress.update("dense: reference views", len(refs), len(refs))
     return depths, confs, neighbours, units
 
 

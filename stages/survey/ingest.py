@@ -319,6 +319,10 @@ def ingest(io: StageIO, params: IngestParams) -> None:
         raise StageError(f"{src.path}: zero frames could be decoded ({n_failed} failed)")
     travelled = _track_length(track, t_first, t_last) if track is not None else 0.0
     moving = selector.total_motion >= params.still_motion or travelled >= params.gnss_still_m
+    if len(rows) < 2 and travelled >= params.gnss_still_m:
+        raise StageError(f"{src.path}: the camera moved {travelled:.1f} m by GNSS but the images gave {len(rows)} "
+                         f"keyframe(s) of {n_read} frames: pass a smaller -p ingest.target_motion (now "
+                         f"{params.target_motion}) or -p ingest.gnss_spacing_m=M")
     if len(rows) < 2 or not moving:
         raise StageError(f"{src.path}: still camera: {n_read} frames but no motion between them "
                          f"(total {selector.total_motion:.3f} of the image width"

@@ -207,7 +207,8 @@ def scale(io: StageIO, params: ScaleParams) -> None:
     method = _resolve_method(params.method, height_m, ok, baseline_m, pairs)
     if method == "camera_height":
         if height_m <= 0:
-            raise StageError("scale: camera height unknown: give camera_height_m or camera_height_m in drive.json")
+            raise StageError("scale: camera height unknown: pass --camera-height M (roadhealth survey) or "
+                             "-p scale.camera_height_m=M, or write camera_height_m in drive.json")
         if ok.sum() < 3:
             raise StageError(f"scale: only {int(ok.sum())} camera(s) have enough road under them to fit a plane")
         per_cam = np.where(ok, height_m / np.where(ok, h_sfm, 1.0), np.nan)
@@ -233,7 +234,8 @@ def scale(io: StageIO, params: ScaleParams) -> None:
     else:
         found = _gnss_scale(frames, centres_by_kf)
         if found is None:
-            raise StageError("scale: no camera height and no GNSS track: metric scale cannot be set")
+            raise StageError("scale: no camera height and no GNSS track: metric scale cannot be set; pass --camera-height M "
+                             "(roadhealth survey) or -p scale.camera_height_m=M, or write camera_height_m in drive.json")
         s, rel_unc = found
     T = _sfm_to_metric(cloud.xyz, centres, h_sfm, normals, ok, unit, s)
     _write_metric(io, cloud, cams, mats, T, s, method, rel_unc)

@@ -34,6 +34,7 @@ class SfmParams:
     overlap: int = 8  # sequential neighbours matched per image
     vocab_tree_path: str = ""  # a COLMAP vocabulary tree file enables loop closure
     use_known_intrinsics: bool = True
+    focal_px: float = 0.0  # a bare video's focal length in pixels (principal point at the picture's centre); 0 = none
     # auto: GNSS + mounting pitch initial poses refined by bundle adjustment when the drive has both (survey
     # vehicles do), else COLMAP's incremental mapper. On road drives the mapper falls into the planar
     # two-fold ambiguity (a 'diving' camera) on part of the drive; GNSS-initialised BA does not.
@@ -142,7 +143,7 @@ def initial_poses(rows: list[dict], pitch_deg: float, window: int) -> dict[str, 
 
 
 def gnss_initialised_model(db: Path, image_root: Path, rows: list[dict], pitch_deg: float, work: Path,
-                           params: SfmParams):
+                           params: SfmParams, progress=None):
     """Triangulate the matches from GNSS/mount initial poses, then alternate robust BA, pruning, re-triangulation."""
     import pycolmap
     from scipy.spatial.transform import Rotation
@@ -168,6 +169,8 @@ def gnss_initialised_model(db: Path, image_root: Path, rows: list[dict], pitch_d
     ba.print_summary = False
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     for round_ in range(params.ba_rounds + 1):
+        if progress is not None:
+            progress.update("sfm: bundle adjustment rounds", round_, params.ba_rounds)
         rec.update_point_3d_errors()
         limit = 8.0 if round_ == 0 else 4.0
         for pid in [pid for pid, p in rec.points3D.items() if not 0 <= p.error <= limit or p.track.length() < 2
@@ -183,11 +186,16 @@ def gnss_initialised_model(db: Path, image_root: Path, rows: list[dict], pitch_d
     return rec
 
 
-def known_intrinsics(meta: dict) -> dict | None:
-    """fx, fy, cx, cy from the drive metadata carried in frames.parquet, if the drive has them."""
+def known_intrinsics(meta: dict, focal_px: float = 0.0) -> dict | None:
+    """fx, fy, cx, cy of the keyframes: `focal_px` with the principal point at the centre, else the drive's
+    intrinsics (of the decoded frame, moved by the crop ingest made), else None."""
+    if focal_px > 0:
+        return {"fx": float(focal_px), "fy": float(focal_px), "cx": meta["width"] / 2, "cy": meta["height"] / 2}
     intr = (meta.get("drive") or {}).get("intrinsics")
     if intr and all(k in intr for k in ("fx", "fy", "cx", "cy")):
-        return {k: float(intr[k]) for k in ("fx", "fy", "cx", "cy")}
+        x0, y0 = (meta.get("crop") or (0, 0))[:2]
+        return {"fx": float(intr["fx"]), "fy": float(intr["fy"]), "cx": float(intr["cx"]) - x0,
+                "cy": float(intr["cy"]) - y0}
     return None
 
 
@@ -208,18 +216,22 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         raise StageError(f"{frames_path}: SfM needs at least 2 keyframes, got {len(rows)}")
     image_root = frames_path.parent
     names = [r["image"] for r in rows]
-    intr = known_intrinsics(meta) if params.use_known_intrinsics else None
+    intr = known_intrinsics(meta, params.focal_px) if params.use_known_intrinsics else None
+    mask = image_root / meta["mask"] if meta.get("mask") else None
 
     work = Path(tempfile.mkdtemp(prefix="sfm_"))
     try:
         db = work / "database.db"
-        _extract_features(db, image_root, names, intr, params)
+        io.progress.update("sfm: features and matching", 0, 2)
+        _extract_features(db, image_root, names, intr, params, mask)
+        io.progress.update("sfm: features and matching", 1, 2)
         n_priors = _write_gnss_priors(db, rows, params.gnss_prior_sigma_m) if params.gnss_prior_sigma_m > 0 else 0
         _match_sequential(db, params)
+        io.progress.update("sfm: features and matching", 2, 2)
         options = _mapper_options(params, intr, n_priors)
         pitch = _mount_pitch(meta, params)
         pose_init = _pose_init(params, intr, pitch, rows)
-        models = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params)
+        models = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params, io.progress)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     if not models:
@@ -230,11 +242,15 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     _write_outputs(io, ordered, cam_rows, pose_init, intr, meta, frames_path, len(names))
 
 
-def _extract_features(db: Path, image_root: Path, names: list[str], intr: dict | None, params: SfmParams) -> None:
-    """SIFT on every keyframe into a new COLMAP database; one camera for the drive, fixed when `intr` is known."""
+def _extract_features(db: Path, image_root: Path, names: list[str], intr: dict | None, params: SfmParams,
+                      mask: Path | None = None) -> None:
+    """SIFT on every keyframe into a new COLMAP database; one camera for the drive, fixed when `intr` is known;
+    none where `mask` (ingest's static-overlay mask, 0 = overlay) is black."""
     import pycolmap
 
     reader = pycolmap.ImageReaderOptions()
+    if mask is not None:
+        reader.camera_mask_path = str(mask)
     if intr:
         reader.camera_model = "PINHOLE"
         reader.camera_params = f"{intr['fx']},{intr['fy']},{intr['cx']},{intr['cy']}"
@@ -303,27 +319,25 @@ def _pose_init(params: SfmParams, intr: dict | None, pitch: float | None, rows: 
 
 
 def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dict | None, pitch: float | None,
-         options, work: Path, params: SfmParams) -> dict:
+         options, work: Path, params: SfmParams, progress) -> dict:
     """Models by index: one GNSS-initialised model, or what COLMAP's incremental mapper finds."""
     import pycolmap
 
     if pose_init == "gnss":
         if pitch is None or not intr:
             raise StageError("sfm: pose_init=gnss needs known intrinsics and camera_pitch_deg (drive.json or params)")
-        return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params)}
+        return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}
     if pose_init != "mapper":
         raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss or mapper")
     done = [0]
 
-    def progress() -> None:
-        done[0] += 1
-        if sys.stderr.isatty():
-            print(f"\rsfm: registering {done[0]}/{len(rows)}", end="", file=sys.stderr, flush=True)
+    def next_image() -> None:
+        done[0] = min(done[0] + 1, len(rows) - 1)
+        progress.update("sfm: registering keyframes", done[0], len(rows))
 
     models = pycolmap.incremental_mapping(db, image_root, work / "sparse", options=options,
-                                          next_image_callback=progress)
-    if sys.stderr.isatty():
-        print(file=sys.stderr)
+                                          next_image_callback=next_image)
+    progress.update("sfm: registering keyframes", len(rows), len(rows))
     return models
 
 
