@@ -128,3 +128,69 @@ def test_drive_folder_reads_metadata_and_gnss_csv(tmp_path):
     assert meta["drive"]["camera_height_m"] == 1.5
     east = [r["east_m"] for r in read_rows(io.outputs["frames"])]
     assert np.all(np.diff(east) > 0)
+
+
+def _write_rotated(path, frames, degrees: int, fps: float = 20) -> None:
+    """An MP4 whose display matrix says 'turn me `degrees` counter-clockwise' (a phone held upright)."""
+    import av
+
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("libx264", rate=int(fps))
+        stream.width, stream.height, stream.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        stream.set_display_rotation(degrees)
+        for f in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+
+
+def test_rotation_metadata_turns_the_frames(tmp_path):
+    frames = _moving(30)
+    _write_rotated(tmp_path / "portrait.mp4", frames, 90)
+    io = _ingest(tmp_path, tmp_path / "portrait.mp4", target_motion=0.1)
+    meta = table_meta(io.outputs["frames"])
+    assert (meta["width"], meta["height"]) == (H, W)  # portrait, as the phone showed it
+    first = cv2.cvtColor(cv2.imread(str(io.outputs["frames"].parent / read_rows(io.outputs["frames"])[0]["image"])),
+                         cv2.COLOR_BGR2RGB)
+    assert np.abs(first.astype(float) - np.rot90(frames[0]).astype(float)).mean() < 6
+    kept = _ingest(tmp_path / "as_stored", tmp_path / "portrait.mp4", target_motion=0.1, rotate="0")
+    assert (table_meta(kept.outputs["frames"])["width"], table_meta(kept.outputs["frames"])["height"]) == (W, H)
+    with pytest.raises(StageError, match="rotate must be"):
+        _ingest(tmp_path / "bad", tmp_path / "portrait.mp4", rotate="45")
+
+
+def test_letterbox_is_cropped_and_a_burnt_in_overlay_masked(tmp_path):
+    bar = 16
+    frames = []
+    for f in _moving(40):
+        f = np.pad(f, ((bar, bar), (0, 0), (0, 0)))
+        cv2.rectangle(f, (W - 60, bar + 4), (W - 6, bar + 20), (30, 30, 30), -1)  # a timestamp box in the picture
+        cv2.putText(f, "12:04", (W - 56, bar + 17), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (240, 240, 240), 1)
+        cv2.putText(f, "(c) cam", (4, H + 2 * bar - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (240, 240, 240), 1)  # in the bar
+        frames.append(f)
+    write_video(tmp_path / "v.mp4", iter(frames), fps=20)
+    io = _ingest(tmp_path, tmp_path / "v.mp4", target_motion=0.1)
+    meta = table_meta(io.outputs["frames"])
+    assert meta["crop"] == [0, bar + 2, W, H - 4], meta["crop"]
+    mask = cv2.imread(str(io.outputs["frames"].parent / meta["mask"]), cv2.IMREAD_GRAYSCALE)
+    assert mask.shape == (H - 4, W)
+    box = mask[4:16, W - 58:W - 8]  # the timestamp box, in the cropped picture's pixels
+    assert (box == 0).mean() > 0.9 and (mask[40:, : W // 2] == 255).all()  # the moving scene is kept
+    assert 0.02 < io.metrics["masked_fraction"] < 0.2
+    plain = _ingest(tmp_path / "plain", tmp_path / "v.mp4", target_motion=0.1, crop_bars=False, mask_overlays=False)
+    assert table_meta(plain.outputs["frames"])["crop"] is None
+
+
+def test_a_camera_that_gnss_moves_is_not_still(tmp_path):
+    drive = tmp_path / "drive"
+    drive.mkdir()
+    write_video(drive / "video.mp4", iter([_texture()[:, :W].copy()] * 40), fps=10)  # the picture never changes
+    with open(drive / "gnss.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t_s", "lat", "lon", "alt"])
+        w.writerows([[k / 2, 52.0 + k * 2e-6, 5.0, 0] for k in range(9)])  # 0.22 m per fix: 1.8 m in 4 s
+    with pytest.raises(StageError, match="still camera"):
+        _ingest(tmp_path, drive)  # 1.8 m is within GNSS noise
+    io = _ingest(tmp_path / "moving", drive, gnss_still_m=1.0, gnss_spacing_m=0.4)
+    assert io.metrics["frames_kept"] >= 3 and io.metrics["gnss_travelled_m"] > 1.0

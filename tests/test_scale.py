@@ -129,5 +129,22 @@ def test_camera_height_from_the_frames_tables_drive_metadata(tmp_path):
     given = run_plain(scale.STAGE, scale.ScaleParams(method="camera_height", camera_height_m=1.5), drive,
                       tmp_path / "given").metrics
     assert from_meta["scale"] == given["scale"]
-    with pytest.raises(StageError, match="camera height unknown"):
+    with pytest.raises(StageError, match="camera height unknown: pass --camera-height M"):
         run_plain(scale.STAGE, p, drive, tmp_path / "none")
+
+
+def test_bare_video_flags_are_shorthands_into_params():
+    from flows import pipelines
+    from flows.cli import build_parser
+    from flows.survey import shorthand_params
+
+    args = build_parser().parse_args(["survey", "clip.mp4", "--camera-height", "1.2", "--camera-pitch", "-12",
+                                      "--focal-px", "480", "-p", "dense.depth_width=320"])
+    given = shorthand_params(args) + args.param
+    assert given[:3] == ["scale.camera_height_m=1.2", "sfm.camera_pitch_deg=-12.0", "sfm.focal_px=480.0"]
+    params = pipelines.parse_params(pipelines.SURVEY, given)
+    from stages.survey import sfm
+
+    sfm_params = sfm.STAGE.make_params(params["sfm"])
+    assert scale.STAGE.make_params(params["scale"]).camera_height_m == 1.2
+    assert (sfm_params.focal_px, sfm_params.camera_pitch_deg) == (480.0, -12.0)
