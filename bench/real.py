@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.survey import DATA, _print_table, fox_centres
+from bench.survey import DATA, _print_table, fox_centres, road_coverage
 from flows.pipelines import SURVEY, parse_params
 from flows.potholes import detect_potholes
 from flows.survey import run_survey
@@ -50,6 +50,7 @@ from stages.survey.scale import umeyama
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.runner import Session
 from storage.tables import read_rows
+from storage.tables import table_meta as read_table_meta
 
 MODEL3 = "pothole_stereo_fan_gtmold/model3"
 MODEL3_FRAMES = ("left/L3.png", "right/R3.png", "left/L4.png", "right/R4.png")  # left, right of each capture
@@ -386,11 +387,17 @@ def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: l
     row.update({f"{k}_s": results[k].seconds for k in ("ingest", "sfm", "dense", "scale") if k in results})
     sm = results["sfm"].metrics
     row.update(registered=f"{sm['registered']}/{sm['keyframes']}", n_models=sm["n_models"],
-               dense_points=results["dense"].metrics["dense_points"])
+               registered_per_model=str(read_table_meta(results["sfm"].outputs["cameras"].path)
+                                        .get("registered_per_model")),
+               dense_points=results["dense"].metrics["dense_points"],
+               consistent_pct=100 * results["dense"].metrics["consistent_fraction"],
+               crop=str(results["ingest"].metrics.get("crop")),
+               masked_pct=100 * results["ingest"].metrics.get("masked_fraction", 0.0))
     if metric:
         found = read_rows(arts["potholes"].path)
         row.update(scale_rel_unc_pct=100 * results["scale"].metrics["scale_rel_uncertainty"], potholes_found=len(found),
                    pothole_depths_mm=" ".join(f"{1000 * p['max_depth_m']:.0f}" for p in found))
+        row.update(road_coverage(results))
         if figures is not None:
             survey_figure(figures / f"{name}_top_view.png", name, height_m, results["scale"].outputs["cloud"].path, arts)
     if name == "fox":

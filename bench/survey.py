@@ -2,7 +2,10 @@
 plus the real samples in ../shared/data. Prints the figures of the survey's target table (not pass/fail).
 
     .venv/bin/python -m bench.survey [--sizes 640x360,1280x720] [--duration 10] [--seed 0] [--real]
-        [--no-potholes] [--work DIR (a drive rendered there before is reused)]
+        [--no-potholes] [--work DIR (a drive rendered there before is reused)] [--trap footage ...]
+
+--trap renders the drive with one of the generator's traps of real footage as well (TRAPS: a skyline at
+infinity over a forward drive, letterbox bars with a watermark in them, both), judged against the same truth.
 """
 
 from __future__ import annotations
@@ -21,6 +24,10 @@ from storage.pointcloud import read_cloud
 from storage.tables import read_rows
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+# render options of the generator's real-footage traps (stages.synth.render.RenderParams)
+TRAPS = {"skyline": {"backdrop": True},
+         "letterbox": {"letterbox_px": 60, "watermark": "(c) RoadCam 2026-12-15 12:04:33"},
+         "footage": {"backdrop": True, "letterbox_px": 60, "watermark": "(c) RoadCam 2026-12-15 12:04:33"}}
 
 
 def _pose_points(rows: list[dict]) -> np.ndarray:
@@ -70,6 +77,7 @@ def evaluate_drive(drive: Path, results: dict) -> dict:
     sfm_m = results["sfm"].metrics
     return {
         "keyframes": sfm_m["keyframes"], "registered_pct": 100 * sfm_m["registered_fraction"],
+        "n_models": sfm_m["n_models"],
         "scale_err_pct": 100 * (1 / s - 1), "scale_unc_pct": 100 * results["scale"].metrics["scale_rel_uncertainty"],
         "cam_pos_rms_mm": 1000 * float(np.sqrt((pos_err ** 2).mean())),
         "road_pts": len(err_rigid),
@@ -123,8 +131,36 @@ def _rendered(drive: Path, render) -> bool:
         return False
 
 
+def road_coverage(results: dict, half_width_m: float = 3.0, cell_m: float = 0.1) -> dict:
+    """Isolated road area, and the share of the 10 cm cells within `half_width_m` of the camera path (between its
+    first and last camera, in the levelled frame) that hold road points."""
+    from stages.geometry.transform import apply
+    from stages.potholes.road_grid import read_transform
+
+    if "road_isolate" not in results:
+        return {}
+    T = read_transform(results["level"].outputs["transform"].path)
+    road = apply(T, read_cloud(results["road_isolate"].outputs["cloud"].path).xyz)[:, :2]
+    cams = [c for c in read_rows(results["scale"].outputs["cameras"].path) if c["model"] == 0]
+    path = apply(T, np.array([[c["cx"], c["cy"], c["cz"]] for c in cams]))[:, :2]
+    lo, hi = path.min(0) - half_width_m, path.max(0) + half_width_m
+    n = np.ceil((hi - lo) / cell_m).astype(int)
+    centres = lo + cell_m * (np.stack(np.meshgrid(np.arange(n[0]), np.arange(n[1]), indexing="ij"), -1) + 0.5)
+    from scipy.spatial import cKDTree
+
+    dense_path = np.concatenate([np.linspace(a, b, 20) for a, b in zip(path[:-1], path[1:])]) if len(path) > 1 else path
+    near = cKDTree(dense_path).query(centres.reshape(-1, 2))[0] <= half_width_m
+    ij = np.floor((road - lo) / cell_m).astype(int)
+    ok = ((ij >= 0) & (ij < n)).all(1)
+    has = np.zeros(n, bool)
+    has[ij[ok, 0], ij[ok, 1]] = True
+    return {"road_area_m2": results["road_isolate"].metrics.get("road_area_m2"),
+            "path_m": float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()),
+            f"road_cover_{half_width_m:g}m_pct": 100 * float(has.reshape(-1)[near].mean())}
+
+
 def run_synthetic(width: int, height: int, duration: float, potholes: bool, work: Path, overrides: list[str],
-                  seed: int = 0) -> dict:
+                  seed: int = 0, trap: str = "") -> dict:
     from flows.pipelines import SURVEY, parse_params
     from flows.survey import run_survey
     from stages.synth.drive import DriveParams, write_drive
@@ -133,8 +169,9 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
     from storage.runner import Session
 
     drive = work / f"drive_{width}x{height}" if seed == 0 else work / f"drive_{width}x{height}_seed{seed}"
-    render = RenderParams(width=width, height=height, duration_s=duration, seed=seed)
-    row = {"input": f"synthetic {width}x{height} {duration:g}s seed {seed}"}
+    drive = drive.with_name(f"{drive.name}_{trap}") if trap else drive
+    render = RenderParams(width=width, height=height, duration_s=duration, seed=seed, **TRAPS.get(trap, {}))
+    row = {"input": f"synthetic {width}x{height} {duration:g}s seed {seed}" + (f" trap {trap}" if trap else "")}
     if _rendered(drive, render):
         row["render_s"] = "reused"
     else:
@@ -150,6 +187,7 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
         row["potholes_s"] = row["total_s"] - sum(results[k].seconds for k in survey_steps)
     row.update(evaluate_drive(drive, results))
     row.update(pothole_figures(drive, results))
+    row.update(road_coverage(results))
     return row
 
 
@@ -220,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-potholes", action="store_true")
     ap.add_argument("--seed", type=int, default=0, help="scene and sensor-noise seed of the rendered drives")
     ap.add_argument("--work", type=Path, default=None, help="keep drives and stores here")
+    ap.add_argument("--trap", action="append", default=[], choices=sorted(TRAPS),
+                    help="also render each size with this real-footage trap (repeatable)")
     ap.add_argument("--param", "-p", action="append", default=[], metavar="STAGE.KEY=VALUE",
                     help="stage parameter overrides for every run, e.g. -p dense.threads=1")
     args = ap.parse_args(argv)
@@ -227,8 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for size in filter(None, args.sizes.split(",")):
         w, h = (int(v) for v in size.lower().split("x"))
-        rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work, args.param, args.seed))
-        _print_table(rows[-1:])
+        for trap in [""] + args.trap:
+            rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work, args.param, args.seed, trap))
+            _print_table(rows[-1:])
     if args.real:
         rows.append(run_real("laila_scene2", DATA / "pothole_road_seq_laila" / "Scene2", work, args.param,
                              **{"ingest.target_motion": 0.0, "dense.mode": "road"}))
