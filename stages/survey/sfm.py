@@ -57,6 +57,9 @@ class SfmParams:
     # ENU metres. Off by default: on rendered drives they did not remove the planar-ambiguity error.
     gnss_prior_sigma_m: float = 0.0
     mapper_options: dict = field(default_factory=dict)  # extra IncrementalPipelineOptions, dotted keys
+    # when the mapper splits the drive and its largest model holds less than this share of the keyframes, map
+    # once more with relaxed registration (fewer inliers, forward-motion initial pairs) and keep the larger model
+    stitch_below: float = 0.9
 
 
 def _set_option(options, key: str, value) -> None:
@@ -231,7 +234,7 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         options = _mapper_options(params, intr, n_priors)
         pitch = _mount_pitch(meta, params)
         pose_init = _pose_init(params, intr, pitch, rows)
-        models = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params, io.progress)
+        models, mapping = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params, io.progress)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     if not models:
@@ -240,6 +243,7 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     ordered = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
     cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
     _write_outputs(io, ordered, cam_rows, pose_init, intr, meta, frames_path, len(names))
+    io.metric("mapping", mapping)
 
 
 def _extract_features(db: Path, image_root: Path, names: list[str], intr: dict | None, params: SfmParams,
@@ -319,14 +323,15 @@ def _pose_init(params: SfmParams, intr: dict | None, pitch: float | None, rows: 
 
 
 def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dict | None, pitch: float | None,
-         options, work: Path, params: SfmParams, progress) -> dict:
-    """Models by index: one GNSS-initialised model, or what COLMAP's incremental mapper finds."""
+         options, work: Path, params: SfmParams, progress) -> tuple[dict, str]:
+    """Models by index: one GNSS-initialised model, or what COLMAP's incremental mapper finds (mapped once more
+    with relaxed registration when it splits the drive), and which of the three it is."""
     import pycolmap
 
     if pose_init == "gnss":
         if pitch is None or not intr:
             raise StageError("sfm: pose_init=gnss needs known intrinsics and camera_pitch_deg (drive.json or params)")
-        return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}
+        return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}, "gnss"
     if pose_init != "mapper":
         raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss or mapper")
     done = [0]
@@ -338,7 +343,29 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
     models = pycolmap.incremental_mapping(db, image_root, work / "sparse", options=options,
                                           next_image_callback=next_image)
     progress.update("sfm: registering keyframes", len(rows), len(rows))
-    return models
+    if len(models) > 1 and _largest(models) < params.stitch_below * len(rows):
+        done[0] = 0
+        relaxed = pycolmap.incremental_mapping(db, image_root, work / "sparse_relaxed", options=relax(options),
+                                               next_image_callback=next_image)
+        progress.update("sfm: registering keyframes", len(rows), len(rows))
+        if _largest(relaxed) > _largest(models):
+            return relaxed, "relaxed"
+    return models, "mapper"
+
+
+def _largest(models) -> int:
+    return max((m.num_reg_images() for m in models.values()), default=0)
+
+
+def relax(options):
+    """Mapper options that register more of a split drive: half the absolute-pose inliers (at least 8) at a lower
+    inlier ratio, more tries per image, and initial pairs with mostly forward motion (a road camera's)."""
+    options.mapper.abs_pose_min_num_inliers = max(8, options.mapper.abs_pose_min_num_inliers // 2)
+    options.mapper.abs_pose_min_inlier_ratio = 0.1
+    options.mapper.max_reg_trials = 8
+    options.mapper.init_max_forward_motion = 0.995
+    options.mapper.init_min_tri_angle = max(1.0, options.mapper.init_min_tri_angle / 2)
+    return options
 
 
 def _pruned_camera_rows(ordered: list, rows: list[dict], min_points: int) -> list[dict]:
@@ -365,6 +392,10 @@ def _write_outputs(io: StageIO, ordered: list, cam_rows: list[dict], pose_init: 
     io.metric("pose_init", pose_init)
     io.metric("sparse_points", len(sparse))
     io.metric("mean_reprojection_error_px", out_meta["mean_reprojection_error_px"])
+    model0 = [r for r in cam_rows if r["model"] == 0]
+    if model0 and not intr:  # estimated: what SfM made of the lens
+        io.metric("focal_px", model0[0]["fx"])
+        io.metric("k1", model0[0]["k1"])
     if len(ordered) > 1:
         io.warn(f"SfM split into {len(ordered)} models ({registered}); model 0 (largest) is used downstream")
     centres = np.array([[r["cx"], r["cy"], r["cz"]] for r in cam_rows if r["model"] == 0])
