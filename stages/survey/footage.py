@@ -8,10 +8,11 @@ sweep finds a 'surface' at the image plane. One pass over the clip finds both:
 
 - bars: border rows (columns) that stay dark in every frame, for at least `bar_dark` of their
   pixels (a watermark in the bar is allowed); the picture is the rectangle inside them;
-- static pixels: where the grey level hardly changes between frames spread over the clip while the
-  camera moves, and the frames' mean image has texture there (a textureless static area, such as
-  a rendered sky, holds no features to exclude and is left alone). Dilated a little, they are the
-  mask (0 = not the scene) that ingest writes beside the keyframes.
+- static overlays: where the grey level hardly changes between frames spread over the clip, the
+  frames' mean image has texture (a textureless static area, such as a sky, holds no features to
+  exclude) and the scene all around moves (the far end of the road is static as well, but so is the
+  sky beside it). Dilated a little, they are the mask (0 = not the scene) that ingest writes beside
+  the keyframes.
 """
 
 from __future__ import annotations
@@ -77,12 +78,17 @@ def find_bars(max_grey: np.ndarray, bar_dark: float = 0.7, max_bar: float = 0.3)
 
 
 def static_mask(samples: list[np.ndarray], full_shape: tuple[int, int], still_std: float = 2.5,
-                min_texture: float = 4.0, grow_px: int = 4) -> np.ndarray | None:
+                min_texture: float = 4.0, moving_std: float = 6.0, ring_px: int = 4, grow_px: int = 4
+                ) -> np.ndarray | None:
     """Mask (255 scene, 0 static) at `full_shape` from grey samples spread over the clip, or None.
 
     Static: temporal std below `still_std` grey levels while the mean image's local std is at least
-    `min_texture` (an overlay with edges, not a flat sky). Specks of a few pixels are dropped;
-    what stays is dilated by `grow_px` full-resolution pixels (block edges of the compression).
+    `min_texture` (an overlay with edges, not a flat sky). A static patch is an overlay only where the
+    scene moves all around it (temporal std of at least `moving_std` over 80% of a `ring_px` ring): the far
+    end of a straight road and the skyline above it are static too, but so is what surrounds them,
+    and masking them cost SfM its rotation cues (a real 15-frame sequence registered 2 keyframes
+    instead of 15). Specks of a few pixels are dropped; what stays is dilated by `grow_px`
+    full-resolution pixels (block edges of the compression).
     """
     if len(samples) < 8:
         return None
@@ -94,7 +100,15 @@ def static_mask(samples: list[np.ndarray], full_shape: tuple[int, int], still_st
     static = ((std < still_std) & (cv2.dilate(local_sd, np.ones((5, 5), np.uint8)) >= min_texture)).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(static, connectivity=8)
     keep = np.zeros(n, bool)
-    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= 6
+    for c in range(1, n):
+        if stats[c, cv2.CC_STAT_AREA] < 6:
+            continue
+        x, y, w, h = stats[c, :4]
+        x0, y0 = max(x - ring_px, 0), max(y - ring_px, 0)
+        part = labels[y0:y + h + ring_px, x0:x + w + ring_px] == c
+        ring = cv2.dilate(part.astype(np.uint8), np.ones((2 * ring_px + 1,) * 2, np.uint8)).astype(bool) & ~part
+        around = std[y0:y + h + ring_px, x0:x + w + ring_px][ring]
+        keep[c] = len(around) > 0 and float(np.percentile(around, 20)) >= moving_std
     static = keep[labels].astype(np.uint8)
     if not static.any():
         return None
