@@ -6,10 +6,11 @@ keyframe when the camera has moved `target_motion` (a fraction of the image widt
 blurred compared with its neighbours. Fewer, better frames make SfM both faster and more reliable
 than feeding it every frame of a 30 fps video.
 
-Motion is the larger of the median displacement of the strongest corners and `parallax_factor`
-times a high percentile of the displacement of corners spread over the lower half of the picture
-(where a forward camera sees the road): driving straight on, the strongest corners sit near the
-horizon and barely move while the road streams past. With GNSS, a keyframe is also taken every
+Motion is the median displacement of the strongest corners; when those move less than `stuck_ratio`
+of a high percentile of the displacement of corners spread over the lower half of the picture
+(where a forward camera sees the road), it is `parallax_factor` times that percentile: driving
+straight on, the strongest corners can all sit near the horizon and barely move while the road
+streams past. With GNSS, a keyframe is also taken every
 `gnss_spacing_m` of smoothed track, and a camera that GNSS shows travelling is never 'still'.
 
 Real footage first goes through one pass (`stages.survey.footage`): the container's rotation is
@@ -44,6 +45,7 @@ class IngestParams:
     target_motion: float = 0.05  # feature displacement between keyframes, fraction of image width
     parallax_factor: float = 0.5  # weight of the lower-half corners' high-percentile displacement in the motion
     parallax_percentile: float = 90.0
+    stuck_ratio: float = 0.15  # ... used only while the strongest corners move less than this share of it
     gnss_spacing_m: float = 1.5  # with GNSS: a keyframe at least every this many metres travelled (0 = off)
     gnss_still_m: float = 3.0  # with GNSS: a track longer than this is a moving camera, whatever the images say
     blur_ratio: float = 0.6  # reject a frame sharper than this fraction of its neighbours' median
@@ -171,7 +173,7 @@ class KeyframeSelector:
 
     Two corner sets are tracked from each keyframe: the strongest corners of the picture (their
     median displacement) and corners spread over its lower half (a high percentile of theirs,
-    weighted by `parallax_factor`); the motion is the larger. With GNSS positions (`offer`'s
+    weighted by `parallax_factor`) when the strongest corners are stuck. With GNSS positions (`offer`'s
     `position`), travelling `gnss_spacing_m` since the last keyframe counts as reaching the target.
     """
 
@@ -243,7 +245,9 @@ class KeyframeSelector:
         motion = float(np.median(d[self.strong]))
         road = d[~self.strong]
         if len(road) >= 8:
-            motion = max(motion, self.p.parallax_factor * float(np.percentile(road, self.p.parallax_percentile)))
+            parallax = float(np.percentile(road, self.p.parallax_percentile))
+            if motion < self.p.stuck_ratio * parallax:  # the strongest corners do not see the motion
+                motion = max(motion, self.p.parallax_factor * parallax)
         return motion
 
     def _set_keyframe(self, grey: np.ndarray, position: np.ndarray | None) -> None:
