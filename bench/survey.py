@@ -260,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=None, help="keep drives and stores here")
     ap.add_argument("--trap", action="append", default=[], choices=sorted(TRAPS),
                     help="also render each size with this real-footage trap (repeatable)")
+    ap.add_argument("--traps-only", action="store_true", help="with --trap: skip the plain drives")
     ap.add_argument("--param", "-p", action="append", default=[], metavar="STAGE.KEY=VALUE",
                     help="stage parameter overrides for every run, e.g. -p dense.threads=1")
     args = ap.parse_args(argv)
@@ -267,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for size in filter(None, args.sizes.split(",")):
         w, h = (int(v) for v in size.lower().split("x"))
-        for trap in [""] + args.trap:
+        for trap in ([] if args.traps_only and args.trap else [""]) + args.trap:
             rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work, args.param, args.seed, trap))
             _print_table(rows[-1:])
     if args.real:
