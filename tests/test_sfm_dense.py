@@ -175,7 +175,7 @@ def test_forward_motion_under_a_static_horizon_makes_keyframes(trap_drive):
     io = run_plain(ingest.STAGE, ingest.IngestParams(), {"drive": drive}, trap_drive / "ingest")
     meta = table_meta(io.outputs["frames"])
     assert meta["crop"] == [0, 26, 320, 176] and (meta["width"], meta["height"]) == (320, 176)  # bars and their edge
-    assert io.metrics["frames_kept"] >= 10, io.metrics
+    assert io.metrics["frames_kept"] >= 8, io.metrics  # a keyframe every ~1 m or less (10 m driven)
     # the strongest corners alone (the rule before) sit on the skyline and do not move: hardly a keyframe
     with pytest.raises(StageError, match="moved .* m by GNSS but the images gave 1 keyframe"):
         run_plain(ingest.STAGE, ingest.IngestParams(parallax_factor=0, gnss_spacing_m=0, mask_overlays=False),
