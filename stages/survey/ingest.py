@@ -45,7 +45,7 @@ class IngestParams:
     target_motion: float = 0.05  # feature displacement between keyframes, fraction of image width
     parallax_factor: float = 0.5  # weight of the lower-half corners' high-percentile displacement in the motion
     parallax_percentile: float = 90.0
-    stuck_ratio: float = 0.15  # ... used only while the strongest corners move less than this share of it
+    stuck_ratio: float = 0.12  # ... used only while the strongest corners move less than this share of it
     gnss_spacing_m: float = 1.5  # with GNSS: a keyframe at least every this many metres travelled (0 = off)
     gnss_still_m: float = 3.0  # with GNSS: a track longer than this is a moving camera, whatever the images say
     blur_ratio: float = 0.6  # reject a frame sharper than this fraction of its neighbours' median
