@@ -78,8 +78,8 @@ def find_bars(max_grey: np.ndarray, bar_dark: float = 0.7, max_bar: float = 0.3)
 
 
 def static_mask(samples: list[np.ndarray], full_shape: tuple[int, int], still_std: float = 2.5,
-                min_texture: float = 4.0, moving_std: float = 6.0, ring_px: int = 4, grow_px: int = 4
-                ) -> np.ndarray | None:
+                min_texture: float = 4.0, moving_std: float = 6.0, ring_px: int = 4, grow_px: int = 4,
+                min_share: float = 0.002) -> np.ndarray | None:
     """Mask (255 scene, 0 static) at `full_shape` from grey samples spread over the clip, or None.
 
     Static: temporal std below `still_std` grey levels while the mean image's local std is at least
@@ -88,7 +88,8 @@ def static_mask(samples: list[np.ndarray], full_shape: tuple[int, int], still_st
     end of a straight road and the skyline above it are static too, but so is what surrounds them,
     and masking them cost SfM its rotation cues (a real 15-frame sequence registered 2 keyframes
     instead of 15). Specks of a few pixels are dropped; what stays is dilated by `grow_px`
-    full-resolution pixels (block edges of the compression).
+    full-resolution pixels (block edges of the compression). Under `min_share` of the picture in
+    all, there is no mask (a rendered drive's specks of static sky moved its SfM poses by centimetres).
     """
     if len(samples) < 8:
         return None
@@ -110,7 +111,7 @@ def static_mask(samples: list[np.ndarray], full_shape: tuple[int, int], still_st
         around = std[y0:y + h + ring_px, x0:x + w + ring_px][ring]
         keep[c] = len(around) > 0 and float(np.percentile(around, 20)) >= moving_std
     static = keep[labels].astype(np.uint8)
-    if not static.any():
+    if static.mean() < min_share:  # specks, not an overlay: a mask would only perturb SfM
         return None
     static = cv2.resize(static, (full_shape[1], full_shape[0]), interpolation=cv2.INTER_NEAREST)
     k = 2 * grow_px + 1
