@@ -34,6 +34,7 @@ class SfmParams:
     overlap: int = 8  # sequential neighbours matched per image
     vocab_tree_path: str = ""  # a COLMAP vocabulary tree file enables loop closure
     use_known_intrinsics: bool = True
+    focal_px: float = 0.0  # a bare video's focal length in pixels (principal point at the picture's centre); 0 = none
     # auto: GNSS + mounting pitch initial poses refined by bundle adjustment when the drive has both (survey
     # vehicles do), else COLMAP's incremental mapper. On road drives the mapper falls into the planar
     # two-fold ambiguity (a 'diving' camera) on part of the drive; GNSS-initialised BA does not.
@@ -56,6 +57,9 @@ class SfmParams:
     # ENU metres. Off by default: on rendered drives they did not remove the planar-ambiguity error.
     gnss_prior_sigma_m: float = 0.0
     mapper_options: dict = field(default_factory=dict)  # extra IncrementalPipelineOptions, dotted keys
+    # when the mapper splits the drive and its largest model holds less than this share of the keyframes, map
+    # once more with relaxed registration (fewer inliers, forward-motion initial pairs) and keep the larger model
+    stitch_below: float = 0.9
 
 
 def _set_option(options, key: str, value) -> None:
@@ -142,7 +146,7 @@ def initial_poses(rows: list[dict], pitch_deg: float, window: int) -> dict[str, 
 
 
 def gnss_initialised_model(db: Path, image_root: Path, rows: list[dict], pitch_deg: float, work: Path,
-                           params: SfmParams):
+                           params: SfmParams, progress=None):
     """Triangulate the matches from GNSS/mount initial poses, then alternate robust BA, pruning, re-triangulation."""
     import pycolmap
     from scipy.spatial.transform import Rotation
@@ -168,6 +172,8 @@ def gnss_initialised_model(db: Path, image_root: Path, rows: list[dict], pitch_d
     ba.print_summary = False
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     for round_ in range(params.ba_rounds + 1):
+        if progress is not None:
+            progress.update("sfm: bundle adjustment rounds", round_, params.ba_rounds)
         rec.update_point_3d_errors()
         limit = 8.0 if round_ == 0 else 4.0
         for pid in [pid for pid, p in rec.points3D.items() if not 0 <= p.error <= limit or p.track.length() < 2
@@ -183,11 +189,16 @@ def gnss_initialised_model(db: Path, image_root: Path, rows: list[dict], pitch_d
     return rec
 
 
-def known_intrinsics(meta: dict) -> dict | None:
-    """fx, fy, cx, cy from the drive metadata carried in frames.parquet, if the drive has them."""
+def known_intrinsics(meta: dict, focal_px: float = 0.0) -> dict | None:
+    """fx, fy, cx, cy of the keyframes: `focal_px` with the principal point at the centre, else the drive's
+    intrinsics (of the decoded frame, moved by the crop ingest made), else None."""
+    if focal_px > 0:
+        return {"fx": float(focal_px), "fy": float(focal_px), "cx": meta["width"] / 2, "cy": meta["height"] / 2}
     intr = (meta.get("drive") or {}).get("intrinsics")
     if intr and all(k in intr for k in ("fx", "fy", "cx", "cy")):
-        return {k: float(intr[k]) for k in ("fx", "fy", "cx", "cy")}
+        x0, y0 = (meta.get("crop") or (0, 0))[:2]
+        return {"fx": float(intr["fx"]), "fy": float(intr["fy"]), "cx": float(intr["cx"]) - x0,
+                "cy": float(intr["cy"]) - y0}
     return None
 
 
@@ -208,18 +219,22 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         raise StageError(f"{frames_path}: SfM needs at least 2 keyframes, got {len(rows)}")
     image_root = frames_path.parent
     names = [r["image"] for r in rows]
-    intr = known_intrinsics(meta) if params.use_known_intrinsics else None
+    intr = known_intrinsics(meta, params.focal_px) if params.use_known_intrinsics else None
+    mask = image_root / meta["mask"] if meta.get("mask") else None
 
     work = Path(tempfile.mkdtemp(prefix="sfm_"))
     try:
         db = work / "database.db"
-        _extract_features(db, image_root, names, intr, params)
+        io.progress.update("sfm: features and matching", 0, 2)
+        _extract_features(db, image_root, names, intr, params, mask)
+        io.progress.update("sfm: features and matching", 1, 2)
         n_priors = _write_gnss_priors(db, rows, params.gnss_prior_sigma_m) if params.gnss_prior_sigma_m > 0 else 0
         _match_sequential(db, params)
+        io.progress.update("sfm: features and matching", 2, 2)
         options = _mapper_options(params, intr, n_priors)
         pitch = _mount_pitch(meta, params)
         pose_init = _pose_init(params, intr, pitch, rows)
-        models = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params)
+        models, mapping = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params, io.progress)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     if not models:
@@ -228,13 +243,18 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     ordered = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
     cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
     _write_outputs(io, ordered, cam_rows, pose_init, intr, meta, frames_path, len(names))
+    io.metric("mapping", mapping)
 
 
-def _extract_features(db: Path, image_root: Path, names: list[str], intr: dict | None, params: SfmParams) -> None:
-    """SIFT on every keyframe into a new COLMAP database; one camera for the drive, fixed when `intr` is known."""
+def _extract_features(db: Path, image_root: Path, names: list[str], intr: dict | None, params: SfmParams,
+                      mask: Path | None = None) -> None:
+    """SIFT on every keyframe into a new COLMAP database; one camera for the drive, fixed when `intr` is known;
+    none where `mask` (ingest's static-overlay mask, 0 = overlay) is black."""
     import pycolmap
 
     reader = pycolmap.ImageReaderOptions()
+    if mask is not None:
+        reader.camera_mask_path = str(mask)
     if intr:
         reader.camera_model = "PINHOLE"
         reader.camera_params = f"{intr['fx']},{intr['fy']},{intr['cx']},{intr['cy']}"
@@ -303,28 +323,49 @@ def _pose_init(params: SfmParams, intr: dict | None, pitch: float | None, rows: 
 
 
 def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dict | None, pitch: float | None,
-         options, work: Path, params: SfmParams) -> dict:
-    """Models by index: one GNSS-initialised model, or what COLMAP's incremental mapper finds."""
+         options, work: Path, params: SfmParams, progress) -> tuple[dict, str]:
+    """Models by index: one GNSS-initialised model, or what COLMAP's incremental mapper finds (mapped once more
+    with relaxed registration when it splits the drive), and which of the three it is."""
     import pycolmap
 
     if pose_init == "gnss":
         if pitch is None or not intr:
             raise StageError("sfm: pose_init=gnss needs known intrinsics and camera_pitch_deg (drive.json or params)")
-        return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params)}
+        return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}, "gnss"
     if pose_init != "mapper":
         raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss or mapper")
     done = [0]
 
-    def progress() -> None:
-        done[0] += 1
-        if sys.stderr.isatty():
-            print(f"\rsfm: registering {done[0]}/{len(rows)}", end="", file=sys.stderr, flush=True)
+    def next_image() -> None:
+        done[0] = min(done[0] + 1, len(rows) - 1)
+        progress.update("sfm: registering keyframes", done[0], len(rows))
 
     models = pycolmap.incremental_mapping(db, image_root, work / "sparse", options=options,
-                                          next_image_callback=progress)
-    if sys.stderr.isatty():
-        print(file=sys.stderr)
-    return models
+                                          next_image_callback=next_image)
+    progress.update("sfm: registering keyframes", len(rows), len(rows))
+    if len(models) > 1 and _largest(models) < params.stitch_below * len(rows):
+        done[0] = 0
+        relaxed = pycolmap.incremental_mapping(db, image_root, work / "sparse_relaxed", options=relax(options),
+                                               next_image_callback=next_image)
+        progress.update("sfm: registering keyframes", len(rows), len(rows))
+        if _largest(relaxed) > _largest(models):
+            return relaxed, "relaxed"
+    return models, "mapper"
+
+
+def _largest(models) -> int:
+    return max((m.num_reg_images() for m in models.values()), default=0)
+
+
+def relax(options):
+    """Mapper options that register more of a split drive: half the absolute-pose inliers (at least 8) at a lower
+    inlier ratio, more tries per image, and initial pairs with mostly forward motion (a road camera's)."""
+    options.mapper.abs_pose_min_num_inliers = max(8, options.mapper.abs_pose_min_num_inliers // 2)
+    options.mapper.abs_pose_min_inlier_ratio = 0.1
+    options.mapper.max_reg_trials = 8
+    options.mapper.init_max_forward_motion = 0.995
+    options.mapper.init_min_tri_angle = max(1.0, options.mapper.init_min_tri_angle / 2)
+    return options
 
 
 def _pruned_camera_rows(ordered: list, rows: list[dict], min_points: int) -> list[dict]:
@@ -351,6 +392,10 @@ def _write_outputs(io: StageIO, ordered: list, cam_rows: list[dict], pose_init: 
     io.metric("pose_init", pose_init)
     io.metric("sparse_points", len(sparse))
     io.metric("mean_reprojection_error_px", out_meta["mean_reprojection_error_px"])
+    model0 = [r for r in cam_rows if r["model"] == 0]
+    if model0 and not intr:  # estimated: what SfM made of the lens
+        io.metric("focal_px", model0[0]["fx"])
+        io.metric("k1", model0[0]["k1"])
     if len(ordered) > 1:
         io.warn(f"SfM split into {len(ordered)} models ({registered}); model 0 (largest) is used downstream")
     centres = np.array([[r["cx"], r["cy"], r["cz"]] for r in cam_rows if r["model"] == 0])
