@@ -1,5 +1,5 @@
 """Study 2 figures: stereo depth on real GT pairs, the report's table on held-out generated scenes,
-stereo and LiDAR refinement, the built-in detector's precision and recall (held-out generated frames, and
+stereo and LiDAR refinement, the our detector's precision and recall (held-out generated frames, and
 the real KITTI odometry frames against our own labels in flows/labels), and those real frames end to end
 (timing, sign position stability).
 
@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from flows.signs import draw_boxes, generate, run_signs
-from stages.signs import rln
+from stages.signs import rln, sign_detect, sign_net
 from stages.signs.sign_eval import detection_figures, format_summary, match
 from stages.signs.stereo_depth import StereoDepthParams, fill_holes, sgbm_disparity
 from storage.kitti import KittiStereo, read_detections
@@ -82,7 +82,7 @@ def bench_stereo(data: Path) -> list[tuple]:
 
 def bench_generated(out: Path, n_sets: int, frames: int, lidar: bool, supersample: int = 2
                     ) -> list[tuple[str, list[dict]]]:
-    """The flow with the built-in detector on held-out scenes (seeds 900+: unseen by RLN/detector training)."""
+    """The flow with the our detector on held-out scenes (seeds 900+: unseen by RLN/detector training)."""
     dirs = generate(out / "scenes", n_sets, frames, 900, lidar=lidar, supersample=supersample)
     summaries = {}
     with Session.open(None, survey_id="bench-signs", flow="bench-signs") as session:
@@ -217,6 +217,86 @@ def bench_kitti(data: Path, out: Path) -> dict:
             "tracks": stable, "detector": detector}
 
 
+def bench_detector(data: Path, out: Path, weights: Path = sign_detect.DEFAULT_WEIGHTS) -> dict:
+    """The shipped detector on real photos it never saw: the GTSDB validation split recorded in its
+    checkpoint (class-agnostic AP at IoU 0.5), our KITTI labels (precision/recall at the default score
+    and the best recall at precision >= 0.8), sign-free KITTI frames (false positives) and its speed."""
+    det = sign_detect.Detector(weights)
+    ckpt = torch.load(weights, map_location="cpu", weights_only=True)
+    p = sign_detect.SignDetectParams()
+    res: dict = {"figures": ckpt.get("figures", {}), "bytes": weights.stat().st_size, "min_score": p.min_score}
+    gtsdb = data / "gtsdb_train"
+    if (gtsdb / "gt.txt").is_file() and ckpt.get("val_stems"):
+        images, boxes = sign_net.read_gtsdb(gtsdb)
+        by_stem = {q.stem: q for q in images}
+        val = [s for s in ckpt["val_stems"] if s in by_stem]
+        truth = {s: np.array([b[:4] for b in boxes[s]]).reshape(-1, 4) for s in val}
+        ev = sign_net.evaluate(det.net, [by_stem[s] for s in val], truth)
+        at = ev["scores"] >= p.min_score
+        res["gtsdb"] = {"n_images": len(val), "n_boxes": ev["n_boxes"], "ap50": ev["ap50"],
+                        "precision": float(ev["precision"][at][-1]) if at.any() else float("nan"),
+                        "recall": float(ev["recall"][at][-1]) if at.any() else 0.0}
+        imgs = [cv2.imread(str(by_stem[s])) for s in val[:10]]
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            det(imgs[0], p)
+            t0 = time.perf_counter()
+            for img in imgs:
+                det(img, p)
+            res[f"images_per_s_{threads}"] = len(imgs) / (time.perf_counter() - t0)
+        torch.set_num_threads(1)
+    root = data / "kitti_odom02_stereo"
+    if root.is_dir():
+        ds = KittiStereo.open(root)
+        low = sign_detect.SignDetectParams(min_score=0.05)
+        dets = [{"frame": f, **r} for f in ds.frames() for r in det(ds.image(f, 2), low)]
+        labels = read_detections(LABELS)
+        res["kitti"] = detection_figures(dets, labels, min_score=p.min_score)
+        best = None
+        for t in sorted({round(r["score"], 3) for r in dets}):
+            f = detection_figures(dets, labels, min_score=t)
+            if f["precision"] >= 0.8 and (best is None or f["recall"] > best[1]["recall"]):
+                best = (t, f)
+        res["kitti_best"] = best
+    free = data / "kitti_object_vis_samples" / "image_2"
+    if free.is_dir():
+        res["sign_free"] = {q.stem: [r for r in det(cv2.imread(str(q)), p)] for q in sorted(free.glob("*.png"))}
+    return res
+
+
+def print_detector(d: dict) -> None:
+    fig = d["figures"]
+    print(f"\n## Sign detector (SignNet, {d['bytes'] / 1e6:.2f} MB) on real photos it never saw; default score "
+          f">= {d['min_score']:.2f}")
+    if fig:
+        print(f"trained: `{fig.get('command', '?')}`: {fig.get('n_train_images')} GTSDB photos, {fig.get('steps')} steps, "
+              f"{fig.get('train_seconds', float('nan')) / 60:.1f} min on {fig.get('device')}")
+    print(f"{'set':44s} {'AP@0.5':>7s} {'precision':>9s} {'recall':>7s} {'target':>28s}")
+    if "gtsdb" in d:
+        g = d["gtsdb"]
+        print(f"{'GTSDB validation split (' + str(g['n_images']) + ' photos, ' + str(g['n_boxes']) + ' signs)':44s} "
+              f"{g['ap50']:7.3f} {g['precision']:9.3f} {g['recall']:7.3f} {'AP >= 0.90':>28s}")
+    if "kitti" in d:
+        k = d["kitti"]
+        print(f"{'KITTI odometry 02, our ' + str(k['n_labels']) + ' labels':44s} {'':>7s} {k['precision']:9.3f} "
+              f"{k['recall']:7.3f} {'recall >= 0.9 at P >= 0.8':>28s}")
+        if d.get("kitti_best"):
+            t, b = d["kitti_best"]
+            print(f"{'  best recall at precision >= 0.8 (score ' + format(t, '.2f') + ')':44s} {'':>7s} "
+                  f"{b['precision']:9.3f} {b['recall']:7.3f}")
+        else:
+            print("  no score threshold reaches precision 0.8 on the KITTI labels")
+    if "sign_free" in d:
+        n = sum(len(v) for v in d["sign_free"].values())
+        print(f"sign-free KITTI frames ({', '.join(d['sign_free'])}): {n} false positive(s) (target 0)"
+              + "".join(f"; {f}: {r['cls']} {r['score']:.2f} at {r['u1']:.0f},{r['v1']:.0f}"
+                        for f, rows in d["sign_free"].items() for r in rows))
+    for threads in (1, 2):
+        if f"images_per_s_{threads}" in d:
+            print(f"speed at 1360x800, {threads} thread(s): {d[f'images_per_s_{threads}']:.1f} images/s "
+                  f"(target >= 5 on 2 cores)")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.signs", description=__doc__)
     ap.add_argument("--data", type=Path, default=DATA)
@@ -227,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="held-out scenes rendered with this many samples per pixel side (default 4: with 2, every "
                          "edge lands on a half pixel, a ~0.3 px disparity error no real camera has; the RLN is "
                          "trained on 4x4 windows around its signs)")
-    ap.add_argument("--skip", nargs="*", default=[], choices=["stereo", "generated", "kitti"])
+    ap.add_argument("--skip", nargs="*", default=[], choices=["stereo", "detector", "generated", "kitti"])
     args = ap.parse_args(argv)
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     args.out.mkdir(parents=True, exist_ok=True)
@@ -236,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{'pair':40s} {'D1-all %':>9s} {'abs-rel':>8s} {'density %':>9s} {'seconds':>8s}")
         for name, fig, dt in bench_stereo(args.data):
             print(f"{name:40s} {fig['D1_all_pct']:9.2f} {fig['abs_rel']:8.3f} {fig['density_pct']:9.1f} {dt:8.2f}")
+    if "detector" not in args.skip and sign_detect.DEFAULT_WEIGHTS.is_file():
+        print_detector(bench_detector(args.data, args.out))
     if "generated" not in args.skip:
         ckpt = torch.load(rln.DEFAULT_WEIGHTS, map_location="cpu", weights_only=True) if rln.DEFAULT_WEIGHTS.is_file() else {}
         fig = ckpt.get("figures", {})
@@ -248,20 +330,20 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         results, detector = bench_generated(args.out, args.sets, args.frames, lidar=True, supersample=args.supersample)
         n_truth = sum(len(read_rows(d)) for d in sorted((args.out / "scenes").glob("scenes_*/signs_truth.parquet")))
-        print(f"\n## Held-out generated scenes ({args.sets}x{args.frames} frames, seeds 900+, built-in detector), "
+        print(f"\n## Held-out generated scenes ({args.sets}x{args.frames} frames, seeds 900+, our detector), "
               f"{time.perf_counter() - t0:.0f} s")
         print("targets: reprojection after RLN <= 0.5%; centre <= 3% of range within 30 m; yaw <= 5 deg (>= 0.5 m, <= 30 m)")
-        print(f"built-in detector: {format_detection(detector)}")
+        print(f"our detector: {format_detection(detector)}")
         for source, rows in results:
             print(f"\n# refinement on {source} points")
             print(format_summary(summarise(rows, n_truth)))
             print("\n".join(by_range(rows)))
     if "kitti" not in args.skip and (args.data / "kitti_odom02_stereo").is_dir():
         k = bench_kitti(args.data, args.out)
-        print(f"\n## Real KITTI odometry 02, {k['n_frames']} frames with detections, built-in detector, no GT boxes")
+        print(f"\n## Real KITTI odometry 02, {k['n_frames']} frames with detections, our detector, no GT boxes")
         print(f"whole flow {k['wall_s']:.1f} s (target <= 120 s on 2 cores); stages: "
               + ", ".join(f"{s} {v:.1f}s" for s, v in k["stage_s"].items()))
-        print(f"built-in detector against our labels ({LABELS.name}): {format_detection(k['detector'])}; "
+        print(f"our detector against our labels ({LABELS.name}): {format_detection(k['detector'])}; "
               f"pictures in {args.out / 'kitti_detections'}")
         print(f"{k['n_boxes']} sign boxes; pictures in {args.out / 'kitti_images'}")
         print("objects detected in >= 3 frames, in the world frame of the GT poses (check the pictures for which are signs):")

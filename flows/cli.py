@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 # Jobs whose first word may be left out: `roadhealth signs DATA_DIR` is `roadhealth signs run DATA_DIR`.
-DEFAULT_SUBCOMMANDS = {"signs": ("run", ("run", "synth", "train-rln", "train-detector", "train-depth"))}
+DEFAULT_SUBCOMMANDS = {"signs": ("run", ("run", "synth", "detect", "train-rln", "train-detector", "train-depth"))}
 
 
 def _default_subcommands(argv: list[str]) -> list[str]:

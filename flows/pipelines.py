@@ -95,7 +95,7 @@ SURVEY = Pipeline(
 SIGNS = Pipeline(
     "signs", "KITTI-layout stereo frames -> traffic signs as 3D boxes",
     (Step("stages.signs.stereo_depth", {"stereo": "$stereo", "model": "$depth_model"}),
-     Step("stages.signs.sign_detect", {"stereo": "$stereo", "detections": "$detections"}),
+     Step("stages.signs.sign_detect", {"stereo": "$stereo", "detections": "$detections", "model": "$detector_model"}),
      Step("stages.signs.sign_mask", {"stereo": "$stereo", "detections": "sign_detect.detections"}),
      Step("stages.signs.sign_project", {"stereo": "$stereo", "depth": "stereo_depth.depth",
                                         "masks": "sign_mask.masks"}),
@@ -104,13 +104,18 @@ SIGNS = Pipeline(
      Step("stages.signs.sign_refine", {"stereo": "$stereo", "boxes": "rln.boxes", "depth": "stereo_depth.depth",
                                        "masks": "sign_mask.masks"}),
      Step("stages.signs.sign_eval", {"boxes": "sign_refine.boxes", "gt": "$gt"}, when_given="gt")),
-    defaults={"rln_model": "stages.signs.rln:DEFAULT_WEIGHTS"})
+    defaults={"rln_model": "stages.signs.rln:DEFAULT_WEIGHTS", "detector_model": "stages.signs.sign_detect:DEFAULT_WEIGHTS"})
+
+DETECT = Pipeline(
+    "detect", "a folder of photos (JPEG/PNG, no calibration) -> traffic-sign boxes and annotated images",
+    (Step("stages.signs.detect_images", {"images": "$images", "model": "$detector_model"}),),
+    defaults={"detector_model": "stages.signs.sign_detect:DEFAULT_WEIGHTS"})
 
 COMPARE = Pipeline(
     "compare", "two surveys' pothole tables of one route -> matched potholes (tracks and growth)",
     (Step("stages.potholes.pothole_match", {"previous": "$previous", "current": "$current"}),))
 
-PIPELINES = {p.name: p for p in (POTHOLES, SURVEY, SIGNS, COMPARE)}
+PIPELINES = {p.name: p for p in (POTHOLES, SURVEY, SIGNS, DETECT, COMPARE)}
 
 
 # ---------------------------------------------------------------------------------------- params

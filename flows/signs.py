@@ -1,6 +1,7 @@
 """`roadhealth signs`: traffic signs in 3D from KITTI-layout stereo (Study 2), and its generator and training.
 
     roadhealth signs DATA_DIR --out DIR [--store STORE] [--detections FILE] [--gt FILE] [--lidar]
+    roadhealth signs detect IMAGES --out DIR [--store STORE] [--model FILE] [-p detect_images.KEY=VALUE]
     roadhealth signs synth --out DIR [--frames N] [--seed S] [--lidar] [--backgrounds KITTI_DIR]
     roadhealth signs train-rln --out DIR [--scenes N] [--frames N] [--epochs E]
     roadhealth signs train-detector [--out FILE] [--scenes N]
@@ -21,7 +22,7 @@ from pathlib import Path
 
 from flows import pipelines
 from flows.cli import param_option, requested_store, store_option
-from flows.pipelines import SIGNS
+from flows.pipelines import DETECT, SIGNS
 
 STEP_COLOURS = {"gt": (255, 255, 255), "init": (255, 120, 0), "rln": (0, 220, 255), "refined": (0, 200, 0)}
 
@@ -78,7 +79,8 @@ def cmd_run(args) -> int:
     params = pipelines.parse_params(SIGNS, args.param)
     ds = KittiStereo.open(data)
     survey = args.survey or f"signs-{data.resolve().name}"
-    sources = {"detections": args.detections, "gt": args.gt, "rln_model": args.rln, "depth_model": args.depth_model}
+    sources = {"detections": args.detections, "gt": args.gt, "rln_model": args.rln, "depth_model": args.depth_model,
+               "detector_model": args.detector}
     if args.lidar:
         params.setdefault("sign_refine", {})["source"] = "lidar"
     if args.frames:
@@ -106,6 +108,38 @@ def cmd_run(args) -> int:
           f"{args.out / 'images'}; {time.perf_counter() - t0:.1f} s")
     if "sign_eval" in results:
         print(sign_eval.format_summary(read_rows(args.out / "eval.parquet")))
+    return 0
+
+
+def cmd_detect(args) -> int:
+    import torch
+
+    from storage.runner import Session
+    from storage.stage import StageError
+    from storage.tables import read_rows
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    if not args.images.exists():
+        raise StageError(f"{args.images}: no such file or folder")
+    params = pipelines.parse_params(DETECT, args.param)
+    survey = args.survey or f"detect-{args.images.resolve().name}"
+    with Session.open(requested_store(args), survey_id=survey, flow="detect",
+                      survey_meta={"source_path": str(args.images)},
+                      args={"images": str(args.images), "model": str(args.model), "param": args.param}) as session:
+        results = pipelines.run(session, DETECT, {"images": args.images, "detector_model": args.model}, params)
+        res = results["detect_images"]
+        args.out.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(res.outputs["detections"].path, args.out / "detections.parquet")
+        images = args.out / "images"
+        shutil.rmtree(images, ignore_errors=True)
+        shutil.copytree(res.outputs["images"].path, images)
+        summary = session.summary()
+    rows = read_rows(args.out / "detections.parquet")
+    print(summary)
+    n_images = res.metrics.get("n_images", "?")
+    print(f"{len(rows)} sign(s) in {n_images} image(s): {args.out / 'detections.parquet'}, annotated images in "
+          f"{images}; {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -249,17 +283,22 @@ def split_test_passes(session, model_path: Path, dirs: list[Path], detections: l
 def cmd_train_detector(args) -> int:
     import torch
 
-    from stages.signs import sign_detect
+    from stages.signs import sign_net
+    from storage.stage import StageError
 
-    torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
-    with tempfile.TemporaryDirectory(prefix="det-scenes-") as work:
-        dirs = generate(Path(work), args.scenes, args.frames, args.seed, args.backgrounds,
-                        inverted_faces=args.inverted_faces)
-        negatives = [p for n in args.negatives for p in (sorted(Path(n).glob("*.png")) if Path(n).is_dir() else [Path(n)])]
-        figures = sign_detect.train_detector(dirs, args.out, epochs=args.epochs, seed=args.seed, negatives=negatives)
-    print(f"detector classifier: {figures['n_samples']} crops ({figures['n_negatives']} from sign-free photos), "
-          f"held-out accuracy {figures['test_accuracy']:.3f}; "
-          f"wrote {figures['weights']} ({figures['bytes']} bytes)")
+    if not (args.gtsdb / "gt.txt").is_file():
+        raise StageError(f"{args.gtsdb}: no gt.txt (a GTSDB folder: gt.txt and images/*.jpg)")
+    torch.set_num_threads(1)  # small convolutions: one thread beats two on a shared CPU
+    command = " ".join(["roadhealth", "signs", "train-detector", *args.argv[args.argv.index("train-detector") + 1:]])
+    fig = sign_net.train_and_report(args.gtsdb, args.out, steps=args.steps, batch=args.batch, seed=args.seed,
+                                    n_val=args.val, width=args.width, crop=args.crop, command=command)
+    print(f"sign detector: {fig['n_train_images']} GTSDB photos, {args.steps} steps of {args.batch} crops in "
+          f"{fig['train_seconds']:.0f} s ({fig['device']}); validation split ({fig['n_val_images']} photos, "
+          f"{fig['val_boxes']} signs): AP@0.5 {fig['val_ap50']:.3f}, at score {fig['min_score']:.2f} precision "
+          f"{fig['val_precision_at_min_score']:.3f} recall {fig['val_recall_at_min_score']:.3f}; "
+          f"{1 / fig['val_seconds_per_image']:.1f} images/s at 1360x800")
+    print(f"wrote {fig['weights']} ({fig['bytes']} bytes), {fig['loss_png']}, {fig['pr_png']}, "
+          f"{Path(fig['weights']).parent / 'sign_detector_metrics.json'}")
     return 0
 
 
@@ -305,6 +344,8 @@ def register(subparsers) -> None:
     run.add_argument("--gt", type=Path, default=None, help="ground truth (same formats, or signs_truth.parquet)")
     run.add_argument("--lidar", action="store_true", help="refine on velodyne/ points instead of stereo")
     run.add_argument("--rln", type=Path, default=None, help="RLN checkpoint (default: the shipped weights)")
+    run.add_argument("--detector", type=Path, default=None,
+                     help="sign detector checkpoint, SignNet or TorchScript (default: the shipped weights)")
     run.add_argument("--depth-model", type=Path, default=None,
                      help="learned depth net checkpoint (from train-depth) instead of SGBM")
     run.add_argument("--frames", default="", help="comma-separated frame names (default: all)")
@@ -312,6 +353,19 @@ def register(subparsers) -> None:
     param_option(run, "E.g. -p sign_mask.grabcut_iters=5 -p stereo_depth.num_disparities=192.")
     store_option(run)
     run.set_defaults(func=cmd_run)
+
+    det = sub.add_parser("detect", help="traffic signs on a folder of photos (JPEG/PNG, no calibration)",
+                         description="traffic signs on a folder of photos: DIR/detections.parquet (frame = file stem, "
+                                     "u1 v1 u2 v2 in pixels with u2, v2 exclusive, score, cls = shape, category, "
+                                     "class_id, class_name) and DIR/images/ (annotated)",
+                         epilog=pipelines.params_pointer(DETECT), formatter_class=argparse.RawDescriptionHelpFormatter)
+    det.add_argument("images", type=Path, help="folder of JPEG/PNG images (or one image)")
+    det.add_argument("--out", type=Path, required=True, help="folder for detections.parquet and images/")
+    det.add_argument("--model", type=Path, default=None, help="detector checkpoint (default: the shipped weights)")
+    det.add_argument("--survey", default=None, help="survey id (default: detect-<folder name>)")
+    param_option(det, "E.g. -p detect_images.min_score=0.5 -p detect_images.max_height=600.")
+    store_option(det)
+    det.set_defaults(func=cmd_detect)
 
     synth = sub.add_parser("synth", help="generate stereo sign scenes with exact truth", description="generate stereo sign scenes")
     synth.add_argument("--out", type=Path, required=True)
@@ -352,18 +406,19 @@ def register(subparsers) -> None:
     store_option(train)
     train.set_defaults(func=cmd_train_rln)
 
-    det = sub.add_parser("train-detector", help="train the built-in detector", description="train the built-in detector")
+    det = sub.add_parser("train-detector", help="train the sign detector on GTSDB photos",
+                         description="train the sign detector (SignNet) from scratch on GTSDB photos, seeded")
+    det.add_argument("--gtsdb", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" / "gtsdb_train",
+                     help="GTSDB folder: gt.txt and images/*.jpg")
     det.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "stages" / "signs" / "weights"
-                     / "sign_detector.pt", help="weights file to write (default: the shipped weights)")
-    det.add_argument("--scenes", type=int, default=6)
-    det.add_argument("--frames", type=int, default=8)
-    det.add_argument("--epochs", type=int, default=12)
-    det.add_argument("--seed", type=int, default=500)
-    det.add_argument("--backgrounds", default="")
-    det.add_argument("--negatives", nargs="*", default=[], metavar="IMAGE_OR_DIR",
-                     help="real photos without any traffic sign (PNG files or folders): their proposals are background")
-    det.add_argument("--inverted-faces", type=float, default=0.0,
-                     help="fraction of generated signs drawn as white plates with a coloured border")
+                     / "sign_detector.pt", help="weights file to write (default: the shipped weights); the metrics "
+                                                 "json and the loss and PR curves go beside it")
+    det.add_argument("--steps", type=int, default=2000)
+    det.add_argument("--batch", type=int, default=16)
+    det.add_argument("--crop", type=int, default=160, help="training crop side (px of the half-size photo)")
+    det.add_argument("--width", type=int, default=16, help="channels of the net's first stage")
+    det.add_argument("--val", type=int, default=120, help="photos held out as the validation split")
+    det.add_argument("--seed", type=int, default=0)
     det.set_defaults(func=cmd_train_detector)
     depth = sub.add_parser("train-depth", help="train the learned stereo depth net",
                            description="train the learned stereo depth net (stereo_depth checkpoint=...)")

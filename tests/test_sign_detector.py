@@ -1,0 +1,172 @@
+"""The sign detector (SignNet): its targets and decoding agree, a tiny net trained here finds drawn signs,
+and the `detect` pipeline on a plain folder of photos (cached, recorded) and the stereo flow use it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from flows import pipelines
+from flows.pipelines import DETECT
+from stages.signs import sign_net
+from stages.signs.detect_images import image_files
+from stages.signs.sign_detect import box_iou
+from storage.runner import Session
+from storage.stage import StageError
+from storage.tables import read_rows
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS = 300
+
+
+def _background(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A street-ish picture without signs: sky, a grey road, blurred noise and a few dark boxes."""
+    img = np.zeros((h, w, 3), np.float32)
+    img[: h // 2] = (200, 170, 140)
+    img[h // 2:] = (110, 110, 110)
+    img += cv2.GaussianBlur(rng.normal(0, 40, (h, w, 3)).astype(np.float32), (0, 0), 3)
+    for _ in range(4):
+        x, y = int(rng.integers(0, w - 40)), int(rng.integers(h // 3, h - 30))
+        cv2.rectangle(img, (x, y), (x + int(rng.integers(20, 60)), y + int(rng.integers(10, 30))),
+                      tuple(float(v) for v in rng.uniform(20, 90, 3)), -1)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _photo_with_signs(rng: np.random.Generator, h: int = 120, w: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    img = _background(rng, h, w)
+    boxes = []
+    for shape in ("rectangle", "circle"):
+        for _ in range(10):
+            b = sign_net.paste(img, rng, shape, float(rng.uniform(14, 22)))
+            if b is not None and not any(sign_net._overlap(b, o) for o in boxes):
+                boxes.append(b)
+                break
+    return img, np.array(boxes).reshape(-1, 4)
+
+
+@pytest.fixture(scope="module")
+def tiny_detector(tmp_path_factory) -> Path:
+    """A SignNet trained for a few seconds on drawn signs pasted into generated backgrounds."""
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    backgrounds = [_background(rng, 120, 160) for _ in range(6)]
+    sampler = sign_net.CropSampler(backgrounds, [np.zeros((0, 5))] * 6, size=64, paste_p=1.0, paste_px=(12, 24),
+                                   scale=(0.8, 1.25))
+    net = sign_net.SignNet(width=8)
+    sign_net.fit(net, sampler, steps=STEPS, batch=8, lr=1e-2, rng=rng, log=lambda *_: None)
+    path = tmp_path_factory.mktemp("detector") / "sign_detector.pt"
+    sign_net.save(net, path, {"figures": {"command": "test"}, "val_stems": []})
+    return path
+
+
+def test_targets_decode_back_to_their_boxes():
+    boxes = [(10.5, 20.5, 40.5, 44.5, "circle", 2), (70.0, 8.0, 90.0, 38.0, "rectangle", -1)]
+    heat, box, shape, cls, mask = sign_net.targets(boxes, 128)
+    logit = torch.from_numpy(np.where(heat == 1, 5.0, -5.0).astype(np.float32))
+    cls_logits = torch.zeros(len(sign_net.SHAPES) + len(sign_net.GTSDB_NAMES), 32, 32)
+    for c in range(len(sign_net.SHAPES)):
+        cls_logits[c] = torch.from_numpy((shape == c).astype(np.float32) * 9)
+    dets = sign_net.decode(logit, torch.from_numpy(box), cls_logits, 0.5)
+    got = np.array([[d["u1"], d["v1"], d["u2"], d["v2"]] for d in dets])
+    want = np.array([b[:4] for b in boxes])
+    assert box_iou(got, want).max(0).min() > 0.99
+    assert sorted(d["shape"] for d in dets) == ["circle", "rectangle"]
+
+
+def test_average_precision_counts_each_truth_once():
+    truth = {"a": np.array([[0, 0, 10, 10.0]]), "b": np.array([[0, 0, 10, 10.0], [20, 20, 30, 30.0]])}
+    dets = [("a", 0.9, np.array([0, 0, 10, 10.0])), ("a", 0.8, np.array([0, 0, 10, 10.0])),
+            ("b", 0.7, np.array([20, 20, 30, 30.0]))]
+    ap, precision, recall, _ = sign_net.average_precision(dets, truth)
+    assert recall[-1] == pytest.approx(2 / 3) and precision[1] == pytest.approx(0.5)
+    assert ap == pytest.approx(1 / 3 + 1 / 3 * 2 / 3)
+
+
+def test_gtsdb_classes_map_to_categories_and_shapes():
+    assert [sign_net.gtsdb_category(c) for c in (1, 11, 38, 14)] == ["prohibitory", "danger", "mandatory", "other"]
+    assert [sign_net.gtsdb_shape(c) for c in (1, 13, 12, 14, 25)] == ["circle", "triangle", "diamond", "octagon",
+                                                                       "triangle"]
+
+
+def test_tiny_detector_finds_drawn_signs_in_unseen_photos(tiny_detector):
+    net, _ = sign_net.load(tiny_detector, torch.device("cpu"))
+    rng = np.random.default_rng(7)
+    truth, dets = {}, []
+    for k in range(6):
+        img, boxes = _photo_with_signs(rng)
+        truth[str(k)] = boxes
+        dets += [(str(k), d["score"], np.array([d["u1"], d["v1"], d["u2"], d["v2"]]))
+                 for d in sign_net.detect_image(net, img, 0.05)]
+    ap, *_ = sign_net.average_precision(dets, truth)
+    assert ap >= 0.5, ap
+
+
+def test_detect_pipeline_on_a_photo_folder_is_cached_and_recorded(tiny_detector, tmp_path):
+    rng = np.random.default_rng(3)
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    boxes = {}
+    for name in ("street_a", "street_b"):
+        img, b = _photo_with_signs(rng)
+        cv2.imwrite(str(folder / f"{name}.png"), img)
+        boxes[name] = b
+    (folder / "notes.txt").write_text("not an image")
+    sources = {"images": folder, "detector_model": tiny_detector}
+    for attempt in range(2):
+        with Session.open(tmp_path / "store", survey_id="photos", flow="detect") as session:
+            res = pipelines.run(session, DETECT, sources, {"detect_images": {"min_score": "0.2"}})["detect_images"]
+            statuses = [r.status for r in session.results]
+        rows = read_rows(res.outputs["detections"].path)
+        if attempt == 0:
+            first = rows
+    assert statuses == ["cached"]
+    assert rows == first
+    assert {r["frame"] for r in rows} <= {"street_a", "street_b"}
+    assert sorted(p.name for p in res.outputs["images"].path.iterdir()) == ["street_a.jpg", "street_b.jpg"]
+    for name, b in boxes.items():  # u2, v2 exclusive pixel indices: the pasted face's boxes shifted by 0.5
+        got = np.array([[r["u1"] - 0.5, r["v1"] - 0.5, r["u2"] - 0.5, r["v2"] - 0.5] for r in rows if r["frame"] == name])
+        assert len(got) and box_iou(got, b).max() >= 0.5
+    assert set(rows[0]) >= {"frame", "u1", "v1", "u2", "v2", "score", "cls", "category", "class_id", "class_name"}
+
+
+def test_detect_errors_are_one_line(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(StageError, match="no JPEG or PNG"):
+        image_files(tmp_path / "empty")
+    cv2.imwrite(str(tmp_path / "one.png"), np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(StageError, match="no image"):
+        image_files(tmp_path, frames="two")
+    out = subprocess.run([sys.executable, "-m", "flows.cli", "signs", "detect", str(tmp_path / "empty"), "--out",
+                          str(tmp_path / "o")], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode != 0 and out.stderr.strip().count("\n") == 0 and "no JPEG or PNG" in out.stderr
+
+
+def test_stereo_flow_uses_the_given_detector(tiny_detector, tmp_path):
+    from stages.signs import sign_detect
+    from stages.synth.signs import SignSceneParams, stereo_calib
+    from storage.kitti import write_calib
+    from storage.stage import run_plain
+
+    rng = np.random.default_rng(5)
+    root = tmp_path / "stereo"
+    for cam in ("image_2", "image_3"):
+        (root / cam).mkdir(parents=True)
+    img, boxes = _photo_with_signs(rng)
+    cv2.imwrite(str(root / "image_2" / "000000.png"), img)
+    cv2.imwrite(str(root / "image_3" / "000000.png"), img)
+    (root / "calib").mkdir()
+    write_calib(root / "calib" / "000000.txt", stereo_calib(SignSceneParams(width=200, height=120)))
+    res = run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(min_score=0.2),
+                    {"stereo": root, "model": tiny_detector}, tmp_path / "out")
+    rows = read_rows(res.outputs["detections"])
+    assert res.metrics["source"] == "signnet"
+    got = np.array([[r["u1"], r["v1"], r["u2"], r["v2"]] for r in rows]).reshape(-1, 4)
+    assert len(got) and box_iou(got, boxes).max(0).min() >= 0.5
+    assert {r["cls"] for r in rows} <= set(sign_net.SHAPES)
