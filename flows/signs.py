@@ -80,7 +80,7 @@ def cmd_run(args) -> int:
     ds = KittiStereo.open(data)
     survey = args.survey or f"signs-{data.resolve().name}"
     sources = {"detections": args.detections, "gt": args.gt, "rln_model": args.rln, "depth_model": args.depth_model,
-               "detector_model": args.detector}
+               "detector_model": args.detector, "poses": args.poses}
     if args.lidar:
         params.setdefault("sign_refine", {})["source"] = "lidar"
     if args.frames:
@@ -95,6 +95,9 @@ def cmd_run(args) -> int:
         shutil.copyfile(final.outputs["boxes"].path, args.out / "sign_boxes.parquet")
         if "sign_eval" in results:
             shutil.copyfile(final.outputs["eval"].path, args.out / "eval.parquet")
+        if "sign_inventory" in results:
+            for name, filename in (("signs", "signs.parquet"), ("views", "sign_views.parquet")):
+                shutil.copyfile(results["sign_inventory"].outputs[name].path, args.out / filename)
         rows = read_rows(args.out / "sign_boxes.parquet")
         for frame in sorted({r["frame"] for r in rows}):
             session.recorder.image(f"/signs/{frame}/image", ds.image(frame, 2)[..., ::-1])
@@ -108,6 +111,10 @@ def cmd_run(args) -> int:
           f"{args.out / 'images'}; {time.perf_counter() - t0:.1f} s")
     if "sign_eval" in results:
         print(sign_eval.format_summary(read_rows(args.out / "eval.parquet")))
+    if "sign_inventory" in results:
+        signs = read_rows(args.out / "signs.parquet")
+        print(f"inventory: {len(signs)} physical sign(s), {sum(s['n_views'] >= 3 for s in signs)} seen in >= 3 frames: "
+              f"{args.out / 'signs.parquet'} (views behind each: {args.out / 'sign_views.parquet'})")
     return 0
 
 
@@ -343,6 +350,8 @@ def register(subparsers) -> None:
                      help="external detections: CSV/Parquet frame,u1,v1,u2,v2,cls,score or a label_2 folder")
     run.add_argument("--gt", type=Path, default=None, help="ground truth (same formats, or signs_truth.parquet)")
     run.add_argument("--lidar", action="store_true", help="refine on velodyne/ points instead of stereo")
+    run.add_argument("--poses", type=Path, default=None,
+                     help="KITTI poses file (camera-to-world, one line a frame): fuse the boxes into a sign inventory")
     run.add_argument("--rln", type=Path, default=None, help="RLN checkpoint (default: the shipped weights)")
     run.add_argument("--detector", type=Path, default=None,
                      help="sign detector checkpoint, SignNet or TorchScript (default: the shipped weights)")
