@@ -20,6 +20,7 @@ import torch
 
 from flows.signs import draw_boxes, generate, run_signs
 from stages.signs import rln, sign_detect, sign_net
+from stages.signs.sign_detect import box_iou
 from stages.signs.sign_eval import detection_figures, format_summary, match
 from stages.signs.stereo_depth import StereoDepthParams, fill_holes, sgbm_disparity
 from storage.kitti import KittiStereo, read_detections
@@ -144,11 +145,6 @@ def format_detection(f: dict) -> str:
             f"signs, {f['fp']} false positives, {f['ignored']} on dontcare regions)")
 
 
-def read_poses(path: Path) -> np.ndarray:
-    vals = np.loadtxt(path)
-    return vals[:, 1:13].reshape(-1, 3, 4)
-
-
 def draw_detections(ds: KittiStereo, dets: list[dict], labels: list[dict], out_dir: Path, min_iou: float = 0.5
                     ) -> list[Path]:
     """Left images with our labels (white; dontcare grey) and the detections: green where they hit a
@@ -173,48 +169,40 @@ def draw_detections(ds: KittiStereo, dets: list[dict], labels: list[dict], out_d
 
 
 def bench_kitti(data: Path, out: Path) -> dict:
-    """Built-in detector end to end on the KITTI odometry frames; its precision and recall against our
-    labels (bench/labels); world positions of signs seen repeatedly."""
+    """Our detector end to end on the KITTI odometry frames; its precision and recall against our labels
+    (bench/labels); the sign inventory from the GT poses: one entry per labelled physical sign?"""
     root = data / "kitti_odom02_stereo"
     t0 = time.perf_counter()
     with Session.open(None, survey_id="bench-kitti-signs", flow="bench-signs") as session:
-        results = run_signs(session, root)
+        results = run_signs(session, root, poses=root / "poses_02_first20_with_time.txt")
         rows = read_rows(results["sign_refine"].outputs["boxes"].path)
         dets = read_detections(results["sign_detect"].outputs["detections"].path)
+        signs = read_rows(results["sign_inventory"].outputs["signs"].path)
+        views = read_rows(results["sign_inventory"].outputs["views"].path)
         stage_s = {r.stage: r.seconds for r in session.results}
     wall = time.perf_counter() - t0
     draw_boxes(KittiStereo.open(root), rows, out / "kitti_images")
     labels = read_detections(LABELS)
     draw_detections(KittiStereo.open(root), dets, labels, out / "kitti_detections")
     detector = detection_figures(dets, labels)
-    poses = read_poses(root / "poses_02_first20_with_time.txt")
-    world = []
-    for r in rows:
-        T = poses[int(r["frame"])]
-        world.append(T[:, :3] @ np.array([r["x"], r["y"], r["z"]]) + T[:, 3])
-    world = np.array(world).reshape(-1, 3)
-    tracks: list[list[int]] = []  # same class, near in the world (stereo depth error grows with range)
-    for i in np.argsort([r["z"] for r in rows]):
-        for tr in tracks:
-            near = np.linalg.norm(world[tr].mean(0) - world[i]) < max(2.0, 0.06 * rows[i]["z"])
-            if near and rows[i]["cls"] == rows[tr[0]]["cls"] and rows[i]["frame"] not in {rows[j]["frame"] for j in tr}:
-                tr.append(int(i))
-                break
-        else:
-            tracks.append([int(i)])
-    tracks.sort(key=lambda tr: (len(tr), np.mean([rows[j]["score"] for j in tr])), reverse=True)
-    stable = []
-    for tr in [t for t in tracks if len(t) >= 3][:5]:
-        pts = world[tr]
-        ranges = [rows[j]["z"] for j in tr]
-        uv = np.mean([[(rows[j]["u1"] + rows[j]["u2"]) / 2, (rows[j]["v1"] + rows[j]["v2"]) / 2] for j in tr], 0)
-        stable.append({"n_frames": len(tr), "cls": rows[tr[0]]["cls"], "world_xyz": pts.mean(0).round(2).tolist(),
-                       "std_m": pts.std(0).round(3).tolist(), "max_dev_m": float(np.linalg.norm(pts - pts.mean(0), axis=1).max()),
-                       "range_m": f"{min(ranges):.1f}-{max(ranges):.1f}", "frames": ",".join(rows[j]["frame"] for j in tr),
-                       "mean_uv": uv.round().astype(int).tolist(),
-                       "score": float(np.mean([rows[j]["score"] for j in tr]))})
+    care = [g for g in labels if g["cls"] != "dontcare"]
+    physical: dict[str, list[int]] = {}  # our labels' notes name the physical sign
+    for k, g in enumerate(care):
+        physical.setdefault(g.get("note", g["cls"]), []).append(k)
+    entries = []
+    for name, idx in physical.items():
+        lab = [care[k] for k in idx]
+        hit_signs: dict[str, int] = {}
+        for v in views:
+            for g in lab:
+                if g["frame"] == v["frame"] and box_iou([v["u1"], v["v1"], v["u2"], v["v2"]],
+                                                        [g["u1"], g["v1"], g["u2"], g["v2"]])[0, 0] >= 0.5:
+                    hit_signs[v["sign_id"]] = hit_signs.get(v["sign_id"], 0) + 1
+        matched = [s for s in signs if s["sign_id"] in hit_signs]
+        entries.append({"name": name, "n_label_frames": len(lab), "entries": matched,
+                        "views_in_entries": [hit_signs[s["sign_id"]] for s in matched]})
     return {"n_frames": len({r["frame"] for r in rows}), "n_boxes": len(rows), "wall_s": wall, "stage_s": stage_s,
-            "tracks": stable, "detector": detector}
+            "signs": signs, "physical": entries, "detector": detector}
 
 
 def bench_detector(data: Path, out: Path, weights: Path = sign_detect.DEFAULT_WEIGHTS) -> dict:
@@ -346,10 +334,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"our detector against our labels ({LABELS.name}): {format_detection(k['detector'])}; "
               f"pictures in {args.out / 'kitti_detections'}")
         print(f"{k['n_boxes']} sign boxes; pictures in {args.out / 'kitti_images'}")
-        print("objects detected in >= 3 frames, in the world frame of the GT poses (check the pictures for which are signs):")
-        for t in k["tracks"]:
-            print(f"  {t['cls']} in frames {t['frames']} (mean score {t['score']:.2f}, image centre ~{t['mean_uv']}, "
-                  f"range {t['range_m']} m): world {t['world_xyz']} std {t['std_m']} m, max deviation {t['max_dev_m']:.2f} m")
+        print(f"sign inventory from the GT poses: {len(k['signs'])} entries, "
+              f"{sum(s['n_views'] >= 3 for s in k['signs'])} seen in >= 3 frames (target: each labelled physical sign "
+              f"in view >= 3 frames is one entry, position std <= 2% of range)")
+        for e in k["physical"]:
+            desc = "; ".join(f"{s['sign_id']} {s['cls']} {s['n_views']} views (frames {s['first_frame']}-{s['last_frame']}, "
+                             f"range {s['range_min_m']:.1f}-{s['range_max_m']:.1f} m) at world "
+                             f"({s['x']:.2f}, {s['y']:.2f}, {s['z']:.2f}) std {s['pos_std_m']:.2f} m = "
+                             f"{s['pos_std_pct_range']:.1f}% of range" for s in e["entries"]) or "no entry"
+            print(f"  {e['name']} (labelled in {e['n_label_frames']} frames): {len(e['entries'])} entr"
+                  f"{'y' if len(e['entries']) == 1 else 'ies'}: {desc}")
+        others = [s for s in k["signs"] if s["n_views"] >= 3 and not any(s in e["entries"] for e in k["physical"])]
+        for s in others[:5]:
+            print(f"  unlabelled entry {s['sign_id']} {s['cls']} {s['n_views']} views, frames {s['first_frame']}-"
+                  f"{s['last_frame']}, std {s['pos_std_pct_range']:.1f}% of range (check the pictures)")
     return 0
 
 
