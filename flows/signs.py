@@ -298,7 +298,8 @@ def cmd_train_detector(args) -> int:
     torch.set_num_threads(1)  # small convolutions: one thread beats two on a shared CPU
     command = " ".join(["roadhealth", "signs", "train-detector", *args.argv[args.argv.index("train-detector") + 1:]])
     fig = sign_net.train_and_report(args.gtsdb, args.out, steps=args.steps, batch=args.batch, seed=args.seed,
-                                    n_val=args.val, width=args.width, crop=args.crop, command=command)
+                                    n_val=args.val, width=args.width, crop=args.crop, command=command, lr=args.lr,
+                                    init=args.init)
     print(f"sign detector: {fig['n_train_images']} GTSDB photos, {args.steps} steps of {args.batch} crops in "
           f"{fig['train_seconds']:.0f} s ({fig['device']}); validation split ({fig['n_val_images']} photos, "
           f"{fig['val_boxes']} signs): AP@0.5 {fig['val_ap50']:.3f}, at score {fig['min_score']:.2f} precision "
@@ -428,6 +429,9 @@ def register(subparsers) -> None:
     det.add_argument("--width", type=int, default=16, help="channels of the net's first stage")
     det.add_argument("--val", type=int, default=120, help="photos held out as the validation split")
     det.add_argument("--seed", type=int, default=0)
+    det.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (one-cycle schedule)")
+    det.add_argument("--init", type=Path, default=None,
+                     help="continue from these SignNet weights (same seed and --val: the same validation split)")
     det.set_defaults(func=cmd_train_detector)
     depth = sub.add_parser("train-depth", help="train the learned stereo depth net",
                            description="train the learned stereo depth net (stereo_depth checkpoint=...)")

@@ -393,8 +393,9 @@ def fit(net: SignNet, sampler: CropSampler, steps: int, batch: int, lr: float, r
 
 
 def train(gtsdb: Path, steps: int, batch: int, seed: int, n_val: int, width: int = 16, crop: int = 160,
-          lr: float = 3e-3, log=print) -> tuple[SignNet, dict, list[dict]]:
-    """Train on GTSDB's photos minus a seeded validation split; returns the net, the split and the loss log."""
+          lr: float = 3e-3, log=print, init: Path | None = None) -> tuple[SignNet, dict, list[dict]]:
+    """Train on GTSDB's photos minus a seeded validation split (from `init`'s weights when given);
+    returns the net, the split and the loss log."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     device = pick_device()
@@ -405,8 +406,13 @@ def train(gtsdb: Path, steps: int, batch: int, seed: int, n_val: int, width: int
     gts = [np.array([((b[0] + 0.5) / 2 - 0.5, (b[1] + 0.5) / 2 - 0.5, (b[2] + 0.5) / 2 - 0.5, (b[3] + 0.5) / 2 - 0.5,
                       b[4]) for b in boxes[s]]).reshape(-1, 5) for s in train_stems]
     sampler = CropSampler(imgs, gts, size=crop)
-    net = SignNet(width).to(device)
-    log_rows = fit(net, sampler, steps, batch, lr, rng, log)
+    if init is not None:
+        net, ckpt = load(init, device)
+        if ckpt.get("val_stems") != val_stems:
+            raise ValueError(f"{init}: trained with another validation split (seed or --val differ)")
+    else:
+        net = SignNet(width).to(device)
+    log_rows = fit(net, sampler, steps, batch, lr, rng, log) if steps else []
     net.eval()
     return net, {"train": train_stems, "val": val_stems}, log_rows
 
@@ -517,13 +523,15 @@ def plot_curves(log_rows: list[dict], ev: dict, out_dir: Path) -> tuple[Path, Pa
 
 
 def train_and_report(gtsdb: Path, out: Path, steps: int = 2000, batch: int = 16, seed: int = 0, n_val: int = 120,
-                     width: int = 16, crop: int = 160, command: str = "", log=print) -> dict:
+                     width: int = 16, crop: int = 160, command: str = "", log=print, lr: float = 3e-3,
+                     init: Path | None = None) -> dict:
     """Train, measure on the validation split, write the weights (with their command and figures), a
     metrics json and the loss and PR curves beside them."""
     import json
 
     t0 = time.perf_counter()
-    net, split, log_rows = train(gtsdb, steps, batch, seed, n_val, width, crop, log=log)
+    before = torch.load(init, map_location="cpu", weights_only=True).get("figures", {}) if init else {}
+    net, split, log_rows = train(gtsdb, steps, batch, seed, n_val, width, crop, lr=lr, log=log, init=init)
     train_s = time.perf_counter() - t0
     images, boxes = read_gtsdb(gtsdb)
     by_stem = {p.stem: p for p in images}
@@ -536,7 +544,10 @@ def train_and_report(gtsdb: Path, out: Path, steps: int = 2000, batch: int = 16,
                "val_seconds_per_image": ev["seconds_per_image"], "min_score": op["threshold"],
                "val_precision_at_min_score": op["precision"], "val_recall_at_min_score": op["recall"],
                "loss_first": float(np.mean([r["loss"] for r in log_rows[:20]])),
-               "loss_last": float(np.mean([r["loss"] for r in log_rows[-50:]]))}
+               "loss_last": float(np.mean([r["loss"] for r in log_rows[-50:]])), "lr": lr}
+    if before:
+        figures["init"] = before  # how the starting weights were made
+        figures["total_train_seconds"] = train_s + before.get("total_train_seconds", before.get("train_seconds", 0.0))
     save(net, out, {"figures": figures, "val_stems": split["val"]})
     loss_png, pr_png = plot_curves(log_rows, ev, out.parent)
     figures.update({"weights": str(out), "bytes": out.stat().st_size, "loss_png": str(loss_png), "pr_png": str(pr_png)})
