@@ -31,7 +31,7 @@ DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sign_detector.pt"
 
 @dataclass(frozen=True)
 class SignDetectParams:
-    min_score: float = 0.3
+    min_score: float = 0.5  # GTSDB validation split: precision 0.57, recall 0.65 (python -m bench signs)
     max_height: int = 400  # images taller than this are scaled down to it first (GTSDB's 800 rows: half size)
     nms_iou: float = 0.5
     min_side_px: float = 4.0
