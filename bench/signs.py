@@ -1,7 +1,8 @@
 """Study 2 figures: stereo depth on real GT pairs, the report's table on held-out generated scenes,
-stereo and LiDAR refinement, the our detector's precision and recall (held-out generated frames, and
-the real KITTI odometry frames against our own labels in flows/labels), and those real frames end to end
-(timing, sign position stability).
+stereo and LiDAR refinement, the default detector's (colour proposals + classifier) precision and recall
+(held-out generated frames, and the real KITTI odometry frames against our own labels in flows/labels),
+those real frames end to end (timing, sign position stability), and SignNet (the detector=net option)
+on real photos.
 
     python -m bench.signs [--data ../shared/data] [--out bench_out/signs] [--frames N]
 
@@ -83,7 +84,7 @@ def bench_stereo(data: Path) -> list[tuple]:
 
 def bench_generated(out: Path, n_sets: int, frames: int, lidar: bool, supersample: int = 2
                     ) -> list[tuple[str, list[dict]]]:
-    """The flow with the our detector on held-out scenes (seeds 900+: unseen by RLN/detector training)."""
+    """The flow with the default detector (colour proposals) on held-out scenes (seeds 900+: unseen by RLN/detector training)."""
     dirs = generate(out / "scenes", n_sets, frames, 900, lidar=lidar, supersample=supersample)
     summaries = {}
     with Session.open(None, survey_id="bench-signs", flow="bench-signs") as session:
@@ -169,7 +170,7 @@ def draw_detections(ds: KittiStereo, dets: list[dict], labels: list[dict], out_d
 
 
 def bench_kitti(data: Path, out: Path) -> dict:
-    """Our detector end to end on the KITTI odometry frames; its precision and recall against our labels
+    """The default detector end to end on the KITTI odometry frames; its precision and recall against our labels
     (bench/labels); the sign inventory from the GT poses: one entry per labelled physical sign?"""
     root = data / "kitti_odom02_stereo"
     t0 = time.perf_counter()
@@ -205,13 +206,13 @@ def bench_kitti(data: Path, out: Path) -> dict:
             "signs": signs, "physical": entries, "detector": detector}
 
 
-def bench_detector(data: Path, out: Path, weights: Path = sign_detect.DEFAULT_WEIGHTS) -> dict:
-    """The shipped detector on real photos it never saw: the GTSDB validation split recorded in its
+def bench_detector(data: Path, out: Path, weights: Path = sign_detect.NET_WEIGHTS) -> dict:
+    """SignNet (sign_detect detector=net, and `signs detect`) on real photos it never saw: the GTSDB validation split recorded in its
     checkpoint (class-agnostic AP at IoU 0.5), our KITTI labels (precision/recall at the default score
     and the best recall at precision >= 0.8), sign-free KITTI frames (false positives) and its speed."""
     det = sign_detect.Detector(weights)
     ckpt = torch.load(weights, map_location="cpu", weights_only=True)
-    p = sign_detect.SignDetectParams()
+    p = sign_detect.NetParams()
     res: dict = {"figures": ckpt.get("figures", {}), "bytes": weights.stat().st_size, "min_score": p.min_score}
     gtsdb = data / "gtsdb_train"
     if (gtsdb / "gt.txt").is_file() and ckpt.get("val_stems"):
@@ -236,7 +237,7 @@ def bench_detector(data: Path, out: Path, weights: Path = sign_detect.DEFAULT_WE
     root = data / "kitti_odom02_stereo"
     if root.is_dir():
         ds = KittiStereo.open(root)
-        low = sign_detect.SignDetectParams(min_score=0.05)
+        low = sign_detect.NetParams(min_score=0.05)
         dets = [{"frame": f, **r} for f in ds.frames() for r in det(ds.image(f, 2), low)]
         labels = read_detections(LABELS)
         res["kitti"] = detection_figures(dets, labels, min_score=p.min_score)
@@ -304,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{'pair':40s} {'D1-all %':>9s} {'abs-rel':>8s} {'density %':>9s} {'seconds':>8s}")
         for name, fig, dt in bench_stereo(args.data):
             print(f"{name:40s} {fig['D1_all_pct']:9.2f} {fig['abs_rel']:8.3f} {fig['density_pct']:9.1f} {dt:8.2f}")
-    if "detector" not in args.skip and sign_detect.DEFAULT_WEIGHTS.is_file():
+    if "detector" not in args.skip and sign_detect.NET_WEIGHTS.is_file():
         print_detector(bench_detector(args.data, args.out))
     if "generated" not in args.skip:
         ckpt = torch.load(rln.DEFAULT_WEIGHTS, map_location="cpu", weights_only=True) if rln.DEFAULT_WEIGHTS.is_file() else {}
@@ -318,20 +319,20 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         results, detector = bench_generated(args.out, args.sets, args.frames, lidar=True, supersample=args.supersample)
         n_truth = sum(len(read_rows(d)) for d in sorted((args.out / "scenes").glob("scenes_*/signs_truth.parquet")))
-        print(f"\n## Held-out generated scenes ({args.sets}x{args.frames} frames, seeds 900+, our detector), "
+        print(f"\n## Held-out generated scenes ({args.sets}x{args.frames} frames, seeds 900+, default detector), "
               f"{time.perf_counter() - t0:.0f} s")
         print("targets: reprojection after RLN <= 0.5%; centre <= 3% of range within 30 m; yaw <= 5 deg (>= 0.5 m, <= 30 m)")
-        print(f"our detector: {format_detection(detector)}")
+        print(f"default detector (proposals): {format_detection(detector)}")
         for source, rows in results:
             print(f"\n# refinement on {source} points")
             print(format_summary(summarise(rows, n_truth)))
             print("\n".join(by_range(rows)))
     if "kitti" not in args.skip and (args.data / "kitti_odom02_stereo").is_dir():
         k = bench_kitti(args.data, args.out)
-        print(f"\n## Real KITTI odometry 02, {k['n_frames']} frames with detections, our detector, no GT boxes")
+        print(f"\n## Real KITTI odometry 02, {k['n_frames']} frames with detections, default detector, no GT boxes")
         print(f"whole flow {k['wall_s']:.1f} s (target <= 120 s on 2 cores); stages: "
               + ", ".join(f"{s} {v:.1f}s" for s, v in k["stage_s"].items()))
-        print(f"our detector against our labels ({LABELS.name}): {format_detection(k['detector'])}; "
+        print(f"default detector against our labels ({LABELS.name}): {format_detection(k['detector'])}; "
               f"pictures in {args.out / 'kitti_detections'}")
         print(f"{k['n_boxes']} sign boxes; pictures in {args.out / 'kitti_images'}")
         print(f"sign inventory from the GT poses: {len(k['signs'])} entries, "

@@ -4,7 +4,8 @@
     roadhealth signs detect IMAGES --out DIR [--store STORE] [--model FILE] [-p detect_images.KEY=VALUE]
     roadhealth signs synth --out DIR [--frames N] [--seed S] [--lidar] [--backgrounds KITTI_DIR]
     roadhealth signs train-rln --out DIR [--scenes N] [--frames N] [--epochs E]
-    roadhealth signs train-detector [--out FILE] [--scenes N]
+    roadhealth signs train-detector [--out FILE] [--scenes N]      (the default detector's classifier)
+    roadhealth signs train-detector --gtsdb DIR [--out FILE] [--steps N]   (SignNet, detector=net)
     roadhealth signs train-depth --out FILE [--scenes N] [--epochs E]
 
 stereo_depth -> sign_detect -> sign_mask -> sign_project -> rln -> sign_refine [-> sign_eval], each
@@ -30,9 +31,20 @@ STEP_COLOURS = {"gt": (255, 255, 255), "init": (255, 120, 0), "rln": (0, 220, 25
 def run_signs(session, data: Path, params: dict | None = None, until: str | None = None, **sources) -> dict:
     """The signs pipeline on one stereo folder (up to `until`); results by step name.
 
-    `sources`: detections, gt, rln_model, depth_model (files; None: not given or the shipped default).
+    `sources`: detections, gt, rln_model, depth_model, detector_model, poses (files; None: not given or the
+    shipped default; detector_model's default follows sign_detect's `detector` param).
     """
+    if sources.get("detector_model") is None and _detector(params) == "net":
+        from stages.signs.sign_detect import NET_WEIGHTS
+
+        sources = {**sources, "detector_model": NET_WEIGHTS}
     return pipelines.run(session, SIGNS, {"stereo": data, **sources}, params, steps=SIGNS.between(until=until))
+
+
+def _detector(params: dict | None) -> str:
+    """sign_detect's `detector` in a run's params (a params object or a dict of overrides)."""
+    p = (params or {}).get("sign_detect")
+    return getattr(p, "detector", None) or (p.get("detector", "proposals") if isinstance(p, dict) else "proposals")
 
 
 def draw_boxes(ds, rows: list[dict], out_dir: Path) -> list[Path]:
@@ -288,25 +300,41 @@ def split_test_passes(session, model_path: Path, dirs: list[Path], detections: l
 
 
 def cmd_train_detector(args) -> int:
+    """Without --gtsdb: the default detector's classifier on generated scenes (main's command); with it,
+    SignNet on GTSDB photos (the detector=net option)."""
     import torch
 
-    from stages.signs import sign_net
+    from stages.signs import sign_detect, sign_net
     from storage.stage import StageError
 
+    torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
+    if args.gtsdb is None:
+        out = args.out or sign_detect.DEFAULT_WEIGHTS
+        seed = 500 if args.seed is None else args.seed
+        with tempfile.TemporaryDirectory(prefix="det-scenes-") as work:
+            dirs = generate(Path(work), args.scenes, args.frames, seed, args.backgrounds,
+                            inverted_faces=args.inverted_faces)
+            negatives = [p for n in args.negatives
+                         for p in (sorted(Path(n).glob("*.png")) if Path(n).is_dir() else [Path(n)])]
+            figures = sign_detect.train_detector(dirs, out, epochs=args.epochs, seed=seed, negatives=negatives)
+        print(f"detector classifier: {figures['n_samples']} crops ({figures['n_negatives']} from sign-free photos), "
+              f"held-out accuracy {figures['test_accuracy']:.3f}; "
+              f"wrote {figures['weights']} ({figures['bytes']} bytes)")
+        return 0
     if not (args.gtsdb / "gt.txt").is_file():
         raise StageError(f"{args.gtsdb}: no gt.txt (a GTSDB folder: gt.txt and images/*.jpg)")
-    torch.set_num_threads(1)  # small convolutions: one thread beats two on a shared CPU
+    out = args.out or sign_detect.NET_WEIGHTS
     command = " ".join(["roadhealth", "signs", "train-detector", *args.argv[args.argv.index("train-detector") + 1:]])
-    fig = sign_net.train_and_report(args.gtsdb, args.out, steps=args.steps, batch=args.batch, seed=args.seed,
-                                    n_val=args.val, width=args.width, crop=args.crop, command=command, lr=args.lr,
-                                    init=args.init)
+    fig = sign_net.train_and_report(args.gtsdb, out, steps=args.steps, batch=args.batch,
+                                    seed=0 if args.seed is None else args.seed, n_val=args.val, width=args.width,
+                                    crop=args.crop, command=command, lr=args.lr, init=args.init)
     print(f"sign detector: {fig['n_train_images']} GTSDB photos, {args.steps} steps of {args.batch} crops in "
           f"{fig['train_seconds']:.0f} s ({fig['device']}); validation split ({fig['n_val_images']} photos, "
           f"{fig['val_boxes']} signs): AP@0.5 {fig['val_ap50']:.3f}, at score {fig['min_score']:.2f} precision "
           f"{fig['val_precision_at_min_score']:.3f} recall {fig['val_recall_at_min_score']:.3f}; "
           f"{1 / fig['val_seconds_per_image']:.1f} images/s at 1360x800")
     print(f"wrote {fig['weights']} ({fig['bytes']} bytes), {fig['loss_png']}, {fig['pr_png']}, "
-          f"{Path(fig['weights']).parent / 'sign_detector_metrics.json'}")
+          f"{sign_net.metrics_json(fig['weights'])}")
     return 0
 
 
@@ -355,7 +383,9 @@ def register(subparsers) -> None:
                      help="KITTI poses file (camera-to-world, one line a frame): fuse the boxes into a sign inventory")
     run.add_argument("--rln", type=Path, default=None, help="RLN checkpoint (default: the shipped weights)")
     run.add_argument("--detector", type=Path, default=None,
-                     help="sign detector checkpoint, SignNet or TorchScript (default: the shipped weights)")
+                     help="sign detector checkpoint for sign_detect's detector (default proposals: SignClassifier "
+                          "weights; -p sign_detect.detector=net: SignNet weights; either: a TorchScript detector); "
+                          "default: the chosen detector's shipped weights")
     run.add_argument("--depth-model", type=Path, default=None,
                      help="learned depth net checkpoint (from train-depth) instead of SGBM")
     run.add_argument("--frames", default="", help="comma-separated frame names (default: all)")
@@ -371,7 +401,8 @@ def register(subparsers) -> None:
                          epilog=pipelines.params_pointer(DETECT), formatter_class=argparse.RawDescriptionHelpFormatter)
     det.add_argument("images", type=Path, help="folder of JPEG/PNG images (or one image)")
     det.add_argument("--out", type=Path, required=True, help="folder for detections.parquet and images/")
-    det.add_argument("--model", type=Path, default=None, help="detector checkpoint (default: the shipped weights)")
+    det.add_argument("--model", type=Path, default=None,
+                     help="SignNet weights or a TorchScript detector (default: stages/signs/weights/sign_net.pt)")
     det.add_argument("--survey", default=None, help="survey id (default: detect-<folder name>)")
     param_option(det, "E.g. -p detect_images.min_score=0.5 -p detect_images.max_height=600.")
     store_option(det)
@@ -416,21 +447,33 @@ def register(subparsers) -> None:
     store_option(train)
     train.set_defaults(func=cmd_train_rln)
 
-    det = sub.add_parser("train-detector", help="train the sign detector on GTSDB photos",
-                         description="train the sign detector (SignNet) from scratch on GTSDB photos, seeded")
-    det.add_argument("--gtsdb", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" / "gtsdb_train",
-                     help="GTSDB folder: gt.txt and images/*.jpg")
-    det.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "stages" / "signs" / "weights"
-                     / "sign_detector.pt", help="weights file to write (default: the shipped weights); the metrics "
-                                                 "json and the loss and PR curves go beside it")
-    det.add_argument("--steps", type=int, default=2000)
-    det.add_argument("--batch", type=int, default=16)
-    det.add_argument("--crop", type=int, default=160, help="training crop side (px of the half-size photo)")
-    det.add_argument("--width", type=int, default=16, help="channels of the net's first stage")
-    det.add_argument("--val", type=int, default=120, help="photos held out as the validation split")
-    det.add_argument("--seed", type=int, default=0)
-    det.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (one-cycle schedule)")
-    det.add_argument("--init", type=Path, default=None,
+    det = sub.add_parser("train-detector", help="train a sign detector: the default one (generated scenes) or, "
+                                                "with --gtsdb, SignNet",
+                         description="without --gtsdb: the default detector's classifier (colour proposals + "
+                                     "SignClassifier) on generated scenes; with --gtsdb DIR: SignNet (sign_detect "
+                                     "detector=net, and `signs detect`) from scratch on GTSDB photos; seeded")
+    det.add_argument("--out", type=Path, default=None,
+                     help="weights file to write (default: the shipped weights, stages/signs/weights/sign_detector.pt, "
+                          "or with --gtsdb sign_net.pt, its metrics json and loss and PR curves beside it)")
+    det.add_argument("--seed", type=int, default=None, help="default 500 (generated scenes) or 0 (--gtsdb)")
+    det.add_argument("--scenes", type=int, default=6)
+    det.add_argument("--frames", type=int, default=8)
+    det.add_argument("--epochs", type=int, default=12)
+    det.add_argument("--backgrounds", default="")
+    det.add_argument("--negatives", nargs="*", default=[], metavar="IMAGE_OR_DIR",
+                     help="real photos without any traffic sign (PNG files or folders): their proposals are background")
+    det.add_argument("--inverted-faces", type=float, default=0.0,
+                     help="fraction of generated signs drawn as white plates with a coloured border")
+    net = det.add_argument_group("SignNet (with --gtsdb)")
+    net.add_argument("--gtsdb", type=Path, default=None,
+                     help="GTSDB folder (gt.txt and images/*.jpg, e.g. ../shared/data/gtsdb_train): train SignNet")
+    net.add_argument("--steps", type=int, default=2000)
+    net.add_argument("--batch", type=int, default=16)
+    net.add_argument("--crop", type=int, default=160, help="training crop side (px of the half-size photo)")
+    net.add_argument("--width", type=int, default=16, help="channels of the net's first stage")
+    net.add_argument("--val", type=int, default=120, help="photos held out as the validation split")
+    net.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (one-cycle schedule)")
+    net.add_argument("--init", type=Path, default=None,
                      help="continue from these SignNet weights (same seed and --val: the same validation split)")
     det.set_defaults(func=cmd_train_detector)
     depth = sub.add_parser("train-depth", help="train the learned stereo depth net",

@@ -1,6 +1,7 @@
-"""The sign detector (SignNet): its targets and decoding agree, a tiny net trained here finds drawn signs,
-and the `detect` pipeline on a plain folder of photos (cached, recorded) and the stereo flow use it; the
-sign inventory fuses per-frame boxes of one physical sign with the camera poses."""
+"""The sign detector SignNet: its targets and decoding agree, a tiny net trained here finds drawn signs,
+and the `detect` pipeline on a plain folder of photos (cached, recorded) and the stereo flow (its
+detector=net option; the default stays the colour proposals) use it; the sign inventory fuses per-frame
+boxes of one physical sign with the camera poses."""
 
 from __future__ import annotations
 
@@ -62,7 +63,7 @@ def tiny_detector(tmp_path_factory) -> Path:
                                    scale=(0.8, 1.25))
     net = sign_net.SignNet(width=8)
     sign_net.fit(net, sampler, steps=STEPS, batch=8, lr=1e-2, rng=rng, log=lambda *_: None)
-    path = tmp_path_factory.mktemp("detector") / "sign_detector.pt"
+    path = tmp_path_factory.mktemp("detector") / "sign_net.pt"
     sign_net.save(net, path, {"figures": {"command": "test"}, "val_stems": []})
     return path
 
@@ -149,7 +150,7 @@ def test_detect_errors_are_one_line(tmp_path):
     assert out.returncode != 0 and out.stderr.strip().count("\n") == 0 and "no JPEG or PNG" in out.stderr
 
 
-def test_stereo_flow_uses_the_given_detector(tiny_detector, tmp_path):
+def test_stereo_flow_uses_signnet_when_chosen(tiny_detector, tmp_path):
     from stages.signs import sign_detect
     from stages.synth.signs import SignSceneParams, stereo_calib
     from storage.kitti import write_calib
@@ -164,13 +165,34 @@ def test_stereo_flow_uses_the_given_detector(tiny_detector, tmp_path):
     cv2.imwrite(str(root / "image_3" / "000000.png"), img)
     (root / "calib").mkdir()
     write_calib(root / "calib" / "000000.txt", stereo_calib(SignSceneParams(width=200, height=120)))
-    res = run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(min_score=0.2),
+    res = run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(detector="net", net_min_score=0.2),
                     {"stereo": root, "model": tiny_detector}, tmp_path / "out")
     rows = read_rows(res.outputs["detections"])
     assert res.metrics["source"] == "signnet"
     got = np.array([[r["u1"], r["v1"], r["u2"], r["v2"]] for r in rows]).reshape(-1, 4)
     assert len(got) and box_iou(got, boxes).max(0).min() >= 0.5
     assert {r["cls"] for r in rows} <= set(sign_net.SHAPES)
+    with pytest.raises(StageError, match="SignNet weights go with detector=net"):  # the default detector's input
+        run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(), {"stereo": root, "model": tiny_detector},
+                  tmp_path / "out2")
+
+
+def test_default_detector_is_the_proposals_and_net_an_option():
+    """The stereo flow's default detector is the colour proposals with sign_detector.pt; choosing the net
+    (-p sign_detect.detector=net) also makes SignNet's weights its default model; `detect` uses SignNet."""
+    from flows.signs import _detector
+    from stages.signs import sign_detect
+
+    assert sign_detect.SignDetectParams().detector == "proposals"
+    assert pipelines.default_sources(pipelines.SIGNS)["detector_model"] == sign_detect.DEFAULT_WEIGHTS
+    assert pipelines.default_sources(DETECT)["detector_model"] == sign_detect.NET_WEIGHTS
+    assert sign_detect.load_classifier(sign_detect.DEFAULT_WEIGHTS) is not None
+    assert sign_net.load(sign_detect.NET_WEIGHTS)[0] is not None
+    assert [_detector(p) for p in (None, {}, {"sign_detect": {"detector": "net"}},
+                                   {"sign_detect": sign_detect.SignDetectParams(detector="net")})] == [
+        "proposals", "proposals", "net", "net"]
+    with pytest.raises(StageError, match="detector must be one of"):
+        sign_detect.STAGE.make_params({"detector": "cnn"})
 
 
 def test_inventory_fuses_the_views_of_each_physical_sign(tmp_path):

@@ -223,13 +223,11 @@ def test_flow_end_to_end_with_truth_boxes_and_lidar(scenes, tmp_path):
     assert len(list((out / "images").glob("*.png"))) == 3
 
 
-def test_shipped_detector_finds_generated_signs(scenes, tmp_path):
-    """The shipped detector, trained on real photos (and drawn plates), also finds the generated signs."""
+def test_builtin_detector_finds_generated_signs(scenes, tmp_path):
     from stages.signs import sign_detect
     from storage.stage import run_plain
 
-    io = run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(),
-                   {"stereo": scenes, "model": sign_detect.DEFAULT_WEIGHTS}, tmp_path)
+    io = run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(), {"stereo": scenes}, tmp_path)
     dets = read_detections(io.outputs["detections"])
     truth = read_rows(scenes / "signs_truth.parquet")
     pairs = sign_eval.match(dets, truth, 0.5)
@@ -427,3 +425,18 @@ def test_detection_figures_count_dontcare_regions_as_neither():
     assert (fig["tp"], fig["fp"], fig["fn"], fig["ignored"]) == (1, 2, 1, 1)
     assert fig["precision"] == 1 / 3 and fig["recall"] == 0.5
     assert sign_eval.detection_figures(pred, labels, 0.5, min_score=0.95)["n_detections"] == 0
+
+
+def test_colour_proposals_take_white_plates_with_a_coloured_strip_and_leave_the_sky():
+    """A white direction plate with a blue strip under it, in front of trees below a blue sky."""
+    from stages.signs.sign_detect import SignDetectParams, colour_proposals
+
+    img = np.zeros((120, 200, 3), np.uint8)
+    img[:50] = (235, 160, 90)  # saturated light-blue sky (BGR)
+    img[50:] = (40, 90, 50)  # dark foliage
+    img[60:90, 80:100] = 250  # white face
+    img[90:95, 80:100] = (200, 60, 10)  # blue strip
+    boxes = colour_proposals(img, SignDetectParams())
+    best = box_iou(boxes, [[79.5, 59.5, 99.5, 94.5]]).max()
+    assert best > 0.9
+    assert not any(b[1] < 45 and b[3] - b[1] > 20 for b in boxes)  # no sky-sized proposal

@@ -1,7 +1,7 @@
 """Traffic signs on plain photos: a folder of JPEG/PNG (mono, no calibration) -> boxes and annotated images.
 
-The same detector as the stereo flow's sign_detect (SignNet, or a TorchScript detector, as the
-optional `model` input). The table `detections.parquet` has one row per sign: `frame` (the file's
+SignNet (the stereo flow's sign_detect with detector=net; there the default is the colour proposals),
+or a TorchScript detector, as the optional `model` input (the pipeline's default: sign_net.pt). The table `detections.parquet` has one row per sign: `frame` (the file's
 stem), `u1, v1, u2, v2` in pixel indices with u2, v2 exclusive (a box covering columns a..b has
 u1 = a, u2 = b + 1), `score`, `cls` (the shape), `category` (GTSDB's prohibitory, danger,
 mandatory, other) and `class_id`/`class_name` (GTSDB's 43 classes; -1 and "" for rectangular plates,
@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from stages.signs import sign_net
-from stages.signs.sign_detect import Detector, SignDetectParams
+from stages.signs.sign_detect import Detector, NetParams
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
 from storage.tables import write_table
@@ -29,10 +29,10 @@ _COLOURS = {"prohibitory": (0, 0, 255), "danger": (0, 140, 255), "mandatory": (2
 
 @dataclass(frozen=True)
 class DetectImagesParams:
-    min_score: float = SignDetectParams.min_score
-    max_height: int = SignDetectParams.max_height
-    nms_iou: float = SignDetectParams.nms_iou
-    min_side_px: float = SignDetectParams.min_side_px
+    min_score: float = NetParams.min_score
+    max_height: int = NetParams.max_height
+    nms_iou: float = NetParams.nms_iou
+    min_side_px: float = NetParams.min_side_px
     frames: str = ""  # comma-separated file stems (default: every image in the folder)
     annotate: bool = True  # write the annotated images
 
@@ -77,7 +77,7 @@ def detect_images(io: StageIO, params: DetectImagesParams) -> None:
     if "model" not in io.inputs:
         raise StageError("detect_images: no detector model given")
     detector = Detector(io.input("model"))
-    p = SignDetectParams(min_score=params.min_score, max_height=params.max_height, nms_iou=params.nms_iou,
+    p = NetParams(min_score=params.min_score, max_height=params.max_height, nms_iou=params.nms_iou,
                          min_side_px=params.min_side_px)
     rows = []
     images_dir = io.output("images", "images", kind="images")

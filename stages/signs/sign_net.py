@@ -484,7 +484,8 @@ def operating_point(ev: dict, min_precision: float = 0.9) -> dict:
     return {"threshold": float(s[k]), "precision": float(p[k]), "recall": float(r[k])}
 
 
-def plot_curves(log_rows: list[dict], ev: dict, out_dir: Path) -> tuple[Path, Path]:
+def plot_curves(log_rows: list[dict], ev: dict, out_dir: Path, stem: str = "sign_net") -> tuple[Path, Path]:
+    """The loss and PR curves as out_dir/<stem>_loss.png and <stem>_pr.png."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -504,7 +505,7 @@ def plot_curves(log_rows: list[dict], ev: dict, out_dir: Path) -> tuple[Path, Pa
     ax.legend()
     ax.set_title("sign detector training on GTSDB")
     fig.tight_layout()
-    loss_png = out_dir / "sign_detector_loss.png"
+    loss_png = out_dir / f"{stem}_loss.png"
     fig.savefig(loss_png, dpi=100)
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(5, 5))
@@ -516,10 +517,15 @@ def plot_curves(log_rows: list[dict], ev: dict, out_dir: Path) -> tuple[Path, Pa
     ax.set_title(f"GTSDB validation split ({ev['n_images']} photos, {ev['n_boxes']} signs): AP@0.5 {ev['ap50']:.3f}")
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
-    pr_png = out_dir / "sign_detector_pr.png"
+    pr_png = out_dir / f"{stem}_pr.png"
     fig.savefig(pr_png, dpi=100)
     plt.close(fig)
     return loss_png, pr_png
+
+
+def metrics_json(weights: Path) -> Path:
+    """The metrics json beside a weights file: sign_net.pt -> sign_net_metrics.json."""
+    return Path(weights).with_name(f"{Path(weights).stem}_metrics.json")
 
 
 def train_and_report(gtsdb: Path, out: Path, steps: int = 2000, batch: int = 16, seed: int = 0, n_val: int = 120,
@@ -549,7 +555,7 @@ def train_and_report(gtsdb: Path, out: Path, steps: int = 2000, batch: int = 16,
         figures["init"] = before  # how the starting weights were made
         figures["total_train_seconds"] = train_s + before.get("total_train_seconds", before.get("train_seconds", 0.0))
     save(net, out, {"figures": figures, "val_stems": split["val"]})
-    loss_png, pr_png = plot_curves(log_rows, ev, out.parent)
+    loss_png, pr_png = plot_curves(log_rows, ev, out.parent, out.stem)
     figures.update({"weights": str(out), "bytes": out.stat().st_size, "loss_png": str(loss_png), "pr_png": str(pr_png)})
-    (out.parent / "sign_detector_metrics.json").write_text(json.dumps({**figures, "val_stems": split["val"]}, indent=1))
+    metrics_json(out).write_text(json.dumps({**figures, "val_stems": split["val"]}, indent=1))
     return figures
