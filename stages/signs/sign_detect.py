@@ -1,10 +1,18 @@
-"""2D sign detections per frame: an external detector's file, or our small offline detector.
+"""2D sign detections per frame: an external detector's file, or one of our two detectors.
 
-The built-in detector is colour proposals (the saturated reds, blues and yellows of sign faces)
-scored by a tiny CNN (`SignClassifier`, ~90k weights) that we train on generated scenes with
-`roadhealth signs train-detector`; its weights ship in stages/weights/. A user's TorchScript
-detector (image tensor in, list of {boxes, scores, labels} out, as torchvision detectors return)
-can replace it.
+`detector="proposals"` (the default): colour proposals (the saturated reds, blues and yellows of sign
+faces, and white plates) scored by a tiny CNN (`SignClassifier`, ~90k weights) that we train on generated
+scenes with `roadhealth signs train-detector`; its weights, stages/signs/weights/sign_detector.pt, are
+the stereo pipeline's default `model`. It is the better of the two on the benchmark of record
+(generated scenes: precision/recall 0.94/0.98 against SignNet's 0.60/0.65).
+
+`detector="net"`: SignNet (stages/signs/sign_net.py), a small one-stage net trained on real street photos
+(GTSDB) with `roadhealth signs train-detector --gtsdb DIR`; weights stages/signs/weights/sign_net.pt
+(the `detect` pipeline's default, for plain photos). Its params are the `net_*` ones and `max_height`.
+
+The optional `model` input is the chosen detector's checkpoint (without it, that detector's shipped
+weights); under either detector it may instead be a user's TorchScript detector (image tensor in, list
+of {boxes, scores, labels} out, as torchvision detectors return).
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from stages.signs import sign_net
 from stages.signs.stereo_depth import select_frames
 from storage.kitti import KittiStereo, read_detections, write_detections
 from storage.stage import Stage, StageError, StageIO
@@ -24,7 +33,9 @@ from storage.stage_cli import stage_main
 
 CLASSES = ("background", "rectangle", "triangle", "circle", "octagon", "diamond")
 CROP = 32
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sign_detector.pt"
+DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sign_detector.pt"  # the proposals' classifier
+NET_WEIGHTS = Path(__file__).parent / "weights" / "sign_net.pt"  # SignNet
+DETECTORS = ("proposals", "net")
 _HSV_RANGES = (  # (h_lo, h_hi, s_min, v_min) for the sign colour families in OpenCV's 0..180 hue
     (0, 10, 90, 60), (170, 180, 90, 60), (100, 130, 120, 50), (18, 35, 120, 100))
 
@@ -38,7 +49,30 @@ class SignDetectParams:
     white_max_sat: int = 45  # white plate pixels: saturation at most this (OpenCV 0..255) ...
     white_min_val: int = 180  # ... and value at least this
     frames: str = ""
-    checkpoint: str = ""  # our classifier's weights or a TorchScript detector; empty = shipped weights
+    detector: str = "proposals"  # "proposals" (colour proposals + SignClassifier) or "net" (SignNet)
+    net_min_score: float = 0.5  # SignNet's params: GTSDB validation precision 0.57, recall 0.65
+    net_nms_iou: float = 0.5
+    net_min_side_px: float = 4.0
+    max_height: int = 400  # SignNet: images taller than this are scaled down to it first
+
+    def __post_init__(self):
+        if self.detector not in DETECTORS:
+            raise StageError(f"sign_detect: detector must be one of {', '.join(DETECTORS)}; got {self.detector!r}")
+
+
+@dataclass(frozen=True)
+class NetParams:
+    """SignNet's detection params (the stereo flow's `net_*`, and detect_images's)."""
+
+    min_score: float = 0.5  # GTSDB validation split: precision 0.57, recall 0.65 (python -m bench signs)
+    max_height: int = 400  # images taller than this are scaled down to it first (GTSDB's 800 rows: half size)
+    nms_iou: float = 0.5
+    min_side_px: float = 4.0
+
+    @classmethod
+    def of(cls, p: SignDetectParams) -> NetParams:
+        return cls(min_score=p.net_min_score, max_height=p.max_height, nms_iou=p.net_nms_iou,
+                   min_side_px=p.net_min_side_px)
 
 
 class SignClassifier(nn.Module):
@@ -154,8 +188,41 @@ def detect_builtin(model: SignClassifier, img: np.ndarray, p: SignDetectParams) 
              "cls": CLASSES[1 + int(np.argmax(prob[i, 1:]))], "score": float(score[i])} for i in keep]
 
 
-def detect_torchscript(model, img: np.ndarray, p: SignDetectParams) -> list[dict]:
-    x = torch.from_numpy(img[..., ::-1].copy()).permute(2, 0, 1).float() / 255.0
+class Detector:
+    """SignNet or a TorchScript detector, loaded once from a checkpoint file; called with NetParams."""
+
+    def __init__(self, path: Path):
+        path = Path(path)
+        if not path.is_file():
+            raise StageError(f"{path}: no detector weights; train them with "
+                             "`roadhealth signs train-detector --gtsdb DIR`")
+        self.device = sign_net.pick_device()
+        self.net = self.scripted = None
+        try:
+            self.net, _ = sign_net.load(path, self.device)
+        except (ValueError, OSError, RuntimeError, KeyError, TypeError, AttributeError):
+            try:
+                self.scripted = torch.jit.load(str(path), map_location=self.device)
+            except (RuntimeError, ValueError):
+                raise StageError(f"{path}: neither SignNet weights nor a TorchScript detector (the proposals' "
+                                 "classifier weights go with detector=proposals)") from None
+        self.source = "torchscript" if self.scripted is not None else "signnet"
+
+    def __call__(self, img: np.ndarray, p: NetParams) -> list[dict]:
+        if self.scripted is not None:
+            return detect_torchscript(self.scripted, img, p, self.device)
+        rows = []
+        for d in sign_net.detect_image(self.net, img, p.min_score, p.max_height, self.device):
+            if min(d["u2"] - d["u1"], d["v2"] - d["v1"]) >= p.min_side_px:
+                rows.append({"u1": d["u1"], "v1": d["v1"], "u2": d["u2"], "v2": d["v2"], "cls": d["shape"],
+                             "score": d["score"], "category": d["category"], "class_id": d["class_id"]})
+        boxes = np.array([[r["u1"], r["v1"], r["u2"], r["v2"]] for r in rows]).reshape(-1, 4)
+        return [rows[i] for i in nms(boxes, np.array([r["score"] for r in rows]), p.nms_iou)]
+
+
+def detect_torchscript(model, img: np.ndarray, p, device=None) -> list[dict]:
+    """A TorchScript detector's boxes scoring at least `p.min_score`."""
+    x = torch.from_numpy(img[..., ::-1].copy()).permute(2, 0, 1).float().to(device or "cpu") / 255.0
     with torch.no_grad():
         out = model([x])
     out = out[1] if isinstance(out, tuple) else out  # scripted torchvision detectors return (losses, dets)
@@ -169,15 +236,23 @@ def detect_torchscript(model, img: np.ndarray, p: SignDetectParams) -> list[dict
 
 
 def sign_detect(io: StageIO, params: SignDetectParams) -> None:
-    """Detections table (frame,u1,v1,u2,v2,cls,score): passthrough of a given file, else the built-in."""
+    """Detections table (frame,u1,v1,u2,v2,cls,score): passthrough of a given file, else the chosen detector
+    (`detector`: proposals, the default, or net) with the `model` input as its checkpoint."""
     ds = KittiStereo.open(io.input("stereo"))
     frames = select_frames(ds, params.frames)
     if "detections" in io.inputs:
         rows = [r for r in read_detections(io.input("detections")) if r["frame"] in set(frames)]
         rows = [{c: r[c] for c in ("frame", "u1", "v1", "u2", "v2", "cls", "score")} for r in rows]
         io.metric("source", "file")
+    elif params.detector == "net":
+        detector = Detector(io.input("model") if "model" in io.inputs else NET_WEIGHTS)
+        net_params = NetParams.of(params)
+        rows = []
+        for frame in frames:
+            rows.extend({"frame": frame, **r} for r in detector(ds.image(frame, 2), net_params))
+        io.metric("source", detector.source)
     else:
-        path = Path(params.checkpoint) if params.checkpoint else DEFAULT_WEIGHTS
+        path = Path(io.input("model")) if "model" in io.inputs else DEFAULT_WEIGHTS
         if not path.is_file():
             raise StageError(f"{path}: no detector weights; train them with `roadhealth signs train-detector`")
         scripted = model = None
@@ -187,7 +262,8 @@ def sign_detect(io: StageIO, params: SignDetectParams) -> None:
             try:
                 scripted = torch.jit.load(str(path), map_location="cpu")
             except (RuntimeError, ValueError):
-                raise StageError(f"{path}: neither SignClassifier weights nor a TorchScript detector") from None
+                raise StageError(f"{path}: neither SignClassifier weights nor a TorchScript detector (SignNet "
+                                 "weights go with detector=net)") from None
         rows = []
         for frame in frames:
             img = ds.image(frame, 2)
@@ -288,7 +364,7 @@ def train_detector(scene_dirs: list[Path], out: Path, epochs: int = 12, seed: in
 
 
 STAGE = Stage(name="sign_detect", fn=sign_detect, params=SignDetectParams, inputs=("stereo",),
-              outputs=("detections",), optional_inputs=("detections",))
+              outputs=("detections",), optional_inputs=("detections", "model"))
 
 if __name__ == "__main__":
     raise SystemExit(stage_main(STAGE))
