@@ -38,7 +38,7 @@ def cmd_potholes(args) -> int:
 
     params = pipelines.parse_params(POTHOLES, shorthand_params(args) + args.param)
     if not Path(args.input).is_file():
-        raise StageError(f"{args.input}: no such file")
+        raise StageError(f"{args.input}: {'is a folder, not a point cloud file' if Path(args.input).is_dir() else 'no such file'}")
     survey = args.survey or Path(args.input).stem
     with Session.open(requested_store(args), survey_id=survey, flow="potholes",
                       survey_meta={"source_path": str(args.input)}, replace_source=bool(args.survey or args.replace),

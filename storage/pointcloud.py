@@ -116,6 +116,7 @@ def _json_default(obj):
 def _read_las(path: Path) -> Cloud:
     import laspy
 
+    _check_las_size(path)
     try:
         las = laspy.read(path)
     except Exception as exc:  # laspy raises many types for truncated/garbage files
@@ -147,6 +148,36 @@ def _read_las(path: Path) -> Cloud:
             meta["units"] = unit
             meta["units_source"] = "las_crs"
     return Cloud(xyz=xyz, rgb=rgb, extra=extra, meta=meta)
+
+
+def _check_las_size(path: Path) -> None:
+    """Refuse a header whose point count the file cannot hold before reading allocates for it (a
+    corrupt count would ask for any amount of memory; a short LAS is a truncated copy)."""
+    import struct
+
+    import laspy
+
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(104)
+    if len(head) < 104:
+        raise CloudError(f"{path}: not a readable LAS/LAZ file (truncated header)")
+    header_size, offset, n_vlrs = struct.unpack_from("<HII", head, 94)
+    if not (227 <= header_size <= offset <= size) or n_vlrs * 54 > offset - header_size:
+        raise CloudError(f"{path}: not a readable LAS/LAZ file (corrupt header: {n_vlrs} VLRs, points at byte "
+                         f"{offset} of {size})")
+    try:
+        with laspy.open(path) as reader:
+            header = reader.header
+    except Exception as exc:
+        raise CloudError(f"{path}: not a readable LAS/LAZ file (bad header: {type(exc).__name__})") from None
+    n, record = int(header.point_count), int(header.point_format.size)
+    room = path.stat().st_size - int(header.offset_to_point_data)
+    if not header.are_points_compressed and n * record > room:
+        raise CloudError(f"{path}: truncated: the header promises {n} points, the file holds {max(room, 0) // record}; "
+                         "copy it again")
+    if header.are_points_compressed and n * record > 200 * max(room, 1):
+        raise CloudError(f"{path}: corrupt LAZ header: {n} points cannot fit in {room} bytes")
 
 
 def _las_crs_units(header) -> str | None:
