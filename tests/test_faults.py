@@ -266,8 +266,8 @@ def test_nightly_records_each_bad_drive_on_its_flow_run_and_goes_on(tmp_path, ro
     assert failed["bug"].startswith("TypeError: unsupported operand")
     assert "ok     good" in proc.stdout
     flows = _rows(store, "SELECT survey_id, status, error FROM flow_runs WHERE flow = 'nightly'")
-    assert sorted((f["survey_id"], f["status"]) for f in flows) == [
-        ("bug", "failed"), ("good", "ok"), (None, "failed"), (None, "failed"), (None, "failed")]
+    assert sorted((f["survey_id"] or "", f["status"]) for f in flows) == [
+        ("", "failed"), ("", "failed"), ("", "failed"), ("bug", "failed"), ("good", "ok")]
     errors = " | ".join(f["error"] or "" for f in flows)
     assert all(key in errors for key in ("survey_date must", "cloud must", "survey_id must", "TypeError"))
     assert _potholes(store, "good") == clean
