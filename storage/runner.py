@@ -165,7 +165,8 @@ class Session:
             try:
                 st.register_survey(survey_id, survey_meta or {}, replace_source=replace_source)
             except Exception as exc:
-                record_failed_flow_run(st, flow, survey_id, args, exc)
+                if not isinstance(exc, CatalogBusy):  # held by another process: not worth a second wait
+                    record_failed_flow_run(st, flow, survey_id, args, exc)
                 raise
         session = cls(st, survey_id, flow, args, recording)
         try:
