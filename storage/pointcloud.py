@@ -150,22 +150,30 @@ def _read_las(path: Path) -> Cloud:
     return Cloud(xyz=xyz, rgb=rgb, extra=extra, meta=meta)
 
 
-def _check_las_size(path: Path) -> None:
-    """Refuse a header whose point count the file cannot hold before reading allocates for it (a
-    corrupt count would ask for any amount of memory; a short LAS is a truncated copy)."""
+def las_header_problem(path: Path) -> str | None:
+    """What is wrong with a LAS header's layout, read raw: laspy would loop over a corrupt VLR count
+    for minutes and gigabytes before failing."""
     import struct
-
-    import laspy
 
     size = path.stat().st_size
     with open(path, "rb") as f:
         head = f.read(104)
-    if len(head) < 104:
-        raise CloudError(f"{path}: not a readable LAS/LAZ file (truncated header)")
+    if len(head) < 104 or head[:4] != b"LASF":
+        return "truncated header or no LASF signature"
     header_size, offset, n_vlrs = struct.unpack_from("<HII", head, 94)
     if not (227 <= header_size <= offset <= size) or n_vlrs * 54 > offset - header_size:
-        raise CloudError(f"{path}: not a readable LAS/LAZ file (corrupt header: {n_vlrs} VLRs, points at byte "
-                         f"{offset} of {size})")
+        return f"corrupt header: {n_vlrs} VLRs, points at byte {offset} of {size}"
+    return None
+
+
+def _check_las_size(path: Path) -> None:
+    """Refuse a header whose point count the file cannot hold before reading allocates for it (a
+    corrupt count would ask for any amount of memory; a short LAS is a truncated copy)."""
+    import laspy
+
+    problem = las_header_problem(path)
+    if problem:
+        raise CloudError(f"{path}: not a readable LAS/LAZ file ({problem})")
     try:
         with laspy.open(path) as reader:
             header = reader.header

@@ -49,6 +49,11 @@ def artifact_stats(path: Path) -> tuple[str, int, int | None, int | None]:
     elif suffix in ("las", "laz"):
         import laspy
 
+        from storage.pointcloud import las_header_problem
+
+        if las_header_problem(path):
+            return suffix, path.stat().st_size, None, None
+
         with laspy.open(path) as reader:
             n_points = int(reader.header.point_count)
     return suffix or "bin", path.stat().st_size, n_rows, n_points
