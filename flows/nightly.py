@@ -41,13 +41,6 @@ def discover(inbox: Path) -> list[Path]:
     return [d for *_, d in sorted(dated)]
 
 
-def process_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
-    """The drive's pipeline in one Session (one recording), then the comparison with the route's last survey."""
-    out = run_drive(store, drive_dir, params)
-    out.update(compare_drive(store, out["survey_id"], params))
-    return out
-
-
 def run_drive(store, drive_dir: Path, params: dict | None = None) -> dict:
     """The drive's pipeline in one Session (one recording)."""
     from storage.drive import read_drive

@@ -37,10 +37,6 @@ class Footage:
     mask: np.ndarray | None  # uint8 (crop height, crop width): 255 scene, 0 static overlay; None = nothing static
     n_frames: int
 
-    @property
-    def cropped(self) -> bool:
-        return self.crop != (0, 0, self.frame_shape[1], self.frame_shape[0])
-
     def apply(self, rgb: np.ndarray) -> np.ndarray:
         x0, y0, w, h = self.crop
         return rgb[y0:y0 + h, x0:x0 + w]

@@ -1091,12 +1091,9 @@ def make_road(params: RoadParams) -> RoadScene:
             continue  # the road is too crowded: fewer potholes (the truth table says how many)
         features.append(make_bowl(rng, next_id, "pothole", pos[0], pos[1], float(diam[i]), float(depths[i]), steep))
         next_id += 1
-    for _ in range(params.n_dips):
-        dia = float(rng.uniform(0.4, 1.6))
-        pos = placer.place(0.5 * dia * 1.2, (1.0, L - 1.0), (-hw, hw))
-        if pos is not None:
-            features.append(make_bowl(rng, next_id, "dip", pos[0], pos[1], dia, float(rng.uniform(0.003, 0.011)), False))
-            next_id += 1
+    dips = _smooth_bowls(rng, placer, params.n_dips, "dip", next_id, (0.4, 1.6), (0.003, 0.011), L, hw)
+    features += dips
+    next_id += len(dips)
     for _ in range(params.n_patches):
         a, b = float(rng.uniform(0.4, 1.4)), float(rng.uniform(0.3, 0.9))
         pos = placer.place(math.hypot(a, b), (1.0, L - 1.0), (-hw, hw))
@@ -1158,13 +1155,21 @@ def _more_distresses(scene: RoadScene, params: RoadParams, taken: list, next_id:
                                 half_length_m=0.0 if disc else size / 2, half_width_m=0.0 if disc else size / 2,
                                 depth_m=offset, bevel_m=0.005, disc=disc))
         next_id += 1
-    for _ in range(params.n_depressions):
-        dia = float(rng.uniform(1.2, 2.5))
+    return out + _smooth_bowls(rng, placer, params.n_depressions, "depression", next_id, (1.2, 2.5), (0.006, 0.022),
+                               L, hw)
+
+
+def _smooth_bowls(rng: np.random.Generator, placer: _Placer, n: int, kind: str, first_id: int,
+                  diameters: tuple[float, float], depths: tuple[float, float], L: float, hw: float) -> list:
+    """Up to `n` smooth sags (dips, depressions) placed where the road has room; ids from `first_id`."""
+    bowls = []
+    for _ in range(n):
+        dia = float(rng.uniform(*diameters))
         pos = placer.place(0.5 * dia * 1.2, (1.0, L - 1.0), (-hw, hw))
         if pos is not None:
-            out.append(make_bowl(rng, next_id, "depression", pos[0], pos[1], dia, float(rng.uniform(0.006, 0.022)), False))
-            next_id += 1
-    return out
+            bowls.append(make_bowl(rng, first_id + len(bowls), kind, pos[0], pos[1], dia,
+                                   float(rng.uniform(*depths)), False))
+    return bowls
 
 
 def with_water(scene: RoadScene, fills: dict[int, float]) -> RoadScene:
