@@ -46,7 +46,7 @@ from stages.geometry.transform import apply
 from stages.potholes.heatmap import load_grid
 from stages.potholes.road_grid import read_transform
 from stages.signs.stereo_depth import StereoDepthParams, sgbm_disparity
-from stages.survey.scale import umeyama
+from stages.geometry.transform import umeyama
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.runner import Session
 from storage.tables import read_rows

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.survey.scale import umeyama
+from stages.geometry.transform import umeyama
 from stages.survey.sfm import camera_matrices
 from storage.pointcloud import read_cloud
 from storage.tables import read_rows

@@ -8,8 +8,9 @@ as a lon/lat Polygon (exterior ring counterclockwise; a Point at its centre when
 its properties the measurements (depth, area, volume, severities), track, route, survey and date.
 CSV: one row per pothole with lat, lon and the outline as lon/lat WKT (`wkt`), as QGIS's delimited
 text layer reads it. Parquet: the same rows as GeoParquet (a WKB `geometry` column, OGC:CRS84).
-Each survey's CRS is the one its pothole table names (from the input cloud, or --crs); potholes of a
-survey without one have no map position: they stay out of the GeoJSON and have empty lat/lon in CSV
+Each survey's map frame is the one its pothole table names: a CRS (from the input cloud, or --crs) or,
+for a camera survey with GNSS, the fit of its track to the fixes (geo.to_lonlat); potholes of a
+survey with neither have no map position: they stay out of the GeoJSON and have empty lat/lon in CSV
 and Parquet, and the job says how many.
 """
 
@@ -44,7 +45,7 @@ def pothole_features(store, route_id: str | None = None, since: dt.date | None =
     of potholes without a CRS)."""
     import numpy as np
 
-    from stages.geometry.geo import lonlat, polygon_rings, signed_area
+    from stages.geometry.geo import georeferenced, polygon_rings, signed_area, to_lonlat
     from storage.tables import table_meta
 
     rows = store.catalog.pothole_export(route_id, since)
@@ -56,17 +57,16 @@ def pothole_features(store, route_id: str | None = None, since: dt.date | None =
             file = store.resolve(path) if path else None
             metas[r["artifact_id"]] = table_meta(file) if file is not None and file.exists() else {}
         meta = metas[r["artifact_id"]]
-        crs, factor = meta.get("crs"), float(meta.get("input_to_m", 1.0))
         r["rings"] = []
-        if not crs:
+        if not georeferenced(meta):
             no_crs += 1
             r["lat"] = r["lon"] = None
         else:
             if r["lat"] is None:  # indexed before lat/lon were columns
-                lon, lat = lonlat(crs, [r["x"]], [r["y"]], factor)
+                lon, lat = to_lonlat(meta, [r["x"]], [r["y"]])
                 r["lat"], r["lon"] = float(lat[0]), float(lon[0])
             for k, ring in enumerate(polygon_rings(r["outline_wkt"])):
-                lon, lat = lonlat(crs, ring[:, 0], ring[:, 1], factor)
+                lon, lat = to_lonlat(meta, ring[:, 0], ring[:, 1])
                 ll = np.round(np.column_stack([lon, lat]), DIGITS)
                 ll = ll[np.r_[True, np.any(ll[1:] != ll[:-1], axis=1)]]  # no repeated vertices
                 if len(np.unique(ll, axis=0)) < 3:
@@ -179,8 +179,8 @@ def cmd_export(args) -> int:
     print(f"{len(records)} pothole(s){scope} in {len({r['survey_id'] for r in records})} survey(s)"
           + (f" since {since}" if since else ""))
     if no_crs:
-        print(f"warning: {no_crs} pothole(s) of surveys without a CRS have no lat/lon (give the drive's CRS: "
-              "-p pointcloud_import.crs=EPSG:... or --crs)")
+        print(f"warning: {no_crs} pothole(s) of surveys without a CRS or GNSS have no lat/lon (give the drive's CRS: "
+              "-p pointcloud_import.crs=EPSG:... or --crs, or a gnss.csv beside a video drive)")
     return 0
 
 

@@ -46,7 +46,7 @@ def cmd_import(args) -> int:
 
 def format_table(cols: list[str], rows: list[tuple], max_width: int = 48) -> str:
     def cell(v) -> str:
-        s = "NULL" if v is None else (f"{v:.6g}" if isinstance(v, float) else str(v))
+        s = "NULL" if v is None else (f"{v:.10g}" if isinstance(v, float) else str(v))  # 1e-7 deg, 1 mm at UTM sizes
         return s if len(s) <= max_width else s[: max_width - 1] + "…"
 
     cells = [[cell(v) for v in row] for row in rows]

@@ -22,10 +22,11 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import duckdb
+import numpy as np
 
 from storage.errors import StoreError, one_line
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -144,13 +145,30 @@ MIGRATIONS: list[list[str]] = [
             x DOUBLE, y DOUBLE, z DOUBLE, depth_m DOUBLE, length_m DOUBLE, width_m DOUBLE, area_m2 DOUBLE,
             severity_astm VARCHAR, confidence DOUBLE, outline_wkt VARCHAR, pothole_id VARCHAR, reason VARCHAR)""",
     ],
+    [  # 6 -> 7: each survey's rigid transform to its route's reference (first compared) survey, chained through
+        # the comparisons, and every pothole's position in that frame: one place per pothole across surveys
+        """CREATE TABLE survey_frames (
+            survey_id VARCHAR PRIMARY KEY, route_id VARCHAR, reference_survey_id VARCHAR, previous_survey_id VARCHAR,
+            run_id VARCHAR, landmark_inliers INTEGER,
+            t00 DOUBLE, t01 DOUBLE, t02 DOUBLE, t03 DOUBLE, t10 DOUBLE, t11 DOUBLE, t12 DOUBLE, t13 DOUBLE,
+            t20 DOUBLE, t21 DOUBLE, t22 DOUBLE, t23 DOUBLE)""",
+        """CREATE OR REPLACE VIEW pothole_history AS
+            SELECT t.track_id, p.*, s.route_id, s.survey_date, f.reference_survey_id,
+                   f.t00 * p.x + f.t01 * p.y + f.t02 * p.z + f.t03 AS x_ref,
+                   f.t10 * p.x + f.t11 * p.y + f.t12 * p.z + f.t13 AS y_ref,
+                   f.t20 * p.x + f.t21 * p.y + f.t22 * p.z + f.t23 AS z_ref
+            FROM potholes p JOIN surveys s USING (survey_id)
+            LEFT JOIN pothole_tracks t ON t.survey_id = p.survey_id AND t.pothole_id = p.pothole_id
+            LEFT JOIN survey_frames f ON f.survey_id = p.survey_id
+            ORDER BY t.track_id, s.survey_date""",
+    ],
 ]
 
 
 # Artifact kinds whose rows are indexed into a domain table: the current result per survey.
 DOMAIN_TABLES = {"potholes": "potholes", "sign_boxes": "sign_boxes", "distresses": "distresses"}
 # Rows that depend on a survey's domain rows and go stale when those are replaced.
-DEPENDENT_ROWS = {"potholes": ("pothole_tracks",)}
+DEPENDENT_ROWS = {"potholes": ("pothole_tracks", "survey_frames")}
 # The pothole tables stage runs produced or reused, with the survey and finish time of the run.
 _POTHOLE_RESULTS = """SELECT a.artifact_id, a.path, r.survey_id, r.finished_at FROM artifacts a
     JOIN run_outputs o ON o.artifact_id = a.artifact_id JOIN runs r ON r.run_id = o.run_id
@@ -181,6 +199,30 @@ def index_domain_rows(con: duckdb.DuckDBPyConnection, kind: str, survey_id: str,
                 f"SELECT ?, ?, ?{', ' if select else ''}{select} FROM read_parquet(?)",
                 [survey_id, run_id, artifact_id, str(parquet_path)])
     return con.execute(f"SELECT count(*) FROM {table} WHERE survey_id = ?", [survey_id]).fetchone()[0]
+
+_FRAME_COLS = [f"t{i}{j}" for i in range(3) for j in range(4)]
+
+
+def _record_survey_frame(con: duckdb.DuckDBPyConnection, previous_survey: str, current_survey: str, run_id: str,
+                         current_to_previous: np.ndarray, landmark_inliers: int | None) -> None:
+    """current -> reference = (previous -> reference) @ (current -> previous); a previous survey with no
+    frame yet is its route's reference (identity)."""
+    cols = ", ".join(_FRAME_COLS)
+    row = con.execute(f"SELECT reference_survey_id, {cols} FROM survey_frames WHERE survey_id = ?",
+                      [previous_survey]).fetchone()
+    route = con.execute("SELECT route_id FROM surveys WHERE survey_id = ?", [current_survey]).fetchone()
+    if row is None:
+        reference, prev_to_ref = previous_survey, np.eye(4)
+        con.execute(f"INSERT INTO survey_frames VALUES (?, ?, ?, NULL, ?, NULL, {', '.join('?' * 12)})",
+                    [previous_survey, route[0] if route else None, previous_survey, run_id,
+                     *np.eye(4)[:3].ravel().tolist()])
+    else:
+        reference, prev_to_ref = row[0], np.vstack([np.array(row[1:], dtype=float).reshape(3, 4), [0, 0, 0, 1]])
+    to_ref = prev_to_ref @ current_to_previous
+    con.execute("DELETE FROM survey_frames WHERE survey_id = ?", [current_survey])
+    con.execute(f"INSERT INTO survey_frames VALUES (?, ?, ?, ?, ?, ?, {', '.join('?' * 12)})",
+                [current_survey, route[0] if route else None, reference, previous_survey, run_id,
+                 landmark_inliers, *to_ref[:3].ravel().tolist()])
 
 
 class CatalogBusy(StoreError):
@@ -551,13 +593,18 @@ class Catalog:
 
     # ------------------------------------------------------------------ potholes
     def record_pothole_tracks(self, previous_survey: str, current_survey: str, run_id: str,
-                              matches: list[dict]) -> dict[str, str]:
-        """Give each current pothole a track id: its predecessor's track if matched, a new one if not.
+                              matches: list[dict], current_to_previous=None, landmark_inliers: int | None = None
+                              ) -> dict[str, str]:
+        """Give each current pothole a track id: its predecessor's track if matched, a new one if not,
+        and record the current survey's frame on its route (`survey_frames`, in the same transaction).
 
         Tracks of the previous survey are created on first use, so the first survey of a route
         needs no comparison of its own. Returns current pothole id -> track id.
         """
         with self.write() as con:
+            _record_survey_frame(con, previous_survey, current_survey, run_id,
+                                 np.eye(4) if current_to_previous is None else np.asarray(current_to_previous),
+                                 landmark_inliers)
             prev_tracks = dict(con.execute("SELECT pothole_id, track_id FROM pothole_tracks WHERE survey_id = ?",
                                            [previous_survey]).fetchall())
             if not prev_tracks:
@@ -602,6 +649,38 @@ class Catalog:
                       round(depth_change_m*1000, 1) AS depth_change_mm, round(area_m2, 3) AS area_m2,
                       round(area_change_m2, 3) AS area_change_m2, round(volume_change_m3*1e3, 2) AS volume_change_l
                FROM pothole_growth WHERE survey_id = ? ORDER BY depth_change_m DESC NULLS LAST""", [survey_id])
+
+    def route_surveys(self, route_id: str, until=None) -> list[dict]:
+        """The route's surveys with a pothole result, oldest first (up to `until`), each with
+        `compared`: whether its frame on the route is recorded."""
+        return self.rows(
+            f"""SELECT s.survey_id, s.survey_date, f.survey_id IS NOT NULL AS compared FROM surveys s
+                LEFT JOIN survey_frames f USING (survey_id)
+                WHERE s.route_id = ? AND s.survey_date IS NOT NULL AND (?::DATE IS NULL OR s.survey_date <= ?)
+                  AND s.survey_id IN (SELECT survey_id FROM ({_POTHOLE_RESULTS}))
+                ORDER BY s.survey_date, s.survey_id""", [route_id, until, until])
+
+    def pothole_change(self, from_survey: str, to_survey: str) -> tuple[list[str], list[tuple]]:
+        """Each track seen in either survey: its depth and area in both, the change (also per 30 days) and
+        `status` (grown / shrunk / same within 2 mm, new since, gone since), in the route's reference frame."""
+        return self.query(
+            """WITH a AS (SELECT * FROM pothole_history WHERE survey_id = ? AND track_id IS NOT NULL),
+                    b AS (SELECT * FROM pothole_history WHERE survey_id = ? AND track_id IS NOT NULL)
+               SELECT coalesce(b.track_id, a.track_id) AS track_id, a.pothole_id AS from_pothole,
+                      b.pothole_id AS to_pothole,
+                      CASE WHEN a.track_id IS NULL THEN 'new' WHEN b.track_id IS NULL THEN 'gone'
+                           WHEN b.max_depth_m - a.max_depth_m > 0.002 THEN 'grown'
+                           WHEN b.max_depth_m - a.max_depth_m < -0.002 THEN 'shrunk' ELSE 'same' END AS status,
+                      round(a.max_depth_m*1000, 1) AS depth_from_mm, round(b.max_depth_m*1000, 1) AS depth_to_mm,
+                      round((b.max_depth_m - a.max_depth_m)*1000, 1) AS depth_change_mm,
+                      round((b.max_depth_m - a.max_depth_m)*1000*30.0
+                            / nullif(date_diff('day', a.survey_date, b.survey_date), 0), 2) AS depth_mm_per_30d,
+                      round(a.area_m2, 3) AS area_from_m2, round(b.area_m2, 3) AS area_to_m2,
+                      b.severity_astm AS severity_to, round(coalesce(b.x_ref, a.x_ref), 3) AS x_ref,
+                      round(coalesce(b.y_ref, a.y_ref), 3) AS y_ref, coalesce(b.lat, a.lat) AS lat,
+                      coalesce(b.lon, a.lon) AS lon
+               FROM a FULL OUTER JOIN b USING (track_id)
+               ORDER BY status = 'gone', depth_change_mm DESC NULLS LAST, track_id""", [from_survey, to_survey])
 
     def pothole_growth_summary(self, survey_id: str) -> tuple[list[str], list[tuple]]:
         """A shorter `pothole_growth_report`: track, depth and its change, area change, days between."""

@@ -133,9 +133,3 @@ def _safe_stats(path: Path):
         return artifact_stats(path)
     except Exception:  # an unreadable source is still a source; the stage reports what is wrong with it
         return path.suffix.lower().lstrip(".") or "bin", path.stat().st_size, None, None
-
-
-def record_pothole_tracks(store: Store, previous_survey: str, current_survey: str, run_id: str,
-                          matches: list[dict]) -> dict[str, str]:
-    """`Catalog.record_pothole_tracks` of the store's catalog: current pothole id -> track id."""
-    return store.catalog.record_pothole_tracks(previous_survey, current_survey, run_id, matches)

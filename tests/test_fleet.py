@@ -147,3 +147,24 @@ def test_history_views_and_the_readme_queries(serial, cli):
         cli("sql", q, "--store", store, check=True)
     rc, out, _ = cli("sql", queries[2], "--json", "--store", store, check=True)  # the README's track exists here
     assert len(json.loads(out)) == 2
+
+
+def test_route_report_between_two_dates_in_the_reference_frame(serial, cli):
+    store, _ = serial
+    cat = Catalog(store / "catalog.duckdb")
+    hist = cat.rows("SELECT track_id, survey_id, x, y, x_ref, y_ref, reference_survey_id FROM pothole_history "
+                    "WHERE route_id = 'r1' AND track_id IS NOT NULL")
+    assert hist and all(h["reference_survey_id"] == f"r1-{DATES[0]}" and h["x_ref"] is not None for h in hist)
+    first = [h for h in hist if h["survey_id"] == f"r1-{DATES[0]}"]
+    assert all(abs(h["x_ref"] - h["x"]) < 1e-9 and abs(h["y_ref"] - h["y"]) < 1e-9 for h in first)  # the reference
+    by_track: dict[str, list] = {}
+    for h in hist:
+        by_track.setdefault(h["track_id"], []).append(h)
+    seen_twice = [v for v in by_track.values() if len(v) == 2]
+    assert seen_twice and all(np.hypot(a["x_ref"] - b["x_ref"], a["y_ref"] - b["y_ref"]) < 0.6 for a, b in seen_twice)
+    rc, out, _ = cli("compare", "r1", "--from", DATES[0], "--to", DATES[1], "--store", store, check=True)
+    assert f"r1-{DATES[0]} ({DATES[0]}) -> r1-{DATES[1]} ({DATES[1]})" in out
+    n_tracks = len(by_track)
+    assert sum(out.count(f" {s} ") for s in ("grown", "shrunk", "same", "new", "gone")) >= n_tracks
+    rc, _, err = cli("compare", "r2", "--from", DATES[0], "--store", store)
+    assert rc != 0 and "a change needs two" in err and len(err.strip().splitlines()) == 1

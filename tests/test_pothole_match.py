@@ -9,13 +9,20 @@ from scipy.spatial.transform import Rotation
 from stages.potholes import pothole_match
 from storage.catalog import index_domain_rows
 from storage.stage import StageError, run_plain
-from storage.store import Store, record_pothole_tracks
+from storage.store import Store
 from storage.tables import read_rows, table_meta, write_table
 
 
 def _potholes(xyz, prefix="P", depth=None):
     return [{"pothole_id": f"{prefix}{i:03d}", "x": p[0], "y": p[1], "z": p[2],
              "max_depth_m": 0.03 + 0.01 * i if depth is None else depth[i]} for i, p in enumerate(xyz)]
+
+
+def _rigid(yaw: float, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+    T[:3, 3] = t
+    return T
 
 
 def _scene(seed=0, n=10):
@@ -76,7 +83,7 @@ def test_tracks_carry_over_and_new_ones_start(tmp_path):
     with store.catalog.write() as con:
         index_domain_rows(con, "potholes", "s1", "r-1", "a1", tmp_path / "p1.parquet")
         index_domain_rows(con, "potholes", "s2", "r-2", "a2", tmp_path / "p2.parquet")
-    tracks = record_pothole_tracks(store, "s1", "s2", "r-3", [
+    tracks = store.catalog.record_pothole_tracks("s1", "s2", "r-3", [
         {"pothole_id": "B1", "previous_pothole_id": "A1", "distance_m": 0.01},
         {"pothole_id": "B2", "previous_pothole_id": None, "distance_m": None}])
     assert tracks == {"B1": "s1:A1", "B2": "s2:B2"}
@@ -84,3 +91,32 @@ def test_tracks_carry_over_and_new_ones_start(tmp_path):
                                 "WHERE survey_id='s2' ORDER BY track_id")
     assert growth[0]["track_id"] == "s1:A1" and growth[0]["depth_change_m"] == pytest.approx(0.02)
     assert growth[0]["days_between"] == 31 and growth[1]["depth_change_m"] is None
+
+
+def test_each_survey_is_chained_to_its_routes_reference_frame(tmp_path):
+    """Three surveys in three unrelated frames: the recorded transforms put one pothole at one place (x_ref,
+    y_ref) in every survey of its track, and the route's first survey is the reference."""
+    from stages.geometry.transform import apply, invert
+
+    store = Store(tmp_path / "store")
+    for i, sid in enumerate(("s1", "s2", "s3")):
+        store.catalog.register_survey(sid, "r", f"2026-0{i + 1}-01", None, None, {}, {})
+    world = np.array([[3.0, 1.0, 0.0], [10.0, -1.2, 0.01]])
+    to_world = {"s1": np.eye(4), "s2": _rigid(0.4, [5.0, -2.0, 0.1]), "s3": _rigid(-1.1, [-30.0, 7.0, -0.2])}
+    for sid, T in to_world.items():
+        local = apply(invert(T), world)
+        write_table(tmp_path / f"{sid}.parquet", [{"pothole_id": f"{sid}P{k}", "x": x, "y": y, "z": z, "max_depth_m": 0.03}
+                                                  for k, (x, y, z) in enumerate(local)])
+        with store.catalog.write() as con:
+            index_domain_rows(con, "potholes", sid, f"run-{sid}", f"a-{sid}", tmp_path / f"{sid}.parquet")
+    for prev, cur in (("s1", "s2"), ("s2", "s3")):
+        matches = [{"pothole_id": f"{cur}P{k}", "previous_pothole_id": f"{prev}P{k}", "distance_m": 0.0} for k in (0, 1)]
+        store.catalog.record_pothole_tracks(prev, cur, f"m-{cur}", matches,
+                                            invert(to_world[prev]) @ to_world[cur], 2)
+    rows = store.catalog.rows("SELECT survey_id, track_id, reference_survey_id, x_ref, y_ref, z_ref FROM pothole_history "
+                              "ORDER BY track_id, survey_id")
+    assert len(rows) == 6 and {r["reference_survey_id"] for r in rows} == {"s1"}
+    for r in rows:
+        k = int(r["track_id"][-1])
+        assert np.allclose([r["x_ref"], r["y_ref"], r["z_ref"]], world[k], atol=1e-9), r
+    assert len({r["track_id"] for r in rows}) == 2

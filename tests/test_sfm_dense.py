@@ -242,3 +242,29 @@ def test_sfm_on_the_cropped_trap_drive(trap_drive):
     est = s * np.array([[c["cx"], c["cy"], c["cz"]] for c in cams]) @ R.T + t
     true = np.array([[truth[frame_of[c["keyframe"]]][k] for k in ("cx", "cy", "cz")] for c in cams])
     assert np.sqrt(np.mean(np.sum((est - true) ** 2, axis=1))) < 0.05 * np.linalg.norm(np.diff(true, axis=0), axis=1).sum()
+
+
+def test_metric_frame_is_put_on_the_map_by_gnss(drive, reconstruction, metric):
+    """The drive's GNSS fixes (0.3 m noise) place the metric frame: each camera's lat/lon from the fitted
+    georeference lands within decimetres of where the generator put it."""
+    from stages.geometry.geo import to_lonlat
+    from stages.survey.sfm import camera_matrices
+    from stages.synth.drive import DriveParams
+    from storage.mcap_io import gnss_to_local
+
+    _, m = metric
+    meta = read_cloud(m.outputs["cloud"]).meta
+    assert meta["georef"]["crs"] == "EPSG:32631" and meta["georef"]["n"] >= 5, meta.get("georef")
+    assert abs(meta["georef"]["scale"] - 1) < 0.05
+    assert table_meta(m.outputs["cameras"])["georef"] == meta["georef"]
+    frame_of = {f["keyframe"]: f["frame_index"] for f in read_rows(reconstruction["ingest"].outputs["frames"])}
+    truth = {r["frame"]: r for r in read_rows(drive / "drive" / "poses.parquet")}
+    cams = [r for r in read_rows(m.outputs["cameras"]) if r["model"] == 0]
+    lon, lat = to_lonlat(meta, [c["cx"] for c in cams], [c["cy"] for c in cams])
+    east, north = gnss_to_local(lat, lon, DriveParams().origin_lat, DriveParams().origin_lon)
+    true_xy = []
+    for c in cams:
+        _, R, t = camera_matrices(truth[frame_of[c["keyframe"]]])
+        true_xy.append((-R.T @ t)[:2])
+    errs = np.hypot(east - np.array(true_xy)[:, 0], north - np.array(true_xy)[:, 1])
+    assert len(errs) >= 5 and np.median(errs) < 0.3, errs

@@ -329,15 +329,20 @@ def wkt_polygon(xy: np.ndarray) -> str:
     return "POLYGON ((" + ", ".join(f"{x:.4f} {y:.4f}" for x, y in ring) + "))"
 
 
+# the meta keys that say where a cloud is on the earth (geo.to_lonlat reads them), kept on the pothole table
+GEO_KEYS = ("crs", "crs_source", "input_to_m", "georef")
+
+
 def add_lonlat(rows: list[dict], meta: dict) -> None:
-    """WGS 84 lat/lon of each pothole's centre when the cloud has a CRS (meta `crs`), else None."""
-    if not meta.get("crs") or not rows:
+    """WGS 84 lat/lon of each pothole's centre when the cloud is georeferenced (a CRS, or a survey's GNSS
+    fit: geo.to_lonlat), else None."""
+    from stages.geometry.geo import georeferenced, to_lonlat
+
+    if not georeferenced(meta) or not rows:
         for r in rows:
             r["lat"] = r["lon"] = None
         return
-    from stages.geometry.geo import lonlat
-
-    lon, lat = lonlat(meta["crs"], [r["x"] for r in rows], [r["y"] for r in rows], float(meta.get("input_to_m", 1.0)))
+    lon, lat = to_lonlat(meta, [r["x"] for r in rows], [r["y"] for r in rows])
     for r, a, b in zip(rows, lat, lon):
         r["lat"], r["lon"] = float(a), float(b)
 
@@ -425,7 +430,7 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
     add_lonlat(rows, cloud.meta)
     meta = {"units_assumed": units, "units_source": cloud.meta.get("units_source", "unknown"), "method": method,
             "surface": params.surface, "cell_m": surf.grid.cell, "input_to_level": matrix.tolist(),
-            **{k: cloud.meta[k] for k in ("crs", "crs_source", "input_to_m") if k in cloud.meta}}
+            **{k: cloud.meta[k] for k in GEO_KEYS if k in cloud.meta}}
     # the candidates: the distress classifier after this stage keeps the potholes among them (kind potholes)
     write_table(io.output("potholes", "potholes.parquet", kind="pothole_candidates"),
                 rows, meta=meta, schema=SCHEMA)

@@ -16,6 +16,10 @@ Monocular SfM also drifts in scale along a drive (on a rendered drive by +-0.4% 
 known at every camera, so the smoothed per-camera scale corrects the reconstruction locally (as
 ground-plane scale correction does in monocular driving odometry, Song & Chandraker 2014): each
 stretch of the track and the cloud around it is rescaled about the track.
+
+With GNSS fixes on the keyframes, the metric frame is also put on the map: a 2-D similarity from
+the camera track to the fixes in the drive's UTM zone, kept as meta `georef` on the cloud (and so on
+every pothole table after it), which gives each pothole its lat/lon.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.geometry.msac import fit_plane
+from stages.geometry.transform import umeyama
 from stages.survey.sfm import camera_matrices, read_cameras, road_up_vectors
 from storage.pointcloud import read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO
@@ -47,19 +52,6 @@ class ScaleParams:
     # Gaussian of this many camera heights (after a running median of drift_median cameras); 0 = one global scale
     drift_sigma: float = 2.0
     drift_median: int = 5
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity dst ~ s R src + t (Umeyama 1991); returns (s, R, t)."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
-    D = np.eye(src.shape[1])
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[-1, -1] = -1
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / (a ** 2).sum(1).mean()) if with_scale else 1.0
-    return s, R, mu_d - s * R @ mu_s
 
 
 def camera_heights(cloud_xyz: np.ndarray, centres: np.ndarray, ups: np.ndarray, unit: float, p: ScaleParams
@@ -238,7 +230,7 @@ def scale(io: StageIO, params: ScaleParams) -> None:
                              "(roadhealth survey) or -p scale.camera_height_m=M, or write camera_height_m in drive.json")
         s, rel_unc = found
     T = _sfm_to_metric(cloud.xyz, centres, h_sfm, normals, ok, unit, s)
-    _write_metric(io, cloud, cams, mats, T, s, method, rel_unc)
+    _write_metric(io, cloud, cams, mats, T, s, method, rel_unc, frames)
     io.metric("cameras_with_plane", int(ok.sum()))
     _record_cameras(io, T, frames_path)
 
@@ -268,17 +260,23 @@ def _sfm_to_metric(cloud_xyz: np.ndarray, centres: np.ndarray, h_sfm: np.ndarray
 
 
 def _write_metric(io: StageIO, cloud, cams: list[dict], mats, T: np.ndarray, s: float, method: str,
-                  rel_unc: float) -> None:
-    """The metric cloud and cameras, and the scale's metrics."""
+                  rel_unc: float, frames: list[dict]) -> None:
+    """The metric cloud and cameras (on the map when the keyframes have GNSS fixes), and the scale's metrics."""
     metric = cloud.subset(np.arange(len(cloud)))
     metric.xyz = cloud.xyz @ T[:3, :3].T + T[:3, 3]
+    metric_cams = _transform_cameras(cams, mats, T, s)
     metric.meta = {**cloud.meta, "units": "m", "frame": "levelled road frame (z up along the road normal)",
                    "scale": s, "scale_method": method, "scale_rel_uncertainty": rel_unc,
                    "sfm_to_metric": T.tolist()}
+    georef = gnss_georef(frames, metric_cams)
+    if georef is not None:
+        metric.meta["georef"] = georef
+        io.metric("georef_crs", georef["crs"])
+        io.metric("georef_rms_m", georef["rms_m"])
     write_las(io.output("cloud", "metric.laz", kind="pointcloud"), metric)
     write_table(io.output("cameras", "cameras_metric.parquet", kind="cameras"),
-                _transform_cameras(cams, mats, T, s), meta={"units": "m", "sfm_to_metric": T.tolist(),
-                                                             "scale": s, "scale_method": method})
+                metric_cams, meta={"units": "m", "sfm_to_metric": T.tolist(), "scale": s, "scale_method": method,
+                                   **({"georef": georef} if georef else {})})
     io.metric("scale", s)
     io.metric("scale_method", method)
     io.metric("scale_rel_uncertainty", rel_unc)
@@ -299,6 +297,21 @@ def _record_cameras(io: StageIO, T: np.ndarray, frames_path) -> None:
             io.rec.set_frame(frame["frame_index"])
             io.rec.camera("camera", K, (R, t), (row["width"], row["height"]),
                           image=frames_path.parent / frame["image"])
+
+
+def gnss_georef(frames: list[dict], metric_cams: list[dict], min_track_m: float = 5.0) -> dict | None:
+    """The metric frame on the map: a 2-D similarity from the keyframes' metric centres to their GNSS
+    fixes (geo.fit_georef); None without 3 fixes or over a track too short to fix the heading."""
+    from stages.geometry.geo import fit_georef
+
+    fix = {r["keyframe"]: r for r in frames if r.get("lat") is not None and np.isfinite(r["lat"])}
+    pairs = [(c, fix[c["keyframe"]]) for c in metric_cams if c["keyframe"] in fix]
+    if len(pairs) < 3:
+        return None
+    xy = np.array([[c["cx"], c["cy"]] for c, _ in pairs])
+    if float(np.linalg.norm(xy.max(0) - xy.min(0))) < min_track_m:
+        return None
+    return fit_georef(xy, [f["lat"] for _, f in pairs], [f["lon"] for _, f in pairs])
 
 
 def _transform_cameras(cams: list[dict], mats, T: np.ndarray, s: float) -> list[dict]:
