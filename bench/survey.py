@@ -20,6 +20,7 @@ import numpy as np
 
 from stages.geometry.transform import umeyama
 from stages.survey.sfm import camera_matrices
+from storage.mcap_io import gnss_to_local
 from storage.pointcloud import read_cloud
 from storage.tables import read_rows
 
@@ -104,7 +105,8 @@ def pothole_figures(drive: Path, results: dict) -> dict:
     frames = read_rows(results["ingest"].outputs["frames"].path)
     truth_poses = {r["frame"]: r for r in read_rows(drive / "poses.parquet")}
     _, R, t = align_to_truth([c for c in meta if c["model"] == 0], truth_poses, frames, with_scale=False)
-    hits, depth_err = 0, []
+    origin = json.loads((drive / "drive.json").read_text()).get("gnss_origin")
+    hits, depth_err, map_err = 0, [], []
     for tp in truth:
         best = None
         for f in found:
@@ -115,8 +117,13 @@ def pothole_figures(drive: Path, results: dict) -> dict:
         if best is not None:
             hits += 1
             depth_err.append(abs(best[1].get("max_depth_m", np.nan) - tp["max_depth_m"]))
+            if origin and best[1].get("lat") is not None:  # the GNSS georeference against the generator's map
+                east, north = gnss_to_local(best[1]["lat"], best[1]["lon"], origin["lat"], origin["lon"])
+                map_err.append(float(np.hypot(east - tp["x"], north - tp["y"])))
     return {"potholes_truth": len(truth), "potholes_found": len(found), "recall": hits / len(truth),
-            "max_depth_err_med_mm": 1000 * float(np.median(depth_err)) if depth_err else float("nan")}
+            "max_depth_err_med_mm": 1000 * float(np.median(depth_err)) if depth_err else float("nan"),
+            **({"latlon_err_med_m": float(np.median(map_err)), "latlon_err_max_m": float(np.max(map_err))}
+               if map_err else {})}
 
 
 def _rendered(drive: Path, render) -> bool:
