@@ -42,11 +42,10 @@ from flows.pipelines import SURVEY, parse_params
 from flows.potholes import detect_potholes
 from flows.survey import run_survey
 from stages.geometry.msac import fit_plane
-from stages.geometry.transform import apply
+from stages.geometry.transform import apply, umeyama
 from stages.potholes.heatmap import load_grid
 from stages.potholes.road_grid import read_transform
 from stages.signs.stereo_depth import StereoDepthParams, sgbm_disparity
-from stages.geometry.transform import umeyama
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.runner import Session
 from storage.tables import read_rows
