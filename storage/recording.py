@@ -32,7 +32,7 @@ class RerunRecorder:
     sends the default layout (a blueprint) drawn from what was logged.
     """
 
-    def __init__(self, path: str | os.PathLike, recording_id: str, world_prefix: str, max_points: int = 1_000_000,
+    def __init__(self, path: str | os.PathLike, recording_id: str, world_prefix: str, max_points: int = 300_000,
                  max_image_width: int = 480, max_depth_width: int = 320, title: str = ""):
         import rerun as rr
 
@@ -53,6 +53,12 @@ class RerunRecorder:
         self._frame_ids: dict[str, int] = {}
         self._images: set[str] = set()
         self._pixel_scale: dict[str, float] = {}  # camera image entity -> logged pixels per source pixel
+        self._bounds: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # Points3D entity -> its last positions' extent
+        self._view_names: dict[str, str] = {}  # entity -> the name of its view in the default layout
+        self._frame: int | None = None  # the frame a stage set; None: what it logs is there all along
+        self._per_frame: dict[str, set[int]] = {}  # entity logged at frames a stage set -> those frames
+        self._cameras: set[str] = set()  # camera entities (pose, pinhole and image, depth): they persist
+        self._camera_frames: dict[str, set[int]] = defaultdict(set)  # world root -> frames with a camera
         self._roots: set[str] = {self.prefix}  # roots whose view coordinates are logged
         self.stream.log(self.prefix, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
@@ -95,7 +101,12 @@ class RerunRecorder:
 
     def _seen(self, entity: str, kind: str) -> str:
         self._logged.setdefault(entity, kind)
+        if self._frame is not None and kind != "TextLog" and entity not in self._cameras:
+            self._per_frame.setdefault(entity, set()).add(self._frame)
         return entity
+
+    def _world(self, entity: str) -> str:
+        return self.prefix if _under(entity, self.prefix) else entity.split("/")[0]
 
     # ------------------------------------------------------------------ timelines
     def set_stage(self, index: int, name: str) -> None:
@@ -103,14 +114,18 @@ class RerunRecorder:
         per frame (clouds, outlines) is there all along the `frame` timeline."""
         self.stream.set_time("stage", sequence=index)
         self.stream.set_time("frame", sequence=0)
+        self._frame = None
         self.stream.log(self._seen(f"{self.prefix}/log", "TextLog"),
                         self._rr.TextLog(f"stage {index}: {name}", level="INFO"))
 
     def set_frame(self, frame: int | str) -> None:
-        """The `frame` timeline: a video frame index, or a frame's name (digits: its number)."""
+        """The `frame` timeline: a video frame index, or a frame's name (digits: its number). What a stage
+        logs after setting a frame is that frame's: on the frames of its world's cameras where the stage
+        logged nothing there, it is cleared at close (no boxes of an earlier frame on a frame without)."""
         if isinstance(frame, str) and not frame.strip().isdigit():
             frame = self._frame_ids.setdefault(frame, len(self._frame_ids))
-        self.stream.set_time("frame", sequence=int(frame))
+        self._frame = int(frame)
+        self.stream.set_time("frame", sequence=self._frame)
 
     # ------------------------------------------------------------------ what stages log
     def frame(self, path: str, matrix=None) -> None:
@@ -138,8 +153,11 @@ class RerunRecorder:
             xyz, colors, radii, labels = (v if v is None or np.ndim(v) == 0 or len(v) != len(xyz) else v[::step]
                                           for v in (xyz, colors, radii, labels))
         entity = self._seen(self._entity(path), "Points3D")
-        self.stream.log(entity, self._rr.Points3D(self._positions(entity, xyz), colors=colors, radii=radii,
-                                                  labels=labels))
+        positions = self._positions(entity, xyz)
+        finite = positions[np.isfinite(positions).all(axis=1)]
+        if len(finite):
+            self._bounds[entity] = (finite.min(axis=0).astype(np.float64), finite.max(axis=0).astype(np.float64))
+        self.stream.log(entity, self._rr.Points3D(positions, colors=colors, radii=radii, labels=labels))
 
     def boxes3d(self, path, centers, half_sizes, quaternions_xyzw=None, labels=None, colors=None) -> None:
         quats = None if quaternions_xyzw is None else [self._rr.Quaternion(xyzw=q) for q in np.asarray(quaternions_xyzw)]
@@ -147,13 +165,24 @@ class RerunRecorder:
         self.stream.log(entity, self._rr.Boxes3D(centers=self._positions(entity, centers), half_sizes=half_sizes,
                                                  quaternions=quats, labels=labels, colors=colors))
 
+    def _pixels(self, entity: str) -> float:
+        """Logged pixels per source pixel of the camera image `entity` is drawn on (1 off any image)."""
+        return next((f for e, f in self._pixel_scale.items() if entity.startswith(e + "/")), 1.0)
+
     def boxes2d(self, path, xyxy, labels=None, colors=None) -> None:
         """Boxes in pixels; under a camera's image, in the source image's pixels (scaled as the image was)."""
         entity = self._seen(self._entity(path), "Boxes2D")
-        scale = next((f for e, f in self._pixel_scale.items() if entity.startswith(e + "/")), 1.0)
-        self.stream.log(entity, self._rr.Boxes2D(array=scale * np.asarray(xyxy, dtype=np.float32).reshape(-1, 4),
-                                                 array_format=self._rr.Box2DFormat.XYXY, labels=labels,
-                                                 colors=colors))
+        self.stream.log(entity, self._rr.Boxes2D(
+            array=self._pixels(entity) * np.asarray(xyxy, dtype=np.float32).reshape(-1, 4),
+            array_format=self._rr.Box2DFormat.XYXY, labels=labels, colors=colors))
+
+    def lines2d(self, path, strips, labels=None, colors=None) -> None:
+        """Closed or open polylines in pixels (a sign's mask outline); under a camera's image, in the source
+        image's pixels, as boxes2d."""
+        entity = self._seen(self._entity(path), "LineStrips2D")
+        scale = self._pixels(entity)
+        self.stream.log(entity, self._rr.LineStrips2D(
+            [scale * np.asarray(s, dtype=np.float32).reshape(-1, 2) for s in strips], labels=labels, colors=colors))
 
     def lines3d(self, path, strips, colors=None, radii=None, labels=None) -> None:
         entity = self._seen(self._entity(path), "LineStrips3D")
@@ -184,7 +213,11 @@ class RerunRecorder:
         `path/image/depth`. `cam_from_world` is a 4x4 or (R, t) with x_cam = R x + t (x right, y down, z
         forward); `image` an array or an encoded image file; 2D marks on the image go under `path/image/`."""
         rr = self._rr
-        entity = self._seen(self._entity(path), "Transform3D")
+        entity = self._entity(path)
+        self._cameras.update((entity, f"{entity}/image", f"{entity}/image/depth"))
+        self._seen(entity, "Transform3D")
+        if self._frame is not None:
+            self._camera_frames[self._world(entity)].add(self._frame)
         root = entity.split("/")[0]
         if not _under(entity, self.prefix) and root not in self._roots:
             self._roots.add(root)  # a camera's own world (stereo frames without poses): x right, y down
@@ -225,6 +258,7 @@ class RerunRecorder:
         """A grid of signed values (rows: y upwards) as a diverging colour image, red -limit .. blue +limit
         (NaN: grey), with the limit and unit beside it."""
         entity = self._seen(self._entity(path), "Image")
+        self._view_names[entity] = f"{entity.rsplit('/', 1)[-1]}: red -{limit:g} {unit} .. white 0 .. blue +{limit:g} {unit}"
         self.stream.log(entity, self._rr.Image(diverging(np.asarray(values, dtype=np.float64)[::-1], limit)))
         self.stream.log(entity, self._rr.AnyValues(colour_range=f"red -{limit:g} {unit} .. blue +{limit:g} {unit}"))
 
@@ -246,11 +280,22 @@ class RerunRecorder:
         entity = self._seen(self._entity(path), "TextLog")
         self.stream.log(entity, self._rr.TextLog(message, level=level))
 
+    def _clear_stale(self) -> None:
+        """Clear each per-frame entity on its world's camera frames (after its first) where it has nothing;
+        the clears are on the `frame` timeline only, so the `stage` timeline still shows a stage's last."""
+        for entity, frames in self._per_frame.items():
+            for frame in sorted(f for f in self._camera_frames.get(self._world(entity), ()) if f not in frames
+                                and f > min(frames)):
+                self.stream.reset_time()
+                self.stream.set_time("frame", sequence=frame)
+                self.stream.log(entity, self._rr.Clear(recursive=False))
+
     def close(self) -> None:
         if self.origin is None:
             self.set_origin(np.zeros(3))
+        self._clear_stale()
         self.stream.send_blueprint(default_blueprint(self._logged, self._hidden, self._images, self.prefix,
-                                                       self.title))
+                                                       self.title, self._bounds, self._view_names))
         self.stream.flush()
         self.stream.disconnect()
 
@@ -345,11 +390,31 @@ def default_hidden(logged: dict[str, str], prefix: str) -> list[str]:
     return [*clouds[:-1], *sfm, *(e for e in logged if e.startswith(f"{prefix}/tiles/") and e.endswith("/points"))]
 
 
-def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str], prefix: str, title: str = ""):
+# a camera's own world (x right, y down, z ahead): from behind and above the camera, looking ahead
+CAMERA_EYE = {"position": [0.0, -6.0, -12.0], "look_target": [0.0, 0.0, 25.0], "eye_up": [0.0, -1.0, 0.0]}
+
+
+def road_eye(lo: np.ndarray, hi: np.ndarray) -> dict:
+    """Where the default 3D view of a world looks from: beside the road's long side and above it, far enough
+    that its whole length is in view."""
+    centre, extent = (np.asarray(lo) + hi) / 2, np.asarray(hi) - lo
+    along = int(np.argmax(extent[:2]))
+    length = max(float(extent[along]), 1.0)
+    position = centre.copy()
+    position[1 - along] -= 0.6 * length
+    position[2] += 0.35 * length
+    return {"position": position.tolist(), "look_target": centre.tolist(), "eye_up": [0.0, 0.0, 1.0]}
+
+
+def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str], prefix: str, title: str = "",
+                      bounds: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+                      view_names: dict[str, str] | None = None):
     """The layout a recording opens to, from what was logged: a 3D view per world (the final road, the
     potholes' outlines, the tile planes, the cameras), the camera images with their 2D marks and depth maps
     on the `frame` timeline, the heatmap, the tables and the stage log. A fixed handful of views, however
-    many frames, tiles or potholes there are."""
+    many frames, tiles or potholes there are; the side panels collapsed, so the views have the window.
+    `bounds` (entity -> logged positions' min, max) aims the 3D view at the final road; `view_names` (entity
+    -> name) names a view (a heatmap's colour range)."""
     import rerun.blueprint as rrb
 
     pinholes = [e for e, kind in logged.items() if kind == "Pinhole"]
@@ -358,11 +423,17 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
     roots = [f"{prefix}"] if any(k in _3D and _under(e, prefix) for e, k in logged.items()) else []
     roots += sorted({e.split("/")[0] for e, k in logged.items() if k in _3D and not _under(e, prefix)})
     off = [*default_hidden(logged, prefix), *sorted(hidden)]
-    views3d = [rrb.Spatial3DView(origin=f"/{root}", name=f"3D {root}",
-                                 contents=["$origin/**", *(f"- /{e}" for e in flat if _under(e, root))],
-                                 overrides={f"/{e}": rrb.EntityBehavior(visible=False) for e in off if _under(e, root)})
-               for root in roots]
-    cams = []
+    bounds = bounds or {}
+    shown = [e for e, kind in logged.items() if kind == "Points3D" and e in bounds and e not in off]
+    views3d = []
+    for root in roots:
+        road = [e for e in shown if _under(e, f"{prefix}/cloud")] if root == prefix else []
+        eye = road_eye(*bounds[road[-1]]) if road else None if root == prefix else CAMERA_EYE
+        views3d.append(rrb.Spatial3DView(
+            origin=f"/{root}", name=f"3D {root}", contents=["$origin/**", *(f"- /{e}" for e in flat if _under(e, root))],
+            overrides={f"/{e}": rrb.EntityBehavior(visible=False) for e in off if _under(e, root)},
+            eye_controls=rrb.EyeControls3D(**eye) if eye else None))
+    cams, depths = [], []
     for p in pinholes:
         depth = [e for e in logged if e == f"{p}/depth"]
         camera = p.removesuffix("/image").removeprefix(prefix + "/")
@@ -370,23 +441,35 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
             cams.append(rrb.Spatial2DView(origin=f"/{p}", name=camera,
                                           contents=["$origin/**", *(f"- /{d}" for d in depth)]))
         if depth:
-            cams.append(rrb.Spatial2DView(origin=f"/{p}", name=f"{camera} depth", contents=[f"/{d}" for d in depth]))
-    maps = [rrb.Spatial2DView(origin=f"/{e}", name=e.rsplit("/", 1)[-1]) for e in flat if logged[e] == "Image"]
+            depths.append(rrb.Spatial2DView(origin=f"/{p}", name=f"{camera} depth", contents=[f"/{d}" for d in depth]))
+    names = view_names or {}
+    maps = [rrb.Spatial2DView(origin=f"/{e}", name=names.get(e, e.rsplit("/", 1)[-1])) for e in flat
+            if logged[e] == "Image"]
     maps += [rrb.Spatial2DView(origin=f"/{e}", name=e.rsplit("/", 1)[-1]) for e in flat if logged[e] == "DepthImage"]
     docs = [rrb.TextDocumentView(origin=f"/{e}", name=e.rsplit("/", 2)[-2]) for e in flat if logged[e] == "TextDocument"]
     logs = [rrb.TextLogView(origin="/", name="stage log")] if any(k == "TextLog" for k in logged.values()) else []
-    side = [v for v in (_tabs(cams), _tabs(maps)) if v is not None]
     bottom = _tabs([*docs, *logs])
-    main = [*views3d, *([bottom] if bottom is not None else [])]
-    if not main and not side:
-        return rrb.Blueprint(rrb.TextLogView(origin="/", name=title or "log"))
-    left = rrb.Vertical(*main, row_shares=[3] * len(views3d) + [1] * (bottom is not None)) if len(main) > 1 \
-        else main[0] if main else None
-    right = (rrb.Vertical(*side) if len(side) > 1 else side[0]) if side else None
-    parts = [v for v in (left, right) if v is not None]
-    root = rrb.Horizontal(*parts, column_shares=[3, 2][:len(parts)], name=title or None) if len(parts) > 1 else parts[0]
+    if not views3d and not cams and not maps and not depths:
+        return rrb.Blueprint(bottom or rrb.TextLogView(origin="/", name=title or "log"))
+    if cams:  # a survey or a stereo job: the world and its tables beside the camera image above its depth and maps
+        left = _stack(rrb.Vertical, [*views3d, bottom], [3] * len(views3d) + [1])
+        right = _stack(rrb.Vertical, [_tabs(cams), _tabs([*maps, *depths])], [1, 1])
+        root = _stack(rrb.Horizontal, [left, right], [1, 1])
+    else:  # a cloud job: the world beside its tables, the heatmap below (a road is long: the map is wide)
+        top = _stack(rrb.Horizontal, [_stack(rrb.Vertical, views3d, [1] * len(views3d)), bottom], [3, 2])
+        root = _stack(rrb.Vertical, [top, _tabs([*maps, *depths])], [3, 1])
     timeline = "frame" if images else "stage"
-    return rrb.Blueprint(root, rrb.TimePanel(state="collapsed", timeline=timeline), collapse_panels=False)
+    return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(state="collapsed", timeline=timeline))
+
+
+def _stack(kind, parts: list, shares: list[int]):
+    """A container of the parts that exist (None: left out), with their shares; one part is itself."""
+    kept = [(p, s) for p, s in zip(parts, shares) if p is not None]
+    if len(kept) <= 1:
+        return kept[0][0] if kept else None
+    key = "row_shares" if kind.__name__ == "Vertical" else "column_shares"
+    return kind(*(p for p, _ in kept), **{key: [s for _, s in kept]})
 
 
 def _tabs(views: list):
@@ -428,6 +511,21 @@ def logged_values(path: str | os.PathLike, entity: str, component: str) -> list:
                 for row in column.to_pylist():
                     out.extend(row or [])
     return out
+
+
+def values_at(path: str | os.PathLike, entity: str, component: str, times, timeline: str = "frame"
+              ) -> dict[int, list]:
+    """What the viewer shows of one component of one entity at each of `times` on `timeline` (latest at, clears
+    applied), read back by rerun's own query engine (needs datafusion, a dev dependency): time -> values,
+    [] where nothing is logged yet or it was cleared. `component` as in logged_values ("Boxes2D:centers")."""
+    from rerun.chunk import ChunkStore, RrdReader
+
+    store = ChunkStore.from_chunks(list(RrdReader(str(path)).stream()))
+    table = store.reader(timeline, contents=entity, fill_latest_at=True,
+                         using_index_values=np.unique(np.asarray(times, dtype=np.int64))).to_arrow_table()
+    column = f"{entity}:{component}"
+    rows = table.column(column).to_pylist() if column in table.column_names else [None] * table.num_rows
+    return {int(t): row or [] for t, row in zip(table.column(timeline).to_pylist(), rows)}
 
 
 def blueprint_views(path: str | os.PathLike) -> list[dict]:

@@ -6,7 +6,7 @@ import numpy as np
 
 from stages.potholes import pointcloud_import
 from storage.pointcloud import Cloud, read_cloud, write_las
-from storage.recording import blueprint_views, entity_summary, logged_values, survey_origins
+from storage.recording import blueprint_views, entity_summary, logged_values, survey_origins, values_at
 from storage.runner import Session
 
 
@@ -98,6 +98,7 @@ def test_sign_job_recording_has_one_camera_with_its_boxes_on_the_frame_timeline(
     scenes = tmp_path / "scenes"
     make_sign_scenes(SignSceneParams(n_frames=3, seed=3, max_range_m=25.0, width=621, height=188, fx=360.77,
                                      supersample=1), scenes)
+    (scenes / "label_2" / "000001.txt").write_text("")  # a frame without signs: nothing of frame 0 stays on it
     store = tmp_path / "store"
     assert main(["signs", str(scenes), "--out", str(tmp_path / "out"), "--store", str(store),
                  "--detections", str(scenes / "label_2"), "--survey", "k1"]) == 0
@@ -107,10 +108,54 @@ def test_sign_job_recording_has_one_camera_with_its_boxes_on_the_frame_timeline(
     assert summary["/signs/camera/image"]["image_from_camera"] == 3 and summary["/signs/camera/image"]["blob"] == 3
     assert summary["/signs/camera/image/depth"]["buffer"] == 3
     for marks in ("detections", "tight", "refined"):
-        assert summary[f"/signs/camera/image/{marks}"]["centers"] >= 3, marks
-    assert summary["/signs/boxes3d"]["centers"] >= 3 and summary["/signs/points"]["positions"] > 100
+        assert summary[f"/signs/camera/image/{marks}"]["centers"] >= 2, marks
+    assert summary["/signs/boxes3d"]["centers"] >= 2 and summary["/signs/points"]["positions"] > 100
+    for entity, component in (("/signs/camera/image/detections", "Boxes2D:centers"),
+                              ("/signs/camera/image/tight", "Boxes2D:centers"),
+                              ("/signs/camera/image/mask", "LineStrips2D:strips"),
+                              ("/signs/camera/image/refined", "Boxes2D:centers"),
+                              ("/signs/boxes3d", "Boxes3D:centers"), ("/signs/points", "Points3D:positions")):
+        shown = values_at(path, entity, component, [0, 1, 2])
+        assert shown[0] and not shown[1] and shown[2], (entity, {f: len(v) for f, v in shown.items()})
+    masks = np.load(next((store / "surveys" / "k1").rglob("masks.npz")))
+    polys = [masks[f"poly_{i}"] for i in range(len(masks["frame"])) if masks["frame"][i] == "000000"]
+    drawn = values_at(path, "/signs/camera/image/mask", "LineStrips2D:strips", [0])[0]
+    assert len(drawn) == len(polys) >= 1  # each sign's mask outline, closed, on the image it was cut from
+    scale = logged_values(path, "/signs/camera/image", "Pinhole:resolution")[0][0] / 621  # the image's downsampling
+    for strip, poly in zip(drawn, polys):
+        assert np.allclose(np.array(strip)[:-1], scale * poly, atol=1e-3) and strip[0] == strip[-1]
     assert not any(part.isdigit() for e in summary for part in e.split("/"))  # nothing per frame in the paths
     views = {v["name"]: v for v in blueprint_views(path)}
     assert views["signs/camera"]["class"] == "2D" and views["signs/camera depth"]["class"] == "2D"
     assert views["3D signs"]["origin"] == "/signs" and len(views) <= 6
-    assert summary["/signs/table"]["text"] == 3 and views["signs"]["class"] == "TextDocument"  # a table per frame
+    assert summary["/signs/table"]["text"] == 2 and views["signs"]["class"] == "TextDocument"  # per frame with signs
+
+
+def test_marks_of_a_frame_are_cleared_on_frames_without_them(tmp_path):
+    """A sign seen on frames 0 and 2 only: on frame 1 (and after 2) the viewer shows no box, 2D or 3D, nor
+    its mask outline; the camera itself stays; the stage timeline still shows the stage's last frame."""
+    from storage.recording import RerunRecorder, values_at
+
+    rec = RerunRecorder(tmp_path / "r.rrd", "rid", "world/k")
+    rec.set_stage(0, "depth")
+    K = np.array([[100.0, 0, 64], [0, 100, 32], [0, 0, 1]])
+    for frame in range(4):
+        rec.set_frame(frame)
+        rec.camera("/signs/camera", K, (np.eye(3), np.zeros(3)), image=np.zeros((64, 128, 3), np.uint8))
+    rec.set_stage(1, "signs")
+    for frame in (0, 2):
+        rec.set_frame(frame)
+        rec.boxes2d("/signs/camera/image/refined", [[10, 10, 20, 30]], labels=["stop"])
+        rec.lines2d("/signs/camera/image/mask", [[[10, 10], [20, 10], [15, 30], [10, 10]]])
+        rec.boxes3d("/signs/boxes3d", [[0.0, 0.0, 10.0 + frame]], [[0.3, 0.3, 0.05]])
+    rec.close()
+    path = tmp_path / "r.rrd"
+    frames = [0, 1, 2, 3]
+    for entity, component in (("/signs/camera/image/refined", "Boxes2D:centers"),
+                              ("/signs/camera/image/mask", "LineStrips2D:strips"),
+                              ("/signs/boxes3d", "Boxes3D:centers")):
+        shown = values_at(path, entity, component, frames)
+        assert [len(shown[f]) for f in frames] == [1, 0, 1, 0], (entity, shown)
+    assert values_at(path, "/signs/camera/image/refined", "Boxes2D:centers", [2])[2] == [[15.0, 20.0]]
+    assert values_at(path, "/signs/boxes3d", "Boxes3D:centers", [1, 2], timeline="stage")[1] == [[0.0, 0.0, 12.0]]
+    assert all(values_at(path, "/signs/camera", "Transform3D:translation", frames)[f] for f in frames)

@@ -159,6 +159,8 @@ def sign_mask(io: StageIO, params: SignMaskParams) -> None:
         io.rec.set_frame(frame)
         io.rec.boxes2d("/signs/camera/image/tight", np.array([tight[k] for k in idxs]).reshape(-1, 4),
                        colors=[(0, 200, 255)])
+        io.rec.lines2d("/signs/camera/image/mask", [np.vstack([out[f"poly_{k}"], out[f"poly_{k}"][:1]]) for k in idxs],
+                       labels=[dets[k]["cls"] for k in idxs], colors=[(0, 200, 255)])
     out["frame"] = np.array([d["frame"] for d in dets], dtype=str)
     out["cls"] = np.array([d["cls"] for d in dets], dtype=str)
     out["score"] = np.array([d["score"] for d in dets], dtype=np.float64)
