@@ -57,7 +57,7 @@ def adapter_name(viewer) -> str:
     return "unknown adapter"
 
 
-def open_and_settle(viewer, paths: list[str], timeout_s: float = 120.0, poll_s: float = 0.25) -> dict:
+def open_and_settle(viewer, paths: list[str], timeout_s: float = 600.0, poll_s: float = 0.25) -> dict:
     """Open recordings (and layouts) and wait until the picture is drawn in full: loading finished and two
     screenshots in a row identical. Returns seconds from the open call: `open` (the call returned),
     `loaded` (nothing left loading) and `settled` (the first screenshot of the picture that then stayed:

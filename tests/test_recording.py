@@ -79,6 +79,7 @@ def test_pothole_job_recording_opens_on_the_road_and_outlines(tmp_path, capsys):
     plane = next(e for e in summary if e.endswith("/plane"))
     assert summary[plane]["albedo_factor"] == 1  # coloured by its residual, not white
     assert len(blueprint_views(path)) <= 6
+    assert [v["origin"] for v in blueprint_views(path) if v["class"] == "3D"] == ["/world/p1"]  # one world
 
     from flows.cli import main
 
@@ -128,6 +129,8 @@ def test_sign_job_recording_has_one_camera_with_its_boxes_on_the_frame_timeline(
     views = {v["name"]: v for v in blueprint_views(path)}
     assert views["signs/camera"]["class"] == "2D" and views["signs/camera depth"]["class"] == "2D"
     assert views["3D signs"]["origin"] == "/signs" and len(views) <= 6
+    assert [v["name"] for v in views.values() if v["class"] == "3D"] == ["3D signs"]  # one world
+    assert len(summary) <= 20  # bounded: one entity per kind of mark, none per frame or sign
     assert summary["/signs/table"]["text"] == 2 and views["signs"]["class"] == "TextDocument"  # per frame with signs
 
 

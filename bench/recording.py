@@ -1,0 +1,138 @@
+"""Recording benchmark: how long a 300-keyframe survey's recording takes to open in the viewer (the target:
+under 10 s in the web viewer on this machine), its size and entity count.
+
+    python -m bench.recording [--keyframes 300] [--points 600000] [--work DIR] [--data ../shared/data]
+
+The recording is made through the real code paths: the potholes pipeline on a generated road (clouds, tile
+planes, outlines, heatmap, tables) into a store session's recorder, then what the survey stages log on it
+(sfm's sparse cloud and path in its own frame, dense's depth maps on `sfm/camera`, scale's keyframes with
+their pinholes on `camera`), the keyframe images taken from the real walk video in the data folder (a
+generated picture where it is missing). It is then opened in the native viewer, headless, drawing with the
+machine's Vulkan adapter (Mesa's lavapipe, software, without a GPU; bench/viewer.py), and timed to the
+first frame drawn in full. Without a viewer that can draw here the table says so and the bench skips.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+WALK = "pothole_videos/damaged_road_walk_prabhakarsharma.mp4"
+W, H, FX = 640, 360, 500.0
+
+
+def keyframe_images(data: Path, n: int):
+    """n 640x360 RGB frames: the real walk video's, every 3rd frame, or a generated road picture each."""
+    video = data / WALK
+    if video.is_file():
+        import av
+
+        with av.open(str(video)) as box:
+            for i, frame in enumerate(box.decode(video=0)):
+                if i % 3 == 0:
+                    yield frame.to_ndarray(format="rgb24")
+                if i >= 3 * n:
+                    return
+    rng = np.random.default_rng(0)
+    sky = np.linspace(200, 120, H // 2)[:, None, None] * np.ones((1, W, 3))
+    while True:
+        road = rng.normal(90, 18, (H - H // 2, W, 1)) * np.ones((1, 1, 3))
+        yield np.clip(np.vstack([sky, road]), 0, 255).astype(np.uint8)
+
+
+def road_depth(R: np.ndarray, t: np.ndarray, K: np.ndarray, shape=(H, W)) -> np.ndarray:
+    """Depth (along the optical axis) of the plane z = 0 seen by camera x_cam = R x + t; 0 above the horizon."""
+    v, u = np.mgrid[0:shape[0], 0:shape[1]]
+    rays = np.linalg.inv(K) @ np.stack([u.ravel() + 0.5, v.ravel() + 0.5, np.ones(u.size)])
+    world = R.T @ rays  # ray directions in the world
+    centre = -R.T @ t
+    s = -centre[2] / world[2]
+    return np.where((world[2] < 0) & (s < 60), s, 0.0).reshape(shape).astype(np.float32)
+
+
+def make_recording(work: Path, keyframes: int, points: int, data: Path) -> tuple[Path, dict]:
+    """A survey-sized recording in a store under `work`; returns its path and what went into it."""
+    from flows import pipelines
+    from flows.cli import main as cli
+    from storage.runner import Session
+
+    length = max(30.0, 0.5 * keyframes)  # a keyframe every half metre, as at 15 km/h and 8 keyframes/s
+    road = work / "road"
+    if not (road / "cloud.laz").exists():
+        cli(["synth", "road", "--out", str(road), "--length", f"{length:g}", "--points", str(points), "--seed", "2"])
+    K = np.array([[FX, 0, W / 2], [0, FX, H / 2], [0, 0, 1.0]])
+    pitch = np.radians(-15.0)  # camera x right, y down, z forward; looking along +x, 15 degrees down
+    forward = np.array([np.cos(pitch), 0.0, np.sin(pitch)])
+    right = np.array([0.0, -1.0, 0.0])
+    R = np.stack([right, np.cross(forward, right), forward])
+    with Session.open(work / "store", survey_id="kf", survey_meta={"source": "bench.recording"}) as session:
+        pipelines.run(session, pipelines.POTHOLES, {"input": road / "cloud.laz"}, {"pointcloud_import": {"units": "m"}})
+        rec = session.recorder
+        centres = np.c_[np.linspace(0.0, length, keyframes), np.full(keyframes, 3.5), np.full(keyframes, 1.6)]
+        sfm_to_metric = np.diag([2.0, 2.0, 2.0, 1.0])  # the SfM frame at half scale
+        rec.set_stage(100, "sfm")
+        rec.frame("sfm", sfm_to_metric)
+        rec.lines3d("sfm/camera/path", [centres / 2])
+        rec.points("sfm/cloud/sparse", np.random.default_rng(1).uniform([0, 0, 0], [length / 2, 3.5, 0.05], (20_000, 3)))
+        rec.set_stage(101, "scale")
+        rec.lines3d("camera/path", [centres], colors=[(0, 160, 255)])
+        for i, (centre, rgb) in enumerate(zip(centres, keyframe_images(data, keyframes))):
+            t = -R @ centre
+            rec.set_frame(3 * i)
+            rec.camera("camera", K, (R, t), (W, H), image=rgb)
+            if i % 2 == 0:  # dense's reference views
+                rec.camera("sfm/camera", K, (R, t / 2), depth=road_depth(R, t, K) / 2)
+    size = session.recording_path.stat().st_size
+    return session.recording_path, {"keyframes": keyframes, "road_m": length, "cloud_points": points, "bytes": size}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--keyframes", type=int, default=300)
+    ap.add_argument("--points", type=int, default=600_000, help="points of the generated road cloud")
+    ap.add_argument("--work", type=Path, default=None, help="work folder (default: a temporary one)")
+    ap.add_argument("--data", type=Path, default=DATA)
+    args = ap.parse_args(argv)
+    from bench.viewer import NoViewer, adapter_name, open_and_settle, open_viewer, view_reports
+    from storage.recording import blueprint_views, entity_summary
+
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench-recording-"))
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.process_time()
+    path, made = make_recording(work, args.keyframes, args.points, args.data)
+    made["make_cpu_s"] = time.process_time() - t0
+    made["entities"] = len(entity_summary(path))
+    made["views"] = len(blueprint_views(path))
+    print(f"{path}")
+    for k, v in made.items():
+        print(f"  {k:<14} {v:.1f}" if isinstance(v, float) else f"  {k:<14} {v}")
+    try:
+        with open_viewer() as viewer:
+            adapter = adapter_name(viewer)
+            timing = open_and_settle(viewer, [str(path)])
+            reports = view_reports(viewer)
+    except NoViewer as e:
+        print(f"skipped: {e}")
+        return 0
+    load = os.getloadavg()[0]
+    print(f"\nopen in the native viewer, headless, adapter {adapter} (load average {load:.1f} on "
+          f"{os.cpu_count()} cores)")
+    print(f"| {'what':<44} | {'seconds':>7} | target |")
+    print(f"|{'-' * 46}|{'-' * 9}|--------|")
+    names = {"open": "open() returned", "loaded": "nothing left loading",
+             "settled": "first frame drawn in full (to one screenshot)"}
+    for key, name in names.items():
+        target = "< 10" if key == "settled" else ""
+        print(f"| {name:<44} | {timing[key]:7.1f} | {target:>6} |")
+    print(f"view errors: {reports or 'none'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
