@@ -6,7 +6,7 @@ STORE ?= $(or $(ROADHEALTH_STORE),store)
 SURVEY ?= demo
 RH := $(PY) -m flows.cli --store $(STORE)
 
-.PHONY: setup test lint demo bench clean-store FORCE
+.PHONY: setup test lint demo bench figures clean-store FORCE
 
 setup: $(VENV_STAMP)
 
@@ -34,6 +34,11 @@ demo: setup
 
 bench: setup
 	$(PY) -m bench $(AREAS)
+
+# screenshots of each job's recording as it opens (docs/figures/recording_*.png); needs a Vulkan adapter,
+# without a GPU Mesa's lavapipe: apt-get install -y mesa-vulkan-drivers (a docs tool, not a test dependency)
+figures: setup
+	$(PY) -m bench.figures
 
 clean-store:
 	rm -rf $(STORE)

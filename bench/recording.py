@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -71,6 +72,7 @@ def make_recording(work: Path, keyframes: int, points: int, data: Path) -> tuple
     forward = np.array([np.cos(pitch), 0.0, np.sin(pitch)])
     right = np.array([0.0, -1.0, 0.0])
     R = np.stack([right, np.cross(forward, right), forward])
+    shutil.rmtree(work / "store", ignore_errors=True)  # a fresh store: cached steps would log nothing
     with Session.open(work / "store", survey_id="kf", survey_meta={"source": "bench.recording"}) as session:
         pipelines.run(session, pipelines.POTHOLES, {"input": road / "cloud.laz"}, {"pointcloud_import": {"units": "m"}})
         rec = session.recorder
@@ -98,39 +100,51 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--points", type=int, default=600_000, help="points of the generated road cloud")
     ap.add_argument("--work", type=Path, default=None, help="work folder (default: a temporary one)")
     ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--recording", type=Path, default=None, help="time opening this .rrd instead of making one")
+    ap.add_argument("--web", action="store_true", help="also time the web viewer in headless Chromium")
     args = ap.parse_args(argv)
     from bench.viewer import NoViewer, adapter_name, open_and_settle, open_viewer, view_reports
     from storage.recording import blueprint_views, entity_summary
 
-    work = args.work or Path(tempfile.mkdtemp(prefix="bench-recording-"))
-    work.mkdir(parents=True, exist_ok=True)
-    t0 = time.process_time()
-    path, made = make_recording(work, args.keyframes, args.points, args.data)
-    made["make_cpu_s"] = time.process_time() - t0
+    if args.recording:
+        path, made = args.recording, {"bytes": args.recording.stat().st_size}
+    else:
+        work = args.work or Path(tempfile.mkdtemp(prefix="bench-recording-"))
+        work.mkdir(parents=True, exist_ok=True)
+        t0 = time.process_time()
+        path, made = make_recording(work, args.keyframes, args.points, args.data)
+        made["make_cpu_s"] = time.process_time() - t0
     made["entities"] = len(entity_summary(path))
     made["views"] = len(blueprint_views(path))
     print(f"{path}")
     for k, v in made.items():
         print(f"  {k:<14} {v:.1f}" if isinstance(v, float) else f"  {k:<14} {v}")
+    rows = []
     try:
         with open_viewer() as viewer:
             adapter = adapter_name(viewer)
             timing = open_and_settle(viewer, [str(path)])
             reports = view_reports(viewer)
+        rows += [(f"native, headless ({adapter}): nothing left loading", timing["loaded"], ""),
+                 ("native: first frame drawn in full (to one screenshot)", timing["settled"], "")]
+        print(f"view errors: {reports or 'none'}")
     except NoViewer as e:
-        print(f"skipped: {e}")
-        return 0
-    load = os.getloadavg()[0]
-    print(f"\nopen in the native viewer, headless, adapter {adapter} (load average {load:.1f} on "
-          f"{os.cpu_count()} cores)")
-    print(f"| {'what':<44} | {'seconds':>7} | target |")
-    print(f"|{'-' * 46}|{'-' * 9}|--------|")
-    names = {"open": "open() returned", "loaded": "nothing left loading",
-             "settled": "first frame drawn in full (to one screenshot)"}
-    for key, name in names.items():
-        target = "< 10" if key == "settled" else ""
-        print(f"| {name:<44} | {timing[key]:7.1f} | {target:>6} |")
-    print(f"view errors: {reports or 'none'}")
+        print(f"skipped the native viewer: {e}")
+    if args.web:
+        from bench.webviewer import open_in_web_viewer
+
+        try:
+            web, _ = open_in_web_viewer(path)
+            rows += [("web (Chromium, SwiftShader WebGL): content drawn", web["drawn"], "< 10"),
+                     ("web: drawn in full (to one screenshot)", web["settled"], "< 10")]
+        except NoViewer as e:
+            print(f"skipped the web viewer: {e}")
+    if rows:
+        print(f"\nseconds to open {path.name} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+        print(f"| {'viewer: what':<64} | {'seconds':>7} | target |")
+        print(f"|{'-' * 66}|{'-' * 9}|--------|")
+        for name, seconds, target in rows:
+            print(f"| {name:<64} | {seconds:7.1f} | {target:>6} |")
     return 0
 
 

@@ -118,11 +118,27 @@ def web_viewer(recording: str | Path, width: int = 1600, height: int = 900):
         yield DevTools(next(p for p in pages if p.get("type") == "page")["webSocketDebuggerUrl"]), t0
     finally:
         for proc in (browser, server):
-            if proc is None:
-                continue
-            proc.terminate()
-            proc.wait(timeout=30)
+            if proc is not None:
+                _stop(proc)
         shutil.rmtree(profile, ignore_errors=True)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """Stop a process we started and its children (`rerun` is a launcher of the viewer binary, Chromium a
+    tree of processes)."""
+    import psutil
+
+    try:
+        children = psutil.Process(proc.pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        children = []
+    for p in [*children, proc]:
+        try:
+            p.terminate()
+        except psutil.NoSuchProcess:
+            pass
+    psutil.wait_procs(children, timeout=30)
+    proc.wait(timeout=30)
 
 
 def drawn_fraction(png: bytes) -> float:

@@ -258,7 +258,8 @@ class RerunRecorder:
         """A grid of signed values (rows: y upwards) as a diverging colour image, red -limit .. blue +limit
         (NaN: grey), with the limit and unit beside it."""
         entity = self._seen(self._entity(path), "Image")
-        self._view_names[entity] = f"{entity.rsplit('/', 1)[-1]}: red -{limit:g} {unit} .. white 0 .. blue +{limit:g} {unit}"
+        self._view_names[entity] = (f"{entity.rsplit('/', 1)[-1]}: red -{limit:g} {unit} .. white 0 .. "
+                                    f"blue +{limit:g} {unit}")
         self.stream.log(entity, self._rr.Image(diverging(np.asarray(values, dtype=np.float64)[::-1], limit)))
         self.stream.log(entity, self._rr.AnyValues(colour_range=f"red -{limit:g} {unit} .. blue +{limit:g} {unit}"))
 
@@ -427,8 +428,9 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
     shown = [e for e, kind in logged.items() if kind == "Points3D" and e in bounds and e not in off]
     views3d = []
     for root in roots:
-        road = [e for e in shown if _under(e, f"{prefix}/cloud")] if root == prefix else []
-        eye = road_eye(*bounds[road[-1]]) if road else None if root == prefix else CAMERA_EYE
+        road = [e for e in shown if _under(e, f"{root}/cloud")]
+        camera_world = root != prefix and any(k == "Pinhole" and _under(e, root) for e, k in logged.items())
+        eye = road_eye(*bounds[road[-1]]) if road else CAMERA_EYE if camera_world else None
         views3d.append(rrb.Spatial3DView(
             origin=f"/{root}", name=f"3D {root}", contents=["$origin/**", *(f"- /{e}" for e in flat if _under(e, root))],
             overrides={f"/{e}": rrb.EntityBehavior(visible=False) for e in off if _under(e, root)},
@@ -460,7 +462,7 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
         root = _stack(rrb.Vertical, [top, _tabs([*maps, *depths])], [3, 1])
     timeline = "frame" if images else "stage"
     return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="collapsed", timeline=timeline))
+                         rrb.TimePanel(state="collapsed", timeline=timeline, play_state="paused"))
 
 
 def _stack(kind, parts: list, shares: list[int]):
