@@ -102,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--recording", type=Path, default=None, help="time opening this .rrd instead of making one")
     ap.add_argument("--web", action="store_true", help="also time the web viewer in headless Chromium")
+    ap.add_argument("--web-timeout", type=float, default=300.0, help="seconds to wait for the web viewer")
     args = ap.parse_args(argv)
     from bench.viewer import NoViewer, adapter_name, open_and_settle, open_viewer, view_reports
     from storage.recording import blueprint_views, entity_summary
@@ -119,32 +120,36 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{path}")
     for k, v in made.items():
         print(f"  {k:<14} {v:.1f}" if isinstance(v, float) else f"  {k:<14} {v}")
-    rows = []
+    print(f"\nseconds to open {path.name} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+    print(f"| {'viewer: what':<64} | {'seconds':>7} | target |")
+    print(f"|{'-' * 66}|{'-' * 9}|--------|")
+
+    def row(name: str, seconds: float | None, target: str = "", note: str = "") -> None:
+        shown = f"{seconds:7.1f}" if seconds is not None else f"{'-':>7}"
+        print(f"| {name:<64} | {shown} | {target:>6} |{' ' + note if note else ''}", flush=True)
+
     try:
         with open_viewer() as viewer:
             adapter = adapter_name(viewer)
             timing = open_and_settle(viewer, [str(path)])
             reports = view_reports(viewer)
-        rows += [(f"native, headless ({adapter}): nothing left loading", timing["loaded"], ""),
-                 ("native: first frame drawn in full (to one screenshot)", timing["settled"], "")]
-        print(f"view errors: {reports or 'none'}")
+        row(f"native, headless ({adapter}): nothing left loading", timing["loaded"])
+        row("native: first frame drawn in full (to one screenshot)", timing["settled"],
+            note=f"view errors: {'; '.join(reports) or 'none'}")
     except NoViewer as e:
         print(f"skipped the native viewer: {e}")
     if args.web:
         from bench.webviewer import open_in_web_viewer
 
         try:
-            web, _ = open_in_web_viewer(path)
-            rows += [("web (Chromium, SwiftShader WebGL): content drawn", web["drawn"], "< 10"),
-                     ("web: drawn in full (to one screenshot)", web["settled"], "< 10")]
+            web, _ = open_in_web_viewer(path, timeout_s=args.web_timeout)
+            row("web (Chromium, SwiftShader WebGL): content drawn", web["drawn"], "< 10")
+            row("web: drawn in full (to one screenshot)", web["settled"], "< 10")
         except NoViewer as e:
             print(f"skipped the web viewer: {e}")
-    if rows:
-        print(f"\nseconds to open {path.name} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
-        print(f"| {'viewer: what':<64} | {'seconds':>7} | target |")
-        print(f"|{'-' * 66}|{'-' * 9}|--------|")
-        for name, seconds, target in rows:
-            print(f"| {name:<64} | {seconds:7.1f} | {target:>6} |")
+        except TimeoutError as e:  # SwiftShader on a loaded machine: no frame at all within the wait
+            row("web (Chromium, SwiftShader WebGL): content drawn", None, "< 10",
+                note=f"not within {args.web_timeout:.0f} s ({str(e)[:80]})")
     return 0
 
 

@@ -10,6 +10,7 @@ the machine has. Without a GPU that is Mesa's lavapipe (software rendering):
 from __future__ import annotations
 
 import hashlib
+import re
 import socket
 import sys
 import time
@@ -52,8 +53,9 @@ def adapter_name(viewer) -> str:
     """The graphics adapter the viewer draws with, from its log (e.g. "llvmpipe (LLVM 15.0.6, 256 bits)")."""
     for entry in viewer.get_logs():
         text = getattr(entry, "message", "") or ""
-        if "wgpu adapter" in text and "name:" in text:
-            return text.split("name:", 1)[1].split(",", 1)[0].strip().strip('"')
+        found = re.search(r'wgpu adapter.*?name: "([^"]+)"', text)
+        if found:
+            return found.group(1)
     return "unknown adapter"
 
 

@@ -27,10 +27,10 @@ from bench.viewer import NoViewer, _free_port
 class DevTools:
     """One DevTools-protocol WebSocket to a page target: `call(method, **params)` -> its result."""
 
-    def __init__(self, ws_url: str):
+    def __init__(self, ws_url: str, timeout_s: float = 300.0):
         host, _, path = ws_url.removeprefix("ws://").partition("/")
         name, _, port = host.partition(":")
-        self.sock = socket.create_connection((name, int(port)), timeout=300)
+        self.sock = socket.create_connection((name, int(port)), timeout=timeout_s)
         key = base64.b64encode(os.urandom(16)).decode()
         self.sock.sendall(f"GET /{path} HTTP/1.1\r\nHost: {host}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
                           f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode())
@@ -159,7 +159,10 @@ def open_in_web_viewer(recording: str | Path, timeout_s: float = 180.0, poll_s: 
     with web_viewer(recording) as (page, t0):
         out, previous, seen = {}, None, None
         while time.perf_counter() - t0 < timeout_s:
-            png, at = page.screenshot(), time.perf_counter() - t0
+            try:
+                png, at = page.screenshot(), time.perf_counter() - t0
+            except TimeoutError:
+                break
             if drawn_fraction(png) > 0.03:
                 out.setdefault("drawn", at)
                 if png == previous:

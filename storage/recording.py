@@ -462,7 +462,7 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
         root = _stack(rrb.Vertical, [top, _tabs([*maps, *depths])], [3, 1])
     timeline = "frame" if images else "stage"
     return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="collapsed", timeline=timeline, play_state="paused"))
+                         rrb.TimePanel(state="collapsed", timeline=timeline, play_state="following"))
 
 
 def _stack(kind, parts: list, shares: list[int]):
