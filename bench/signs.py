@@ -1,10 +1,12 @@
 """Study 2 figures: stereo depth on real GT pairs, the report's table on held-out generated scenes,
-stereo and LiDAR refinement, the default detector's (colour proposals + classifier) precision and recall
-(held-out generated frames, and the real KITTI odometry frames against our own labels in flows/labels),
-those real frames end to end (timing, sign position stability), and SignNet (the detector=net option)
-on real photos.
+stereo and LiDAR refinement, the flow's detector's precision and recall (held-out generated frames,
+and the real KITTI odometry frames against our own labels in bench/labels), those real frames end to
+end (timing, sign position stability), and the default detector (colour proposals + SignVerifier) on
+real photos it never saw (GTSDB validation split, KITTI labels, sign-free frames, speed).
 
     python -m bench.signs [--data ../shared/data] [--out bench_out/signs] [--frames N]
+    python -m bench.signs --only detector           (the detector on real photos only)
+    python -m bench.signs --only generated --flow-detector proposals   (the flow with another detector)
 
 Prints tables of figures (not pass/fail); the targets are shown beside them.
 """
@@ -20,7 +22,7 @@ import numpy as np
 import torch
 
 from flows.signs import draw_boxes, generate, run_signs
-from stages.signs import rln, sign_detect, sign_net
+from stages.signs import rln, sign_detect, sign_net, sign_verifier
 from stages.signs.sign_detect import box_iou
 from stages.signs.sign_eval import detection_figures, format_summary, match
 from stages.signs.stereo_depth import StereoDepthParams, fill_holes, sgbm_disparity
@@ -82,15 +84,16 @@ def bench_stereo(data: Path) -> list[tuple]:
     return rows
 
 
-def bench_generated(out: Path, n_sets: int, frames: int, lidar: bool, supersample: int = 2
-                    ) -> list[tuple[str, list[dict]]]:
-    """The flow with the default detector (colour proposals) on held-out scenes (seeds 900+: unseen by RLN/detector training)."""
+def bench_generated(out: Path, n_sets: int, frames: int, lidar: bool, supersample: int = 2,
+                    detector: str = sign_detect.SignDetectParams.detector) -> list[tuple[str, list[dict]]]:
+    """The flow with `detector` on held-out scenes (seeds 900+: unseen by RLN/detector training)."""
     dirs = generate(out / "scenes", n_sets, frames, 900, lidar=lidar, supersample=supersample)
     summaries = {}
     with Session.open(None, survey_id="bench-signs", flow="bench-signs") as session:
         for d in dirs:
             for source in ("stereo", "lidar") if lidar else ("stereo",):
-                results = run_signs(session, d, {"sign_refine": {"source": source}}, gt=d / "signs_truth.parquet")
+                results = run_signs(session, d, {"sign_refine": {"source": source}, "sign_detect": {"detector": detector}},
+                                    gt=d / "signs_truth.parquet")
                 summaries.setdefault(source, []).append(read_rows(results["sign_eval"].outputs["boxes"].path))
             detected = results["sign_detect"].outputs["detections"].path
             dets = [{**r, "frame": f"{d.name}/{r['frame']}"} for r in read_detections(detected)]
@@ -169,13 +172,14 @@ def draw_detections(ds: KittiStereo, dets: list[dict], labels: list[dict], out_d
     return paths
 
 
-def bench_kitti(data: Path, out: Path) -> dict:
+def bench_kitti(data: Path, out: Path, detector: str = sign_detect.SignDetectParams.detector) -> dict:
     """The default detector end to end on the KITTI odometry frames; its precision and recall against our labels
     (bench/labels); the sign inventory from the GT poses: one entry per labelled physical sign?"""
     root = data / "kitti_odom02_stereo"
     t0 = time.perf_counter()
     with Session.open(None, survey_id="bench-kitti-signs", flow="bench-signs") as session:
-        results = run_signs(session, root, poses=root / "poses_02_first20_with_time.txt")
+        results = run_signs(session, root, {"sign_detect": {"detector": detector}},
+                            poses=root / "poses_02_first20_with_time.txt")
         rows = read_rows(results["sign_refine"].outputs["boxes"].path)
         dets = read_detections(results["sign_detect"].outputs["detections"].path)
         signs = read_rows(results["sign_inventory"].outputs["signs"].path)
@@ -206,38 +210,41 @@ def bench_kitti(data: Path, out: Path) -> dict:
             "signs": signs, "physical": entries, "detector": detector}
 
 
-def bench_detector(data: Path, out: Path, weights: Path = sign_detect.NET_WEIGHTS) -> dict:
-    """SignNet (sign_detect detector=net, and `signs detect`) on real photos it never saw: the GTSDB validation split recorded in its
-    checkpoint (class-agnostic AP at IoU 0.5), our KITTI labels (precision/recall at the default score
-    and the best recall at precision >= 0.8), sign-free KITTI frames (false positives) and its speed."""
+def bench_detector(data: Path, weights: Path = sign_detect.DEFAULT_WEIGHTS) -> dict:
+    """The default detector (colour proposals + SignVerifier; sign_detect's default and `signs detect`'s),
+    or any weights `Detector` loads, on real photos it never saw: the GTSDB validation split recorded in
+    its checkpoint (class-agnostic AP at IoU 0.5), our KITTI labels (precision/recall at the default
+    score and the best recall at precision >= 0.8), sign-free KITTI frames (false positives), its speed."""
     det = sign_detect.Detector(weights)
     ckpt = torch.load(weights, map_location="cpu", weights_only=True)
-    p = sign_detect.NetParams()
-    res: dict = {"figures": ckpt.get("figures", {}), "bytes": weights.stat().st_size, "min_score": p.min_score}
+    p, low = sign_detect.NetParams(), sign_detect.NetParams(min_score=0.05)
+    res: dict = {"figures": ckpt.get("figures", {}), "bytes": weights.stat().st_size, "min_score": p.min_score,
+                 "source": det.source, "weights": weights.name}
     gtsdb = data / "gtsdb_train"
     if (gtsdb / "gt.txt").is_file() and ckpt.get("val_stems"):
         images, boxes = sign_net.read_gtsdb(gtsdb)
         by_stem = {q.stem: q for q in images}
         val = [s for s in ckpt["val_stems"] if s in by_stem]
         truth = {s: np.array([b[:4] for b in boxes[s]]).reshape(-1, 4) for s in val}
-        ev = sign_net.evaluate(det.net, [by_stem[s] for s in val], truth)
+        ev = sign_verifier.evaluate(lambda img: det(img, low), [by_stem[s] for s in val], truth)
         at = ev["scores"] >= p.min_score
         res["gtsdb"] = {"n_images": len(val), "n_boxes": ev["n_boxes"], "ap50": ev["ap50"],
+                        "max_recall": float(ev["recall"][-1]) if len(ev["recall"]) else 0.0,
                         "precision": float(ev["precision"][at][-1]) if at.any() else float("nan"),
                         "recall": float(ev["recall"][at][-1]) if at.any() else 0.0}
         imgs = [cv2.imread(str(by_stem[s])) for s in val[:10]]
         for threads in (1, 2):
             torch.set_num_threads(threads)
             det(imgs[0], p)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for img in imgs:
                 det(img, p)
             res[f"images_per_s_{threads}"] = len(imgs) / (time.perf_counter() - t0)
+            res[f"cpu_s_per_image_{threads}"] = (time.process_time() - c0) / len(imgs)
         torch.set_num_threads(1)
     root = data / "kitti_odom02_stereo"
     if root.is_dir():
         ds = KittiStereo.open(root)
-        low = sign_detect.NetParams(min_score=0.05)
         dets = [{"frame": f, **r} for f in ds.frames() for r in det(ds.image(f, 2), low)]
         labels = read_detections(LABELS)
         res["kitti"] = detection_figures(dets, labels, min_score=p.min_score)
@@ -255,16 +262,18 @@ def bench_detector(data: Path, out: Path, weights: Path = sign_detect.NET_WEIGHT
 
 def print_detector(d: dict) -> None:
     fig = d["figures"]
-    print(f"\n## Sign detector (SignNet, {d['bytes'] / 1e6:.2f} MB) on real photos it never saw; default score "
-          f">= {d['min_score']:.2f}")
+    print(f"\n## Sign detector ({d['source']}, {d['weights']}, {d['bytes'] / 1e6:.2f} MB) on real photos it never saw; "
+          f"default score >= {d['min_score']:.2f}")
     if fig:
-        print(f"trained: `{fig.get('command', '?')}`: {fig.get('n_train_images')} GTSDB photos, {fig.get('steps')} steps, "
-              f"{fig.get('train_seconds', float('nan')) / 60:.1f} min on {fig.get('device')}")
+        cpu = f", {fig['train_cpu_seconds'] / 60:.1f} CPU min, {fig['threads']} threads" if "train_cpu_seconds" in fig else ""
+        print(f"trained: `{fig.get('command', '?')}`: {fig.get('n_train_images')} GTSDB photos, "
+              f"{fig.get('train_seconds', float('nan')) / 60:.1f} min on {fig.get('device')}{cpu}")
     print(f"{'set':44s} {'AP@0.5':>7s} {'precision':>9s} {'recall':>7s} {'target':>28s}")
     if "gtsdb" in d:
         g = d["gtsdb"]
         print(f"{'GTSDB validation split (' + str(g['n_images']) + ' photos, ' + str(g['n_boxes']) + ' signs)':44s} "
-              f"{g['ap50']:7.3f} {g['precision']:9.3f} {g['recall']:7.3f} {'AP >= 0.90':>28s}")
+              f"{g['ap50']:7.3f} {g['precision']:9.3f} {g['recall']:7.3f} {'AP >= 0.90':>28s}  (max recall "
+              f"{g['max_recall']:.3f})")
     if "kitti" in d:
         k = d["kitti"]
         print(f"{'KITTI odometry 02, our ' + str(k['n_labels']) + ' labels':44s} {'':>7s} {k['precision']:9.3f} "
@@ -283,7 +292,7 @@ def print_detector(d: dict) -> None:
     for threads in (1, 2):
         if f"images_per_s_{threads}" in d:
             print(f"speed at 1360x800, {threads} thread(s): {d[f'images_per_s_{threads}']:.1f} images/s "
-                  f"(target >= 5 on 2 cores)")
+                  f"({d[f'cpu_s_per_image_{threads}']:.2f} CPU s an image; target >= 5 images/s on 2 cores)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -296,8 +305,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="held-out scenes rendered with this many samples per pixel side (default 4: with 2, every "
                          "edge lands on a half pixel, a ~0.3 px disparity error no real camera has; the RLN is "
                          "trained on 4x4 windows around its signs)")
-    ap.add_argument("--skip", nargs="*", default=[], choices=["stereo", "detector", "generated", "kitti"])
+    parts = ["stereo", "detector", "generated", "kitti"]
+    ap.add_argument("--skip", nargs="*", default=[], choices=parts)
+    ap.add_argument("--only", nargs="*", default=None, choices=parts, help="run only these parts (e.g. --only detector)")
+    ap.add_argument("--detector", type=Path, default=sign_detect.DEFAULT_WEIGHTS,
+                    help="weights for the detector part (default: the stereo flow's default detector's; "
+                         "stages/signs/weights/sign_net.pt: SignNet)")
+    ap.add_argument("--flow-detector", choices=sign_detect.DETECTORS, default=sign_detect.SignDetectParams.detector,
+                    help="sign_detect's detector in the generated and KITTI flows (default: the flow's default)")
     args = ap.parse_args(argv)
+    if args.only is not None:
+        args.skip = [x for x in parts if x not in args.only]
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     args.out.mkdir(parents=True, exist_ok=True)
     if "stereo" not in args.skip:
@@ -305,8 +323,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{'pair':40s} {'D1-all %':>9s} {'abs-rel':>8s} {'density %':>9s} {'seconds':>8s}")
         for name, fig, dt in bench_stereo(args.data):
             print(f"{name:40s} {fig['D1_all_pct']:9.2f} {fig['abs_rel']:8.3f} {fig['density_pct']:9.1f} {dt:8.2f}")
-    if "detector" not in args.skip and sign_detect.NET_WEIGHTS.is_file():
-        print_detector(bench_detector(args.data, args.out))
+    if "detector" not in args.skip and args.detector.is_file():
+        print_detector(bench_detector(args.data, args.detector))
     if "generated" not in args.skip:
         ckpt = torch.load(rln.DEFAULT_WEIGHTS, map_location="cpu", weights_only=True) if rln.DEFAULT_WEIGHTS.is_file() else {}
         fig = ckpt.get("figures", {})
@@ -317,22 +335,24 @@ def main(argv: list[str] | None = None) -> int:
                       f"  ({fig[f'n_{name}']} {'samples: signs, perturbed and mirrored copies' if name == 'train' else 'signs'})"
                       + ("" if name == "train" else f", one pass; the flow runs {ckpt.get('passes', 1)}"))
         t0 = time.perf_counter()
-        results, detector = bench_generated(args.out, args.sets, args.frames, lidar=True, supersample=args.supersample)
+        results, detector = bench_generated(args.out, args.sets, args.frames, lidar=True, supersample=args.supersample,
+                                            detector=args.flow_detector)
         n_truth = sum(len(read_rows(d)) for d in sorted((args.out / "scenes").glob("scenes_*/signs_truth.parquet")))
-        print(f"\n## Held-out generated scenes ({args.sets}x{args.frames} frames, seeds 900+, default detector), "
+        print(f"\n## Held-out generated scenes ({args.sets}x{args.frames} frames, seeds 900+, detector {args.flow_detector}), "
               f"{time.perf_counter() - t0:.0f} s")
         print("targets: reprojection after RLN <= 0.5%; centre <= 3% of range within 30 m; yaw <= 5 deg (>= 0.5 m, <= 30 m)")
-        print(f"default detector (proposals): {format_detection(detector)}")
+        print(f"detector ({args.flow_detector}): {format_detection(detector)}")
         for source, rows in results:
             print(f"\n# refinement on {source} points")
             print(format_summary(summarise(rows, n_truth)))
             print("\n".join(by_range(rows)))
     if "kitti" not in args.skip and (args.data / "kitti_odom02_stereo").is_dir():
-        k = bench_kitti(args.data, args.out)
-        print(f"\n## Real KITTI odometry 02, {k['n_frames']} frames with detections, default detector, no GT boxes")
+        k = bench_kitti(args.data, args.out, args.flow_detector)
+        print(f"\n## Real KITTI odometry 02, {k['n_frames']} frames with detections, detector {args.flow_detector}, "
+              "no GT boxes")
         print(f"whole flow {k['wall_s']:.1f} s (target <= 120 s on 2 cores); stages: "
               + ", ".join(f"{s} {v:.1f}s" for s, v in k["stage_s"].items()))
-        print(f"default detector against our labels ({LABELS.name}): {format_detection(k['detector'])}; "
+        print(f"detector against our labels ({LABELS.name}): {format_detection(k['detector'])}; "
               f"pictures in {args.out / 'kitti_detections'}")
         print(f"{k['n_boxes']} sign boxes; pictures in {args.out / 'kitti_images'}")
         print(f"sign inventory from the GT poses: {len(k['signs'])} entries, "

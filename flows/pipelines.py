@@ -108,13 +108,13 @@ SIGNS = Pipeline(
                                        "masks": "sign_mask.masks"}),
      Step("stages.signs.sign_eval", {"boxes": "sign_refine.boxes", "gt": "$gt"}, when_given="gt"),
      Step("stages.signs.sign_inventory", {"boxes": "sign_refine.boxes", "poses": "$poses"}, when_given="poses")),
-    defaults={"rln_model": "stages.signs.rln:DEFAULT_WEIGHTS",  # detector_model: the default detector's (proposals)
+    defaults={"rln_model": "stages.signs.rln:DEFAULT_WEIGHTS",  # detector_model: the default detector's (verifier)
               "detector_model": "stages.signs.sign_detect:DEFAULT_WEIGHTS"})
 
 DETECT = Pipeline(
     "detect", "a folder of photos (JPEG/PNG, no calibration) -> traffic-sign boxes and annotated images",
     (Step("stages.signs.detect_images", {"images": "$images", "model": "$detector_model"}),),
-    defaults={"detector_model": "stages.signs.sign_detect:NET_WEIGHTS"})
+    defaults={"detector_model": "stages.signs.sign_detect:VERIFIER_WEIGHTS"})
 
 COMPARE = Pipeline(
     "compare", "two surveys' pothole tables of one route -> matched potholes (tracks and growth)",

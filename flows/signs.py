@@ -4,8 +4,9 @@
     roadhealth signs detect IMAGES --out DIR [--store STORE] [--model FILE] [-p detect_images.KEY=VALUE]
     roadhealth signs synth --out DIR [--frames N] [--seed S] [--lidar] [--backgrounds KITTI_DIR]
     roadhealth signs train-rln --out DIR [--scenes N] [--frames N] [--epochs E]
-    roadhealth signs train-detector [--out FILE] [--scenes N]      (the default detector's classifier)
-    roadhealth signs train-detector --gtsdb DIR [--out FILE] [--steps N]   (SignNet, detector=net)
+    roadhealth signs train-detector --gtsdb DIR [--out FILE] [--negatives DIR]   (the default detector, SignVerifier)
+    roadhealth signs train-detector --gtsdb DIR --kind net [--steps N]   (SignNet, detector=net)
+    roadhealth signs train-detector [--out FILE] [--scenes N]      (detector=proposals' classifier)
     roadhealth signs train-depth --out FILE [--scenes N] [--epochs E]
 
 stereo_depth -> sign_detect -> sign_mask -> sign_project -> rln -> sign_refine [-> sign_eval], each
@@ -34,17 +35,20 @@ def run_signs(session, data: Path, params: dict | None = None, until: str | None
     `sources`: detections, gt, rln_model, depth_model, detector_model, poses (files; None: not given or the
     shipped default; detector_model's default follows sign_detect's `detector` param).
     """
-    if sources.get("detector_model") is None and _detector(params) == "net":
-        from stages.signs.sign_detect import NET_WEIGHTS
+    if sources.get("detector_model") is None:
+        from stages.signs.sign_detect import WEIGHTS
 
-        sources = {**sources, "detector_model": NET_WEIGHTS}
+        sources = {**sources, "detector_model": WEIGHTS[_detector(params)]}
     return pipelines.run(session, SIGNS, {"stereo": data, **sources}, params, steps=SIGNS.between(until=until))
 
 
 def _detector(params: dict | None) -> str:
     """sign_detect's `detector` in a run's params (a params object or a dict of overrides)."""
     p = (params or {}).get("sign_detect")
-    return getattr(p, "detector", None) or (p.get("detector", "proposals") if isinstance(p, dict) else "proposals")
+    from stages.signs.sign_detect import SignDetectParams
+
+    default = SignDetectParams.detector
+    return getattr(p, "detector", None) or (p.get("detector", default) if isinstance(p, dict) else default)
 
 
 def draw_boxes(ds, rows: list[dict], out_dir: Path) -> list[Path]:
@@ -298,26 +302,46 @@ def split_test_passes(session, model_path: Path, dirs: list[Path], detections: l
 
 
 def cmd_train_detector(args) -> int:
-    """Without --gtsdb: the default detector's classifier on generated scenes (main's command); with it,
-    SignNet on GTSDB photos (the detector=net option)."""
+    """Without --gtsdb: detector=proposals' classifier on generated scenes; with it, the default detector
+    (SignVerifier: GTSDB photos, generated scenes, sign-free photos) or, with --kind net, SignNet."""
     import torch
 
-    from stages.signs import sign_detect, sign_net
+    from stages.signs import sign_detect, sign_net, sign_verifier
     from storage.stage import StageError
 
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
+    negatives = [p for n in args.negatives for p in (sorted(Path(n).glob("*.png")) + sorted(Path(n).glob("*.jpg"))
+                                                      if Path(n).is_dir() else [Path(n)])]
     if args.gtsdb is None:
-        out = args.out or sign_detect.DEFAULT_WEIGHTS
+        out = args.out or sign_detect.CLASSIFIER_WEIGHTS
         seed = 500 if args.seed is None else args.seed
         with tempfile.TemporaryDirectory(prefix="det-scenes-") as work:
             dirs = generate(Path(work), args.scenes, args.frames, seed, args.backgrounds,
                             inverted_faces=args.inverted_faces)
-            negatives = [p for n in args.negatives
-                         for p in (sorted(Path(n).glob("*.png")) if Path(n).is_dir() else [Path(n)])]
-            figures = sign_detect.train_detector(dirs, out, epochs=args.epochs, seed=seed, negatives=negatives)
+            figures = sign_detect.train_detector(dirs, out, epochs=args.epochs or 12, seed=seed, negatives=negatives)
         print(f"detector classifier: {figures['n_samples']} crops ({figures['n_negatives']} from sign-free photos), "
               f"held-out accuracy {figures['test_accuracy']:.3f}; "
               f"wrote {figures['weights']} ({figures['bytes']} bytes)")
+        return 0
+    command = " ".join(["roadhealth", "signs", "train-detector", *args.argv[args.argv.index("train-detector") + 1:]])
+    if not (args.gtsdb / "gt.txt").is_file():
+        raise StageError(f"{args.gtsdb}: no gt.txt (a GTSDB folder: gt.txt and images/*.jpg)")
+    if args.kind == "verifier":
+        torch.set_num_threads(2)
+        out = args.out or sign_detect.VERIFIER_WEIGHTS
+        with tempfile.TemporaryDirectory(prefix="det-scenes-") as work:
+            dirs = generate(Path(work), args.scenes, args.frames, 500, args.backgrounds,
+                            inverted_faces=args.inverted_faces)
+            fig = sign_verifier.train_and_report(args.gtsdb, out, dirs, negatives, epochs=args.epochs or 5,
+                                                 seed=0 if args.seed is None else args.seed, n_val=args.val,
+                                                 command=command)
+        print(f"sign detector (proposals + SignVerifier): {fig['n_train_images']} GTSDB photos, {fig['n_crops']} crops, "
+              f"{fig['epochs']} epochs in {fig['train_seconds']:.0f} s ({fig['train_cpu_seconds']:.0f} CPU s, "
+              f"{fig['threads']} threads, {fig['device']}); validation split ({fig['n_val_images']} photos, "
+              f"{fig['val_boxes']} signs): AP@0.5 {fig['val_ap50']:.3f}, max recall {fig['val_max_recall']:.3f}; "
+              f"{1 / fig['val_seconds_per_image']:.1f} images/s at 1360x800")
+        print(f"wrote {fig['weights']} ({fig['bytes']} bytes), {fig['loss_png']}, {fig['pr_png']}, "
+              f"{sign_net.metrics_json(fig['weights'])}")
         return 0
     if not (args.gtsdb / "gt.txt").is_file():
         raise StageError(f"{args.gtsdb}: no gt.txt (a GTSDB folder: gt.txt and images/*.jpg)")
@@ -381,9 +405,9 @@ def register(subparsers) -> None:
                      help="KITTI poses file (camera-to-world, one line a frame): fuse the boxes into a sign inventory")
     run.add_argument("--rln", type=Path, default=None, help="RLN checkpoint (default: the shipped weights)")
     run.add_argument("--detector", type=Path, default=None,
-                     help="sign detector checkpoint for sign_detect's detector (default proposals: SignClassifier "
-                          "weights; -p sign_detect.detector=net: SignNet weights; either: a TorchScript detector); "
-                          "default: the chosen detector's shipped weights")
+                     help="sign detector checkpoint for sign_detect's detector (default verifier: SignVerifier "
+                          "weights; -p sign_detect.detector=net: SignNet's; =proposals: SignClassifier's; any: a "
+                          "TorchScript detector); default: the chosen detector's shipped weights")
     run.add_argument("--depth-model", type=Path, default=None,
                      help="learned depth net checkpoint (from train-depth) instead of SGBM")
     run.add_argument("--frames", default="", help="comma-separated frame names (default: all)")
@@ -400,7 +424,8 @@ def register(subparsers) -> None:
     det.add_argument("images", type=Path, help="folder of JPEG/PNG images (or one image)")
     det.add_argument("--out", type=Path, required=True, help="folder for detections.parquet and images/")
     det.add_argument("--model", type=Path, default=None,
-                     help="SignNet weights or a TorchScript detector (default: stages/signs/weights/sign_net.pt)")
+                     help="SignVerifier or SignNet weights, or a TorchScript detector (default: the stereo flow's "
+                          "default detector, stages/signs/weights/sign_verifier.pt)")
     det.add_argument("--survey", default=None, help="survey id (default: detect-<folder name>)")
     param_option(det, "E.g. -p detect_images.min_score=0.5 -p detect_images.max_height=600.")
     store_option(det)
@@ -445,27 +470,31 @@ def register(subparsers) -> None:
     store_option(train)
     train.set_defaults(func=cmd_train_rln)
 
-    det = sub.add_parser("train-detector", help="train a sign detector: the default one (generated scenes) or, "
-                                                "with --gtsdb, SignNet",
-                         description="without --gtsdb: the default detector's classifier (colour proposals + "
-                                     "SignClassifier) on generated scenes; with --gtsdb DIR: SignNet (sign_detect "
-                                     "detector=net, and `signs detect`) from scratch on GTSDB photos; seeded")
+    det = sub.add_parser("train-detector", help="train a sign detector: with --gtsdb the default one (SignVerifier) "
+                                                "or SignNet, without it detector=proposals' classifier",
+                         description="with --gtsdb DIR: the default detector (colour proposals + SignVerifier, for the "
+                                     "stereo flow and `signs detect`) on GTSDB photos, generated scenes and sign-free "
+                                     "photos (--negatives), or with --kind net SignNet (detector=net) from scratch on "
+                                     "GTSDB; without --gtsdb: detector=proposals' classifier on generated scenes; seeded")
     det.add_argument("--out", type=Path, default=None,
-                     help="weights file to write (default: the shipped weights, stages/signs/weights/sign_detector.pt, "
-                          "or with --gtsdb sign_net.pt, its metrics json and loss and PR curves beside it)")
+                     help="weights file to write (default: the shipped weights, stages/signs/weights/sign_verifier.pt, "
+                          "sign_net.pt with --kind net, sign_detector.pt without --gtsdb; with --gtsdb their metrics json "
+                          "and loss and PR curves beside them)")
     det.add_argument("--seed", type=int, default=None, help="default 500 (generated scenes) or 0 (--gtsdb)")
-    det.add_argument("--scenes", type=int, default=6)
+    det.add_argument("--scenes", type=int, default=6, help="generated scene folders (seeds 500+)")
     det.add_argument("--frames", type=int, default=8)
-    det.add_argument("--epochs", type=int, default=12)
+    det.add_argument("--epochs", type=int, default=None, help="default 5 (SignVerifier) or 12 (classifier)")
     det.add_argument("--backgrounds", default="")
     det.add_argument("--negatives", nargs="*", default=[], metavar="IMAGE_OR_DIR",
                      help="real photos without any traffic sign (PNG files or folders): their proposals are background")
     det.add_argument("--inverted-faces", type=float, default=0.0,
                      help="fraction of generated signs drawn as white plates with a coloured border")
-    net = det.add_argument_group("SignNet (with --gtsdb)")
+    net = det.add_argument_group("real photos (with --gtsdb)")
     net.add_argument("--gtsdb", type=Path, default=None,
-                     help="GTSDB folder (gt.txt and images/*.jpg, e.g. ../shared/data/gtsdb_train): train SignNet")
-    net.add_argument("--steps", type=int, default=2000)
+                     help="GTSDB folder (gt.txt and images/*.jpg, e.g. ../shared/data/gtsdb_train)")
+    net.add_argument("--kind", choices=("verifier", "net"), default="verifier",
+                     help="verifier: colour proposals + SignVerifier (the default detector); net: SignNet")
+    net.add_argument("--steps", type=int, default=2000, help="SignNet's training batches")
     net.add_argument("--batch", type=int, default=16)
     net.add_argument("--crop", type=int, default=160, help="training crop side (px of the half-size photo)")
     net.add_argument("--width", type=int, default=16, help="channels of the net's first stage")

@@ -1,7 +1,8 @@
-"""The sign detector SignNet: its targets and decoding agree, a tiny net trained here finds drawn signs,
-and the `detect` pipeline on a plain folder of photos (cached, recorded) and the stereo flow (its
-detector=net option; the default stays the colour proposals) use it; the sign inventory fuses per-frame
-boxes of one physical sign with the camera poses."""
+"""The sign detectors: the default one (colour proposals + SignVerifier) finds real GTSDB signs with the
+shipped weights, and a tiny verifier trained here finds drawn signs; SignNet's targets and decoding
+agree and a tiny SignNet finds drawn signs; the `detect` pipeline on a plain folder of photos (cached,
+recorded) and the stereo flow use them; the sign inventory fuses per-frame boxes of one physical sign
+with the camera poses."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import torch
 
 from flows import pipelines
 from flows.pipelines import DETECT
-from stages.signs import sign_net
+from stages.signs import sign_net, sign_verifier
 from stages.signs.detect_images import image_files
 from stages.signs.sign_detect import box_iou
 from storage.runner import Session
@@ -24,6 +25,7 @@ from storage.stage import StageError
 from storage.tables import read_rows
 
 ROOT = Path(__file__).resolve().parents[1]
+GTSDB = ROOT.parents[0] / "shared" / "data" / "gtsdb_train"
 STEPS = 300
 
 
@@ -66,6 +68,73 @@ def tiny_detector(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("detector") / "sign_net.pt"
     sign_net.save(net, path, {"figures": {"command": "test"}, "val_stems": []})
     return path
+
+
+@pytest.fixture(scope="module")
+def tiny_verifier(tmp_path_factory) -> Path:
+    """A SignVerifier trained for a few seconds on the proposals of drawn signs in generated backgrounds."""
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    p = sign_verifier.VerifierParams()
+    parts = []
+    for _ in range(8):
+        img, boxes = _photo_with_signs(rng)
+        shapes = np.array([sign_verifier.CLASSES.index(s) for s in ("rectangle", "circle")][: len(boxes)])
+        parts.append(sign_verifier.image_samples(img, boxes, shapes, np.full(len(boxes), -1), rng, p, n_neg=60))
+    net = sign_verifier.SignVerifier(width=8)
+    sign_verifier.fit(net, sign_verifier.Samples.cat(parts), epochs=6, batch=64, lr=1e-2, seed=0, log=lambda *_: None)
+    path = tmp_path_factory.mktemp("verifier") / "sign_verifier.pt"
+    sign_verifier.save(net, path, {"figures": {"command": "test"}, "val_stems": []})
+    return path
+
+
+def test_box_deltas_move_a_box_onto_its_target():
+    boxes = np.array([[10.0, 20.0, 30.0, 50.0], [0.0, 0.0, 8.0, 8.0]])
+    target = np.array([[12.0, 18.0, 36.0, 47.0], [1.0, -1.0, 6.0, 9.0]])
+    np.testing.assert_allclose(sign_verifier.apply_deltas(boxes, sign_verifier.deltas(boxes, target)), target)
+
+
+def test_proposals_cover_drawn_signs_and_stay_sign_sized():
+    rng = np.random.default_rng(11)
+    found = []
+    for _ in range(5):
+        img, boxes = _photo_with_signs(rng)
+        props = sign_verifier.proposals(img)
+        w, h = props[:, 2] - props[:, 0], props[:, 3] - props[:, 1]
+        assert (np.minimum(w, h) >= 5).all() and (np.maximum(w, h) <= 0.5 * img.shape[0]).all()
+        found += list(box_iou(boxes, props).max(1))
+    assert np.mean(np.array(found) >= 0.5) >= 0.8, found
+
+
+def test_tiny_verifier_finds_drawn_signs_in_unseen_photos(tiny_verifier):
+    net, _ = sign_verifier.load(tiny_verifier, torch.device("cpu"))
+    rng = np.random.default_rng(7)
+    truth, dets = {}, []
+    for k in range(6):
+        img, boxes = _photo_with_signs(rng)
+        truth[str(k)] = boxes
+        dets += [(str(k), d["score"], np.array([d["u1"], d["v1"], d["u2"], d["v2"]]))
+                 for d in sign_verifier.detect(net, img, sign_verifier.VerifierParams(min_score=0.05))]
+    ap, *_ = sign_net.average_precision(dets, truth)
+    assert ap >= 0.5, ap
+
+
+@pytest.mark.skipif(not (GTSDB / "gt.txt").is_file(), reason="no GTSDB sample in ../shared/data")
+def test_shipped_detector_finds_real_signs_it_never_saw():
+    """The shipped weights on three photos of their own GTSDB validation split (real signs, real boxes)."""
+    from stages.signs.sign_detect import VERIFIER_WEIGHTS
+
+    net, ckpt = sign_verifier.load(VERIFIER_WEIGHTS, torch.device("cpu"))
+    _, boxes = sign_net.read_gtsdb(GTSDB)
+    stems = [s for s in ckpt["val_stems"] if boxes.get(s)][:3]
+    hits = 0
+    for s in stems:
+        gt = sign_verifier.gtsdb_truth(boxes[s])[0]
+        dets = sign_verifier.detect(net, cv2.imread(str(GTSDB / "images" / f"{s}.jpg")))
+        got = np.array([[d["u1"], d["v1"], d["u2"], d["v2"]] for d in dets]).reshape(-1, 4)
+        hits += int((box_iou(gt, got).max(1) >= 0.5).sum()) if len(got) else 0
+    assert hits >= 0.6 * sum(len(boxes[s]) for s in stems)
 
 
 def test_targets_decode_back_to_their_boxes():
@@ -150,7 +219,7 @@ def test_detect_errors_are_one_line(tmp_path):
     assert out.returncode != 0 and out.stderr.strip().count("\n") == 0 and "no JPEG or PNG" in out.stderr
 
 
-def test_stereo_flow_uses_signnet_when_chosen(tiny_detector, tmp_path):
+def test_stereo_flow_uses_the_chosen_detector(tiny_detector, tiny_verifier, tmp_path):
     from stages.signs import sign_detect
     from stages.synth.signs import SignSceneParams, stereo_calib
     from storage.kitti import write_calib
@@ -165,32 +234,34 @@ def test_stereo_flow_uses_signnet_when_chosen(tiny_detector, tmp_path):
     cv2.imwrite(str(root / "image_3" / "000000.png"), img)
     (root / "calib").mkdir()
     write_calib(root / "calib" / "000000.txt", stereo_calib(SignSceneParams(width=200, height=120)))
-    res = run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(detector="net", net_min_score=0.2),
-                    {"stereo": root, "model": tiny_detector}, tmp_path / "out")
-    rows = read_rows(res.outputs["detections"])
-    assert res.metrics["source"] == "signnet"
-    got = np.array([[r["u1"], r["v1"], r["u2"], r["v2"]] for r in rows]).reshape(-1, 4)
-    assert len(got) and box_iou(got, boxes).max(0).min() >= 0.5
-    assert {r["cls"] for r in rows} <= set(sign_net.SHAPES)
-    with pytest.raises(StageError, match="SignNet weights go with detector=net"):  # the default detector's input
-        run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(), {"stereo": root, "model": tiny_detector},
-                  tmp_path / "out2")
+    for detector, model, source in (("net", tiny_detector, "signnet"), ("verifier", tiny_verifier, "verifier")):
+        res = run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(detector=detector, net_min_score=0.2),
+                        {"stereo": root, "model": model}, tmp_path / f"out_{detector}")
+        rows = read_rows(res.outputs["detections"])
+        assert res.metrics["source"] == source
+        got = np.array([[r["u1"], r["v1"], r["u2"], r["v2"]] for r in rows]).reshape(-1, 4)
+        assert len(got) and box_iou(got, boxes).max(0).min() >= 0.5
+        assert {r["cls"] for r in rows} <= set(sign_net.SHAPES)
+    with pytest.raises(StageError, match="go with detector=verifier or net"):  # detector=proposals' input
+        run_plain(sign_detect.STAGE, sign_detect.SignDetectParams(detector="proposals"),
+                  {"stereo": root, "model": tiny_detector}, tmp_path / "out2")
 
 
-def test_default_detector_is_the_proposals_and_net_an_option():
-    """The stereo flow's default detector is the colour proposals with sign_detector.pt; choosing the net
-    (-p sign_detect.detector=net) also makes SignNet's weights its default model; `detect` uses SignNet."""
+def test_one_default_detector_for_the_stereo_flow_and_plain_photos():
+    """The stereo flow and `detect` share the default detector (proposals + SignVerifier, sign_verifier.pt);
+    choosing another (-p sign_detect.detector=net or proposals) also makes its weights the default model."""
     from flows.signs import _detector
     from stages.signs import sign_detect
 
-    assert sign_detect.SignDetectParams().detector == "proposals"
-    assert pipelines.default_sources(pipelines.SIGNS)["detector_model"] == sign_detect.DEFAULT_WEIGHTS
-    assert pipelines.default_sources(DETECT)["detector_model"] == sign_detect.NET_WEIGHTS
-    assert sign_detect.load_classifier(sign_detect.DEFAULT_WEIGHTS) is not None
+    assert sign_detect.SignDetectParams().detector == "verifier"
+    assert pipelines.default_sources(pipelines.SIGNS)["detector_model"] == sign_detect.VERIFIER_WEIGHTS
+    assert pipelines.default_sources(DETECT)["detector_model"] == sign_detect.VERIFIER_WEIGHTS
+    assert sign_detect.Detector(sign_detect.VERIFIER_WEIGHTS).source == "verifier"
+    assert sign_detect.load_classifier(sign_detect.CLASSIFIER_WEIGHTS) is not None
     assert sign_net.load(sign_detect.NET_WEIGHTS)[0] is not None
     assert [_detector(p) for p in (None, {}, {"sign_detect": {"detector": "net"}},
-                                   {"sign_detect": sign_detect.SignDetectParams(detector="net")})] == [
-        "proposals", "proposals", "net", "net"]
+                                   {"sign_detect": sign_detect.SignDetectParams(detector="proposals")})] == [
+        "verifier", "verifier", "net", "proposals"]
     with pytest.raises(StageError, match="detector must be one of"):
         sign_detect.STAGE.make_params({"detector": "cnn"})
 

@@ -1,7 +1,8 @@
 """Traffic signs on plain photos: a folder of JPEG/PNG (mono, no calibration) -> boxes and annotated images.
 
-SignNet (the stereo flow's sign_detect with detector=net; there the default is the colour proposals),
-or a TorchScript detector, as the optional `model` input (the pipeline's default: sign_net.pt). The table `detections.parquet` has one row per sign: `frame` (the file's
+The stereo flow's default detector (colour proposals + SignVerifier, sign_verifier.pt: the pipeline's
+default `model`), or SignNet weights, or a TorchScript detector, as the optional `model` input. The
+table `detections.parquet` has one row per sign: `frame` (the file's
 stem), `u1, v1, u2, v2` in pixel indices with u2, v2 exclusive (a box covering columns a..b has
 u1 = a, u2 = b + 1), `score`, `cls` (the shape), `category` (GTSDB's prohibitory, danger,
 mandatory, other) and `class_id`/`class_name` (GTSDB's 43 classes; -1 and "" for rectangular plates,

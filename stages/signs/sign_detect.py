@@ -1,18 +1,21 @@
-"""2D sign detections per frame: an external detector's file, or one of our two detectors.
+"""2D sign detections per frame: an external detector's file, or one of our three detectors.
 
-`detector="proposals"` (the default): colour proposals (the saturated reds, blues and yellows of sign
-faces, and white plates) scored by a tiny CNN (`SignClassifier`, ~90k weights) that we train on generated
-scenes with `roadhealth signs train-detector`; its weights, stages/signs/weights/sign_detector.pt, are
-the stereo pipeline's default `model`. It is the better of the two on the benchmark of record
-(generated scenes: precision/recall 0.94/0.98 against SignNet's 0.60/0.65).
+`detector="verifier"` (the default): colour proposals verified, classified and moved onto the sign by
+a small crop CNN trained on real photos (GTSDB) and generated scenes (stages/signs/sign_verifier.py;
+`roadhealth signs train-detector --gtsdb DIR`); weights stages/signs/weights/sign_verifier.pt, also
+the `detect` pipeline's default, so plain photos and the stereo flow share one detector.
 
-`detector="net"`: SignNet (stages/signs/sign_net.py), a small one-stage net trained on real street photos
-(GTSDB) with `roadhealth signs train-detector --gtsdb DIR`; weights stages/signs/weights/sign_net.pt
-(the `detect` pipeline's default, for plain photos). Its params are the `net_*` ones and `max_height`.
+`detector="proposals"`: the older colour proposals scored by a tiny CNN (`SignClassifier`) trained on
+generated scenes only (`roadhealth signs train-detector` without --gtsdb); weights sign_detector.pt.
+It misses most real signs (KITTI labels: precision/recall 0.47/0.17).
 
-The optional `model` input is the chosen detector's checkpoint (without it, that detector's shipped
-weights); under either detector it may instead be a user's TorchScript detector (image tensor in, list
-of {boxes, scores, labels} out, as torchvision detectors return).
+`detector="net"`: SignNet (stages/signs/sign_net.py), a small one-stage net trained on GTSDB
+(`train-detector --gtsdb DIR --kind net`); weights sign_net.pt.
+
+The learned detectors (verifier, net) take the `net_*` params and `max_height`. The optional `model`
+input is the chosen detector's checkpoint (without it, that detector's shipped weights); under any
+detector it may instead be a user's TorchScript detector (image tensor in, list of {boxes, scores,
+labels} out, as torchvision detectors return).
 """
 
 from __future__ import annotations
@@ -33,24 +36,27 @@ from storage.stage_cli import stage_main
 
 CLASSES = ("background", "rectangle", "triangle", "circle", "octagon", "diamond")
 CROP = 32
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sign_detector.pt"  # the proposals' classifier
+VERIFIER_WEIGHTS = Path(__file__).parent / "weights" / "sign_verifier.pt"  # the default detector's
+CLASSIFIER_WEIGHTS = Path(__file__).parent / "weights" / "sign_detector.pt"  # detector=proposals
 NET_WEIGHTS = Path(__file__).parent / "weights" / "sign_net.pt"  # SignNet
-DETECTORS = ("proposals", "net")
+DEFAULT_WEIGHTS = VERIFIER_WEIGHTS
+WEIGHTS = {"verifier": VERIFIER_WEIGHTS, "proposals": CLASSIFIER_WEIGHTS, "net": NET_WEIGHTS}
+DETECTORS = tuple(WEIGHTS)
 _HSV_RANGES = (  # (h_lo, h_hi, s_min, v_min) for the sign colour families in OpenCV's 0..180 hue
     (0, 10, 90, 60), (170, 180, 90, 60), (100, 130, 120, 50), (18, 35, 120, 100))
 
 
 @dataclass(frozen=True)
 class SignDetectParams:
-    min_score: float = 0.9  # best F1 on generated validation scenes (seeds 950-952): 0.91 at 0.5, 0.93 at 0.7, 0.94 at 0.9
+    min_score: float = 0.9  # detector=proposals: best F1 on generated validation scenes (seeds 950-952)
     min_side_px: int = 5
     max_side_frac: float = 0.5  # proposals larger than this fraction of the image height are dropped
     nms_iou: float = 0.3
     white_max_sat: int = 45  # white plate pixels: saturation at most this (OpenCV 0..255) ...
     white_min_val: int = 180  # ... and value at least this
     frames: str = ""
-    detector: str = "proposals"  # "proposals" (colour proposals + SignClassifier) or "net" (SignNet)
-    net_min_score: float = 0.5  # SignNet's params: GTSDB validation precision 0.57, recall 0.65
+    detector: str = "verifier"  # "verifier" (proposals + SignVerifier), "proposals" (+ SignClassifier), "net" (SignNet)
+    net_min_score: float = 0.5  # the learned detectors' (verifier, net) params
     net_nms_iou: float = 0.5
     net_min_side_px: float = 4.0
     max_height: int = 400  # SignNet: images taller than this are scaled down to it first
@@ -189,28 +195,40 @@ def detect_builtin(model: SignClassifier, img: np.ndarray, p: SignDetectParams) 
 
 
 class Detector:
-    """SignNet or a TorchScript detector, loaded once from a checkpoint file; called with NetParams."""
+    """SignVerifier, SignNet or a TorchScript detector, loaded once from a checkpoint file; called with
+    NetParams."""
 
     def __init__(self, path: Path):
         path = Path(path)
         if not path.is_file():
             raise StageError(f"{path}: no detector weights; train them with "
                              "`roadhealth signs train-detector --gtsdb DIR`")
+        from stages.signs import sign_verifier
+
         self.device = sign_net.pick_device()
-        self.net = self.scripted = None
+        self.net = self.scripted = self.verifier = None
+        errors = (ValueError, OSError, RuntimeError, KeyError, TypeError, AttributeError)
         try:
-            self.net, _ = sign_net.load(path, self.device)
-        except (ValueError, OSError, RuntimeError, KeyError, TypeError, AttributeError):
+            self.verifier, _ = sign_verifier.load(path, self.device)
+        except errors:
             try:
-                self.scripted = torch.jit.load(str(path), map_location=self.device)
-            except (RuntimeError, ValueError):
-                raise StageError(f"{path}: neither SignNet weights nor a TorchScript detector (the proposals' "
-                                 "classifier weights go with detector=proposals)") from None
-        self.source = "torchscript" if self.scripted is not None else "signnet"
+                self.net, _ = sign_net.load(path, self.device)
+            except errors:
+                try:
+                    self.scripted = torch.jit.load(str(path), map_location=self.device)
+                except (RuntimeError, ValueError):
+                    raise StageError(f"{path}: neither SignVerifier nor SignNet weights nor a TorchScript detector "
+                                     "(the proposals' classifier weights go with detector=proposals)") from None
+        self.source = "torchscript" if self.scripted is not None else "signnet" if self.net is not None else "verifier"
 
     def __call__(self, img: np.ndarray, p: NetParams) -> list[dict]:
         if self.scripted is not None:
             return detect_torchscript(self.scripted, img, p, self.device)
+        if self.verifier is not None:
+            from stages.signs import sign_verifier
+
+            return sign_verifier.detect(self.verifier, img, sign_verifier.VerifierParams(
+                min_score=p.min_score, nms_iou=p.nms_iou, min_side_px=p.min_side_px, proposal_height=p.max_height))
         rows = []
         for d in sign_net.detect_image(self.net, img, p.min_score, p.max_height, self.device):
             if min(d["u2"] - d["u1"], d["v2"] - d["v1"]) >= p.min_side_px:
@@ -244,15 +262,15 @@ def sign_detect(io: StageIO, params: SignDetectParams) -> None:
         rows = [r for r in read_detections(io.input("detections")) if r["frame"] in set(frames)]
         rows = [{c: r[c] for c in ("frame", "u1", "v1", "u2", "v2", "cls", "score")} for r in rows]
         io.metric("source", "file")
-    elif params.detector == "net":
-        detector = Detector(io.input("model") if "model" in io.inputs else NET_WEIGHTS)
+    elif params.detector != "proposals":
+        detector = Detector(io.input("model") if "model" in io.inputs else WEIGHTS[params.detector])
         net_params = NetParams.of(params)
         rows = []
         for frame in frames:
             rows.extend({"frame": frame, **r} for r in detector(ds.image(frame, 2), net_params))
         io.metric("source", detector.source)
     else:
-        path = Path(io.input("model")) if "model" in io.inputs else DEFAULT_WEIGHTS
+        path = Path(io.input("model")) if "model" in io.inputs else CLASSIFIER_WEIGHTS
         if not path.is_file():
             raise StageError(f"{path}: no detector weights; train them with `roadhealth signs train-detector`")
         scripted = model = None
@@ -262,8 +280,8 @@ def sign_detect(io: StageIO, params: SignDetectParams) -> None:
             try:
                 scripted = torch.jit.load(str(path), map_location="cpu")
             except (RuntimeError, ValueError):
-                raise StageError(f"{path}: neither SignClassifier weights nor a TorchScript detector (SignNet "
-                                 "weights go with detector=net)") from None
+                raise StageError(f"{path}: neither SignClassifier weights nor a TorchScript detector (SignVerifier "
+                                 "and SignNet weights go with detector=verifier or net)") from None
         rows = []
         for frame in frames:
             img = ds.image(frame, 2)

@@ -484,7 +484,8 @@ def operating_point(ev: dict, min_precision: float = 0.9) -> dict:
     return {"threshold": float(s[k]), "precision": float(p[k]), "recall": float(r[k])}
 
 
-def plot_curves(log_rows: list[dict], ev: dict, out_dir: Path, stem: str = "sign_net") -> tuple[Path, Path]:
+def plot_curves(log_rows: list[dict], ev: dict, out_dir: Path, stem: str = "sign_net",
+                title: str = "sign detector training on GTSDB") -> tuple[Path, Path]:
     """The loss and PR curves as out_dir/<stem>_loss.png and <stem>_pr.png."""
     import matplotlib
 
@@ -494,7 +495,7 @@ def plot_curves(log_rows: list[dict], ev: dict, out_dir: Path, stem: str = "sign
     out_dir.mkdir(parents=True, exist_ok=True)
     steps = np.array([r["step"] for r in log_rows])
     fig, ax = plt.subplots(figsize=(6, 4))
-    for key in ("loss", "heat", "box", "shape", "class"):
+    for key in [k for k in log_rows[0] if k not in ("step", "seconds")]:
         v = np.array([r[key] for r in log_rows])
         k = max(1, len(v) // 50)
         smooth = np.convolve(v, np.ones(k) / k, mode="valid")
@@ -503,7 +504,7 @@ def plot_curves(log_rows: list[dict], ev: dict, out_dir: Path, stem: str = "sign
     ax.set_xlabel("step")
     ax.set_ylabel("loss (running mean)")
     ax.legend()
-    ax.set_title("sign detector training on GTSDB")
+    ax.set_title(title)
     fig.tight_layout()
     loss_png = out_dir / f"{stem}_loss.png"
     fig.savefig(loss_png, dpi=100)
