@@ -242,7 +242,7 @@ class Samples:
         return Samples(*(np.concatenate([getattr(s, f) for s in parts]) for f in ("x", "shape", "cls", "delta")))
 
 
-def jitter(boxes: np.ndarray, n: int, rng: np.random.Generator, shift: float = 0.2, log_scale: float = 0.3
+def jitter(boxes: np.ndarray, n: int, rng: np.random.Generator, shift: float = 0.25, log_scale: float = 0.4
            ) -> np.ndarray:
     """n copies of each box, shifted and rescaled as proposals are off."""
     b = np.repeat(boxes, n, 0)
@@ -429,7 +429,7 @@ def evaluate(detector, paths: list[Path], truth: dict[str, np.ndarray]) -> dict:
             "n_images": len(paths), "n_boxes": int(sum(len(v) for v in truth.values()))}
 
 
-def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: list[Path], epochs: int = 5,
+def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: list[Path], epochs: int = 10,
                      batch: int = 128, seed: int = 0, n_val: int = 120, width: int = 16, lr: float = 3e-3,
                      command: str = "", log=print) -> dict:
     """Build the crops, train, measure on the GTSDB validation split; write the weights (with their
