@@ -515,7 +515,8 @@ def plot_curves(log_rows: list[dict], ev: dict, out_dir: Path, stem: str = "sign
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("recall")
     ax.set_ylabel("precision")
-    ax.set_title(f"GTSDB validation split ({ev['n_images']} photos, {ev['n_boxes']} signs): AP@0.5 {ev['ap50']:.3f}")
+    ax.set_title(f"GTSDB validation split ({ev['n_images']} photos, {ev['n_boxes']} signs): AP@0.5 {ev['ap50']:.3f}",
+                 fontsize=9)
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
     pr_png = out_dir / f"{stem}_pr.png"
