@@ -123,6 +123,35 @@ COMPARE = Pipeline(
 PIPELINES = {p.name: p for p in (POTHOLES, SURVEY, SIGNS, DETECT, COMPARE)}
 
 
+@dataclass(frozen=True)
+class Chunked:
+    """A pipeline over a cloud too long to hold at once: `split` streams the source into overlapping chunks
+    along the road (output `plan`, and one cloud per chunk, the outputs the plan names); `each` runs on
+    every chunk, the chunk's cloud standing for the output `chunk` (of a step `each` does not have);
+    `merge` reads the plan and, for chunk k, each `per_chunk` output "step.NAME" as input NAME_<k:03d>."""
+
+    name: str
+    doc: str
+    split: Step
+    each: tuple[Step, ...]
+    chunk: str
+    per_chunk: tuple[str, ...]
+    merge: Step
+
+    @property
+    def steps(self) -> tuple[Step, ...]:
+        return (self.split, *self.each, self.merge)
+
+
+POTHOLES_CHUNKED = Chunked(
+    "potholes-chunked", "a long road cloud (LAS/LAZ, streamed) -> chunks along the road -> the pothole chain on "
+    "each -> one potholes and distresses table (`roadhealth potholes FILE --chunk-m M`)",
+    split=Step("stages.potholes.chunk_split", {"source": "$input"}),
+    each=POTHOLES.between(after="pointcloud_import"), chunk="pointcloud_import.cloud",
+    per_chunk=("distresses.potholes", "distresses.distresses"),
+    merge=Step("stages.potholes.chunk_merge", {"plan": "chunk_split.plan"}))
+
+
 # ---------------------------------------------------------------------------------------- params
 def parse_params(pipelines: tuple[Pipeline, ...] | Pipeline, pairs: list[str]) -> dict[str, dict[str, str]]:
     """`-p STAGE.KEY=VALUE` pairs -> {stage: {key: value}}, each key and value checked by its stage."""
@@ -186,10 +215,40 @@ def run(session, pipeline: Pipeline, sources: Mapping[str, Any], params: Mapping
                     continue
                 raise StageError(f"{pipeline.name}: step {step.name} needs {ref.lstrip('$')} (input {name!r})")
             inputs[name] = value
-        given = params.get(step.name)
-        stage_params = given if isinstance(given, stage.params) else stage.make_params(given or {})
-        results[step.name] = session.run(stage, stage_params, inputs)
+        results[step.name] = session.run(stage, stage_params(stage, params.get(step.name)), inputs)
     return results
+
+
+def stage_params(stage, given):
+    """A step's params: the object given, or the stage's defaults with the overrides given (a dict)."""
+    return given if isinstance(given, stage.params) else stage.make_params(given or {})
+
+
+def run_chunked(session, chunked: Chunked, sources: Mapping[str, Any], params: Mapping[str, Any] | None = None,
+                progress=None) -> dict:
+    """Split, run `each` on every chunk (serially: memory is one chunk's), merge. Each chunk's steps log
+    under `chunks/<k>` of the recording, their clouds decimated. Returns {"split": result, "chunks": [each
+    chunk's results by step name], "merge": result}."""
+    import json
+
+    params = params or {}
+    split = run(session, Pipeline(chunked.name, chunked.doc, (chunked.split,)), sources, params)[chunked.split.name]
+    plan = json.loads(Path(split.outputs["plan"].path).read_text())
+    step, _, name = chunked.chunk.partition(".")
+    each = Pipeline(chunked.name, chunked.doc, chunked.each)
+    merge_inputs, chunks = {}, []
+    for c in plan["chunks"]:
+        with session.recording_under(f"chunks/{c['chunk']:03d}"):
+            res = run(session, each, {}, params, done={step: given(**{name: split.outputs[c["output"]]})})
+        for ref in chunked.per_chunk:
+            merge_inputs[f"{ref.partition('.')[2]}_{c['chunk']:03d}"] = output(res, ref)
+        chunks.append({k: v for k, v in res.items() if k != step})
+        if progress:
+            progress(c["chunk"] + 1, len(plan["chunks"]))
+    merge = chunked.merge.stage()
+    inputs = {n: resolve(ref, sources, {chunked.split.name: split}) for n, ref in chunked.merge.inputs.items()}
+    result = session.run(merge, stage_params(merge, params.get(chunked.merge.name)), {**inputs, **merge_inputs})
+    return {"split": split, "chunks": chunks, "merge": result}
 
 
 class PlainRunner:
@@ -302,15 +361,20 @@ def cmd_step(args) -> int:
 
 
 def show(names: list[str]) -> str:
-    unknown = [n for n in names if n not in PIPELINES]
+    known = {**PIPELINES, POTHOLES_CHUNKED.name: POTHOLES_CHUNKED}
+    unknown = [n for n in names if n not in known]
     if unknown:
-        raise StageError(f"no pipeline {unknown[0]!r}; have {', '.join(PIPELINES)}")
+        raise StageError(f"no pipeline {unknown[0]!r}; have {', '.join(known)}")
     lines = []
-    for p in [PIPELINES[n] for n in names] or PIPELINES.values():
+    for p in [known[n] for n in names] or known.values():
         lines.append(f"{p.name}: {p.doc}")
+        each = p.each if isinstance(p, Chunked) else ()
         for s in p.steps:
+            per_chunk = (f"   (per chunk{', its cloud as ' + p.chunk if s is each[0] else ''})" if s in each
+                         else f"   (+ {', '.join(r.partition('.')[2] + '_<k>' for r in p.per_chunk)} of every chunk)"
+                         if isinstance(p, Chunked) and s is p.merge else "")
             lines.append(f"  {s.name:<18} {', '.join(f'{k}<-{v}' for k, v in s.inputs.items())}"
-                         + (f"   (only with {s.when_given})" if s.when_given else ""))
+                         + (f"   (only with {s.when_given})" if s.when_given else "") + per_chunk)
         lines.append(params_help(p) + "\n")
     return "\n".join(lines)
 

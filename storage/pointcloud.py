@@ -73,6 +73,37 @@ def _las_scale(xyz: np.ndarray) -> float:
     return min(1e-4, 10.0 ** math.ceil(math.log10(needed)))
 
 
+def _las_header(meta: dict, has_rgb: bool, extra: dict[str, np.dtype], scale: float, offsets: np.ndarray):
+    """The LAS 1.4 header of a stored cloud: format 7 with colour (6 without), extra dims, CRS and meta VLRs."""
+    import laspy
+
+    header = laspy.LasHeader(point_format=7 if has_rgb else 6, version="1.4")
+    header.scales = np.array([scale] * 3)
+    header.offsets = np.asarray(offsets, dtype=np.float64)
+    for name, dtype in extra.items():
+        header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=np.dtype(dtype if dtype != np.bool_ else np.uint8)))
+    _add_crs(header, meta)
+    header.vlrs.append(
+        laspy.VLR(
+            user_id=META_USER_ID,
+            record_id=META_RECORD_ID,
+            description="roadhealth meta (json)",
+            record_data=json.dumps(meta, sort_keys=True, default=_json_default).encode(),
+        )
+    )
+    return header
+
+
+def _fill(points, cloud: Cloud) -> None:
+    """Set a laspy point record's coordinates, colour and extra dims from `cloud`."""
+    points.x, points.y, points.z = cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]
+    if cloud.rgb is not None:
+        rgb16 = cloud.rgb.astype(np.uint16) * 257
+        points.red, points.green, points.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
+    for name, col in cloud.extra.items():
+        points[name] = col.astype(np.uint8) if col.dtype == np.bool_ else col
+
+
 def write_las(path: str | os.PathLike, cloud: Cloud) -> Path:
     """Write LAS or LAZ (by suffix) atomically, keeping rgb, extra columns and meta."""
     import laspy
@@ -80,35 +111,60 @@ def write_las(path: str | os.PathLike, cloud: Cloud) -> Path:
     path = Path(path)
     if not np.isfinite(cloud.xyz).all():
         raise CloudError(f"{path.name}: LAS cannot hold NaN/inf coordinates; drop them first")
-    has_rgb = cloud.rgb is not None
-    header = laspy.LasHeader(point_format=7 if has_rgb else 6, version="1.4")
-    scale = _las_scale(cloud.xyz)
-    header.scales = np.array([scale] * 3)
-    header.offsets = np.floor(cloud.xyz.min(axis=0)) if len(cloud) else np.zeros(3)
-    for name, col in cloud.extra.items():
-        dtype = col.dtype if col.dtype != np.bool_ else np.uint8
-        header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=np.dtype(dtype)))
-    _add_crs(header, cloud.meta)
-    header.vlrs.append(
-        laspy.VLR(
-            user_id=META_USER_ID,
-            record_id=META_RECORD_ID,
-            description="roadhealth meta (json)",
-            record_data=json.dumps(cloud.meta, sort_keys=True, default=_json_default).encode(),
-        )
-    )
+    header = _las_header(cloud.meta, cloud.rgb is not None, {k: v.dtype for k, v in cloud.extra.items()},
+                         _las_scale(cloud.xyz), np.floor(cloud.xyz.min(axis=0)) if len(cloud) else np.zeros(3))
     las = laspy.LasData(header)
-    las.x, las.y, las.z = cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]
-    if has_rgb:
-        rgb16 = cloud.rgb.astype(np.uint16) * 257
-        las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
-    for name, col in cloud.extra.items():
-        las[name] = col.astype(np.uint8) if col.dtype == np.bool_ else col
+    _fill(las, cloud)
     with atomic_path(path) as tmp:
         compressed = path.suffix.lower() == ".laz"
         with open(tmp, "wb") as f:
             las.write(f, do_compress=compressed, laz_backend=laspy.LazBackend.Lazrs if compressed else None)
     return path
+
+
+class LasAppender:
+    """A LAS/LAZ written piece by piece (`append(cloud)`), so a cloud of any length is written in bounded
+    memory; the file appears at its path only on `close()` (atomic), never half-written.
+
+    The header is fixed at open: `lo` and `hi` (metres) bound every point that will be appended (they
+    give the offsets and the finest int32-safe scale), `like` is a piece with the columns all pieces have.
+    """
+
+    def __init__(self, path: str | os.PathLike, like: Cloud, lo: np.ndarray, hi: np.ndarray):
+        import laspy
+
+        self.path = Path(path)
+        self.n = 0
+        self._columns = (like.rgb is not None, {k: v.dtype for k, v in like.extra.items()})
+        self._header = _las_header(like.meta, like.rgb is not None, self._columns[1],
+                                   _las_scale(np.vstack([lo, hi])), np.floor(lo))
+        self._atomic = atomic_path(self.path)
+        self._tmp = self._atomic.__enter__()
+        compressed = self.path.suffix.lower() == ".laz"
+        self._writer = laspy.open(self._tmp, mode="w", header=self._header, do_compress=compressed,
+                                  laz_backend=laspy.LazBackend.Lazrs if compressed else None)
+
+    def append(self, cloud: Cloud) -> None:
+        import laspy
+
+        if len(cloud) == 0:
+            return
+        if (cloud.rgb is not None, {k: v.dtype for k, v in cloud.extra.items()}) != self._columns:
+            raise CloudError(f"{self.path.name}: a piece with other columns than the first")
+        if not np.isfinite(cloud.xyz).all():
+            raise CloudError(f"{self.path.name}: LAS cannot hold NaN/inf coordinates; drop them first")
+        points = laspy.ScaleAwarePointRecord.zeros(len(cloud), header=self._header)
+        _fill(points, cloud)
+        self._writer.write_points(points)
+        self.n += len(cloud)
+
+    def close(self, ok: bool = True) -> None:
+        """Finish the file and move it into place (`ok`), or drop it."""
+        self._writer.close()
+        if ok:
+            self._atomic.__exit__(None, None, None)
+        else:
+            self._atomic.__exit__(CloudError, CloudError("aborted"), None)
 
 
 def _add_crs(header, meta: dict) -> None:
@@ -135,29 +191,42 @@ def _read_las(path: Path) -> Cloud:
     try:
         las = laspy.read(path)
     except Exception as exc:  # laspy raises many types for truncated/garbage files
-        hint = " (truncated?)" if "fill whole buffer" in str(exc) or "multiple of element size" in str(exc) else ""
-        raise CloudError(f"{path}: not a readable LAS/LAZ file{hint} ({type(exc).__name__}: "
-                         f"{str(exc).strip().splitlines()[0] if str(exc).strip() else ''})") from None
+        raise _unreadable(path, exc) from None
     # A file cut on a point-record boundary reads without error as a part of the cloud: refuse it,
     # since half a road would become the survey's result and its potholes would look repaired.
     if len(las.points) != las.header.point_count:
         raise CloudError(f"{path}: truncated: the header promises {las.header.point_count} points, the file holds "
                          f"{len(las.points)}; copy it again")
-    xyz = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(np.float64)
-    dims = set(las.point_format.dimension_names)
+    return _cloud_of(las, las.header, _las_meta(las.header))
+
+
+def _unreadable(path: Path, exc: Exception) -> CloudError:
+    hint = " (truncated?)" if "fill whole buffer" in str(exc) or "multiple of element size" in str(exc) else ""
+    return CloudError(f"{path}: not a readable LAS/LAZ file{hint} ({type(exc).__name__}: "
+                      f"{str(exc).strip().splitlines()[0] if str(exc).strip() else ''})")
+
+
+def _cloud_of(points, header, meta: dict) -> Cloud:
+    """A Cloud of laspy points (a whole file's or one chunk's): coordinates, 8-bit colour, extra dims."""
+    xyz = np.column_stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)]).astype(np.float64)
+    dims = set(header.point_format.dimension_names)
     rgb = None
     if {"red", "green", "blue"} <= dims:
-        r, g, b = (np.asarray(las[c]) for c in ("red", "green", "blue"))
-        rgb16 = np.column_stack([r, g, b])
+        rgb16 = np.column_stack([np.asarray(points[c]) for c in ("red", "green", "blue")])
         if len(rgb16) and rgb16.max() > 255:
             rgb16 = rgb16 // 257
         rgb = rgb16.astype(np.uint8)
-    extra = {name: np.asarray(las[name]) for name in las.point_format.extra_dimension_names}
+    extra = {name: np.asarray(points[name]) for name in header.point_format.extra_dimension_names}
+    return Cloud(xyz=xyz, rgb=rgb, extra=extra, meta=dict(meta))
+
+
+def _las_meta(header) -> dict:
+    """Our meta VLR, completed with the CRS and unit the header names."""
     meta: dict = {}
-    for vlr in las.header.vlrs:
+    for vlr in header.vlrs:
         if vlr.user_id == META_USER_ID and vlr.record_id == META_RECORD_ID:
             meta = json.loads(bytes(vlr.record_data).decode() or "{}")
-    crs, source = las_crs(las.header) if not {"crs", "units"} <= meta.keys() else (None, None)
+    crs, source = las_crs(header) if not {"crs", "units"} <= meta.keys() else (None, None)
     if crs is not None and "crs" not in meta:
         from storage.crs import crs_string
 
@@ -167,7 +236,48 @@ def _read_las(path: Path) -> Cloud:
         if unit:
             meta["units"] = unit
             meta["units_source"] = "las_crs"
-    return Cloud(xyz=xyz, rgb=rgb, extra=extra, meta=meta)
+    return meta
+
+
+class LasChunks:
+    """A LAS/LAZ read as a stream of Clouds of at most `points` points each (laspy's chunk iterator), so
+    a cloud of any length is read in bounded memory; `len()`, `meta`, `lo` and `hi` come from the header.
+    Each pass over it (`for piece in chunks`) reads the file again; a short file fails as `read_cloud` would."""
+
+    def __init__(self, path: str | os.PathLike, points: int = 1_000_000):
+        import laspy
+
+        self.path = Path(path)
+        if self.path.suffix.lower() not in (".las", ".laz"):
+            raise CloudError(f"{self.path}: only LAS/LAZ can be streamed; convert {self.path.suffix} to LAZ first")
+        if not self.path.is_file():
+            raise CloudError(f"{self.path}: no such file")
+        _check_las_size(self.path)
+        self.points = points
+        with laspy.open(self.path) as reader:
+            self.header = reader.header
+        self.meta = _las_meta(self.header)
+        self.lo, self.hi = np.asarray(self.header.mins, dtype=np.float64), np.asarray(self.header.maxs, dtype=np.float64)
+
+    def __len__(self) -> int:
+        return int(self.header.point_count)
+
+    def __iter__(self):
+        import laspy
+
+        n = 0
+        try:
+            with laspy.open(self.path) as reader:
+                for points in reader.chunk_iterator(self.points):
+                    n += len(points)
+                    yield _cloud_of(points, self.header, self.meta)
+        except CloudError:
+            raise
+        except Exception as exc:
+            raise _unreadable(self.path, exc) from None
+        if n != len(self):
+            raise CloudError(f"{self.path}: truncated: the header promises {len(self)} points, the file holds {n}; "
+                             "copy it again")
 
 
 def las_header_problem(path: Path) -> str | None:

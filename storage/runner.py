@@ -181,6 +181,18 @@ class Session:
             raise
         session.close("ok")
 
+    @contextlib.contextmanager
+    def recording_under(self, scope: str, max_points: int = 100_000):
+        """Stages run in this block log under `scope` (e.g. "chunks/003"), clouds decimated to `max_points`."""
+        from storage.stage import ScopedRecorder
+
+        base = self.recorder
+        self.recorder = ScopedRecorder(base, scope, max_points)
+        try:
+            yield
+        finally:
+            self.recorder = base
+
     # ------------------------------------------------------------------ running stages
     def run(self, stage: Stage, params, inputs: dict[str, Artifact | Path | str]) -> StageResult:
         """Run `stage` on `inputs` (artifacts from earlier runs, or external files)."""

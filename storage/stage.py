@@ -60,6 +60,35 @@ class NullRecorder:
         return lambda *args, **kwargs: None
 
 
+class ScopedRecorder:
+    """A recorder's view for one part of a run (one chunk of a long cloud): relative entity paths go under
+    `scope`, clouds above `max_points` are logged as an even subsample, so a run of many parts keeps a
+    recording of bounded size per part; the timelines and the survey origin stay the run's."""
+
+    _PATHLESS = ("set_frame", "set_stage", "set_origin", "close")
+
+    def __init__(self, base, scope: str, max_points: int):
+        self.base, self.scope, self.max_points = base, scope.strip("/"), max_points
+
+    def _path(self, path: str) -> str:
+        return path if path.startswith("/") else f"{self.scope}/{path}"
+
+    def points(self, path, xyz, colors=None, radii=None, labels=None, values=None, limit=None) -> None:
+        n = len(xyz)
+        if n > self.max_points:
+            step = -(-n // self.max_points)
+            xyz, colors, radii, labels, values = (v if v is None or np.ndim(v) == 0 or len(v) != n else v[::step]
+                                                  for v in (xyz, colors, radii, labels, values))
+            self.base.text(self._path(f"{path}/note"), f"{n} points, logged every {step}th")
+        self.base.points(self._path(path), xyz, colors=colors, radii=radii, labels=labels, values=values, limit=limit)
+
+    def __getattr__(self, name: str) -> Callable[..., None]:
+        method = getattr(self.base, name)
+        if name in self._PATHLESS:
+            return method
+        return lambda path, *args, **kwargs: method(self._path(path), *args, **kwargs)
+
+
 @dataclass
 class StageIO:
     """What a stage function is handed: input paths, an output directory, metrics, a recorder, progress."""

@@ -103,63 +103,85 @@ def guess_units(xyz: np.ndarray) -> UnitGuess:
     return UnitGuess(best, second, ratio, scores[best], spacing, width, length)
 
 
-def import_cloud(io: StageIO, params: ImportParams) -> None:
-    """Read, validate, convert to metres, and write the store's canonical LAZ."""
+def check_params(params: ImportParams) -> None:
     if params.units != "auto" and params.units not in UNIT_TO_M:
         raise StageError(f"unknown units {params.units!r}; use auto or one of {', '.join(UNIT_TO_M)}")
     if params.nan_policy not in ("drop", "refuse"):
         raise StageError(f"nan_policy must be drop or refuse, got {params.nan_policy!r}")
-    source = io.input("source")
-    cloud = read_cloud(source)
-    crs_unit = _apply_crs(cloud.meta, params.crs, source.name)
-    n_read = len(cloud)
-    finite = np.isfinite(cloud.xyz).all(axis=1)
-    n_bad = int(n_read - finite.sum())
-    if n_bad and params.nan_policy == "refuse":
-        raise StageError(f"{source.name}: {n_bad} of {n_read} points have NaN/inf coordinates (nan_policy=refuse)")
-    if n_bad:
-        cloud = cloud.subset(finite)
-        io.warn(f"{source.name}: dropped {n_bad} of {n_read} points with NaN/inf coordinates")
-    if len(cloud) == 0:
-        raise StageError(f"{source.name}: the cloud has no usable points ({n_read} read, {n_bad} non-finite)")
-    if len(cloud) < params.min_points:
-        raise StageError(f"{source.name}: only {len(cloud)} usable points; at least {params.min_points} needed")
 
-    header_units = cloud.meta.get("units") if cloud.meta.get("units") in UNIT_TO_M else None
-    if crs_unit and cloud.meta.get("crs_source") == "given":
+
+def finite_part(cloud: Cloud, params: ImportParams, name: str) -> tuple[Cloud, int]:
+    """The points with finite coordinates and how many were not (refused with nan_policy=refuse)."""
+    finite = np.isfinite(cloud.xyz).all(axis=1)
+    n_bad = int(len(cloud) - finite.sum())
+    if n_bad and params.nan_policy == "refuse":
+        raise StageError(f"{name}: {n_bad} of {len(cloud)} points have NaN/inf coordinates (nan_policy=refuse)")
+    return (cloud.subset(finite) if n_bad else cloud), n_bad
+
+
+def check_count(n_usable: int, n_read: int, n_bad: int, params: ImportParams, name: str) -> None:
+    if n_usable == 0:
+        raise StageError(f"{name}: the cloud has no usable points ({n_read} read, {n_bad} non-finite)")
+    if n_usable < params.min_points:
+        raise StageError(f"{name}: only {n_usable} usable points; at least {params.min_points} needed")
+
+
+def metric_meta(meta: dict, xyz: np.ndarray, params: ImportParams, name: str, io: StageIO) -> dict:
+    """The meta of the metric cloud: the CRS and unit settled once (given, file header, or by the shape of
+    `xyz`, the cloud or an even subsample of it), with how each was decided."""
+    meta = dict(meta)
+    crs_unit = _apply_crs(meta, params.crs, name)
+    header_units = meta.get("units") if meta.get("units") in UNIT_TO_M else None
+    if crs_unit and meta.get("crs_source") == "given":
         header_units = crs_unit
-    guessed = guess_units(cloud.xyz)
+    guessed = guess_units(xyz)
     if params.units != "auto":
         units, how = params.units, "given"
         if guessed.units and guessed.units != units and UNIT_TO_M[guessed.units] != UNIT_TO_M[units]:
-            io.warn(f"{source.name}: given as {units} but by its point spacing and width it looks like "
+            io.warn(f"{name}: given as {units} but by its point spacing and width it looks like "
                     f"{_UNIT_NAMES.get(guessed.units, guessed.units)} ({guessed.describe(guessed.units)}); "
                     f"pass units={guessed.units} if so")
     elif header_units:
         units, how = header_units, "las_header"
     elif guessed.units is None:
-        raise StageError(f"{source.name}: cannot tell the unit of its coordinates ({guessed.describe(guessed.best)}"
+        raise StageError(f"{name}: cannot tell the unit of its coordinates ({guessed.describe(guessed.best)}"
                          f"; {guessed.describe(guessed.runner_up)}); pass --units "
                          f"(-p pointcloud_import.units=...) with one of {', '.join(UNIT_TO_M)}")
     else:
         units, how = guessed.units, "point_spacing"
         if guessed.ratio < 50:
-            io.warn(f"{source.name}: units inferred as {units} ({guessed.describe(units)}) but "
+            io.warn(f"{name}: units inferred as {units} ({guessed.describe(units)}) but "
                     f"{guessed.runner_up} also fits ({guessed.describe(guessed.runner_up)}); pass --units if wrong")
-    factor = UNIT_TO_M[units]
-    meta = dict(cloud.meta)
-    meta.update({"units": "m", "input_units": units, "units_source": how, "input_to_m": factor,
-                 "source_name": source.name})
-    out = Cloud(xyz=cloud.xyz * factor, rgb=cloud.rgb, extra=cloud.extra, meta=meta)
-    write_las(io.output("cloud", "cloud.laz", kind="pointcloud"), out)
+    meta.update({"units": "m", "input_units": units, "units_source": how, "input_to_m": UNIT_TO_M[units],
+                 "source_name": name})
+    return meta
+
+
+def import_metrics(io: StageIO, n_read: int, n_bad: int, n_points: int, meta: dict) -> None:
     io.metric("n_read", n_read)
     io.metric("n_nonfinite_dropped", n_bad)
-    io.metric("n_points", len(out))
-    io.metric("units_assumed", units)
-    io.metric("units_source", how)
-    io.metric("extent_m", np.ptp(out.xyz, axis=0).round(3).tolist())
+    io.metric("n_points", n_points)
+    io.metric("units_assumed", meta["input_units"])
+    io.metric("units_source", meta["units_source"])
     io.metric("crs", _short(meta.get("crs")))
     io.metric("crs_source", meta.get("crs_source"))
+    if n_bad:
+        io.warn(f"{meta['source_name']}: dropped {n_bad} of {n_read} points with NaN/inf coordinates")
+
+
+def import_cloud(io: StageIO, params: ImportParams) -> None:
+    """Read, validate, convert to metres, and write the store's canonical LAZ."""
+    check_params(params)
+    source = io.input("source")
+    cloud = read_cloud(source)
+    n_read = len(cloud)
+    cloud, n_bad = finite_part(cloud, params, source.name)
+    check_count(len(cloud), n_read, n_bad, params, source.name)
+    meta = metric_meta(cloud.meta, cloud.xyz, params, source.name, io)
+    out = Cloud(xyz=cloud.xyz * meta["input_to_m"], rgb=cloud.rgb, extra=cloud.extra, meta=meta)
+    write_las(io.output("cloud", "cloud.laz", kind="pointcloud"), out)
+    import_metrics(io, n_read, n_bad, len(out), meta)
+    io.metric("extent_m", np.ptp(out.xyz, axis=0).round(3).tolist())
     io.rec.points("cloud/imported", out.xyz, colors=out.rgb)
 
 

@@ -57,6 +57,7 @@ class CloudParams:
     water: str = "surface"  # "surface" (flat water points) | "hole" (no points)
     n_dropouts: int = 3  # reconstruction holes off the potholes
     clutter: bool = True  # sample cars, poles, vegetation, cones
+    clutter_in_range: bool = False  # only the objects standing in [s_start_m, s_end_m) (one piece of a long drive)
     frame: str = "world"  # "world" | "local" (random yaw + origin, z up) | "sfm" (random rotation + origin)
     frame_seed: int | None = None  # None: derived from seed
     scale: float = 1.0  # similarity scale of the "sfm" frame (1: metric)
@@ -264,6 +265,9 @@ def _photogrammetry(scene: RoadScene, params: CloudParams, rng: np.random.Genera
     dens = _Density(t_cam, params.falloff_m, -t_ext, t_ext)
     n_body = int(round(params.n_points * (1.0 - params.outlier_fraction)))
     objects = list(scene.objects) if params.clutter else []
+    if params.clutter_in_range:  # the ends are open: what stands before s=0 or past the road's end is in the end pieces
+        at = [float(scene.to_road(np.array([o.x]), np.array([o.y]))[0][0]) for o in objects]
+        objects = [o for o, so in zip(objects, at) if (so >= s0 or s0 <= 0) and (so < s1 or s1 >= scene.params.length_m)]
     obj_t = [float(scene.to_road(np.array([o.x]), np.array([o.y]))[1][0]) for o in objects]
     obj_weight = np.array([_object_area(o) * float(dens.weight(tt)) for o, tt in zip(objects, obj_t)])
     ground_weight = (s1 - s0) * dens.integral
