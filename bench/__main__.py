@@ -19,6 +19,7 @@ BENCHES = {
     "survey": "bench.survey",
     "real": "bench.real",
     "fleet": "bench.fleet",
+    "long": "bench.long",
 }
 
 

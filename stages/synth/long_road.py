@@ -17,8 +17,32 @@ from dataclasses import asdict, replace
 import numpy as np
 
 from stages.synth.cloud import CloudParams, camera_path, sample_cloud
-from stages.synth.road import RoadScene, make_bowl
+from stages.synth.road import RoadParams, RoadScene, make_bowl
 from storage.pointcloud import LasAppender
+
+# what a 60 m road of the default RoadParams carries, per metre, for roads of any length
+_PER_60_M = {"n_potholes": 8, "n_low_severity": 2, "n_edge": 2, "n_dips": 3, "n_patches": 2, "n_water": 1,
+             "n_parked_cars": 2, "n_bushes": 10, "n_trees": 4, "n_cones": 1}
+
+
+def long_road_params(length_m: float, seed: int = 0, **more) -> RoadParams:
+    """RoadParams of a road `length_m` long with the default road's features per metre (one pothole cluster)."""
+    return RoadParams(length_m=length_m, seed=seed, **{k: max(1, round(v * length_m / 60.0)) for k, v in _PER_60_M.items()},
+                      **more)
+
+
+def planned_cuts(scene: RoadScene, n_points: int, params, seed: int = 0) -> list[float]:
+    """Road stations s where a chunked run with `params` (chunk_split's) will cut a drive of `n_points` over
+    the scene: the planner's own axis and plan, on a coarse sample of the scene."""
+    from stages.potholes.chunk_split import plan_windows, road_axis
+
+    coarse = sample_cloud(scene, CloudParams(n_points=params.sample, seed=seed + 7)).xyz
+    axis = road_axis(coarse, params.bin_m)
+    windows = plan_windows(float(axis.station(coarse).max()), n_points, params)
+    s = np.arange(0.0, scene.params.length_m, 0.25)
+    x, y = scene.to_world(s, np.zeros_like(s))
+    station = axis.station(np.column_stack([x, y, scene._undamaged_st(s, np.zeros_like(s))]))
+    return [float(np.interp(w["core"][0], station, s)) for w in windows[1:]]
 
 
 def plant_potholes(scene: RoadScene, stations: list[float], seed: int = 0, diameter_m: tuple = (0.5, 1.2),
