@@ -96,6 +96,37 @@ def evaluate(out: Path, truth: list[dict]) -> dict:
             "planted_depth_err_mm": max(depth_err) if depth_err else float("nan")}
 
 
+def real_scan(folder: Path) -> None:
+    """Stagakis' scanned pothole (real points, mm) cut through the pothole by a chunked run, against the whole run."""
+    from bench.potholes import REAL
+    from flows import pipelines
+    from flows.pipelines import POTHOLES, POTHOLES_CHUNKED
+    from storage.pointcloud import read_cloud, write_las
+    from storage.runner import Session
+    from storage.tables import read_rows
+
+    if not REAL.exists():
+        print(f"\nreal scan: {REAL} not found, skipped")
+        return
+    laz = write_las(folder / "stagakis.laz", read_cloud(REAL))  # mm, as scanned; the split streams LAS/LAZ only
+    params = {"road_isolate": {"cell_m": 0.01, "surface_sigma_m": 0.1, "close_m": 0.03, "min_area_m2": 0.05},
+              "potholes": {"min_diameter_m": 0.02, "ring_m": 0.01, "max_growth_m": 0.02, "surface_sigma_m": 0.05}}
+    split = {"units": "mm", "chunk_m": 0.3, "overlap_m": 0.15, "bin_m": 0.05}  # a cut through the 40 mm pothole
+    with Session.open(None, survey_id="stagakis") as session:
+        res = pipelines.run(session, POTHOLES, {"input": laz}, {**params, "pointcloud_import": {"units": "mm"}})
+        whole = read_rows(res["distresses"].outputs["potholes"].path)
+        res = pipelines.run_chunked(session, POTHOLES_CHUNKED, {"input": laz}, {**params, "chunk_split": split})
+        merged = read_rows(res["merge"].outputs["potholes"].path)
+        per_chunk = [len(read_rows(c["distresses"].outputs["potholes"].path)) for c in res["chunks"]]
+        cut = json.loads(Path(res["split"].outputs["plan"].path).read_text())["chunks"][2]["core"][0]
+    rows = [(name, len(r), ", ".join(f"{1000 * p['max_depth_m']:.2f}" for p in r),
+             ", ".join(f"{1e4 * p['area_m2']:.2f}" for p in r)) for name, r in (("whole", whole), ("chunked", merged))]
+    print(f"\nReal scan {REAL.name} (Stagakis, 86 k points, mm): 2 chunks cut at {cut:g} m along it, "
+          f"{1000 * abs(merged[0]['s_m'] - cut) if merged else float('nan'):.0f} mm from the pothole's centre; "
+          f"the chunks found {per_chunk} pothole(s)")
+    print(format_table(["run", "potholes", "max depth mm", "area cm2"], rows))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.long", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -103,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--points", type=int, default=10_000_000)
     ap.add_argument("--short", type=float, default=70.0, help="length of the short road (same density)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip-real", action="store_true", help="skip the real scan cut in two")
     ap.add_argument("--make", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--plant", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -147,6 +179,9 @@ def main(argv: list[str] | None = None) -> int:
                         "recall", "precision", "depth err mm (med)", "potholes on cuts"], rows))
     for n in notes:
         print(n)
+    if not args.skip_real:
+        with tempfile.TemporaryDirectory(prefix="bench-long-real-") as tmp:
+            real_scan(Path(tmp))
     return 0
 
 

@@ -314,7 +314,8 @@ def _check_las_size(path: Path) -> None:
     if not header.are_points_compressed and n * record > room:
         raise CloudError(f"{path}: truncated: the header promises {n} points, the file holds {max(room, 0) // record}; "
                          "copy it again")
-    if header.are_points_compressed and n * record > 200 * max(room, 1):
+    # LAZ of real scans is 5-15x smaller than LAS; a regular synthetic grid of one colour reaches ~800x
+    if header.are_points_compressed and n * record > 4000 * max(room, 1):
         raise CloudError(f"{path}: corrupt LAZ header: {n} points cannot fit in {room} bytes")
 
 
