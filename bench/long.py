@@ -121,7 +121,7 @@ def real_scan(folder: Path) -> None:
         cut = json.loads(Path(res["split"].outputs["plan"].path).read_text())["chunks"][2]["core"][0]
     rows = [(name, len(r), ", ".join(f"{1000 * p['max_depth_m']:.2f}" for p in r),
              ", ".join(f"{1e4 * p['area_m2']:.2f}" for p in r)) for name, r in (("whole", whole), ("chunked", merged))]
-    print(f"\nReal scan {REAL.name} (Stagakis, 86 k points, mm): 2 chunks cut at {cut:g} m along it, "
+    print(f"\nReal scan {REAL.name} (Stagakis, 86 k points, mm): {len(per_chunk)} chunks, one cut at {cut:g} m along it, "
           f"{1000 * abs(merged[0]['s_m'] - cut) if merged else float('nan'):.0f} mm from the pothole's centre; "
           f"the chunks found {per_chunk} pothole(s)")
     print(format_table(["run", "potholes", "max depth mm", "area cm2"], rows))
