@@ -338,11 +338,17 @@ def _under(entity: str, root: str) -> bool:
 
 
 def default_hidden(logged: dict[str, str], prefix: str) -> list[str]:
-    """What the default 3D view hides: every stage's cloud but the last (the final road), the SfM frame
-    (its clouds, path and depth maps, placed by a similarity only), the tiles' inlier samples."""
-    clouds = [e for e, kind in logged.items() if kind == "Points3D" and e.startswith(f"{prefix}/cloud/")]
+    """What the default 3D view hides: every stage's cloud but the last (the final road) of each part of the run
+    (the survey, or each chunk of a long one under `chunks/<k>`, whose roads replace the survey-level cloud),
+    the SfM frame (its clouds, path and depth maps, placed by a similarity only), the tiles' inlier samples."""
+    scopes: dict[str, list[str]] = {}
+    for e, kind in logged.items():
+        if kind == "Points3D" and e.startswith(f"{prefix}/") and "/cloud/" in e[len(prefix):]:
+            scopes.setdefault(e[:e.index("/cloud/", len(prefix))], []).append(e)
+    chunked = any(scope != prefix for scope in scopes)
+    clouds = [e for scope, es in scopes.items() for e in (es if chunked and scope == prefix else es[:-1])]
     sfm = [f"{prefix}/sfm"] if any(_under(e, f"{prefix}/sfm") for e in logged) else []
-    return [*clouds[:-1], *sfm, *(e for e in logged if e.startswith(f"{prefix}/tiles/") and e.endswith("/points"))]
+    return [*clouds, *sfm, *(e for e in logged if e.startswith(f"{prefix}/") and "/tiles/" in e and e.endswith("/points"))]
 
 
 def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str], prefix: str, title: str = ""):

@@ -81,7 +81,7 @@ def test_chunked_run_finds_the_unchunked_runs_potholes(drive):
 
 
 def test_the_survey_gets_one_merged_table_and_a_bounded_recording(drive):
-    from storage.recording import entity_summary
+    from storage.recording import blueprint_views, entity_summary
 
     cat = Catalog(drive["store"] / "catalog.duckdb")
     rows = cat.rows("SELECT pothole_id, x, y FROM potholes WHERE survey_id = 'long' ORDER BY pothole_id")
@@ -90,8 +90,11 @@ def test_the_survey_gets_one_merged_table_and_a_bounded_recording(drive):
                       "(SELECT artifact_id FROM potholes WHERE survey_id = 'long')")
     assert source == [{"stage": "chunk_merge", "kind": "potholes"}]
     summary = entity_summary(drive["recording"])
-    clouds = [e for e in summary if "/chunks/" in e and e.endswith("/cloud/road")]
-    assert len(clouds) == 2
+    roads = [e for e in summary if "/chunks/" in e and e.endswith("/cloud/road")]
+    assert len(roads) == 2
+    hidden = {e for v in blueprint_views(drive["recording"]) if v["class"] == "3D" for e in v["hidden"]}
+    shown = [e for e in summary if "/cloud/" in e and "/note" not in e and "/" + e.lstrip("/") not in hidden]
+    assert sorted(shown) == sorted(e for e in summary if "/chunks/" in e and e.endswith("/cloud/elevation"))
 
 
 def test_split_is_the_same_whatever_the_piece_size(drive, tmp_path):
