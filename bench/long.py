@@ -8,7 +8,10 @@ chunk plan will make (predicted from a coarse sample of the scene, as the planne
 each is in two chunks' windows; the table says whether each was found once and whole. Both clouds are
 generated piece by piece (`stages.synth.long_road`), in a child of its own too.
 
-    python -m bench.long [--length 1000] [--points 10000000] [--short 70] [--seed 0]
+    python -m bench.long [--length 1000] [--points 10000000] [--short 70] [--seed 0] [--whole-long] [--skip-real]
+
+The short road runs whole and chunked (one chunk): "vs short chunked" is the same code's cost per point
+on a 14x longer road, "vs short whole" against the ordinary run (whose import step costs more per point).
 
 Times are CPU seconds (user + system of the child): on a shared machine wall time is whatever share
 of the cores the others leave; wall is printed beside it with the load average.
@@ -135,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--short", type=float, default=70.0, help="length of the short road (same density)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-real", action="store_true", help="skip the real scan cut in two")
+    ap.add_argument("--whole-long", action="store_true", help="also run the long road unchunked (all of it in memory)")
     ap.add_argument("--make", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--plant", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -142,41 +146,39 @@ def main(argv: list[str] | None = None) -> int:
         make(args.make, args.length, args.points, args.seed, args.plant)
         return 0
     short_points = int(round(args.points * args.short / args.length))
-    rows, notes = [], []
+    rows, notes, results = [], [], {}
+    runs = [("short", False), ("short", True), ("long", True), *([("long", False)] if args.whole_long else [])]
     with tempfile.TemporaryDirectory(prefix="bench-long-") as tmp:
         folder = Path(tmp)
-        results = {}
-        for name, length, n, chunked in (("short", args.short, short_points, False),
-                                         ("long", args.length, args.points, True)):
+        for name, length, n in (("short", args.short, short_points), ("long", args.length, args.points)):
             cloud = folder / f"{name}.laz"
             gen = run_child(["-m", "bench.long", "--make", str(cloud), "--length", str(length), "--points", str(n),
-                             "--seed", str(args.seed), *(["--plant"] if chunked else [])])
+                             "--seed", str(args.seed), *(["--plant"] if name == "long" else [])])
             info = json.loads(cloud.with_suffix(".truth.json").read_text())
-            out = folder / f"{name}-out"
-            run = run_child(["-m", "flows.cli", "potholes", str(cloud), "--out", str(out),
-                             *(["--chunk-m", "auto"] if chunked else [])])
-            ev = evaluate(out, info["truth"])
-            chunks = json.loads((out / "chunk_plan.json").read_text())["chunks"] if chunked else []
-            results[name] = {**run, "n": info["n_points"], "chunks": len(chunks), "gen": gen, **ev}
             targets = sum(truth_class(t) == "target" for t in info["truth"])
             notes.append(f"{name}: {length:g} m, {info['n_points']:,} points, {targets} target potholes; generated in "
-                         f"{gen['cpu_s']:.0f} CPU s, peak {gen['peak_gib']:.2f} GiB"
-                         + (f"; {len(chunks)} chunks of {json.loads((out / 'chunk_plan.json').read_text())['core_m']:g} m"
-                            if chunked else ""))
-        base = results["short"]["cpu_s"] / results["short"]["n"]
-        for name, r in results.items():
-            per_point = r["cpu_s"] / r["n"]
-            rows.append((f"{name} ({'chunked' if r['chunks'] else 'whole'})", f"{r['n']:,}", r["chunks"] or "-",
-                         round(r["cpu_s"], 1), f"{1e6 * per_point:.2f}", f"{per_point / base:.2f}",
-                         round(r["wall_s"], 1), round(r["load"], 1), f"{r['peak_gib']:.2f}",
-                         f"{r['recall']:.3f} ({r['recall_n']})", f"{r['precision']:.3f} ({r['precision_n']})",
-                         f"{r['depth_err_mm']:.1f}",
-                         (f"{r['once']}/{r['planted']} once, {r['whole']} whole, depth err max {r['planted_depth_err_mm']:.1f} mm"
-                          if r["planted"] else "-")))
+                         f"{gen['cpu_s']:.0f} CPU s, peak {gen['peak_gib']:.2f} GiB")
+            for _, chunked in (r for r in runs if r[0] == name):
+                out = folder / f"{name}-{'chunked' if chunked else 'whole'}"
+                run = run_child(["-m", "flows.cli", "potholes", str(cloud), "--out", str(out),
+                                 *(["--chunk-m", "auto"] if chunked else [])])
+                plan = json.loads((out / "chunk_plan.json").read_text()) if chunked else {"chunks": [], "core_m": 0}
+                results[name, chunked] = {**run, "n": info["n_points"], "chunks": len(plan["chunks"]),
+                                          "core_m": plan["core_m"], **evaluate(out, info["truth"])}
+    per_point = {key: r["cpu_s"] / r["n"] for key, r in results.items()}
+    for (name, chunked), r in results.items():
+        rows.append((f"{name} ({'chunked' if chunked else 'whole'})", f"{r['n']:,}",
+                     f"{r['chunks']} x {r['core_m']:g} m" if chunked else "-", round(r["cpu_s"], 1),
+                     f"{1e6 * per_point[name, chunked]:.2f}", f"{per_point[name, chunked] / per_point['short', False]:.2f}",
+                     f"{per_point[name, chunked] / per_point['short', True]:.2f}", round(r["wall_s"], 1),
+                     round(r["load"], 1), f"{r['peak_gib']:.2f}", f"{r['recall']:.3f} ({r['recall_n']})",
+                     f"{r['precision']:.3f} ({r['precision_n']})", f"{r['depth_err_mm']:.1f}",
+                     (f"{r['once']}/{r['planted']} once, {r['whole']} whole, depth err max {r['planted_depth_err_mm']:.1f} mm"
+                      if r["planted"] else "-")))
     print(f"Long drive in chunks vs a short one at the same density ({os.cpu_count()} CPUs; cpu_s: the child's "
           "user+system seconds; load: 1-min load average at its start)")
-    print(format_table(["run", "points", "chunks", "cpu_s", "cpu us/point", "vs short", "wall_s", "load", "peak GiB",
-                        "recall", "precision", "depth err mm (med)", "potholes on cuts"], rows))
+    print(format_table(["run", "points", "chunks", "cpu_s", "cpu us/point", "vs short whole", "vs short chunked",
+                        "wall_s", "load", "peak GiB", "recall", "precision", "depth err mm (med)", "potholes on cuts"], rows))
     for n in notes:
         print(n)
     if not args.skip_real:
