@@ -174,15 +174,15 @@ def chunk_split(io: StageIO, params: ChunkParams) -> None:
     imp = params.import_params()
     step = max(1, len(chunks) // params.sample)
     samples, n_read, n_bad, lo, hi, like = [], 0, 0, np.full(3, np.inf), np.full(3, -np.inf), None
-    for piece in chunks:  # pass 1: subsample and bounds
-        start = (-n_read) % step
+    for piece in chunks:  # pass 1: every step-th point of the file (whatever the piece size) and the bounds
+        every = piece.xyz[(-n_read) % step::step]
+        samples.append(every[np.isfinite(every).all(axis=1)])
         n_read += len(piece)
         piece, bad = finite_part(piece, imp, source.name)
         n_bad += bad
         if len(piece):
             lo, hi = np.minimum(lo, piece.xyz.min(axis=0)), np.maximum(hi, piece.xyz.max(axis=0))
-            samples.append(piece.xyz[start::step])
-            like = like or piece.subset(slice(0, 0))
+            like = piece.subset(slice(0, 0)) if like is None else like
     check_count(n_read - n_bad, n_read, n_bad, imp, source.name)
     sample = np.vstack(samples)
     meta = metric_meta(chunks.meta, sample, imp, source.name, io)
