@@ -20,6 +20,7 @@ BENCHES = {
     "real": "bench.real",
     "fleet": "bench.fleet",
     "recording": "bench.recording",
+    "long": "bench.long",
 }
 
 
