@@ -27,7 +27,11 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 # render options of the generator's real-footage traps (stages.synth.render.RenderParams)
 TRAPS = {"skyline": {"backdrop": True},
          "letterbox": {"letterbox_px": 60, "watermark": "(c) RoadCam 2026-12-15 12:04:33"},
-         "footage": {"backdrop": True, "letterbox_px": 60, "watermark": "(c) RoadCam 2026-12-15 12:04:33"}}
+         "footage": {"backdrop": True, "letterbox_px": 60, "watermark": "(c) RoadCam 2026-12-15 12:04:33"},
+         # water mirroring the sky in four of the deep potholes (two of them >= 40 mm, >= 0.3 m, in view of a 6 s drive)
+         "water": {"water_mirror": True, "start_s": 18.0}}
+# road options of the traps (stages.synth.road.RoadParams), beside the rendering's
+TRAP_ROADS = {"water": {"n_water": 4}}
 
 
 def _pose_points(rows: list[dict]) -> np.ndarray:
@@ -91,20 +95,14 @@ def _rms_mm(e: np.ndarray) -> float:
     return 1000 * float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan")
 
 
-def pothole_figures(drive: Path, results: dict) -> dict:
-    """Recall and max-depth error of potholes >= 40 mm deep and >= 0.3 m across, detected from video."""
-    if "potholes" not in results:
-        return {}
-    truth = [r for r in read_rows(drive / "truth_potholes.parquet")
-             if r["is_pothole"] and not r["water_filled"] and r["max_depth_m"] >= 0.04 and r["diameter_m"] >= 0.3]
-    found = read_rows(results["potholes"].outputs["potholes"].path)
-    if not truth:
-        return {"potholes_truth": 0}
-    meta = read_rows(results["scale"].outputs["cameras"].path)
+def _matches(truth: list[dict], found: list[dict], drive: Path, results: dict) -> list[tuple[dict, dict | None]]:
+    """Each true pothole with the nearest reported one whose centre (in the true frame) lies within half its
+    diameter (at least 0.2 m), or None."""
+    cams = [c for c in read_rows(results["scale"].outputs["cameras"].path) if c["model"] == 0]
     frames = read_rows(results["ingest"].outputs["frames"].path)
     truth_poses = {r["frame"]: r for r in read_rows(drive / "poses.parquet")}
-    _, R, t = align_to_truth([c for c in meta if c["model"] == 0], truth_poses, frames, with_scale=False)
-    hits, depth_err = 0, []
+    _, R, t = align_to_truth(cams, truth_poses, frames, with_scale=False)
+    out = []
     for tp in truth:
         best = None
         for f in found:
@@ -112,51 +110,168 @@ def pothole_figures(drive: Path, results: dict) -> dict:
             d = np.hypot(xyz[0] - tp["x"], xyz[1] - tp["y"])
             if d < max(0.5 * tp["diameter_m"], 0.2) and (best is None or d < best[0]):
                 best = (d, f)
-        if best is not None:
-            hits += 1
-            depth_err.append(abs(best[1].get("max_depth_m", np.nan) - tp["max_depth_m"]))
-    return {"potholes_truth": len(truth), "potholes_found": len(found), "recall": hits / len(truth),
+        out.append((tp, None if best is None else best[1]))
+    return out
+
+
+def pothole_figures(drive: Path, results: dict) -> dict:
+    """Recall and max-depth error of potholes >= 40 mm deep and >= 0.3 m across, detected from video."""
+    if "potholes" not in results:
+        return {}
+    truth = [r for r in read_rows(drive / "truth_potholes.parquet")
+             if r["is_pothole"] and not r["water_filled"] and r["max_depth_m"] >= 0.04 and r["diameter_m"] >= 0.3]
+    found = read_rows(results["distresses"].outputs["potholes"].path)
+    if not truth:
+        return {"potholes_truth": 0}
+    pairs = [(tp, f) for tp, f in _matches(truth, found, drive, results) if f is not None]
+    depth_err = [abs(f.get("max_depth_m", np.nan) - tp["max_depth_m"]) for tp, f in pairs]
+    return {"potholes_truth": len(truth), "potholes_found": len(found), "recall": len(pairs) / len(truth),
             "max_depth_err_med_mm": 1000 * float(np.median(depth_err)) if depth_err else float("nan")}
 
 
-def _rendered(drive: Path, render) -> bool:
-    """True when `drive` already holds this rendering (a --work folder reused between runs)."""
+def water_figures(drive: Path, results: dict, ahead_m: float = 8.0) -> dict:
+    """Water-filled potholes (>= 40 mm, >= 0.3 m) within `ahead_m` ahead of the registered cameras: how many are
+    reported as potholes, how many of those with water_filled, and the reported depth against the true one
+    (a lower bound: the water hides the floor; deeper than the truth would be a false hole)."""
+    if "distresses" not in results:
+        return {}
+    frames = {f["keyframe"]: f["frame_index"] for f in read_rows(results["ingest"].outputs["frames"].path)}
+    poses = {r["frame"]: r for r in read_rows(drive / "poses.parquet")}
+    seen = [poses[frames[c["keyframe"]]]["s_m"] for c in read_rows(results["scale"].outputs["cameras"].path)
+            if c["model"] == 0]
+    truth = [r for r in read_rows(drive / "truth_potholes.parquet")
+             if r["is_pothole"] and r["water_filled"] and r["max_depth_m"] >= 0.04 and r["diameter_m"] >= 0.3
+             and min(seen) <= r["s"] <= max(seen) + ahead_m]
+    if not truth:
+        return {}
+    found = read_rows(results["distresses"].outputs["potholes"].path)
+    pairs = [(tp, f) for tp, f in _matches(truth, found, drive, results) if f is not None]
+    return {"water_truth": len(truth), "water_found": len(pairs),
+            "water_flagged": sum(bool(f.get("water_filled")) for _, f in pairs),
+            "water_depth_mm": " ".join(f"{1000 * f['max_depth_m']:.0f}/{1000 * tp['max_depth_m']:.0f}"
+                                       for tp, f in pairs),
+            "water_deeper_than_truth": sum(f["max_depth_m"] > tp["max_depth_m"] + 0.01 for tp, f in pairs)}
+
+
+def truth_road(drive: Path, results: dict):
+    """The rendered road's carriageway as a function of levelled points (the coverage figures' `on_road`)."""
+    from stages.geometry.transform import apply, invert
+    from stages.potholes.road_grid import read_transform
+    from stages.synth.road import RoadParams, make_road
+
+    meta = json.loads((drive / "drive.json").read_text())
+    scene = make_road(RoadParams(**{k: v for k, v in meta["scene"].items() if k in RoadParams.__dataclass_fields__}))
+    cams = [c for c in read_rows(results["scale"].outputs["cameras"].path) if c["model"] == 0]
+    _, R, t = align_to_truth(cams, {r["frame"]: r for r in read_rows(drive / "poses.parquet")},
+                             read_rows(results["ingest"].outputs["frames"].path), with_scale=False)
+    back = invert(read_transform(results["level"].outputs["transform"].path))
+
+    def on_road(levelled: np.ndarray) -> np.ndarray:
+        world = apply(back, levelled) @ R.T + t
+        return scene.road_mask(world[:, 0], world[:, 1])
+
+    return on_road
+
+
+def _rendered(drive: Path, render, road) -> bool:
+    """True when `drive` already holds this rendering of this road (a --work folder reused between runs)."""
     from dataclasses import asdict
 
     from storage.tables import table_meta
 
     try:
-        return table_meta(drive / "poses.parquet").get("render") == json.loads(json.dumps(asdict(render)))
+        same_scene = json.loads((drive / "drive.json").read_text()).get("scene") == json.loads(json.dumps(asdict(road)))
+        return same_scene and table_meta(drive / "poses.parquet").get("render") == json.loads(json.dumps(asdict(render)))
     except (OSError, ValueError):
         return False
 
 
-def road_coverage(results: dict, half_width_m: float = 3.0, cell_m: float = 0.1) -> dict:
-    """Isolated road area, and the share of the 10 cm cells within `half_width_m` of the camera path (between its
-    first and last camera, in the levelled frame) that hold road points."""
-    from stages.geometry.transform import apply
+def coverage_cells(path: np.ndarray, reach_m: float, half_width_m: float, past_last: bool = True,
+                   cell_m: float = 0.1):
+    """The 10 cm cells of the road a coverage figure counts, around a camera path (N, 2) in the levelled
+    frame: within `reach_m` of the path, not behind its first camera (a forward camera never saw that) nor,
+    without `past_last`, beyond its last, and within `half_width_m` of it across the road (the road's half
+    width where its edges are known, else the reach). Returns (origin, cells shape, mask of counted cells)."""
+    from scipy.spatial import cKDTree
+
+    lo, hi = path.min(0) - reach_m, path.max(0) + reach_m
+    n = np.ceil((hi - lo) / cell_m).astype(int)
+    centres = (lo + cell_m * (np.stack(np.meshgrid(np.arange(n[0]), np.arange(n[1]), indexing="ij"), -1) + 0.5)
+               ).reshape(-1, 2)
+    dense_path = np.concatenate([np.linspace(a, b, 20) for a, b in zip(path[:-1], path[1:])]) if len(path) > 1 else path
+    dist, nearest = cKDTree(dense_path).query(centres)
+    length = float(np.linalg.norm(path[-1] - path[0]))
+    heading = (path[-1] - path[0]) / max(length, 1e-9)
+    along = (centres - path[0]) @ heading
+    d = centres - dense_path[nearest]
+    across = np.abs(heading[0] * d[:, 1] - heading[1] * d[:, 0])
+    counted = (dist <= reach_m) & (along >= 0) & (across <= half_width_m)
+    return lo, n, counted & (past_last | (along <= length))
+
+
+def cell_share(xy: np.ndarray, lo: np.ndarray, n: np.ndarray, counted: np.ndarray, cell_m: float = 0.1) -> float:
+    """Share of the counted cells holding at least one of the points xy."""
+    ij = np.floor((xy - lo) / cell_m).astype(int)
+    ok = ((ij >= 0) & (ij < n)).all(1)
+    has = np.zeros(n, bool)
+    has[ij[ok, 0], ij[ok, 1]] = True
+    return float(has.reshape(-1)[counted].mean()) if counted.any() else float("nan")
+
+
+def in_view(cams: list[dict], xyz: np.ndarray, reach_m: float) -> np.ndarray:
+    """Which points (metric frame of `cams`) lie in the picture of at least one camera, within `reach_m` of it."""
+    seen = np.zeros(len(xyz), bool)
+    for c in cams:
+        K, R, t = camera_matrices(c)
+        cam = xyz @ R.T + t
+        z = np.maximum(cam[:, 2], 1e-9)
+        u, v = K[0, 0] * cam[:, 0] / z + K[0, 2], K[1, 1] * cam[:, 1] / z + K[1, 2]
+        seen |= ((cam[:, 2] > 0) & (u >= 0) & (u < c["width"]) & (v >= 0) & (v < c["height"])
+                 & (np.linalg.norm(cam, axis=1) <= reach_m))
+    return seen
+
+
+def road_coverage(results: dict, road_half_width_m: float | None = None, reach_m: float = 8.0,
+                  lane_m: float = 3.0, on_road=None) -> dict:
+    """Isolated road area, and the share of the road's 10 cm cells that hold road points, at each stage that
+    can lose road (the metric dense cloud near the road plane, after clean, after road_isolate):
+
+    * road_cover_8m: the issue's target, the road within `reach_m` of the camera path (coverage_cells;
+      across the road at most `road_half_width_m`: where the clip's road width is unknown, the reach; with
+      `on_road`, a function of levelled (N, 3) points, only the cells it says are on the road: a rendered
+      drive's truth), of it only what a registered camera had in its picture within `reach_m` (the ground
+      beside the first cameras was never seen);
+    * road_cover_3m: the older, narrower figure: within `lane_m` of the path, between its first and last camera.
+    """
+    from stages.geometry.transform import apply, invert
     from stages.potholes.road_grid import read_transform
 
     if "road_isolate" not in results:
         return {}
     T = read_transform(results["level"].outputs["transform"].path)
-    road = apply(T, read_cloud(results["road_isolate"].outputs["cloud"].path).xyz)[:, :2]
     cams = [c for c in read_rows(results["scale"].outputs["cameras"].path) if c["model"] == 0]
     path = apply(T, np.array([[c["cx"], c["cy"], c["cz"]] for c in cams]))[:, :2]
-    lo, hi = path.min(0) - half_width_m, path.max(0) + half_width_m
-    n = np.ceil((hi - lo) / cell_m).astype(int)
-    centres = lo + cell_m * (np.stack(np.meshgrid(np.arange(n[0]), np.arange(n[1]), indexing="ij"), -1) + 0.5)
-    from scipy.spatial import cKDTree
-
-    dense_path = np.concatenate([np.linspace(a, b, 20) for a, b in zip(path[:-1], path[1:])]) if len(path) > 1 else path
-    near = cKDTree(dense_path).query(centres.reshape(-1, 2))[0] <= half_width_m
-    ij = np.floor((road - lo) / cell_m).astype(int)
-    ok = ((ij >= 0) & (ij < n)).all(1)
-    has = np.zeros(n, bool)
-    has[ij[ok, 0], ij[ok, 1]] = True
-    return {"road_area_m2": results["road_isolate"].metrics.get("road_area_m2"),
-            "path_m": float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()),
-            f"road_cover_{half_width_m:g}m_pct": 100 * float(has.reshape(-1)[near].mean())}
+    clouds = {"dense": results["scale"].outputs["cloud"], "clean": results["clean"].outputs["cloud"],
+              "road": results["road_isolate"].outputs["cloud"]}
+    levelled = {k: apply(T, read_cloud(a.path).xyz) for k, a in clouds.items()}
+    levelled = {k: (v[np.abs(v[:, 2]) <= 0.3] if k != "road" else v)[:, :2] for k, v in levelled.items()}
+    out = {"road_area_m2": results["road_isolate"].metrics.get("road_area_m2"),
+           "path_m": float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())}
+    wide = coverage_cells(path, reach_m, reach_m if road_half_width_m is None else road_half_width_m)
+    lane = coverage_cells(path, lane_m, lane_m, past_last=False)
+    lo, n, counted = wide
+    xy = (lo + 0.1 * (np.stack(np.meshgrid(np.arange(n[0]), np.arange(n[1]), indexing="ij"), -1) + 0.5)
+          ).reshape(-1, 2)[counted]
+    ground = np.column_stack([xy, np.zeros(len(xy))])
+    keep = in_view(cams, apply(invert(T), ground), reach_m)
+    if on_road is not None:
+        keep &= on_road(ground)
+    counted[np.flatnonzero(counted)] = keep
+    for name, (lo, n, counted) in ((f"{reach_m:g}m", wide), (f"{lane_m:g}m", lane)):
+        for stage, xy in levelled.items():
+            key = f"road_cover_{name}_pct" if stage == "road" else f"{stage}_cover_{name}_pct"
+            out[key] = 100 * cell_share(xy, lo, n, counted)
+    return out
 
 
 def run_synthetic(width: int, height: int, duration: float, potholes: bool, work: Path, overrides: list[str],
@@ -171,11 +286,12 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
     drive = work / f"drive_{width}x{height}" if seed == 0 else work / f"drive_{width}x{height}_seed{seed}"
     drive = drive.with_name(f"{drive.name}_{trap}") if trap else drive
     render = RenderParams(width=width, height=height, duration_s=duration, seed=seed, **TRAPS.get(trap, {}))
+    road = RoadParams(seed=seed, **TRAP_ROADS.get(trap, {}))
     row = {"input": f"synthetic {width}x{height} {duration:g}s seed {seed}" + (f" trap {trap}" if trap else "")}
-    if _rendered(drive, render):
+    if _rendered(drive, render, road):
         row["render_s"] = "reused"
     else:
-        row["render_s"] = write_drive(make_road(RoadParams(seed=seed)), drive, DriveParams(render=render))["render_video_s"]
+        row["render_s"] = write_drive(make_road(road), drive, DriveParams(render=render))["render_video_s"]
     t0 = time.perf_counter()
     with Session.open(work / f"store_{drive.name.removeprefix('drive_')}", survey_id=f"bench-{width}",
                       flow="bench") as session:
@@ -187,7 +303,8 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
         row["potholes_s"] = row["total_s"] - sum(results[k].seconds for k in survey_steps)
     row.update(evaluate_drive(drive, results))
     row.update(pothole_figures(drive, results))
-    row.update(road_coverage(results))
+    row.update(water_figures(drive, results))
+    row.update(road_coverage(results, on_road=truth_road(drive, results)) if potholes else {})
     return row
 
 

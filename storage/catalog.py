@@ -25,7 +25,7 @@ import duckdb
 
 from storage.errors import StoreError, one_line
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -143,6 +143,9 @@ MIGRATIONS: list[list[str]] = [
             survey_id VARCHAR, run_id VARCHAR, artifact_id VARCHAR, distress_id VARCHAR, kind VARCHAR,
             x DOUBLE, y DOUBLE, z DOUBLE, depth_m DOUBLE, length_m DOUBLE, width_m DOUBLE, area_m2 DOUBLE,
             severity_astm VARCHAR, confidence DOUBLE, outline_wkt VARCHAR, pothole_id VARCHAR, reason VARCHAR)""",
+    ],
+    [  # 6 -> 7: a pothole under standing water (its max depth the waterline's: a lower bound)
+        "ALTER TABLE potholes ADD COLUMN water_filled BOOLEAN",
     ],
 ]
 

@@ -214,3 +214,24 @@ def test_a_depression_confirmed_by_one_view_only_is_rejected(tmp_path):
     near = lambda b: [p for p in found if math.hypot(p[0] - b.x, p[1] - b.y) < 0.2 * b.radius]  # noqa: E731
     assert near(BOWLS[0]) and near(BOWLS[1]) and not near(weak)
     assert any("one_view" in r["why"] for r in run["metrics"]["rejected"])
+
+
+def test_a_water_filled_pothole_is_reported_with_its_waterline_as_a_lower_bound(tmp_path):
+    """Water mirroring the sky leaves no points on its surface: the 60 mm bowl, filled to 70% of its depth with
+    level water, is a hole in the cloud bounded by the bowl's wall above the waterline."""
+    xyz, matrix = road_patch(n=200_000)
+    lv = (xyz - matrix[:3, 3]) @ matrix[:3, :3]
+    b = BOWLS[1]
+    a = np.linspace(0, 2 * np.pi, 360)
+    z_rim = float(np.min(0.01 * (b.x + b.radius * np.cos(a)) - 0.02 * np.abs(b.y + b.radius * np.sin(a))))
+    z_floor = 0.01 * b.x - 0.02 * abs(b.y) - b.depth
+    z_water = z_floor + 0.7 * (z_rim - z_floor)
+    wet = (np.hypot(lv[:, 0] - b.x, lv[:, 1] - b.y) < b.radius) & (lv[:, 2] < z_water + 0.003)  # + noise
+    run = run_chain(tmp_path, xyz[~wet])
+    rows = read_rows(run["p_potholes"])
+    found = to_level(rows, matrix)
+    near = [r for r, p in zip(rows, found) if math.hypot(p[0] - b.x, p[1] - b.y) < 0.5 * b.radius]
+    assert len(near) == 1 and near[0]["water_filled"]
+    assert 0.3 * (z_rim - z_water) < near[0]["max_depth_m"] <= b.depth  # the waterline: a lower bound
+    others = [r for r, p in zip(rows, found) if math.hypot(p[0] - b.x, p[1] - b.y) >= 0.5 * b.radius]
+    assert len(others) == len(BOWLS) - 1 and not any(r["water_filled"] for r in others)

@@ -571,7 +571,8 @@ def _judge_window(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, vali
     length = (cols[-1] - cols[0] + 1) * cell if len(cols) else 0.0
     width = (rows_[-1] - rows_[0] + 1) * cell if len(rows_) else 0.0
     colour_txt = "no colour" if colour is None else f"grey {colour[0]:+.0f}, chroma {colour[1]:+.2f} vs the road"
-    if lid_size and lid_shape and flat and (dark if colour is not None else abs(offset) >= 0.005):
+    water = bool(cand is not None and cand.get("water_filled"))  # only the waterline was measured: no lid, no sag
+    if lid_size and lid_shape and flat and (dark if colour is not None else abs(offset) >= 0.005) and not water:
         where = "sunk" if offset > 0.003 else "raised" if offset < -0.003 else "flush"
         conf = max(disc, square) * (0.9 if dark or colour is None else 0.7)
         return base | {"kind": "manhole", "depth_m": offset, "length_m": length, "width_m": width, "area_m2": area,
@@ -587,7 +588,7 @@ def _judge_window(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, vali
         else:
             smooth_wide = depth <= p.depression_max_depth_m and dia >= p.depression_min_diameter_m and \
                 ratio <= p.depression_max_ratio
-        if smooth_wide:
+        if smooth_wide and not water:
             # a depression is measured as ASTM does: its extent and depth under the straightedges
             pits = np.nan_to_num(pit) >= max(0.75 * p.pit_min_depth_m, 0.2 * depth)
             sag = ndimage.binary_propagation(m & pits, mask=pits) | m
@@ -599,7 +600,7 @@ def _judge_window(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, vali
                            "severity_astm": severity("depression", depth), "confidence": 0.6,
                            "reason": f"depression: {1000 * depth:.0f} mm over {dia:.2f} m (depth/diameter {ratio:.3f}), "
                                      f"the road's own surface: {colour_txt}"}
-        why = [f"{1000 * depth:.0f} mm deep, {dia:.2f} m across"]
+        why = [f"{'water-filled, at least ' if water else ''}{1000 * depth:.0f} mm deep, {dia:.2f} m across"]
         if not lid_size or not lid_shape:
             why.append(f"not a lid ({shape_txt}, {size:.2f} m)")
         elif not flat:

@@ -20,6 +20,14 @@
    depth maps agreed with it (`views_agreeing`); a candidate whose points were confirmed by one view
    only, on average, was seen too poorly to be measured (rendered drives: 6 of 9 false positives at
    1.00-1.01, true potholes at 1.10 or more). Confidence combines coverage, density and depth-to-noise.
+5. Water: standing water in a pothole mirrors the sky, so the cloud has a hole where its surface is. A
+   hole in the data enclosed by the road (at least `water_min_area_m2`) joins the candidate around it (or
+   is one). It is water when it is at least `water_min_share` of the pothole, its shore below the local
+   surface (the cells at least `rim_depth_m` deep: the near shore is the rim that hid the near wall) is
+   one plane (still water is level; a dry pothole's unseen floor leaves a hole whose shore crosses the
+   bowl, deep in the middle, shallow at the sides) and nothing visible inside lies much deeper than that
+   waterline. A water-filled pothole is reported however shallow, the hole not held against its coverage,
+   its depth a lower bound (the waterline, not the floor).
 
 `surface="plane"` measures against the tile planes only (the MATLAB baseline's notion of depth), and
 its detection (second-plane inliers) is used when the plane table came from `method=report`.
@@ -52,9 +60,10 @@ SURFACES = ("local", "plane")
 _STRINGS = {"pothole_id", "severity_fhwa", "severity_astm", "tile_id", "outline_wkt", "units_assumed"}
 COLUMNS = ("pothole_id", "x", "y", "z", "max_depth_m", "mean_depth_m", "area_m2", "volume_m3", "diameter_m",
            "length_m", "width_m", "severity_fhwa", "severity_astm", "n_points", "tile_id", "confidence",
-           "outline_wkt", "s_m", "t_m", "coverage", "density_ratio", "rim_rms_m", "units_assumed", "lat", "lon")
-SCHEMA = pa.schema([(c, pa.string() if c in _STRINGS else pa.int64() if c == "n_points" else pa.float64())
-                    for c in COLUMNS])
+           "outline_wkt", "s_m", "t_m", "coverage", "density_ratio", "rim_rms_m", "units_assumed", "water_filled",
+           "lat", "lon")
+SCHEMA = pa.schema([(c, pa.string() if c in _STRINGS else pa.int64() if c == "n_points"
+                     else pa.bool_() if c == "water_filled" else pa.float64()) for c in COLUMNS])
 
 
 @dataclass(frozen=True)
@@ -81,6 +90,8 @@ class PotholeParams:
     # noise (rendered drive, 1.1-1.6 m potholes 40-60 mm deep: +7..13 mm at one cell, +2..6 mm at 5 cm)
     depth_sigma_m: float = 0.05
     depth_sigma_frac: float = 0.1
+    water_min_area_m2: float = 0.03  # a hole in the data this big, enclosed by the road, may be standing water
+    water_min_share: float = 0.3  # ... of a pothole's area at least, to make it water-filled
 
 
 @dataclass
@@ -108,6 +119,15 @@ class Surface:
     @property
     def depth(self) -> np.ndarray:
         return self.surface - self.height
+
+    def holes(self, min_area_m2: float) -> np.ndarray:
+        """Holes in the data enclosed by the road, of at least `min_area_m2` each (water, occlusions)."""
+        gap = self.road & ~ndimage.binary_closing(self.valid, structure=np.ones((3, 3)))
+        labels, n = ndimage.label(gap)
+        if n == 0:
+            return gap
+        big = np.flatnonzero(np.bincount(labels.ravel())[1:] * self.grid.cell**2 >= min_area_m2) + 1
+        return np.isin(labels, big)
 
 
 def auto_cell(xy: np.ndarray, points_per_cell: float) -> float:
@@ -188,21 +208,24 @@ class Candidate:
     label: int
     filled: np.ndarray  # bool mask in the window
     window: tuple[slice, slice]
+    hole: np.ndarray | None = None  # the holes in the data it encloses or borders (window mask), if any
 
 
 def candidates(surf: Surface, params: PotholeParams, report_cells: np.ndarray | None) -> list[Candidate]:
     valid = surf.valid
     depth = np.where(valid, surf.depth, np.nan)
     smooth = np.where(valid, masked_smooth(depth, valid, 1.0), np.nan)
+    holes = surf.holes(params.water_min_area_m2) if report_cells is None else np.zeros(valid.shape, bool)
     if report_cells is not None:
         mask = report_cells
     else:
-        mask = valid & (np.nan_to_num(smooth, nan=-1.0) > params.rim_depth_m)
+        mask = valid & (np.nan_to_num(smooth, nan=-1.0) > params.rim_depth_m) | holes
     labels, n = ndimage.label(mask, structure=np.ones((3, 3)))
     if n == 0:
         return []
     peak = ndimage.maximum(np.nan_to_num(smooth, nan=-1.0), labels, index=np.arange(1, n + 1))
-    keep = np.flatnonzero(peak >= params.min_depth_m) + 1
+    wet = ndimage.maximum(holes, labels, index=np.arange(1, n + 1)) > 0
+    keep = np.flatnonzero((peak >= params.min_depth_m) | wet) + 1
     pad = max(3, int(math.ceil((params.ring_m + params.max_growth_m) / surf.grid.cell)) + 2)
     out = []
     slices = ndimage.find_objects(labels)
@@ -210,7 +233,9 @@ def candidates(surf: Surface, params: PotholeParams, report_cells: np.ndarray | 
     for k in keep:
         sy, sx = slices[k - 1]
         win = (slice(max(sy.start - pad, 0), min(sy.stop + pad, ny)), slice(max(sx.start - pad, 0), min(sx.stop + pad, nx)))
-        out.append(Candidate(int(k), ndimage.binary_fill_holes(labels[win] == k), win))
+        hole = (labels[win] == k) & holes[win]
+        dry = ndimage.binary_fill_holes((labels[win] == k) & ~hole)
+        out.append(Candidate(int(k), dry if dry.any() else hole, win, hole if hole.any() else None))
     return out
 
 
@@ -223,6 +248,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     ring_cells = max(2, int(round(params.ring_m / g.cell)))
     X, Y = (a[win] for a in g.centres())
     filled = cand.filled
+    hole = cand.hole if cand.hole is not None else np.zeros(filled.shape, bool)
     growth = disk(max(1, int(round(params.max_growth_m / g.cell))))
     for _ in range(2):  # rim plane outside the outline, then the outline out to where the depth fades
         ring = ndimage.binary_dilation(filled, disk(ring_cells + 1)) & ~ndimage.binary_dilation(filled, disk(1))
@@ -236,8 +262,11 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         edge = ndimage.binary_dilation(core, growth) & valid & (np.nan_to_num(depth) > params.edge_depth_m)
         grown = ndimage.binary_propagation(core, mask=edge)
         filled = ndimage.binary_fill_holes(ndimage.binary_opening(grown) | core)
+    water, shore_depth = _water_filled(X, Y, height, valid, depth, filled, hole, params)
+    if water:
+        filled = ndimage.binary_fill_holes(filled | hole)
     ring = ndimage.binary_dilation(filled, disk(ring_cells + 1)) & ~ndimage.binary_dilation(filled, disk(1))
-    footprint = (filled | ring) & surf.road[win]
+    footprint = (filled | ring) & surf.road[win] & ~(hole & water)
     coverage = float(valid[footprint].mean()) if footprint.any() else 0.0
     inside = filled & valid
     ring_ok = ring & valid
@@ -250,7 +279,9 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     sigma = max(1.0, min(params.depth_sigma_m, params.depth_sigma_frac * diameter) / g.cell)
     smooth = np.where(valid, masked_smooth(depth, valid, sigma), np.nan)
     d_in = np.clip(depth[inside], 0.0, None)
-    max_depth = deepest(depth, smooth, inside, max(2, int(round(sigma))))
+    max_depth = deepest(depth, smooth, inside, max(2, int(round(sigma)))) if inside.any() else 0.0
+    if water:  # the floor is under the water: the waterline is what can be measured, a lower bound
+        max_depth = max(max_depth, shore_depth)
     volume = float(d_in.sum()) * cell_area * (filled.sum() / max(inside.sum(), 1))
     pts = np.column_stack([X[filled], Y[filled]])
     centre = pts.mean(axis=0)
@@ -271,7 +302,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         reasons.append("one_view")
     if density_ratio < params.min_density_ratio:
         reasons.append("sparse")
-    if max_depth < params.min_depth_m:
+    if max_depth < params.min_depth_m and not water:
         reasons.append("shallow")
     if diameter < params.min_diameter_m:
         reasons.append("small")
@@ -279,8 +310,30 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
             "mean_depth_m": float(d_in.mean()) if len(d_in) else 0.0, "area_m2": area, "volume_m3": volume,
             "diameter_m": diameter, "length_m": float(length), "width_m": float(width),
             "coverage": coverage, "density_ratio": density_ratio, "rim_rms_m": rim_rms,
-            "confidence": float(confidence), "rejected": ",".join(reasons), "outline_level": outline_xy,
-            "local": local, "filled": filled}
+            "confidence": float(confidence), "rejected": ",".join(dict.fromkeys(reasons)),
+            "outline_level": outline_xy, "local": local, "filled": filled, "water_filled": water}
+
+
+def _water_filled(X: np.ndarray, Y: np.ndarray, height: np.ndarray, valid: np.ndarray, depth: np.ndarray,
+                  filled: np.ndarray, hole: np.ndarray, params: PotholeParams) -> tuple[bool, float]:
+    """(whether the hole in a candidate is standing water, the depth of its waterline): see the module doc."""
+    if not hole.any() or hole.sum() < params.water_min_share * (filled | hole).sum():
+        return False, 0.0
+    shore = ndimage.binary_dilation(hole, disk(1)) & valid & ~hole
+    wet = shore & (np.nan_to_num(depth) >= params.rim_depth_m)  # the near shore is the rim that hid the wall
+    if wet.sum() < 6:
+        return False, 0.0
+    waterline = float(np.median(depth[wet]))
+    # still water is a plane (level; the road frame may tilt it by the grade): the shore of a dry pothole's
+    # unseen floor crosses its bowl, deep in the middle and shallow at the sides
+    a = np.column_stack([X[wet], Y[wet], np.ones(wet.sum())])
+    coef, *_ = np.linalg.lstsq(a, height[wet], rcond=None)
+    level_rms = float(np.sqrt(np.mean((height[wet] - a @ coef) ** 2)))
+    seen = filled & valid & ~shore
+    deepest_seen = float(np.nanpercentile(depth[seen], 95)) if seen.sum() >= 4 else waterline
+    water = (level_rms <= max(0.003, 0.15 * waterline)
+             and deepest_seen <= waterline + max(params.rim_depth_m, 0.25 * waterline))
+    return water, waterline
 
 
 def deepest(depth: np.ndarray, smooth: np.ndarray, inside: np.ndarray, r: int = 2) -> float:
@@ -420,7 +473,7 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
             "n_points": int((point_owner == m["index"]).sum()), "tile_id": tile["tile_id"],
             "confidence": m["confidence"], "outline_wkt": wkt_polygon(outline), "s_m": m["s_m"], "t_m": m["t_m"],
             "coverage": m["coverage"], "density_ratio": m["density_ratio"], "rim_rms_m": m["rim_rms_m"],
-            "units_assumed": units,
+            "units_assumed": units, "water_filled": bool(m["water_filled"]),
         })
     add_lonlat(rows, cloud.meta)
     meta = {"units_assumed": units, "units_source": cloud.meta.get("units_source", "unknown"), "method": method,

@@ -49,6 +49,7 @@ class RenderParams:
     backdrop: bool = False  # a city skyline at infinity on the horizon: strong corners that never move
     letterbox_px: int = 0  # black bars of this height above and below the picture (the video is taller)
     watermark: str = ""  # text burnt in at a fixed place: in the lower bar when letterboxed, else bottom right
+    water_mirror: bool = False  # standing water mirrors the sky and what stands around it (else a dark surface)
 
 
 def intrinsics(p: RenderParams) -> dict:
@@ -147,6 +148,10 @@ class Renderer:
         verts, tris, _, owner = scene.mesh_parts(p.mesh_res_m)
         self.texture = _drive_texture(scene, p)
         self.on_ground = np.asarray(owner) < 0
+        self.on_water = np.zeros(len(self.on_ground), bool)  # ground triangles lying on standing water
+        if p.water_mirror:
+            wet = np.isfinite(scene.water_surface(verts[:, 0], verts[:, 1]))
+            self.on_water = self.on_ground & wet[np.asarray(tris)].all(1)
         # road coordinates of every vertex: a ground hit's (s, t) is the barycentric blend of its
         # triangle's (the map is affine to ~1e-5 m over a mesh cell), no per-hit Newton solve
         tex, tris = self.texture, np.asarray(tris, np.int64)
@@ -200,6 +205,9 @@ class Renderer:
             st[obj] = (np.column_stack(self.scene.to_road(xyz[:, 0], xyz[:, 1])) - (tex.s0, tex.t0)) / tex.res
             col[obj] = self.scene.albedo(xyz)
         col[ground] = self._ground_colour(st, hit, ground)
+        mirror = np.flatnonzero(self.on_water[prim])
+        if len(mirror):
+            col[mirror] = self._reflection(C + rays[hit[mirror], 3:] * t_hit[hit[mirror], None], rays[hit[mirror], 3:])
         normals *= np.where(normals[:, 2:3] < 0, -1.0, 1.0).astype(np.float32)  # light the visible side
         lit = normals[:, 0] * SUN[0] + normals[:, 1] * SUN[1] + normals[:, 2] * SUN[2]
         shade = 0.55 + 0.45 * np.clip(lit, 0, 1)
@@ -218,6 +226,33 @@ class Renderer:
             self.timings["raycast_s"] += t1 - t0
             self.timings["shade_s"] += time.perf_counter() - t1
         return img
+
+    def _reflection(self, xyz: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """Colour of still water at xyz seen along `direction`: 85% the mirror image of what the reflected ray
+        meets (the sky, the skyline, a car or a pole: nothing of the water's own, and it moves with the
+        viewpoint), 15% dark water. Divided by the shading the caller applies to the flat surface."""
+        import open3d as o3d
+
+        d = direction / np.linalg.norm(direction, axis=1, keepdims=True)
+        d[:, 2] = np.abs(d[:, 2])  # mirrored in the horizontal surface: the ray goes up again
+        rays = np.column_stack([xyz + 1e-3 * d, d]).astype(np.float32)
+        ans = self.rc.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t_hit = ans["t_hit"].numpy()
+        el = np.arcsin(np.clip(d[:, 2], 0, 1))
+        seen = np.clip(el / np.radians(30.0), 0, 1)[:, None]
+        out = (SKY_HORIZON + (SKY_TOP - SKY_HORIZON) * seen).astype(np.float32)
+        if self.p.backdrop:
+            far = _skyline(d)
+            ok = np.isfinite(far[:, 0])
+            out[ok] = far[ok]
+        hit = np.flatnonzero(np.isfinite(t_hit))
+        if len(hit):
+            p_hit = rays[hit, :3].astype(np.float64) + d[hit] * t_hit[hit, None]
+            normals = ans["primitive_normals"].numpy()[hit]
+            lit = np.clip(np.abs(normals @ SUN.astype(np.float32)), 0, 1)
+            out[hit] = self.scene.albedo(p_hit) * (0.55 + 0.45 * lit)[:, None]
+        flat_shade = 0.55 + 0.45 * SUN[2]
+        return (0.85 * out + 0.15 * np.array([40.0, 48.0, 58.0], np.float32)) / flat_shade
 
     def _ground_colour(self, st_hit, hit, ground) -> np.ndarray:
         """Ground albedo filtered over each pixel's footprint, taken from neighbouring rays' hits."""
