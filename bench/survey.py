@@ -5,7 +5,8 @@ plus the real samples in ../shared/data. Prints the figures of the survey's targ
         [--no-potholes] [--work DIR (a drive rendered there before is reused)] [--trap footage ...]
 
 --trap renders the drive with one of the generator's traps of real footage as well (TRAPS: a skyline at
-infinity over a forward drive, letterbox bars with a watermark in them, both), judged against the same truth.
+infinity over a forward drive, letterbox bars with a watermark in them, both, water mirroring the sky in
+potholes, low-contrast asphalt, a bonnet in view, camera-shake blur), judged against the same truth.
 """
 
 from __future__ import annotations
@@ -29,7 +30,11 @@ TRAPS = {"skyline": {"backdrop": True},
          "letterbox": {"letterbox_px": 60, "watermark": "(c) RoadCam 2026-12-15 12:04:33"},
          "footage": {"backdrop": True, "letterbox_px": 60, "watermark": "(c) RoadCam 2026-12-15 12:04:33"},
          # water mirroring the sky in four of the deep potholes (two of them >= 40 mm, >= 0.3 m, in view of a 6 s drive)
-         "water": {"water_mirror": True, "start_s": 18.0}}
+         "water": {"water_mirror": True, "start_s": 18.0},
+         # worn grey asphalt: its grain at 30% of the contrast (the real 15-frame sequence's road looks so)
+         "lowcontrast": {"asphalt_contrast": 0.3},
+         "bonnet": {"bonnet_px": 54},  # the car's bonnet over the bottom 15% of the picture
+         "blur": {"shake_blur_px": 9.0}}  # camera shake smearing one frame in four
 # road options of the traps (stages.synth.road.RoadParams), beside the rendering's
 TRAP_ROADS = {"water": {"n_water": 4}}
 
@@ -180,8 +185,12 @@ def _rendered(drive: Path, render, road) -> bool:
     from storage.tables import table_meta
 
     try:
-        same_scene = json.loads((drive / "drive.json").read_text()).get("scene") == json.loads(json.dumps(asdict(road)))
-        return same_scene and table_meta(drive / "poses.parquet").get("render") == json.loads(json.dumps(asdict(render)))
+        scene = json.loads((drive / "drive.json").read_text()).get("scene") or {}
+        rendered = table_meta(drive / "poses.parquet").get("render") or {}
+        # options added to the generator since a drive was rendered had their defaults then
+        defaults = [json.loads(json.dumps(asdict(type(x)()))) for x in (road, render)]
+        return ({**defaults[0], **scene} == json.loads(json.dumps(asdict(road)))
+                and {**defaults[1], **rendered} == json.loads(json.dumps(asdict(render))))
     except (OSError, ValueError):
         return False
 

@@ -212,3 +212,17 @@ def test_a_camera_that_gnss_moves_is_not_still(tmp_path):
         _ingest(tmp_path, drive)  # 1.8 m is within GNSS noise
     io = _ingest(tmp_path / "moving", drive, gnss_still_m=1.0, gnss_spacing_m=0.4)
     assert io.metrics["frames_kept"] >= 3 and io.metrics["gnss_travelled_m"] > 1.0
+
+
+def test_a_bonnet_in_view_is_masked_and_the_road_above_it_kept(tmp_path):
+    """The generator's bonnet (smooth dark body, a highlight along its edge) over the bottom of a moving picture."""
+    from stages.synth.render import bonnet
+
+    frames = [bonnet(f, 20) for f in _moving(40)]
+    write_video(tmp_path / "v.mp4", iter(frames), fps=20)
+    io = _ingest(tmp_path, tmp_path / "v.mp4", target_motion=0.1)
+    meta = table_meta(io.outputs["frames"])
+    mask = cv2.imread(str(io.outputs["frames"].parent / meta["mask"]), cv2.IMREAD_GRAYSCALE)
+    body = np.all(frames[0] == frames[-1], axis=2)  # the bonnet's pixels: the same in every frame
+    assert (mask[body] == 0).mean() > 0.97 and (mask[: H - 30] == 255).all()
+    assert 0.05 < io.metrics["masked_fraction"] < 0.25

@@ -92,6 +92,7 @@ class PotholeParams:
     depth_sigma_frac: float = 0.1
     water_min_area_m2: float = 0.03  # a hole in the data this big, enclosed by the road, may be standing water
     water_min_share: float = 0.3  # ... of a pothole's area at least, to make it water-filled
+    water_sky_chroma: float = 0.12  # water mirroring the sky: bluer than the road around it by this (B - R) / grey
 
 
 @dataclass
@@ -106,6 +107,7 @@ class Surface:
     point_cell: np.ndarray  # flat cell index of every point, sorted
     point_height: np.ndarray  # the points' heights in that order
     views: np.ndarray | None = None  # mean views_agreeing per cell, when the cloud has it
+    rgb: np.ndarray | None = None  # mean colour per cell (ny, nx, 3), when the cloud has it
 
     @property
     def valid(self) -> np.ndarray:
@@ -139,7 +141,7 @@ def auto_cell(xy: np.ndarray, points_per_cell: float) -> float:
 
 
 def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, cell: float,
-                  views: np.ndarray | None = None) -> Surface:
+                  views: np.ndarray | None = None, rgb: np.ndarray | None = None) -> Surface:
     grid = Grid.covering(levelled[:, :2], cell, pad=3)
     flat = grid.flat_index(levelled[:, :2])
     h, counts = grid.robust_mean(flat, height, params.blunder_m)
@@ -155,7 +157,11 @@ def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParam
         surface, _ = robust_surface(h, valid, params.surface_sigma_m / cell, (0.01, 0.006), start=start)
     order = np.argsort(flat, kind="stable")
     cell_views = None if views is None else grid.mean(flat, views.astype(np.float64))
-    return Surface(grid, counts, h, surface, plane_z, flat[order], height[order], cell_views)
+    cell_rgb = None
+    if rgb is not None:
+        n_all = grid.counts(flat)
+        cell_rgb = np.stack([grid.mean(flat, rgb[:, k].astype(np.float64), n_all) for k in range(3)], axis=-1)
+    return Surface(grid, counts, h, surface, plane_z, flat[order], height[order], cell_views, cell_rgb)
 
 
 def disk(radius: int) -> np.ndarray:
@@ -263,8 +269,12 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         grown = ndimage.binary_propagation(core, mask=edge)
         filled = ndimage.binary_fill_holes(ndimage.binary_opening(grown) | core)
     water, shore_depth = _water_filled(X, Y, height, valid, depth, filled, hole, params)
+    mirrored = False
     if water:
         filled = ndimage.binary_fill_holes(filled | hole)
+    elif surf.rgb is not None:  # water that gave depths: the mirror image of the sky and the rim, below the water
+        water, shore_depth = _sky_in_it(surf.rgb[win], valid, depth, filled, g.cell, params)
+        mirrored = water
     ring = ndimage.binary_dilation(filled, disk(ring_cells + 1)) & ~ndimage.binary_dilation(filled, disk(1))
     footprint = (filled | ring) & surf.road[win] & ~(hole & water)
     coverage = float(valid[footprint].mean()) if footprint.any() else 0.0
@@ -281,7 +291,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     d_in = np.clip(depth[inside], 0.0, None)
     max_depth = deepest(depth, smooth, inside, max(2, int(round(sigma)))) if inside.any() else 0.0
     if water:  # the floor is under the water: the waterline is what can be measured, a lower bound
-        max_depth = max(max_depth, shore_depth)
+        max_depth = shore_depth if mirrored else max(max_depth, shore_depth)
     volume = float(d_in.sum()) * cell_area * (filled.sum() / max(inside.sum(), 1))
     pts = np.column_stack([X[filled], Y[filled]])
     centre = pts.mean(axis=0)
@@ -312,6 +322,31 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
             "coverage": coverage, "density_ratio": density_ratio, "rim_rms_m": rim_rms,
             "confidence": float(confidence), "rejected": ",".join(dict.fromkeys(reasons)),
             "outline_level": outline_xy, "local": local, "filled": filled, "water_filled": water}
+
+
+def _sky_in_it(rgb: np.ndarray, valid: np.ndarray, depth: np.ndarray, filled: np.ndarray, cell: float,
+               params: PotholeParams) -> tuple[bool, float]:
+    """(whether a candidate's inside is sky-coloured water, the depth of its shore): standing water that
+    mirrors the sky gives the dense matcher the sky's gradient and the mirrored rim, so it has depths, at or
+    below the water (a mirror image lies as far below it as the rim above). Sky-coloured: bluer than the road
+    around it by `water_sky_chroma` (blue minus red over grey) and not darker. The depth is the shore's, the
+    inside cells' next to the rest of the pothole: a lower bound, never the mirror's."""
+    grey = rgb.mean(axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        chroma = (rgb[..., 2] - rgb[..., 0]) / np.maximum(grey, 1.0)
+    ring = ndimage.binary_dilation(filled, disk(4)) & ~ndimage.binary_dilation(filled, disk(1)) & valid
+    inside = filled & valid
+    if ring.sum() < 8 or inside.sum() < 8:
+        return False, 0.0
+    sky = inside & (chroma >= np.median(chroma[ring]) + params.water_sky_chroma) & (grey >= np.median(grey[ring]))
+    sky = ndimage.binary_opening(sky)
+    # the sky shows in the middle of the water only (at its edge the mirror holds the rim): a smaller share will do
+    if sky.sum() < max(params.water_min_share / 4 * filled.sum(), params.water_min_area_m2 / cell**2):
+        return False, 0.0
+    shore = ndimage.binary_dilation(sky, disk(1)) & inside & ~sky
+    if shore.sum() < 4:
+        return False, 0.0
+    return True, float(np.percentile(np.nan_to_num(depth[shore]), 75))
 
 
 def _water_filled(X: np.ndarray, Y: np.ndarray, height: np.ndarray, valid: np.ndarray, depth: np.ndarray,
@@ -396,13 +431,14 @@ def add_lonlat(rows: list[dict], meta: dict) -> None:
 
 
 def detect(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, report_points: np.ndarray | None = None,
-           views: np.ndarray | None = None) -> tuple[Surface, list[dict], np.ndarray, np.ndarray]:
+           views: np.ndarray | None = None, rgb: np.ndarray | None = None
+           ) -> tuple[Surface, list[dict], np.ndarray, np.ndarray]:
     """(surface grid, measured candidates (accepted and rejected), per-point pothole index (-1 none),
     per-point depth below the local surface)."""
     if params.surface not in SURFACES:
         raise StageError(f"potholes: unknown surface {params.surface!r}; use local or plane")
     cell = params.cell_m if params.cell_m > 0 else auto_cell(levelled[:, :2], params.points_per_cell)
-    surf = build_surface(levelled, height, params, cell, views)
+    surf = build_surface(levelled, height, params, cell, views, rgb)
     flat = surf.grid.flat_index(levelled[:, :2])
     report_cells = None
     if report_points is not None:
@@ -447,7 +483,8 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
         # On a crowned road each tile's plane lands on one lane's cross slope or the other's; the smooth
         # local surface is fitted to the levelled heights directly and carries crown, grade and warp.
         height = levelled[:, 2]
-    surf, found, point_owner, depth = detect(levelled, height, params, report_points, cloud.extra.get("views_agreeing"))
+    surf, found, point_owner, depth = detect(levelled, height, params, report_points, cloud.extra.get("views_agreeing"),
+                                             cloud.rgb)
     back = invert(matrix)
     units = cloud.meta.get("input_units", "m")
     rows, rejected, rejects = [], {}, []
@@ -492,11 +529,8 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
     # the levelled heights and, when the cloud has colour, the mean colour per cell: what the distress
     # classifier after this stage measures on, so it need not read the cloud again
     layers = {"height": surf.height.astype(np.float32)}
-    if cloud.rgb is not None:
-        flat = g.flat_index(levelled[:, :2])
-        n_all = g.counts(flat)
-        layers["rgb"] = np.stack([g.mean(flat, cloud.rgb[:, k].astype(np.float64), n_all) for k in range(3)],
-                                 axis=-1).astype(np.float32)
+    if surf.rgb is not None:
+        layers["rgb"] = surf.rgb.astype(np.float32)
     with open(grid_path, "wb") as f:
         np.savez_compressed(f, elevation=(surf.height - surf.surface).astype(np.float32),
                             counts=surf.counts.astype(np.int32), grid=np.array([g.x0, g.y0, g.cell, g.nx, g.ny]),

@@ -79,7 +79,8 @@ def static_mask(samples: list[np.ndarray], full_shape: tuple[int, int], still_st
     """Mask (255 scene, 0 static) at `full_shape` from grey samples spread over the clip, or None.
 
     Static: temporal std below `still_std` grey levels while the mean image's local std is at least
-    `min_texture` (an overlay with edges, not a flat sky). A static patch is an overlay only where the
+    `min_texture` (an overlay with edges, not a flat sky), or anything still that reaches up from the
+    bottom edge (a bonnet's smooth body with its edge). A static patch is an overlay only where the
     scene moves all around it (temporal std of at least `moving_std` over 80% of a `ring_px` ring): the far
     end of a straight road and the skyline above it are static too, but so is what surrounds them,
     and masking them cost SfM its rotation cues (a real 15-frame sequence registered 2 keyframes
@@ -94,7 +95,13 @@ def static_mask(samples: list[np.ndarray], full_shape: tuple[int, int], still_st
     mean = stack.mean(0)
     mu = cv2.blur(mean, (5, 5))
     local_sd = np.sqrt(np.maximum(cv2.blur(mean * mean, (5, 5)) - mu * mu, 0))
-    static = ((std < still_std) & (cv2.dilate(local_sd, np.ones((5, 5), np.uint8)) >= min_texture)).astype(np.uint8)
+    still = (std < still_std).astype(np.uint8)
+    static = still & (cv2.dilate(local_sd, np.ones((5, 5), np.uint8)) >= min_texture)
+    # a bonnet or dashboard: still from the bottom edge up, textured or not (its body is smooth, its edge
+    # and highlights are not); where a forward camera sees the nearest road, nothing else stands still
+    _, still_labels = cv2.connectedComponents(still, connectivity=8)
+    bottom = np.unique(still_labels[-1][still[-1] > 0])
+    static = (static | np.isin(still_labels, bottom[bottom > 0])).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(static, connectivity=8)
     keep = np.zeros(n, bool)
     for c in range(1, n):

@@ -25,6 +25,7 @@ SUN = np.array([0.35, -0.25, 0.90]) / np.linalg.norm([0.35, -0.25, 0.90])
 SKY_TOP = np.array([120.0, 160.0, 215.0])
 SKY_HORIZON = np.array([200.0, 215.0, 230.0])
 RENDER_THREADS = 2
+ASPHALT_MEAN = np.array([92.0, 92.0, 94.0], np.float32)  # about the mean of the scene's asphalt albedo
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,9 @@ class RenderParams:
     letterbox_px: int = 0  # black bars of this height above and below the picture (the video is taller)
     watermark: str = ""  # text burnt in at a fixed place: in the lower bar when letterboxed, else bottom right
     water_mirror: bool = False  # standing water mirrors the sky and what stands around it (else a dark surface)
+    asphalt_contrast: float = 1.0  # the carriageway's grain and blotches at this share of their contrast (paint kept)
+    bonnet_px: int = 0  # the car's bonnet over the bottom of the picture, this many rows high at its middle
+    shake_blur_px: float = 0.0  # a random quarter of the frames smeared by camera shake over this many pixels
 
 
 def intrinsics(p: RenderParams) -> dict:
@@ -88,8 +92,37 @@ def _skyline(direction: np.ndarray) -> np.ndarray:
     return col
 
 
+def bonnet(img: np.ndarray, rows: int) -> np.ndarray:
+    """The car's bonnet over the bottom of the picture: a dark, smoothly shaded body whose top edge bows up to
+    `rows` at the middle, with a static highlight along it. Never moves: a static overlay to be masked."""
+    h, w = img.shape[:2]
+    x = (np.arange(w) + 0.5) / w - 0.5
+    edge = h - rows * (1.0 - 1.6 * x ** 2)  # top edge per column
+    v = np.arange(h)[:, None] + 0.5
+    below = v - edge[None, :]
+    inside = below >= 0
+    shade = 45.0 + 25.0 * np.exp(-below / max(rows, 1) * 3.0) + 70.0 * np.exp(-((below - 0.18 * rows) / 2.5) ** 2)
+    body = np.stack([shade * 0.9, shade * 0.95, shade * 1.05], -1)
+    return np.where(inside[..., None], np.clip(body, 0, 255), img).astype(np.uint8)
+
+
+def shake(img: np.ndarray, p: RenderParams, frame: int) -> np.ndarray:
+    """Camera shake in one frame of four (seeded per frame): a linear smear of `shake_blur_px` at a random angle."""
+    rng = np.random.default_rng([p.seed, frame, 31])
+    if rng.uniform() >= 0.25:
+        return img
+    n = max(3, int(round(p.shake_blur_px)) | 1)
+    kernel = np.zeros((n, n), np.float32)
+    kernel[n // 2] = 1.0
+    rot = cv2.getRotationMatrix2D((n / 2 - 0.5, n / 2 - 0.5), float(rng.uniform(0, 180)), 1.0)
+    kernel = cv2.warpAffine(kernel, rot, (n, n))
+    return cv2.filter2D(img, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT)
+
+
 def overlay(img: np.ndarray, p: RenderParams) -> np.ndarray:
-    """The rendered picture as a badly prepared clip shows it: letterbox bars and a static watermark."""
+    """The rendered picture as a badly prepared clip shows it: a bonnet in view, letterbox bars, a watermark."""
+    if p.bonnet_px:
+        img = bonnet(img, p.bonnet_px)
     if p.letterbox_px:
         img = np.pad(img, ((p.letterbox_px, p.letterbox_px), (0, 0), (0, 0)))
     if p.watermark:  # white text with a dark outline, as broadcasters and dash cams burn them in
@@ -221,7 +254,10 @@ class Renderer:
         if p.noise_sigma > 0:
             rng = np.random.default_rng([p.seed, int(pose.get("frame", 0))])  # per frame: order-free
             img += p.noise_sigma * rng.standard_normal(img.shape, dtype=np.float32)
-        img = overlay(np.clip(img, 0, 255).astype(np.uint8).reshape(p.height, p.width, 3), p)
+        img = np.clip(img, 0, 255).astype(np.uint8).reshape(p.height, p.width, 3)
+        if p.shake_blur_px > 0:
+            img = shake(img, p, int(pose.get("frame", 0)))
+        img = overlay(img, p)
         with self._lock:
             self.timings["raycast_s"] += t1 - t0
             self.timings["shade_s"] += time.perf_counter() - t1
@@ -270,7 +306,7 @@ def _drive_texture(scene, p: RenderParams) -> GroundTexture:
     """Texture raster over the stretch of road the drive can see."""
     s_end = p.start_s + p.speed_mps * p.duration_s + p.texture_ahead_m
     s_range = (p.start_s - 5, max(min(s_end, scene.s_max + 1.0), p.start_s))  # no texels past the road's end
-    return GroundTexture(scene, s_range, (-scene.t_extent, scene.t_extent), p.texture_res_m)
+    return GroundTexture(scene, s_range, (-scene.t_extent, scene.t_extent), p.texture_res_m, p.asphalt_contrast)
 
 
 class GroundTexture:
@@ -285,7 +321,8 @@ class GroundTexture:
 
     TAPS = 4
 
-    def __init__(self, scene, s_range: tuple[float, float], t_range: tuple[float, float], res: float):
+    def __init__(self, scene, s_range: tuple[float, float], t_range: tuple[float, float], res: float,
+                 contrast: float = 1.0):
         self.res = res
         self.s0, self.t0 = s_range[0], t_range[0]
         S, T = np.meshgrid(np.arange(s_range[0], s_range[1], res) + res / 2,
@@ -296,7 +333,12 @@ class GroundTexture:
             s, t = S[rows].ravel(), T[rows].ravel()
             x, y = scene.to_world(s, t)
             z = scene.water_surface(x, y)  # NaN off water, where the albedo ignores z
-            return scene.ground_albedo_st(s, t, x, y, z).astype(np.float32).reshape(S[rows].shape + (3,))
+            rgb = scene.ground_albedo_st(s, t, x, y, z).astype(np.float32)
+            if contrast != 1.0:  # worn, dusty asphalt: the grain fades, the paint stays
+                grey = rgb.mean(1)
+                fade = (np.abs(t) <= scene.half_width) & (grey < 180.0)
+                rgb[fade] = ASPHALT_MEAN + contrast * (rgb[fade] - ASPHALT_MEAN)
+            return rgb.reshape(S[rows].shape + (3,))
 
         step = max(1, -(-S.shape[0] // 8))  # row blocks on two threads (numpy releases the GIL)
         with ThreadPoolExecutor(max_workers=2) as pool:
