@@ -16,10 +16,10 @@ from storage.stage import StageError, run_plain
 from storage.tables import read_rows, read_table, table_meta, write_table
 
 
-def run_chain(tmp_path, xyz, method="msac", tiling="static", views=None, **pothole_overrides):
+def run_chain(tmp_path, xyz, method="msac", tiling="static", views=None, rgb=None, **pothole_overrides):
     """The declared potholes pipeline, step by step without a store."""
     extra = {} if views is None else {"views_agreeing": views}
-    src = write_las(tmp_path / "in.laz", Cloud(xyz, extra=extra, meta={"input_units": "m"}))
+    src = write_las(tmp_path / "in.laz", Cloud(xyz, rgb=rgb, extra=extra, meta={"input_units": "m"}))
     params = {"tiles": {"mode": tiling}, "plane_fit": {"method": method}, "potholes": pothole_overrides}
     res = pipelines.run(pipelines.PlainRunner(tmp_path), POTHOLES, {}, params,
                         done={"pointcloud_import": pipelines.given(cloud=src)},
@@ -216,18 +216,22 @@ def test_a_depression_confirmed_by_one_view_only_is_rejected(tmp_path):
     assert any("one_view" in r["why"] for r in run["metrics"]["rejected"])
 
 
-def test_a_water_filled_pothole_is_reported_with_its_waterline_as_a_lower_bound(tmp_path):
-    """Water mirroring the sky leaves no points on its surface: the 60 mm bowl, filled to 70% of its depth with
-    level water, is a hole in the cloud bounded by the bowl's wall above the waterline."""
+def _water_in_a_bowl(fill: float = 0.7):
+    """The patch with the 60 mm bowl filled to `fill` of its depth with level water: (xyz, matrix, levelled xyz,
+    points under the water, water z, lowest rim z)."""
     xyz, matrix = road_patch(n=200_000)
     lv = (xyz - matrix[:3, 3]) @ matrix[:3, :3]
     b = BOWLS[1]
     a = np.linspace(0, 2 * np.pi, 360)
     z_rim = float(np.min(0.01 * (b.x + b.radius * np.cos(a)) - 0.02 * np.abs(b.y + b.radius * np.sin(a))))
     z_floor = 0.01 * b.x - 0.02 * abs(b.y) - b.depth
-    z_water = z_floor + 0.7 * (z_rim - z_floor)
+    z_water = z_floor + fill * (z_rim - z_floor)
     wet = (np.hypot(lv[:, 0] - b.x, lv[:, 1] - b.y) < b.radius) & (lv[:, 2] < z_water + 0.003)  # + noise
-    run = run_chain(tmp_path, xyz[~wet])
+    return xyz, matrix, lv, wet, z_water, z_rim
+
+
+def _one_water_pothole(run, matrix, z_rim, z_water):
+    b = BOWLS[1]
     rows = read_rows(run["p_potholes"])
     found = to_level(rows, matrix)
     near = [r for r, p in zip(rows, found) if math.hypot(p[0] - b.x, p[1] - b.y) < 0.5 * b.radius]
@@ -235,3 +239,26 @@ def test_a_water_filled_pothole_is_reported_with_its_waterline_as_a_lower_bound(
     assert 0.3 * (z_rim - z_water) < near[0]["max_depth_m"] <= b.depth  # the waterline: a lower bound
     others = [r for r, p in zip(rows, found) if math.hypot(p[0] - b.x, p[1] - b.y) >= 0.5 * b.radius]
     assert len(others) == len(BOWLS) - 1 and not any(r["water_filled"] for r in others)
+
+
+def test_a_water_filled_pothole_is_reported_with_its_waterline_as_a_lower_bound(tmp_path):
+    """Water mirroring the sky leaves no points on its surface: the 60 mm bowl, filled to 70% of its depth with
+    level water, is a hole in the cloud bounded by the bowl's wall above the waterline."""
+    xyz, matrix, _, wet, z_water, z_rim = _water_in_a_bowl()
+    run = run_chain(tmp_path, xyz[~wet])
+    _one_water_pothole(run, matrix, z_rim, z_water)
+
+
+def test_water_whose_mirror_gave_depths_is_found_by_the_sky_in_it(tmp_path):
+    """Where the dense matcher did find depths on the water, they are the mirror's: the sky's colour, below the
+    water by as much as the rim stands above it. Still a water-filled pothole, its depth never the mirror's."""
+    xyz, matrix, lv, wet, z_water, z_rim = _water_in_a_bowl()
+    rng = np.random.default_rng(3)
+    rgb = np.clip(rng.normal(92, 12, (len(xyz), 1)) * [1.0, 1.0, 1.02], 0, 255)  # grey asphalt
+    mirror = lv[wet].copy()
+    mirror[:, 2] = z_water - rng.uniform(0, 1, wet.sum()) * (z_rim - z_water)  # 0 .. the rim's height, below
+    xyz = xyz.copy()
+    xyz[wet] = mirror @ matrix[:3, :3].T + matrix[:3, 3]
+    rgb[wet] = rng.normal([150, 180, 225], 10, (wet.sum(), 3))  # the sky, mirrored
+    run = run_chain(tmp_path, xyz, rgb=np.clip(rgb, 0, 255).astype(np.uint8))
+    _one_water_pothole(run, matrix, z_rim, z_water)
