@@ -59,7 +59,12 @@ class DenseParams:
     consistency_tol: float = 0.01  # relative depth disagreement allowed between views
     min_consistent: int = 1  # neighbour depth maps that must agree
     voxel: float = 0.008  # fusion voxel, fraction of the median camera height (road) / median depth (fronto)
-    ref_stride: int = 2  # every other keyframe is a reference; its neighbours still check its depths
+    ref_stride: int = 2  # every other keyframe is a reference; its neighbours still check its depths ...
+    # ... where consecutive keyframes are closer than this many scene units (road: camera heights), else every
+    # keyframe is one: only references have depth maps to check each other's, and ±2 keyframes of a sparse clip
+    # are far apart (a real 15-frame sequence, 0.9 camera heights apart: 57% of the depths consistent, 80% with
+    # every keyframe a reference; a rendered drive's keyframes are 0.34 apart)
+    stride_max_spacing: float = 0.5
     threads: int = 2
     model: int = 0  # SfM model to densify
 
@@ -358,19 +363,22 @@ def dense(io: StageIO, params: DenseParams) -> None:
 
 def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, device, progress
                 ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, list[int]], list[float]]:
-    """Plane-sweep depth and confidence for every `ref_stride`-th view, with the neighbours each used and
-    its scene unit; views without neighbours, sweep hypotheses or road pixels are skipped, and so are the
-    pixels of static overlays."""
-    refs = list(range(0, len(views), max(1, params.ref_stride)))
-    ups = road_up_vectors([v.R for v in views], np.array([v.centre for v in views]))
+    """Plane-sweep depth and confidence for every `ref_stride`-th view (every view of sparse keyframes), with the
+    neighbours each used and its scene unit; views without neighbours, sweep hypotheses or road pixels are
+    skipped, and so are the pixels of static overlays."""
+    centres = np.array([v.centre for v in views])
+    ups = road_up_vectors([v.R for v in views], centres)
     depths: dict[int, np.ndarray] = {}
     confs: dict[int, np.ndarray] = {}
     units: list[float] = []
     neighbours: dict[int, list[int]] = {}
     expected = None
     if params.mode == "road":  # the camera height over the whole drive guards each view's road plane
-        planes = [local_road_plane(views[i], sparse_xyz, ups[i]) for i in refs]
+        planes = [local_road_plane(views[i], sparse_xyz, ups[i]) for i in range(0, len(views), max(1, params.ref_stride))]
         expected = float(np.median([pl[1] for pl in planes if pl is not None])) if any(planes) else None
+    spacing = float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1))) / (expected or np.inf)
+    stride = max(1, params.ref_stride) if spacing < params.stride_max_spacing else 1
+    refs = list(range(0, len(views), stride))
     for n_done, i in enumerate(refs):
         progress.update("dense: reference views", n_done, len(refs))
         nb = [i + o for o in params.source_offsets if 0 <= i + o < len(views)]
