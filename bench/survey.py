@@ -7,6 +7,11 @@ plus the real samples in ../shared/data. Prints the figures of the survey's targ
 --trap renders the drive with one of the generator's traps of real footage as well (TRAPS: a skyline at
 infinity over a forward drive, letterbox bars with a watermark in them, both, water mirroring the sky in
 potholes, low-contrast asphalt, a bonnet in view, camera-shake blur), judged against the same truth.
+
+Road coverage (road_coverage) is the issue's figure: of the road within 8 m of the camera path that a registered
+camera had in its picture (a rendered drive: the truth's carriageway; a real clip: everything within 8 m, its
+road's width unknown), the share of 10 cm cells holding points, after dense, clean and road_isolate, so the
+stage that loses road shows; road_cover_3m is the older lane figure (3 m either side, first to last camera).
 """
 
 from __future__ import annotations
