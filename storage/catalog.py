@@ -26,7 +26,7 @@ import numpy as np
 
 from storage.errors import StoreError, one_line
 
-SCHEMA_VERSION = 7
+SCHEMA_VERSION = 8
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -161,6 +161,9 @@ MIGRATIONS: list[list[str]] = [
             LEFT JOIN pothole_tracks t ON t.survey_id = p.survey_id AND t.pothole_id = p.pothole_id
             LEFT JOIN survey_frames f ON f.survey_id = p.survey_id
             ORDER BY t.track_id, s.survey_date""",
+    ],
+    [  # 7 -> 8: a pothole under standing water (its max depth the waterline's: a lower bound)
+        "ALTER TABLE potholes ADD COLUMN water_filled BOOLEAN",
     ],
 ]
 

@@ -25,6 +25,7 @@ SUN = np.array([0.35, -0.25, 0.90]) / np.linalg.norm([0.35, -0.25, 0.90])
 SKY_TOP = np.array([120.0, 160.0, 215.0])
 SKY_HORIZON = np.array([200.0, 215.0, 230.0])
 RENDER_THREADS = 2
+ASPHALT_MEAN = np.array([92.0, 92.0, 94.0], np.float32)  # about the mean of the scene's asphalt albedo
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,10 @@ class RenderParams:
     backdrop: bool = False  # a city skyline at infinity on the horizon: strong corners that never move
     letterbox_px: int = 0  # black bars of this height above and below the picture (the video is taller)
     watermark: str = ""  # text burnt in at a fixed place: in the lower bar when letterboxed, else bottom right
+    water_mirror: bool = False  # standing water mirrors the sky and what stands around it (else a dark surface)
+    asphalt_contrast: float = 1.0  # the carriageway's grain and blotches at this share of their contrast (paint kept)
+    bonnet_px: int = 0  # the car's bonnet over the bottom of the picture, this many rows high at its middle
+    shake_blur_px: float = 0.0  # a random quarter of the frames smeared by camera shake over this many pixels
 
 
 def intrinsics(p: RenderParams) -> dict:
@@ -87,8 +92,37 @@ def _skyline(direction: np.ndarray) -> np.ndarray:
     return col
 
 
+def bonnet(img: np.ndarray, rows: int) -> np.ndarray:
+    """The car's bonnet over the bottom of the picture: a dark, smoothly shaded body whose top edge bows up to
+    `rows` at the middle, with a static highlight along it. Never moves: a static overlay to be masked."""
+    h, w = img.shape[:2]
+    x = (np.arange(w) + 0.5) / w - 0.5
+    edge = h - rows * (1.0 - 1.6 * x ** 2)  # top edge per column
+    v = np.arange(h)[:, None] + 0.5
+    below = v - edge[None, :]
+    inside = below >= 0
+    shade = 45.0 + 25.0 * np.exp(-below / max(rows, 1) * 3.0) + 70.0 * np.exp(-((below - 0.18 * rows) / 2.5) ** 2)
+    body = np.stack([shade * 0.9, shade * 0.95, shade * 1.05], -1)
+    return np.where(inside[..., None], np.clip(body, 0, 255), img).astype(np.uint8)
+
+
+def shake(img: np.ndarray, p: RenderParams, frame: int) -> np.ndarray:
+    """Camera shake in one frame of four (seeded per frame): a linear smear of `shake_blur_px` at a random angle."""
+    rng = np.random.default_rng([p.seed, frame, 31])
+    if rng.uniform() >= 0.25:
+        return img
+    n = max(3, int(round(p.shake_blur_px)) | 1)
+    kernel = np.zeros((n, n), np.float32)
+    kernel[n // 2] = 1.0
+    rot = cv2.getRotationMatrix2D((n / 2 - 0.5, n / 2 - 0.5), float(rng.uniform(0, 180)), 1.0)
+    kernel = cv2.warpAffine(kernel, rot, (n, n))
+    return cv2.filter2D(img, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT)
+
+
 def overlay(img: np.ndarray, p: RenderParams) -> np.ndarray:
-    """The rendered picture as a badly prepared clip shows it: letterbox bars and a static watermark."""
+    """The rendered picture as a badly prepared clip shows it: a bonnet in view, letterbox bars, a watermark."""
+    if p.bonnet_px:
+        img = bonnet(img, p.bonnet_px)
     if p.letterbox_px:
         img = np.pad(img, ((p.letterbox_px, p.letterbox_px), (0, 0), (0, 0)))
     if p.watermark:  # white text with a dark outline, as broadcasters and dash cams burn them in
@@ -147,6 +181,10 @@ class Renderer:
         verts, tris, _, owner = scene.mesh_parts(p.mesh_res_m)
         self.texture = _drive_texture(scene, p)
         self.on_ground = np.asarray(owner) < 0
+        self.on_water = np.zeros(len(self.on_ground), bool)  # ground triangles lying on standing water
+        if p.water_mirror:
+            wet = np.isfinite(scene.water_surface(verts[:, 0], verts[:, 1]))
+            self.on_water = self.on_ground & wet[np.asarray(tris)].all(1)
         # road coordinates of every vertex: a ground hit's (s, t) is the barycentric blend of its
         # triangle's (the map is affine to ~1e-5 m over a mesh cell), no per-hit Newton solve
         tex, tris = self.texture, np.asarray(tris, np.int64)
@@ -200,6 +238,9 @@ class Renderer:
             st[obj] = (np.column_stack(self.scene.to_road(xyz[:, 0], xyz[:, 1])) - (tex.s0, tex.t0)) / tex.res
             col[obj] = self.scene.albedo(xyz)
         col[ground] = self._ground_colour(st, hit, ground)
+        mirror = np.flatnonzero(self.on_water[prim])
+        if len(mirror):
+            col[mirror] = self._reflection(C + rays[hit[mirror], 3:] * t_hit[hit[mirror], None], rays[hit[mirror], 3:])
         normals *= np.where(normals[:, 2:3] < 0, -1.0, 1.0).astype(np.float32)  # light the visible side
         lit = normals[:, 0] * SUN[0] + normals[:, 1] * SUN[1] + normals[:, 2] * SUN[2]
         shade = 0.55 + 0.45 * np.clip(lit, 0, 1)
@@ -213,11 +254,41 @@ class Renderer:
         if p.noise_sigma > 0:
             rng = np.random.default_rng([p.seed, int(pose.get("frame", 0))])  # per frame: order-free
             img += p.noise_sigma * rng.standard_normal(img.shape, dtype=np.float32)
-        img = overlay(np.clip(img, 0, 255).astype(np.uint8).reshape(p.height, p.width, 3), p)
+        img = np.clip(img, 0, 255).astype(np.uint8).reshape(p.height, p.width, 3)
+        if p.shake_blur_px > 0:
+            img = shake(img, p, int(pose.get("frame", 0)))
+        img = overlay(img, p)
         with self._lock:
             self.timings["raycast_s"] += t1 - t0
             self.timings["shade_s"] += time.perf_counter() - t1
         return img
+
+    def _reflection(self, xyz: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """Colour of still water at xyz seen along `direction`: 85% the mirror image of what the reflected ray
+        meets (the sky, the skyline, a car or a pole: nothing of the water's own, and it moves with the
+        viewpoint), 15% dark water. Divided by the shading the caller applies to the flat surface."""
+        import open3d as o3d
+
+        d = direction / np.linalg.norm(direction, axis=1, keepdims=True)
+        d[:, 2] = np.abs(d[:, 2])  # mirrored in the horizontal surface: the ray goes up again
+        rays = np.column_stack([xyz + 1e-3 * d, d]).astype(np.float32)
+        ans = self.rc.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t_hit = ans["t_hit"].numpy()
+        el = np.arcsin(np.clip(d[:, 2], 0, 1))
+        seen = np.clip(el / np.radians(30.0), 0, 1)[:, None]
+        out = (SKY_HORIZON + (SKY_TOP - SKY_HORIZON) * seen).astype(np.float32)
+        if self.p.backdrop:
+            far = _skyline(d)
+            ok = np.isfinite(far[:, 0])
+            out[ok] = far[ok]
+        hit = np.flatnonzero(np.isfinite(t_hit))
+        if len(hit):
+            p_hit = rays[hit, :3].astype(np.float64) + d[hit] * t_hit[hit, None]
+            normals = ans["primitive_normals"].numpy()[hit]
+            lit = np.clip(np.abs(normals @ SUN.astype(np.float32)), 0, 1)
+            out[hit] = self.scene.albedo(p_hit) * (0.55 + 0.45 * lit)[:, None]
+        flat_shade = 0.55 + 0.45 * SUN[2]
+        return (0.85 * out + 0.15 * np.array([40.0, 48.0, 58.0], np.float32)) / flat_shade
 
     def _ground_colour(self, st_hit, hit, ground) -> np.ndarray:
         """Ground albedo filtered over each pixel's footprint, taken from neighbouring rays' hits."""
@@ -235,7 +306,7 @@ def _drive_texture(scene, p: RenderParams) -> GroundTexture:
     """Texture raster over the stretch of road the drive can see."""
     s_end = p.start_s + p.speed_mps * p.duration_s + p.texture_ahead_m
     s_range = (p.start_s - 5, max(min(s_end, scene.s_max + 1.0), p.start_s))  # no texels past the road's end
-    return GroundTexture(scene, s_range, (-scene.t_extent, scene.t_extent), p.texture_res_m)
+    return GroundTexture(scene, s_range, (-scene.t_extent, scene.t_extent), p.texture_res_m, p.asphalt_contrast)
 
 
 class GroundTexture:
@@ -250,7 +321,8 @@ class GroundTexture:
 
     TAPS = 4
 
-    def __init__(self, scene, s_range: tuple[float, float], t_range: tuple[float, float], res: float):
+    def __init__(self, scene, s_range: tuple[float, float], t_range: tuple[float, float], res: float,
+                 contrast: float = 1.0):
         self.res = res
         self.s0, self.t0 = s_range[0], t_range[0]
         S, T = np.meshgrid(np.arange(s_range[0], s_range[1], res) + res / 2,
@@ -261,7 +333,12 @@ class GroundTexture:
             s, t = S[rows].ravel(), T[rows].ravel()
             x, y = scene.to_world(s, t)
             z = scene.water_surface(x, y)  # NaN off water, where the albedo ignores z
-            return scene.ground_albedo_st(s, t, x, y, z).astype(np.float32).reshape(S[rows].shape + (3,))
+            rgb = scene.ground_albedo_st(s, t, x, y, z).astype(np.float32)
+            if contrast != 1.0:  # worn, dusty asphalt: the grain fades, the paint stays
+                grey = rgb.mean(1)
+                fade = (np.abs(t) <= scene.half_width) & (grey < 180.0)
+                rgb[fade] = ASPHALT_MEAN + contrast * (rgb[fade] - ASPHALT_MEAN)
+            return rgb.reshape(S[rows].shape + (3,))
 
         step = max(1, -(-S.shape[0] // 8))  # row blocks on two threads (numpy releases the GIL)
         with ThreadPoolExecutor(max_workers=2) as pool:
