@@ -3,6 +3,7 @@ and the real semi-synthetic scan. Prints tables of figures; it does not pass or 
 
     .venv/bin/python -m bench.potholes [--seeds 0 1 2] [--points 2000000] [--speed-points 5000000]
                                              [--skip-speed] [--skip-detection] [--skip-distresses] [--real PATH]
+                                             [--tuning-seeds 0 1 2] [--held-out-seeds 3 4 5] [--cache DIR]
 """
 
 from __future__ import annotations
@@ -152,30 +153,46 @@ def bench_detection(seeds: list[int], n_points: int, folder: Path, verbose: bool
 
 
 DISTRESS_ROAD = {"n_manholes": 4, "n_ruts": 3, "n_depressions": 2}
+# the distress classifier's thresholds were tuned on these seeds; the held-out ones were not looked at while tuning
+TUNING_SEEDS, HELD_OUT_SEEDS = (0, 1, 2), (3, 4, 5)
 
 
-def bench_distresses(seeds: list[int], n_points: int, folder: Path) -> None:
-    """Generated roads that also carry lids, ruts and depressions: each kind against its truth."""
+def _nearest(rows: list[dict], t: dict, radius: float) -> tuple[float, dict | None]:
+    near = [(math.hypot(r["x"] - t["x"], r["y"] - t["y"]), r) for r in rows]
+    near = [(d, r) for d, r in near if d <= radius]
+    return min(near, key=lambda p: p[0]) if near else (float("nan"), None)
+
+
+def distress_run(seed: int, n_points: int, folder: Path, store: Path | None) -> tuple:
+    """One generated road with lids, ruts and depressions through the pothole pipeline: (scene, distress rows,
+    potholes, candidates, (potholes seconds, distresses seconds)). With a store, unchanged stages are reused."""
     from stages.synth.cloud import CloudParams, sample_cloud
     from stages.synth.road import RoadParams, make_road
 
+    scene = make_road(RoadParams(seed=seed, **DISTRESS_ROAD))
+    path = folder / f"distress_{seed}_{n_points}.laz"
+    if not path.exists():  # a cache folder keeps the clouds (the generator is deterministic)
+        write_las(path, sample_cloud(scene, CloudParams(n_points=n_points, seed=seed, water="hole")))
+    with Session.open(store, survey_id=f"distress{seed}") as session:
+        res = pipelines.run(session, POTHOLES, {"input": path})
+        out = (read_rows(res["distresses"].outputs["distresses"].path),
+               read_rows(res["distresses"].outputs["potholes"].path),
+               read_rows(res["potholes"].outputs["potholes"].path),
+               (res["potholes"].seconds, res["distresses"].seconds))
+    return (scene, *out)
+
+
+def score_distresses(seeds, n_points: int, folder: Path, store: Path | None, verbose: bool) -> dict:
+    """Each kind against its truth over `seeds`: counts, errors and what was missed."""
     tally: dict = {}
-    speed = []
 
     def add(key, value=1):
         tally[key] = tally.get(key, 0) + value if not isinstance(value, list) else tally.get(key, []) + value
 
     for seed in seeds:
-        scene = make_road(RoadParams(seed=seed, **DISTRESS_ROAD))
-        cloud = sample_cloud(scene, CloudParams(n_points=n_points, seed=seed, water="hole"))
-        path = write_las(folder / f"distress_{seed}.laz", cloud)
+        scene, rows, potholes, candidates, seconds = distress_run(seed, n_points, folder, store)
+        add("seconds", [seconds])
         truth = scene.truth_table()
-        with Session.open(None, survey_id=f"distress{seed}") as session:
-            res = pipelines.run(session, POTHOLES, {"input": path})
-            rows = read_rows(res["distresses"].outputs["distresses"].path)
-            potholes = read_rows(res["distresses"].outputs["potholes"].path)
-            candidates = read_rows(res["potholes"].outputs["potholes"].path)
-            speed.append((res["potholes"].seconds, res["distresses"].seconds))
         pothole_truth = [t for t in truth if t["kind"] in ("pothole", "dip", "patch")]
         for label, found in (("candidates", candidates), ("potholes", potholes)):
             sc = score(match(found, pothole_truth))
@@ -186,24 +203,34 @@ def bench_distresses(seeds: list[int], n_points: int, folder: Path) -> None:
         for t in truth:
             kind = t["kind"]
             feat = scene.feature(t["pothole_id"])
-            near = [(math.hypot(r["x"] - t["x"], r["y"] - t["y"]), r) for r in rows]
-            near = [(d, r) for d, r in near if d <= (1.0 if kind == "rut" else max(0.5 * t["diameter_m"], 0.2))]
-            hit = min(near, key=lambda p: p[0])[1] if near else None
-            as_pothole = any(math.hypot(r["x"] - t["x"], r["y"] - t["y"]) <= max(0.5 * t["diameter_m"], 0.2)
-                             for r in potholes)
+            # a rut is found when a rut's centre lies within 1 m of the true centre (the issue's target)
+            radius = 1.0 if kind == "rut" else max(0.5 * t["diameter_m"], 0.2)
+            dist, hit = _nearest([r for r in rows if r["kind"] == kind] if kind == "rut" else rows, t, radius)
             if kind == "rut":
+                near_any = _nearest([r for r in rows if r["kind"] == "rut"], t, 0.5 * t["length_m"])
                 add("ruts")
-                if hit is not None and hit["kind"] == "rut":
+                if hit is not None:
                     add("ruts_found")
                     add("rut_depth_err_mm", [1000 * abs(hit["depth_m"] - feat.rut_depth_m)])
-                    add("rut_centre_m", [min(near, key=lambda p: p[0])[0]])
+                    add("rut_centre_m", [dist])
+                    add("rut_length_err_m", [hit["length_m"] - t["length_m"]])
+                    add("rut_width_err_m", [hit["width_m"] - t["width_m"]])
+                else:
+                    add("rut_missed", [f"seed {seed} {1000 * feat.rut_depth_m:.1f} mm x {t['length_m']:.1f} m ("
+                                       + ("nothing" if near_any[1] is None else
+                                          f"a rut {near_any[0]:.2f} m off, {near_any[1]['length_m']:.1f} m long")
+                                       + ")"])
+                if verbose:
+                    print(f"  seed {seed} rut {1000 * feat.rut_depth_m:.1f} mm {t['length_m']:.1f} x {t['width_m']:.2f} m"
+                          " <-> " + ("-" if hit is None else f"{1000 * hit['depth_m']:.1f} mm {hit['length_m']:.1f} x "
+                                      f"{hit['width_m']:.2f} m, {dist:.2f} m off"))
             elif kind == "manhole":
                 add("lids")
                 add("lids_found", int(hit is not None and hit["kind"] == "manhole"))
                 if hit is None or hit["kind"] != "manhole":
                     add("lid_missed", [f"seed {seed} {'sunk' if t['max_depth_m'] > 0.003 else 'raised' if t['max_depth_m'] < -0.003 else 'flush'}"
                                        f" {1000 * abs(t['max_depth_m']):.0f} mm ({hit['kind'] if hit else 'nothing'})"])
-                add("lids_as_potholes", int(as_pothole))
+                add("lids_as_potholes", int(_nearest(potholes, t, max(0.5 * t["diameter_m"], 0.2))[1] is not None))
             elif kind == "patch":
                 add("patches")
                 if hit is not None and hit["kind"] == "patch":
@@ -211,20 +238,34 @@ def bench_distresses(seeds: list[int], n_points: int, folder: Path) -> None:
                     add("patch_area_err", [abs(hit["area_m2"] - t["area_m2"]) / t["area_m2"]])
             elif kind in ("depression", "dip"):
                 add(f"{kind}s")
-                add(f"{kind}s_found", int(hit is not None and hit["kind"] == "depression"))
+                ok = hit is not None and hit["kind"] == "depression"
+                add(f"{kind}s_found", int(ok))
                 if kind == "depression":
-                    add("depression_missed", [] if hit is not None and hit["kind"] == "depression" else [
-                        f"{1000 * t['max_depth_m']:.0f} mm/{t['diameter_m']:.1f} m ({hit['kind'] if hit else 'nothing'})"])
+                    if ok:
+                        add("depression_depth_err_mm", [1000 * abs(hit["depth_m"] - t["max_depth_m"])])
+                        add("depression_area_err", [abs(hit["area_m2"] - t["area_m2"]) / t["area_m2"]])
+                    else:
+                        add("depression_missed", [f"seed {seed} {1000 * t['max_depth_m']:.0f} mm/{t['diameter_m']:.1f} m "
+                                                  f"({hit['kind'] if hit else 'nothing'})"])
+                    if verbose:
+                        print(f"  seed {seed} depression {1000 * t['max_depth_m']:.1f} mm {t['area_m2']:.2f} m2 <-> "
+                              + ("-" if hit is None else f"{hit['kind']} {1000 * hit['depth_m']:.1f} mm "
+                                 f"{hit['area_m2']:.2f} m2"))
         water = [t for t in truth if t["water_filled"]]
         add("water", len(water))
         add("water_sizes", [f"{t['diameter_m']:.2f} m" for t in water])
-        add("water_found", sum(any(r["kind"] == "water" and math.hypot(r["x"] - t["x"], r["y"] - t["y"]) <= max(
-            0.5 * t["diameter_m"], 0.2) for r in rows) for t in water))
+        add("water_found", sum(_nearest([r for r in rows if r["kind"] == "water"], t,
+                                        max(0.5 * t["diameter_m"], 0.2))[1] is not None for t in water))
         for r in rows:
             add(f"called_{r['kind']}")
-    t = tally
-    print(f"\n## Distresses vs truth ({len(seeds)} generated 60 m drives with {DISTRESS_ROAD}, {n_points:,} points, "
-          "water as holes)")
+    return tally
+
+
+def print_distresses(t: dict, title: str) -> None:
+    def mx(key):
+        return max(t.get(key, [float("nan")]), key=abs)
+
+    print(f"\n## {title}")
     print("potholes table | recall (targets) | precision")
     print("--- | --- | ---")
     for label in ("candidates", "potholes"):
@@ -233,20 +274,35 @@ def bench_distresses(seeds: list[int], n_points: int, folder: Path) -> None:
               f"{t[label + '_true'] / max(t[label + '_det'], 1):.3f} ({t[label + '_true']}/{t[label + '_det']})")
     print("\nkind | found as that kind | measure")
     print("--- | --- | ---")
-    print(f"rut (6-15 mm) | {t.get('ruts_found', 0)}/{t.get('ruts', 0)} | mean depth err {med(t.get('rut_depth_err_mm', [])):.1f} mm"
-          f" (max {max(t.get('rut_depth_err_mm', [float('nan')])):.1f}), centre off max "
-          f"{max(t.get('rut_centre_m', [float('nan')])):.2f} m")
+    print(f"rut (6-15 mm; centre within 1 m) | {t.get('ruts_found', 0)}/{t.get('ruts', 0)} | depth err med "
+          f"{med(t.get('rut_depth_err_mm', [])):.1f} mm, max {mx('rut_depth_err_mm'):.1f} mm; centre off max "
+          f"{mx('rut_centre_m'):.2f} m; length err med {med(t.get('rut_length_err_m', [])):+.2f} m (max "
+          f"{mx('rut_length_err_m'):+.2f}); width err med {med(t.get('rut_width_err_m', [])):+.2f} m; missed: "
+          f"{', '.join(t.get('rut_missed', [])) or '-'}")
     print(f"manhole | {t.get('lids_found', 0)}/{t.get('lids', 0)} | reported as potholes: {t.get('lids_as_potholes', 0)}; "
           f"missed: {', '.join(t.get('lid_missed', [])) or '-'}")
     print(f"patch | {t.get('patches_found', 0)}/{t.get('patches', 0)} | area err med "
-          f"{med(t.get('patch_area_err', [])):.1%}, max {max(t.get('patch_area_err', [float('nan')])):.1%}")
-    print(f"depression (6-22 mm, 1.2-2.5 m) | {t.get('depressions_found', 0)}/{t.get('depressions', 0)} | missed: "
+          f"{med(t.get('patch_area_err', [])):.1%}, max {mx('patch_area_err'):.1%}")
+    print(f"depression (6-22 mm, 1.2-2.5 m) | {t.get('depressions_found', 0)}/{t.get('depressions', 0)} | depth err med "
+          f"{med(t.get('depression_depth_err_mm', [])):.1f} mm (max {mx('depression_depth_err_mm'):.1f}), area err med "
+          f"{med(t.get('depression_area_err', [])):.0%} (max {mx('depression_area_err'):.0%}); missed: "
           f"{', '.join(t.get('depression_missed', [])) or '-'}")
     print(f"dip (3-11 mm, the old generator's) | {t.get('dips_found', 0)}/{t.get('dips', 0)} | -")
     print(f"water (hole) | {t.get('water_found', 0)}/{t.get('water', 0)} | water-filled potholes of "
           f"{', '.join(t.get('water_sizes', [])) or '-'}")
     print("calls: " + ", ".join(f"{k[7:]} {v}" for k, v in sorted(t.items()) if k.startswith("called_")))
-    print("seconds (potholes stage, distresses stage): " + ", ".join(f"{a:.1f}/{b:.1f}" for a, b in speed))
+    print("seconds (potholes stage, distresses stage): " + ", ".join(f"{a:.1f}/{b:.1f}" for a, b in t["seconds"]))
+
+
+def bench_distresses(tuning: list[int], held_out: list[int], n_points: int, folder: Path, store: Path | None,
+                     verbose: bool) -> None:
+    """Generated roads that also carry lids, ruts and depressions: each kind against its truth, on the seeds the
+    thresholds were tuned on and, apart, on held-out seeds."""
+    road = f"generated 60 m drives with {DISTRESS_ROAD}, {n_points:,} points, water as holes"
+    for label, seeds in (("tuning", tuning), ("held-out", held_out)):
+        if seeds:
+            t = score_distresses(seeds, n_points, folder, store, verbose)
+            print_distresses(t, f"Distresses vs truth, {label} seeds {' '.join(map(str, seeds))} ({road})")
 
 
 def speed_worker(path: Path) -> None:
@@ -354,6 +410,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-speed", action="store_true")
     parser.add_argument("--skip-detection", action="store_true")
     parser.add_argument("--skip-distresses", action="store_true")
+    parser.add_argument("--tuning-seeds", type=int, nargs="*", default=list(TUNING_SEEDS),
+                        help="distress seeds the thresholds were tuned on")
+    parser.add_argument("--held-out-seeds", type=int, nargs="*", default=list(HELD_OUT_SEEDS),
+                        help="distress seeds never looked at while tuning")
+    parser.add_argument("--cache", type=Path, help="keep the generated distress clouds and a store here: a rerun "
+                                                   "reuses every unchanged stage")
     parser.add_argument("--real", type=Path, default=REAL.resolve())
     parser.add_argument("--verbose", action="store_true", help="list every match")
     parser.add_argument("--speed-worker", type=Path, help=argparse.SUPPRESS)
@@ -367,7 +429,11 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_detection:
             bench_detection(args.seeds, args.points, folder, args.verbose)
         if not args.skip_distresses:
-            bench_distresses(args.seeds, args.points, folder)
+            cache = args.cache.resolve() if args.cache else None
+            if cache:
+                cache.mkdir(parents=True, exist_ok=True)
+            bench_distresses(args.tuning_seeds, args.held_out_seeds, args.points, cache or folder,
+                             cache / "store" if cache else None, args.verbose)
         if not args.skip_speed:
             speed_path = bench_speed(args.speed_points, folder)
             bench_msac_vs_open3d(speed_path)
