@@ -179,7 +179,21 @@ def distress_run(seed: int, n_points: int, folder: Path, store: Path | None) -> 
                read_rows(res["distresses"].outputs["potholes"].path),
                read_rows(res["potholes"].outputs["potholes"].path),
                (res["potholes"].seconds, res["distresses"].seconds))
-    return (scene, *out)
+    return (scene, *out, path)
+
+
+def visible_extent(feat, tree, step: float = 0.1, radius: float = 0.1) -> tuple[float, float, float] | None:
+    """A rut's centre (x, y) and length as far as the cloud sees it: the span of its axis with points within
+    `radius` (a car parked over one end hides that end from any survey); None when none of it is seen."""
+    u = np.arange(-feat.half_length_m, feat.half_length_m + 1e-9, step)
+    c, s = math.cos(feat.angle), math.sin(feat.angle)
+    seen = np.array([len(h) > 0 for h in tree.query_ball_point(np.column_stack([feat.x + c * u, feat.y + s * u]),
+                                                                  radius)])
+    if not seen.any():
+        return None
+    lo, hi = u[seen].min(), u[seen].max()
+    mid = 0.5 * (lo + hi)
+    return feat.x + c * mid, feat.y + s * mid, hi - lo
 
 
 def score_distresses(seeds, n_points: int, folder: Path, store: Path | None, verbose: bool) -> dict:
@@ -189,10 +203,16 @@ def score_distresses(seeds, n_points: int, folder: Path, store: Path | None, ver
     def add(key, value=1):
         tally[key] = tally.get(key, 0) + value if not isinstance(value, list) else tally.get(key, []) + value
 
+    from scipy.spatial import cKDTree
+
     for seed in seeds:
-        scene, rows, potholes, candidates, seconds = distress_run(seed, n_points, folder, store)
+        scene, rows, potholes, candidates, seconds, path = distress_run(seed, n_points, folder, store)
         add("seconds", [seconds])
         truth = scene.truth_table()
+        tree = None
+        if any(t["kind"] == "rut" for t in truth):  # the road's own points (a parked car's roof hides the road)
+            xyz = read_cloud(path).xyz
+            tree = cKDTree(xyz[np.abs(xyz[:, 2] - scene.height(xyz[:, 0], xyz[:, 1])) < 0.05, :2])
         pothole_truth = [t for t in truth if t["kind"] in ("pothole", "dip", "patch")]
         for label, found in (("candidates", candidates), ("potholes", potholes)):
             sc = score(match(found, pothole_truth))
@@ -209,6 +229,17 @@ def score_distresses(seeds, n_points: int, folder: Path, store: Path | None, ver
             if kind == "rut":
                 near_any = _nearest([r for r in rows if r["kind"] == "rut"], t, 0.5 * t["length_m"])
                 add("ruts")
+                seen = visible_extent(feat, tree)
+                if seen is not None:
+                    add("ruts_visible")
+                    vis = {"x": seen[0], "y": seen[1]}
+                    d_vis, hit_vis = _nearest([r for r in rows if r["kind"] == "rut"], vis, 1.0)
+                    if hit_vis is not None:
+                        add("ruts_visible_found")
+                        add("rut_visible_centre_m", [d_vis])
+                        add("rut_visible_length_err_m", [hit_vis["length_m"] - seen[2]])
+                    if seen[2] < t["length_m"] - 0.5:
+                        add("rut_hidden", [f"seed {seed}: {t['length_m'] - seen[2]:.1f} of {t['length_m']:.1f} m unseen"])
                 if hit is not None:
                     add("ruts_found")
                     add("rut_depth_err_mm", [1000 * abs(hit["depth_m"] - feat.rut_depth_m)])
@@ -222,7 +253,8 @@ def score_distresses(seeds, n_points: int, folder: Path, store: Path | None, ver
                                        + ")"])
                 if verbose:
                     print(f"  seed {seed} rut {1000 * feat.rut_depth_m:.1f} mm {t['length_m']:.1f} x {t['width_m']:.2f} m"
-                          " <-> " + ("-" if hit is None else f"{1000 * hit['depth_m']:.1f} mm {hit['length_m']:.1f} x "
+                          + (f" ({seen[2]:.1f} m seen)" if seen is not None else " (unseen)")
+                          + " <-> " + ("-" if hit is None else f"{1000 * hit['depth_m']:.1f} mm {hit['length_m']:.1f} x "
                                       f"{hit['width_m']:.2f} m, {dist:.2f} m off"))
             elif kind == "manhole":
                 add("lids")
@@ -277,8 +309,12 @@ def print_distresses(t: dict, title: str) -> None:
     print(f"rut (6-15 mm; centre within 1 m) | {t.get('ruts_found', 0)}/{t.get('ruts', 0)} | depth err med "
           f"{med(t.get('rut_depth_err_mm', [])):.1f} mm, max {mx('rut_depth_err_mm'):.1f} mm; centre off max "
           f"{mx('rut_centre_m'):.2f} m; length err med {med(t.get('rut_length_err_m', [])):+.2f} m (max "
-          f"{mx('rut_length_err_m'):+.2f}); width err med {med(t.get('rut_width_err_m', [])):+.2f} m; missed: "
-          f"{', '.join(t.get('rut_missed', [])) or '-'}")
+          f"{mx('rut_length_err_m'):+.2f}); width err med {med(t.get('rut_width_err_m', [])):+.2f} m (max "
+          f"{mx('rut_width_err_m'):+.2f}); missed: {', '.join(t.get('rut_missed', [])) or '-'}")
+    print(f"rut, the part the cloud sees (centre within 1 m) | {t.get('ruts_visible_found', 0)}/{t.get('ruts_visible', 0)} | "
+          f"centre off max {mx('rut_visible_centre_m'):.2f} m; length err med "
+          f"{med(t.get('rut_visible_length_err_m', [])):+.2f} m (max {mx('rut_visible_length_err_m'):+.2f}); partly "
+          f"hidden: {', '.join(t.get('rut_hidden', [])) or '-'}")
     print(f"manhole | {t.get('lids_found', 0)}/{t.get('lids', 0)} | reported as potholes: {t.get('lids_as_potholes', 0)}; "
           f"missed: {', '.join(t.get('lid_missed', [])) or '-'}")
     print(f"patch | {t.get('patches_found', 0)}/{t.get('patches', 0)} | area err med "
@@ -373,8 +409,8 @@ def bench_real(path: Path, folder: Path) -> None:
     source = read_cloud(path)
     with Session.open(None, survey_id="stagakis") as session:
         results = pipelines.run(session, POTHOLES, {"input": path}, params)
-        rows = read_rows(results["potholes"].outputs["potholes"].path)
-        found = read_cloud(results["potholes"].outputs["cloud"].path).xyz
+        rows = read_rows(results["distresses"].outputs["potholes"].path)
+        found = read_cloud(results["distresses"].outputs["cloud"].path).xyz
         scale = results["pointcloud_import"].metrics.get("units_assumed")
         kinds = read_rows(results["distresses"].outputs["distresses"].path)
     factor = pointcloud_import.UNIT_TO_M[scale]

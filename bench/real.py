@@ -74,8 +74,8 @@ MOULD_CELL_M = 0.001
 
 def artifacts(results: dict) -> dict:
     """The pothole steps' artifacts the figures read, by what they are."""
-    return {"potholes": results["potholes"].outputs["potholes"], "grid": results["potholes"].outputs["grid"],
-            "pothole_cloud": results["potholes"].outputs["cloud"], "transform": results["level"].outputs["transform"]}
+    return {"potholes": results["distresses"].outputs["potholes"], "grid": results["potholes"].outputs["grid"],
+            "pothole_cloud": results["distresses"].outputs["cloud"], "transform": results["level"].outputs["transform"]}
 
 
 def stereo_calibration(path: Path) -> dict:

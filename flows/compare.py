@@ -1,4 +1,5 @@
-"""`roadhealth compare`: match a survey's potholes to the previous survey of its route and track growth."""
+"""`roadhealth compare`: match a survey's potholes (and its other distresses, within each kind) to the previous
+survey of its route and track growth."""
 
 from __future__ import annotations
 
@@ -13,14 +14,17 @@ def previous_survey(store, survey_id: str) -> str | None:
     return store.catalog.previous_survey(survey_id)
 
 
-def potholes_artifact(store, survey_id: str):
+def potholes_artifact(store, survey_id: str, kind: str = "potholes"):
+    """The survey's latest pothole table: the one the catalog's `potholes` rows were indexed from (kind
+    "distresses": its distress table, None when it has none, e.g. a survey from before the classifier)."""
     from storage.runner import Artifact
 
-    """The survey's latest pothole table: the one the catalog's `potholes` rows were indexed from."""
-    row = store.catalog.latest_potholes_artifact(survey_id)
+    row = store.catalog.latest_potholes_artifact(survey_id, kind)
     if row is None:
+        if kind != "potholes":
+            return None
         raise StageError(f"survey {survey_id!r} has no pothole results in {store.root}; run the survey first")
-    return Artifact(row["artifact_id"], store.resolve(row["path"]), "potholes", "potholes")
+    return Artifact(row["artifact_id"], store.resolve(row["path"]), kind, kind)
 
 
 def compare_surveys(store, current: str, previous: str | None = None, params: dict | None = None) -> dict:
@@ -33,12 +37,23 @@ def compare_surveys(store, current: str, previous: str | None = None, params: di
     if previous is None:
         raise StageError(f"survey {current!r} has no earlier survey of its route to compare with")
     inputs = {"previous": potholes_artifact(store, previous), "current": potholes_artifact(store, current)}
+    distresses = {"previous_distresses": potholes_artifact(store, previous, "distresses"),
+                  "current_distresses": potholes_artifact(store, current, "distresses")}
+    if all(distresses.values()):  # both surveys classified: their distresses are tracked too, within each kind
+        inputs |= distresses
     with Session.open(store, survey_id=current, flow="compare", args={"previous": previous}) as session:
-        result = pipelines.run(session, COMPARE, inputs, params)["pothole_match"]
+        results = pipelines.run(session, COMPARE, inputs, params)
+    result = results["pothole_match"]
     matches = read_rows(result.outputs["matches"].path)
     tracks = record_pothole_tracks(store, previous, current, result.run_id, matches)
-    return {"previous": previous, "current": current, "result": result, "tracks": tracks,
-            "recording": session.recording_path}
+    out = {"previous": previous, "current": current, "result": result, "tracks": tracks,
+           "recording": session.recording_path}
+    if "distress_match" in results:
+        d = results["distress_match"]
+        out["distress_result"] = d
+        out["distress_tracks"] = store.catalog.record_distress_tracks(previous, current, d.run_id,
+                                                                     read_rows(d.outputs["matches"].path))
+    return out
 
 
 def cmd_compare(args) -> int:
@@ -55,6 +70,11 @@ def cmd_compare(args) -> int:
           f"{m['n_gone']} gone ({out['result'].status})")
     cols, rows = store.catalog.pothole_growth_report(out["current"])
     print(format_table(cols, rows))
+    if "distress_result" in out:
+        dm = out["distress_result"].metrics
+        print(f"\ndistresses (within each kind): matched {dm['n_matched']}, new {dm['n_new']}, gone {dm['n_gone']}")
+        cols, rows = store.catalog.distress_growth_report(out["current"])
+        print(format_table(cols, rows))
     print(f"\nquery it:  roadhealth --store {args.store} sql \"SELECT * FROM pothole_growth WHERE survey_id='{out['current']}'\"")
     return 0
 

@@ -77,7 +77,7 @@ def _pothole_steps(cloud: str, cameras: str | None = None) -> tuple[Step, ...]:
         Step("stages.potholes.plane_fit", {**road, "tiles": "tiles.tiles"}),
         Step("stages.potholes.potholes", {**road, "tiles": "tiles.tiles", "planes": "plane_fit.planes"}),
         Step("stages.potholes.distresses", {"grid": "potholes.grid", "potholes": "potholes.potholes",
-                                            "transform": "level.transform"}),
+                                            "transform": "level.transform", "cloud": "potholes.cloud"}),
         Step("stages.potholes.heatmap", {"grid": "potholes.grid", "potholes": "distresses.potholes",
                                          "distresses": "distresses.distresses"}),
     )
@@ -118,7 +118,9 @@ DETECT = Pipeline(
 
 COMPARE = Pipeline(
     "compare", "two surveys' pothole tables of one route -> matched potholes (tracks and growth)",
-    (Step("stages.potholes.pothole_match", {"previous": "$previous", "current": "$current"}),))
+    (Step("stages.potholes.pothole_match", {"previous": "$previous", "current": "$current"}),
+     Step("stages.potholes.distress_match", {"previous": "$previous_distresses", "current": "$current_distresses",
+                                             "matches": "pothole_match.matches"}, when_given="current_distresses")))
 
 PIPELINES = {p.name: p for p in (POTHOLES, SURVEY, SIGNS, DETECT, COMPARE)}
 

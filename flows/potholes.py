@@ -15,7 +15,7 @@ from flows.pipelines import POTHOLES
 
 # what the job copies to --out: file name -> the step output it is
 EXPORTS = {"potholes.parquet": "distresses.potholes", "distresses.parquet": "distresses.distresses",
-           "potholes.laz": "potholes.cloud", "road.laz": "road_isolate.cloud",
+           "potholes.laz": "distresses.cloud", "road.laz": "road_isolate.cloud",
            "plane_fits.parquet": "plane_fit.planes", "heatmap.png": "heatmap.heatmap"}
 # shorthands some users know from the report's tools, written into the -p language
 SHORTHANDS = {"units": "pointcloud_import.units", "crs": "pointcloud_import.crs", "method": "plane_fit.method",

@@ -25,7 +25,7 @@ import duckdb
 
 from storage.errors import StoreError, one_line
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -144,17 +144,47 @@ MIGRATIONS: list[list[str]] = [
             x DOUBLE, y DOUBLE, z DOUBLE, depth_m DOUBLE, length_m DOUBLE, width_m DOUBLE, area_m2 DOUBLE,
             severity_astm VARCHAR, confidence DOUBLE, outline_wkt VARCHAR, pothole_id VARCHAR, reason VARCHAR)""",
     ],
+    [  # 6 -> 7: distresses tracked across surveys like potholes (within their kind), and their WGS 84 position
+        "ALTER TABLE distresses ADD COLUMN lat DOUBLE",
+        "ALTER TABLE distresses ADD COLUMN lon DOUBLE",
+        """CREATE TABLE distress_tracks (
+            track_id VARCHAR, survey_id VARCHAR, distress_id VARCHAR, run_id VARCHAR,
+            match_distance_m DOUBLE, previous_survey_id VARCHAR, previous_distress_id VARCHAR)""",
+        """CREATE VIEW distress_history AS
+            SELECT t.track_id, d.*, s.route_id, s.survey_date
+            FROM distresses d JOIN surveys s USING (survey_id)
+            LEFT JOIN distress_tracks t ON t.survey_id = d.survey_id AND t.distress_id = d.distress_id
+            ORDER BY t.track_id, s.survey_date""",
+        """CREATE VIEW distress_growth AS
+            SELECT track_id, route_id, survey_id, survey_date, distress_id, kind, lat, lon,
+                   depth_m, length_m, width_m, area_m2, severity_astm,
+                   lag(survey_date) OVER w AS previous_date,
+                   lag(severity_astm) OVER w AS previous_severity_astm,
+                   depth_m - lag(depth_m) OVER w AS depth_change_m,
+                   length_m - lag(length_m) OVER w AS length_change_m,
+                   area_m2 - lag(area_m2) OVER w AS area_change_m2,
+                   date_diff('day', lag(survey_date) OVER w, survey_date) AS days_between,
+                   (depth_m - lag(depth_m) OVER w) * 30.0
+                       / nullif(date_diff('day', lag(survey_date) OVER w, survey_date), 0) AS depth_change_m_per_30d,
+                   (area_m2 - lag(area_m2) OVER w) * 30.0
+                       / nullif(date_diff('day', lag(survey_date) OVER w, survey_date), 0) AS area_change_m2_per_30d
+            FROM distress_history WHERE track_id IS NOT NULL
+            WINDOW w AS (PARTITION BY track_id ORDER BY survey_date)""",
+    ],
 ]
 
 
 # Artifact kinds whose rows are indexed into a domain table: the current result per survey.
 DOMAIN_TABLES = {"potholes": "potholes", "sign_boxes": "sign_boxes", "distresses": "distresses"}
 # Rows that depend on a survey's domain rows and go stale when those are replaced.
-DEPENDENT_ROWS = {"potholes": ("pothole_tracks",)}
+DEPENDENT_ROWS = {"potholes": ("pothole_tracks",), "distresses": ("distress_tracks",)}
+# What is tracked across surveys: its tracks table and the domain table of its rows.
+_TRACKED = {"pothole": ("pothole_tracks", "potholes"), "distress": ("distress_tracks", "distresses")}
 # The pothole tables stage runs produced or reused, with the survey and finish time of the run.
-_POTHOLE_RESULTS = """SELECT a.artifact_id, a.path, r.survey_id, r.finished_at FROM artifacts a
+_RESULTS = """SELECT a.artifact_id, a.path, r.survey_id, r.finished_at FROM artifacts a
     JOIN run_outputs o ON o.artifact_id = a.artifact_id JOIN runs r ON r.run_id = o.run_id
-    WHERE a.kind = 'potholes' AND r.status IN ('ok', 'cached')"""
+    WHERE a.kind = '{kind}' AND r.status IN ('ok', 'cached')"""
+_POTHOLE_RESULTS = _RESULTS.format(kind="potholes")
 
 
 def index_domain_rows(con: duckdb.DuckDBPyConnection, kind: str, survey_id: str, run_id: str,
@@ -543,10 +573,13 @@ class Catalog:
         return self.rows("SELECT input_name, input_artifact_id FROM lineage WHERE artifact_id=? AND run_id=?",
                          [artifact_id, run_id])
 
-    def latest_potholes_artifact(self, survey_id: str) -> dict | None:
-        """The survey's newest pothole table (artifact_id, path): the one its `potholes` rows came from."""
-        rows = self.rows(f"SELECT * FROM ({_POTHOLE_RESULTS}) WHERE survey_id = ? ORDER BY finished_at DESC LIMIT 1",
-                         [survey_id])
+    def latest_potholes_artifact(self, survey_id: str, kind: str = "potholes") -> dict | None:
+        """The survey's newest pothole table (artifact_id, path): the one its `potholes` rows came from; with
+        kind="distresses", its newest distress table."""
+        if kind not in DOMAIN_TABLES:
+            raise ValueError(f"no domain table of kind {kind!r}")
+        rows = self.rows(f"SELECT * FROM ({_RESULTS.format(kind=kind)}) WHERE survey_id = ? ORDER BY finished_at DESC "
+                         "LIMIT 1", [survey_id])
         return rows[0] if rows else None
 
     # ------------------------------------------------------------------ potholes
@@ -557,25 +590,36 @@ class Catalog:
         Tracks of the previous survey are created on first use, so the first survey of a route
         needs no comparison of its own. Returns current pothole id -> track id.
         """
+        return self._record_tracks("pothole", previous_survey, current_survey, run_id, matches)
+
+    def record_distress_tracks(self, previous_survey: str, current_survey: str, run_id: str,
+                               matches: list[dict]) -> dict[str, str]:
+        """`record_pothole_tracks` for the distresses (matched within their kind): distress id -> track id."""
+        return self._record_tracks("distress", previous_survey, current_survey, run_id, matches)
+
+    def _record_tracks(self, what: str, previous_survey: str, current_survey: str, run_id: str,
+                       matches: list[dict]) -> dict[str, str]:
+        tracks, rows = _TRACKED[what]
+        key = f"{what}_id"
         with self.write() as con:
-            prev_tracks = dict(con.execute("SELECT pothole_id, track_id FROM pothole_tracks WHERE survey_id = ?",
+            prev_tracks = dict(con.execute(f"SELECT {key}, track_id FROM {tracks} WHERE survey_id = ?",
                                            [previous_survey]).fetchall())
             if not prev_tracks:
-                for (pid,) in con.execute("SELECT pothole_id FROM potholes WHERE survey_id = ?",
+                for (pid,) in con.execute(f"SELECT {key} FROM {rows} WHERE survey_id = ?",
                                           [previous_survey]).fetchall():
                     prev_tracks[pid] = f"{previous_survey}:{pid}"
-                    con.execute("INSERT INTO pothole_tracks VALUES (?, ?, ?, ?, NULL, NULL, NULL)",
+                    con.execute(f"INSERT INTO {tracks} VALUES (?, ?, ?, ?, NULL, NULL, NULL)",
                                 [prev_tracks[pid], previous_survey, pid, run_id])
-            con.execute("DELETE FROM pothole_tracks WHERE survey_id = ?", [current_survey])
+            con.execute(f"DELETE FROM {tracks} WHERE survey_id = ?", [current_survey])
             assigned = {}
             for m in matches:
-                pid = m.get("pothole_id")
+                pid = m.get(key)
                 if pid is None:
                     continue
-                prev_pid = m.get("previous_pothole_id")
+                prev_pid = m.get(f"previous_{key}")
                 track = prev_tracks.get(prev_pid) if prev_pid is not None else None
                 assigned[pid] = track or f"{current_survey}:{pid}"
-                con.execute("INSERT INTO pothole_tracks VALUES (?, ?, ?, ?, ?, ?, ?)",
+                con.execute(f"INSERT INTO {tracks} VALUES (?, ?, ?, ?, ?, ?, ?)",
                             [assigned[pid], current_survey, pid, run_id, m.get("distance_m"),
                              previous_survey if prev_pid is not None else None, prev_pid])
         return assigned
@@ -602,6 +646,16 @@ class Catalog:
                       round(depth_change_m*1000, 1) AS depth_change_mm, round(area_m2, 3) AS area_m2,
                       round(area_change_m2, 3) AS area_change_m2, round(volume_change_m3*1e3, 2) AS volume_change_l
                FROM pothole_growth WHERE survey_id = ? ORDER BY depth_change_m DESC NULLS LAST""", [survey_id])
+
+    def distress_growth_report(self, survey_id: str) -> tuple[list[str], list[tuple]]:
+        """The survey's tracked distresses other than potholes with their change since the previous survey."""
+        return self.query(
+            """SELECT track_id, kind, distress_id, days_between, round(depth_m*1000, 1) AS depth_mm,
+                      round(depth_change_m*1000, 1) AS depth_change_mm,
+                      round(depth_change_m_per_30d*1000, 2) AS depth_mm_per_30d, round(area_m2, 2) AS area_m2,
+                      round(area_change_m2, 3) AS area_change_m2, severity_astm, previous_severity_astm
+               FROM distress_growth WHERE survey_id = ? AND kind <> 'pothole' AND previous_date IS NOT NULL
+               ORDER BY kind, depth_change_m DESC NULLS LAST""", [survey_id])
 
     def pothole_growth_summary(self, survey_id: str) -> tuple[list[str], list[tuple]]:
         """A shorter `pothole_growth_report`: track, depth and its change, area change, days between."""

@@ -55,11 +55,24 @@ def test_potholes_of_a_utm_cloud_have_lat_lon_within_1e6_degrees_of_truth(utm_ru
         assert 41.0 < r["lat"] < 41.2 and 15.9 < r["lon"] < 16.0  # lat/lon, not swapped
 
 
+def test_distresses_of_a_utm_cloud_have_lat_lon_too(utm_run):
+    results, truth = utm_run
+    rows = read_rows(results["distresses"].outputs["distresses"])
+    assert rows and table_meta(results["distresses"].outputs["distresses"])["crs"] == "EPSG:32633"
+    lon, lat = pyproj.Transformer.from_crs("EPSG:32633", "EPSG:4326", always_xy=True).transform(
+        [r["x"] for r in rows], [r["y"] for r in rows])
+    for r, a, b in zip(rows, lat, lon):
+        assert abs(r["lat"] - a) < 1e-9 and abs(r["lon"] - b) < 1e-9
+    for r in rows:
+        if r["kind"] == "pothole":
+            assert np.hypot(truth[:, 0] - r["x"], truth[:, 1] - r["y"]).min() < 0.3
+
+
 def test_the_crs_is_kept_on_every_cloud_and_the_pothole_table(utm_run):
     results, _ = utm_run
     assert results["pointcloud_import"].metrics["crs"] == "EPSG:32633"
     assert results["pointcloud_import"].metrics["crs_source"] == "las_wkt"
-    for step in ("pointcloud_import", "clean", "road_isolate", "potholes"):
+    for step in ("pointcloud_import", "clean", "road_isolate", "potholes", "distresses"):
         path = results[step].outputs["cloud"]
         assert read_cloud(path).meta["crs"] == "EPSG:32633"
         assert laspy.read(path).header.parse_crs().to_epsg() == 32633  # a GIS tool sees it too

@@ -41,7 +41,9 @@ from scipy import ndimage
 
 from stages.geometry.transform import apply, invert
 from stages.potholes.potholes import SCHEMA as POTHOLE_SCHEMA
+from stages.potholes.potholes import add_lonlat
 from stages.potholes.road_grid import masked_smooth, read_transform
+from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
 from storage.tables import read_rows, table_meta, write_table
@@ -49,8 +51,9 @@ from storage.tables import read_rows, table_meta, write_table
 KINDS = ("pothole", "rut", "depression", "patch", "manhole", "water")
 _STRINGS = {"distress_id", "kind", "severity_astm", "outline_wkt", "pothole_id", "reason"}
 COLUMNS = ("distress_id", "kind", "x", "y", "z", "depth_m", "length_m", "width_m", "area_m2", "severity_astm",
-           "confidence", "outline_wkt", "s_m", "t_m", "pothole_id", "reason")
+           "confidence", "outline_wkt", "s_m", "t_m", "pothole_id", "reason", "lat", "lon")
 SCHEMA = pa.schema([(c, pa.string() if c in _STRINGS else pa.float64()) for c in COLUMNS])
+SEVERITY_RGB = {"none": (150, 150, 150), "low": (240, 200, 0), "medium": (255, 120, 0), "high": (220, 0, 0)}
 COLOURS = {"pothole": (230, 40, 30), "rut": (250, 160, 20), "depression": (60, 120, 230), "patch": (120, 120, 120),
            "manhole": (200, 40, 200), "water": (30, 200, 230)}
 
@@ -66,6 +69,10 @@ class DistressParams:
     rut_min_width_m: float = 0.2
     rut_min_elongation: float = 4.0
     rut_max_width_m: float = 1.2
+    # a rut's width: where its mean cross-section is at least this fraction of its depth (and this deep): its
+    # toes, as far out as the straightedge gap stands above its noise
+    rut_width_frac: float = 0.05
+    rut_width_floor_m: float = 0.0005
     rut_bridge_m: float = 3.0  # gaps of up to this along a rut (occlusions, holes) are bridged
     rut_smooth_m: float = 0.25  # heights are averaged along the road over this sigma for the rut gaps
     pit_min_depth_m: float = 0.004  # pits and bumps: at least this deep/high under both straightedges
@@ -312,17 +319,22 @@ def classify(f: Field, candidates: list[dict], matrix: np.ndarray, p: DistressPa
         if not beside_pit and np.ptp(np.flatnonzero(reg.mask.any(axis=0))) * cell <= p.long_straightedge_m:
             bumps |= reg.mask
     near_bump = ndimage.binary_dilation(bumps, iterations=max(1, int(round(0.5 * p.rut_straightedge_m / cell))))
-    rut_cells = inner_road & ~near_bump & (np.nan_to_num(rut_gap) >= p.rut_min_depth_m) & \
-        (np.nan_to_num(pit_x) < 0.5 * np.nan_to_num(rut_gap))
+    rut_area = inner_road & (np.nan_to_num(rut_gap) >= p.rut_min_depth_m)
     dark = _dark(f, valid, p) if f.grey is not None else None
     if dark is not None:  # a rut is the road's own surface worn down: dark lids and patches are not part of one
-        rut_cells &= ~ndimage.binary_dilation(dark, iterations=2)
+        rut_area &= ~ndimage.binary_dilation(dark, iterations=2)
+    # a rut's core shows nothing under the longitudinal straightedge and is not beside a bump; within half its
+    # length of a rut's end the longitudinal one does (it rests on the road beyond the end), so the core grows
+    # along the road through the rut's area
+    rut_core = rut_area & ~near_bump & (np.nan_to_num(pit_x) < 0.5 * np.nan_to_num(rut_gap))
+    # where the straightedge has no data (blocks of `coarse_m` without points, stray empty ones aside)
+    no_data = ndimage.binary_opening(~np.isfinite(rut_gap), structure=np.ones((3, 3), bool))
     min_cells = max(3, int(p.min_area_m2 / cell**2))
     out: list[dict] = []
     taken = np.zeros(f.height.shape, bool)
     # pothole candidates first: each is classified, ruts among them later joined with their rut
     cand_regions = [Region(candidate_mask(r, f, matrix), "candidate", r) for r in candidates]
-    ruts = _ruts(rut_cells, rut_gap, f, p)
+    ruts = _ruts(rut_core, rut_area, no_data, rut_gap, f, p)
     for reg in cand_regions:
         d = _judge(reg, f, pit, bump, valid, p)
         on_rut = next((r for r in ruts if (r["mask"] & reg.mask).sum() >= 0.5 * max(reg.mask.sum(), 1)), None)
@@ -411,8 +423,10 @@ def _dark(f: Field, valid: np.ndarray, p: DistressParams) -> np.ndarray:
 
 def _merge(regions: list[Region], shape) -> list[Region]:
     """Dark areas are regions of their own (a colour outline is sharper than a straightedge's, and two lids
-    a metre apart stay two); the pits and bumps around them join them; other touching pits and bumps
-    become one region (a sag with the straightedge's artefacts at its sides)."""
+    a metre apart stay two); the pits and bumps around them join them; other touching pits become one region,
+    touching bumps another, never one of both: beside a sag the straightedge laid on the surface turned upside
+    down rests on the sag and sees the road around it as a bump as high as the sag is deep (and the other way
+    round beside a bump), so each is judged on its own and the artefact, level with the road, is nothing."""
     if not regions:
         return []
     out = []
@@ -425,43 +439,79 @@ def _merge(regions: list[Region], shape) -> list[Region]:
         srcs = {"dark"} | {o.source for o in others if (o.mask[win] & near[win]).any()}
         out.append(Region(ndimage.binary_fill_holes(d.mask), "+".join(sorted(srcs))))
         used |= near
-    union = np.zeros(shape, bool)
-    for r in others:
-        union |= r.mask
-    union &= ~used
-    labels, n = ndimage.label(ndimage.binary_dilation(union, iterations=1), structure=np.ones((3, 3)))
+    groups = {}
+    for src in ("pit", "bump"):
+        union = np.zeros(shape, bool)
+        for r in others:
+            if r.source == src:
+                union |= r.mask
+        union &= ~used
+        groups[src] = [r.mask & union for r in regions_from(ndimage.binary_dilation(union, iterations=1), 1, src)]
+    return out + [Region(m, src) for src in ("pit", "bump") for m in groups[src]]
+
+
+def _ruts(core: np.ndarray, area: np.ndarray, no_data: np.ndarray, gap: np.ndarray, f: Field,
+          p: DistressParams) -> list[dict]:
+    """Ruts: cores grown along the road through the rut area out to the rut's ends, joined across gaps in the
+    data only (an occlusion hides a stretch of rut; a stretch of road with data and no rut ends one), long and
+    narrow ones kept and measured where the data supports them."""
+    along = np.array([[0, 0, 0], [1, 1, 1], [0, 0, 0]], bool)
+    reach = max(1, int(round((0.5 * p.long_straightedge_m + 0.2) / f.cell)))
+    cells = ndimage.binary_dilation(core, structure=along, iterations=reach, mask=area)
+    # bridged: a run along the road of at most rut_bridge_m, all of it without data or near such cells (within
+    # 0.5 m along the road, 0.15 m across: the straightedges and the smoothing lose their support there)
+    along_m, across_m = (max(1, int(round(v / f.cell))) for v in (0.5, 0.15))
+    gapish = ndimage.binary_dilation(no_data, structure=np.ones((2 * across_m + 1, 2 * along_m + 1), bool))
+    span = max(1, int(round(p.rut_bridge_m / 2 / f.cell)))
+    bridged = cells | (ndimage.binary_closing(cells, structure=np.ones((1, 2 * span + 1), bool)) & gapish)
+    labels, n = ndimage.label(bridged, structure=np.ones((3, 3)))
+    out = []
     for k, win in enumerate(ndimage.find_objects(labels), start=1):
         if win is None:
             continue
-        m = np.zeros(shape, bool)
-        m[win] = (labels[win] == k) & union[win]
-        if m.any():
-            srcs = sorted({r.source for r in others if (r.mask[win] & m[win]).any()})
-            out.append(Region(m, "+".join(srcs)))
-    return out
-
-
-def _ruts(cells: np.ndarray, gap: np.ndarray, f: Field, p: DistressParams) -> list[dict]:
-    """Rut cells grouped along the road (gaps along it bridged), long and narrow ones kept."""
-    along = max(1, int(round(p.rut_bridge_m / 2 / f.cell)))
-    bridged = ndimage.binary_closing(cells, structure=np.ones((1, 2 * along + 1)))
-    labels, n = ndimage.label(bridged, structure=np.ones((3, 3)))
-    out = []
-    for k in range(1, n + 1):
-        m = (labels == k) & cells
+        m = np.zeros(cells.shape, bool)
+        m[win] = (labels[win] == k) & cells[win]
         cols = np.flatnonzero(m.any(axis=0))
         if len(cols) == 0:
             continue
-        length = (cols[-1] - cols[0] + 1) * f.cell
-        width = m.sum() * f.cell / max(len(cols), 1)
-        if length < p.rut_min_length_m or length < p.rut_min_elongation * width or not \
-                p.rut_min_width_m <= width <= p.rut_max_width_m:
+        length = (cols[-1] - cols[0] + 1) * f.cell  # from its first to its last cross-section with data
+        band = m.sum() * f.cell / len(cols)
+        if length < p.rut_min_length_m or length < p.rut_min_elongation * band or not \
+                p.rut_min_width_m <= band <= p.rut_max_width_m:
             continue
         g = np.where(m, np.nan_to_num(gap), 0.0)
         per_col = g.max(axis=0)[cols]
-        per_col = per_col[per_col > 0]
-        out.append({"mask": m, "depth": float(per_col.mean()), "length": float(length), "width": float(width)})
+        out.append({"mask": m, "depth": float(per_col[per_col > 0].mean()), "length": float(length),
+                    "width": _rut_width(gap, np.argmax(g[:, cols], axis=0), cols, p, f.cell)})
     return out
+
+
+def _rut_width(gap: np.ndarray, deepest: np.ndarray, cols: np.ndarray, p: DistressParams, cell: float) -> float:
+    """The width of a rut's mean cross-section where the straightedge gap is at least `rut_width_frac` of its
+    depth and `rut_width_floor_m` (the median over the rut's sections, each centred on its deepest cell, so the
+    noise averages out; linear between cells)."""
+    half = int(round(p.rut_max_width_m / cell))
+    ny = gap.shape[0]
+    rows = deepest[:, None] + np.arange(-half, half + 1)[None, :]
+    inside = (rows >= 0) & (rows < ny)
+    sections = np.where(inside, gap[np.clip(rows, 0, ny - 1), cols[:, None]], np.nan)
+    known = np.isfinite(sections).any(axis=0)
+    prof = np.zeros(sections.shape[1])
+    prof[known] = np.nanmedian(sections[:, known], axis=0)
+    level = max(p.rut_width_frac * prof[half], p.rut_width_floor_m)
+    if prof[half] <= level:
+        return 0.0
+
+    def crossing(step: int) -> float:
+        i = half
+        while 0 <= i + step < len(prof) and prof[i + step] >= level:
+            i += step
+        if not 0 <= i + step < len(prof):
+            return float(i)
+        a, b = prof[i], prof[i + step]  # a >= level > b
+        return i + step * (a - level) / max(a - b, 1e-12)
+
+    return float((crossing(1) - crossing(-1)) * cell)
 
 
 def _rut_row(r: dict, f: Field, p: DistressParams) -> dict:
@@ -621,8 +671,9 @@ def _judge_window(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, vali
                                  f"{'raised' if offset < -0.002 else 'flush'} {1000 * abs(offset):.0f} mm, {colour_txt}"}
     depth = float(np.nanmax(np.where(m, pit, np.nan))) if (m & np.isfinite(pit)).any() else 0.0
     under = float(np.median(np.nan_to_num(pit[inner]))) if inner.any() else 0.0  # sunk under the straightedges
+    # a sag, not the road beside a bump (which the straightedge sees as a pit too): below the road around it
     if under >= p.pit_min_depth_m and depth >= p.depression_min_depth_m and area >= p.depression_min_area_m2 \
-            and not differs:
+            and offset >= 0.5 * p.pit_min_depth_m and not differs and (colour is None or abs(colour[1]) < p.colour_shift):
         return base | {"kind": "depression", "depth_m": depth, "length_m": length, "width_m": width, "area_m2": area,
                        "severity_astm": severity("depression", depth), "confidence": float(min(1.0, depth / 0.01)),
                        "reason": f"depression: {1000 * depth:.0f} mm under a {p.long_straightedge_m:g} m straightedge "
@@ -677,23 +728,23 @@ def distress_classify(io: StageIO, params: DistressParams) -> None:
     back = invert(matrix)
     rows = []
     counts = {k: 0 for k in KINDS}
+    rings = {}
     for d in found:
         counts[d["kind"]] += 1
         centre = apply(back, np.array([[d["s_m"], d["t_m"], d["z_level"]]]))[0]
         ring = outline_xy(d["mask"], f.x0, f.y0, f.cell)
         ring3 = apply(back, np.column_stack([ring, np.full(len(ring), d["z_level"])])) if len(ring) else np.zeros((0, 3))
         did = f"D{len(rows) + 1:04d}"
+        rings[did] = ring3
         rows.append({"distress_id": did, "kind": d["kind"], "x": float(centre[0]), "y": float(centre[1]),
                      "z": float(centre[2]), "depth_m": float(d["depth_m"]), "length_m": float(d["length_m"]),
                      "width_m": float(d["width_m"]), "area_m2": float(d["area_m2"]), "severity_astm": d["severity_astm"],
                      "confidence": float(d["confidence"]), "outline_wkt": wkt(ring3[:, :2]), "s_m": d["s_m"],
                      "t_m": d["t_m"], "pothole_id": d["pothole_id"], "reason": d["reason"]})
-        if len(ring3):
-            io.rec.lines3d(f"distresses/{d['kind']}/{did}", [np.vstack([ring3, ring3[:1]])], colors=[COLOURS[d["kind"]]])
-        io.rec.text(f"distresses/{d['kind']}/{did}/why", f"{did} {d['reason']}")
+    meta = table_meta(cand_path)
+    add_lonlat(rows, meta)
     keep = {r["pothole_id"] for r in rows if r["kind"] == "pothole"}
     potholes = [r for r in candidates if r["pothole_id"] in keep]
-    meta = table_meta(cand_path)
     # the meta says which candidates were something else, so this table is never byte-identical to (and never
     # the same artifact as) the candidates, even when every candidate was a pothole
     not_potholes = {r["pothole_id"]: r["kind"] for r in rows if r["pothole_id"] and r["kind"] != "pothole"}
@@ -701,13 +752,60 @@ def distress_classify(io: StageIO, params: DistressParams) -> None:
                 meta={**meta, "classified_by": "distresses", "not_potholes": not_potholes}, schema=POTHOLE_SCHEMA)
     write_table(io.output("distresses", "distresses.parquet", kind="distresses"), rows,
                 meta={**meta, "cell_m": f.cell}, schema=SCHEMA)
+    # the potholes' points only: the candidates' cloud numbers each point by its candidate's row + 1
+    cloud = read_cloud(io.input("cloud"))
+    number = cloud.extra.get("pothole", np.zeros(len(cloud), np.uint16)).astype(np.int64)
+    rank = {r["pothole_id"]: i + 1 for i, r in enumerate(candidates)}
+    pts = cloud.subset(np.isin(number, [rank[pid] for pid in keep]))
+    write_las(io.output("cloud", "potholes.laz", kind="pointcloud"), pts)
     io.metric("n_distresses", counts)
     io.metric("n_potholes", len(potholes))
     io.metric("not_potholes", sorted({r["pothole_id"] for r in candidates} - keep))
+    io.metric("n_pothole_points", len(pts))
+    _record(io, rows, rings, potholes, pts, rank)
+
+
+def _record(io: StageIO, rows: list[dict], rings: dict, potholes: list[dict], pts: Cloud, rank: dict) -> None:
+    """The final potholes under `potholes/<id>` (outline coloured by ASTM severity, labelled with id and depth,
+    measures and why on the entity, points) with their table; every other distress under `distresses/<kind>/<id>`
+    (outline in its kind's colour, and why), so a lid the pothole stage proposed shows as a lid, not a pothole."""
+    why = {r["pothole_id"]: r for r in rows if r["kind"] == "pothole"}
+    number = pts.extra.get("pothole", np.zeros(len(pts), np.uint16)).astype(np.int64)
+    views = pts.extra.get("views_agreeing")
+    table = []
+    for p in potholes:
+        d, own = why[p["pothole_id"]], number == rank[p["pothole_id"]]
+        ring = parse_wkt(p.get("outline_wkt") or "")  # the pothole stage's outline, finer than the classifier's grid
+        rgb = SEVERITY_RGB.get(p["severity_astm"], (255, 0, 255))
+        entity = f"potholes/{p['pothole_id']}"
+        if len(ring):
+            io.rec.lines3d(entity, [np.column_stack([ring, np.full(len(ring), p["z"])])], colors=[rgb], radii=[0.01],
+                           labels=[f"{p['pothole_id']} {1000 * p['max_depth_m']:.0f} mm"])
+        io.rec.values(entity, {
+            **{c: p[c] for c in ("max_depth_m", "mean_depth_m", "area_m2", "volume_m3", "diameter_m", "severity_fhwa",
+                                 "severity_astm", "coverage", "density_ratio", "confidence", "n_points", "tile_id")},
+            "views_agreeing": float(np.mean(views[own])) if views is not None and own.any() else float("nan"),
+            "distress_id": d["distress_id"],
+            "why_kept": f"{1000 * p['max_depth_m']:.0f} mm deep over {p['area_m2']:.2f} m2, {p['coverage']:.0%} covered, "
+                        f"density {p['density_ratio']:.2f} of the road's; {d['reason']}"})
+        io.rec.points(f"{entity}/points", pts.xyz[own], colors=[rgb], radii=[0.004])
+        table.append({"id": p["pothole_id"], "depth_mm": round(1000 * p["max_depth_m"], 1), "area_m2": p["area_m2"],
+                      "volume_l": round(1000 * p["volume_m3"], 2), "fhwa": p["severity_fhwa"],
+                      "astm": p["severity_astm"], "coverage": p["coverage"], "confidence": p["confidence"],
+                      "s_m": p["s_m"], "t_m": p["t_m"]})
+    io.rec.table("potholes/table", table, title=f"{len(potholes)} potholes")
+    for r in rows:
+        if r["kind"] == "pothole":
+            continue
+        entity, ring3 = f"distresses/{r['kind']}/{r['distress_id']}", rings[r["distress_id"]]
+        if len(ring3):
+            io.rec.lines3d(entity, [np.vstack([ring3, ring3[:1]])], colors=[COLOURS[r["kind"]]], radii=[0.008],
+                           labels=[f"{r['kind']} {r['distress_id']}"])
+        io.rec.text(f"{entity}/why", f"{r['distress_id']} {r['reason']}")
 
 
 STAGE = Stage(name="distresses", fn=distress_classify, params=DistressParams,
-              inputs=("grid", "potholes", "transform"), outputs=("potholes", "distresses"),
+              inputs=("grid", "potholes", "transform", "cloud"), outputs=("potholes", "distresses", "cloud"),
               doc="Each depression or bump as a distress (pothole rut depression patch manhole water); potholes only.")
 
 if __name__ == "__main__":

@@ -431,9 +431,12 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
                 rows, meta=meta, schema=SCHEMA)
     sel = point_owner >= 0
     pts = cloud.subset(sel)
-    write_las(io.output("cloud", "potholes.laz", kind="pointcloud"),
+    # the candidates' points (`pothole`: the candidate's row + 1); the classifier keeps the potholes' in potholes.laz
+    write_las(io.output("cloud", "candidates.laz", kind="pointcloud"),
               Cloud(pts.xyz, pts.rgb, {"depth_m": depth[sel].astype(np.float32),
-                                       "pothole": (point_owner[sel] + 1).astype(np.uint16)}, meta={**cloud.meta, **meta}))
+                                       "pothole": (point_owner[sel] + 1).astype(np.uint16),
+                                       **({"views_agreeing": pts.extra["views_agreeing"]}
+                                          if "views_agreeing" in pts.extra else {})}, meta={**cloud.meta, **meta}))
     g = surf.grid
     grid_path = io.output("grid", "surface_grid.npz", kind="grid")
     # the levelled heights and, when the cloud has colour, the mean colour per cell: what the distress
@@ -455,46 +458,27 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
     io.metric("cell_m", g.cell)
     io.metric("n_pothole_points", int(sel.sum()))
     elevation = height - surf.surface.reshape(-1)[surf.grid.flat_index(levelled[:, :2])]
-    _record(io, rows, [m for m in found if not m["rejected"]], [m for m in found if m["rejected"]], back,
-            pts, point_owner[sel])
+    _record(io, rows, [m for m in found if not m["rejected"]], [m for m in found if m["rejected"]], back)
     io.rec.points("cloud/elevation", cloud.xyz, values=1000 * elevation,
                   limit=colour_limit_mm([r["max_depth_m"] for r in rows]))
 
 
-SEVERITY_RGB = {"none": (150, 150, 150), "low": (240, 200, 0), "medium": (255, 120, 0), "high": (220, 0, 0)}
-
-
-def _record(io: StageIO, rows: list[dict], kept: list[dict], rejected: list[dict], back: np.ndarray,
-            pts: Cloud, owner: np.ndarray) -> None:
-    """Each pothole as an outline on the road coloured by ASTM severity, labelled with its id and depth, its
-    measures on the outline; a table of them; rejected candidates (hidden) with their reasons."""
+def _record(io: StageIO, rows: list[dict], kept: list[dict], rejected: list[dict], back: np.ndarray) -> None:
+    """The candidates' outlines and the rejected ones' with their reasons, both hidden: the distress classifier
+    after this stage logs the final potholes (`potholes/<id>`) and what the other candidates are."""
     def ring(m: dict) -> np.ndarray:
         xy = m["outline_level"]
         closed = np.column_stack([xy, np.full(len(xy), m["z_level"])])[[*range(len(xy)), 0] if len(xy) else []]
         return apply(back, closed.reshape(-1, 3))
 
-    table, views = [], pts.extra.get("views_agreeing")
-    for k, (r, m) in enumerate(zip(rows, kept)):
-        rgb = SEVERITY_RGB.get(r["severity_astm"], (255, 0, 255))
-        why = (f"{1000 * r['max_depth_m']:.0f} mm deep over {r['area_m2']:.2f} m2, {r['coverage']:.0%} covered, "
-               f"density {r['density_ratio']:.2f} of the road's, confidence {r['confidence']:.2f}")
-        io.rec.lines3d(f"potholes/{r['pothole_id']}", [ring(m)], colors=[rgb], radii=[0.01],
-                       labels=[f"{r['pothole_id']} {1000 * r['max_depth_m']:.0f} mm"])
-        io.rec.values(f"potholes/{r['pothole_id']}", {
-            **{c: r[c] for c in ("max_depth_m", "mean_depth_m", "area_m2", "volume_m3", "diameter_m", "severity_fhwa",
-                                 "severity_astm", "coverage", "density_ratio", "confidence", "n_points", "tile_id")},
-            "views_agreeing": float(np.mean(views[owner == k])) if views is not None and (owner == k).any()
-            else float("nan"), "why_kept": why})
-        io.rec.points(f"potholes/{r['pothole_id']}/points", pts.xyz[owner == k], colors=[rgb], radii=[0.004])
-        table.append({"id": r["pothole_id"], "depth_mm": round(1000 * r["max_depth_m"], 1),
-                      "area_m2": r["area_m2"], "volume_l": round(1000 * r["volume_m3"], 2),
-                      "fhwa": r["severity_fhwa"], "astm": r["severity_astm"], "coverage": r["coverage"],
-                      "confidence": r["confidence"], "s_m": r["s_m"], "t_m": r["t_m"]})
-    io.rec.table("potholes/table", table, title=f"{len(rows)} potholes")
-    if rejected:
-        io.rec.lines3d("potholes/rejected", [ring(m) for m in rejected], colors=[(120, 120, 255)], radii=[0.005],
-                       labels=[f"rejected: {m['rejected']} ({1000 * m['max_depth_m']:.0f} mm)" for m in rejected])
-        io.rec.hide("potholes/rejected")
+    for entity, found, labels, rgb in (
+            ("pothole_candidates", kept, [f"candidate {r['pothole_id']} ({1000 * r['max_depth_m']:.0f} mm)" for r in rows],
+             (200, 200, 200)),
+            ("potholes/rejected", rejected, [f"rejected: {m['rejected']} ({1000 * m['max_depth_m']:.0f} mm)"
+                                             for m in rejected], (120, 120, 255))):
+        if found:
+            io.rec.lines3d(entity, [ring(m) for m in found], colors=[rgb], radii=[0.005], labels=labels)
+            io.rec.hide(entity)
 
 
 STAGE = Stage(name="potholes", fn=pothole_detect, params=PotholeParams,

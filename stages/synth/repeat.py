@@ -3,7 +3,8 @@
 Each pothole of the earlier scene either grows (depth x f_depth, rim radius x f_width, so area
 x f_width^2 and volume x f_depth f_width^2 exactly; factors drawn per 6 weeks and compounded over
 `weeks`, widening capped by the curb and the neighbours) or is repaired (replaced by a flush or slightly
-raised patch over its footprint); new potholes appear. Dips and old patches stay. Features are
+raised patch over its footprint); new potholes appear. Ruts and depressions deepen in place (depth x a
+factor drawn per 6 weeks, compounded); dips, lids and old patches stay. `links` are the potholes'. Features are
 renumbered along the road, so ids alone link nothing: `links` is the truth that does, one row per
 earlier pothole (grown / repaired) and per new pothole. The drive differs too: another start
 point, speed (point density), lateral offset and reconstruction frame.
@@ -26,6 +27,7 @@ class RepeatParams:
     seed: int = 1
     depth_growth: tuple[float, float] = (1.10, 1.60)  # per-pothole depth factor range over 6 weeks
     width_growth: tuple[float, float] = (1.05, 1.30)  # per-pothole rim-radius factor range over 6 weeks
+    sag_growth: tuple[float, float] = (1.10, 1.40)  # ruts and depressions: depth factor range over 6 weeks
     n_new: int = 2
     n_repaired: int = 1
     max_depth_m: float = 0.18  # growth stops here
@@ -35,7 +37,7 @@ class RepeatParams:
     frame_scale: float = 1.0  # similarity scale of the later reconstruction frame
 
     def validate(self) -> None:
-        for name in ("depth_growth", "width_growth"):
+        for name in ("depth_growth", "width_growth", "sag_growth"):
             lo, hi = getattr(self, name)
             if not 1.0 <= lo <= hi:
                 raise ValueError(f"{name} must be a range (lo, hi) with 1 <= lo <= hi, got {(lo, hi)}")
@@ -64,7 +66,10 @@ def evolve(scene: RoadScene, params: RepeatParams | None = None) -> tuple[RoadSc
     params.validate()
     rng = np.random.default_rng(np.random.SeedSequence([scene.params.seed, params.seed, 5]))
     potholes = [f for f in scene.potholes if f.kind == "pothole"]
-    keep = [f for f in scene.potholes if f.kind != "pothole"]
+    # ruts and depressions deepen in place (a stream of their own: the potholes' draws stay as they were)
+    sag_rng = np.random.default_rng(np.random.SeedSequence([scene.params.seed, params.seed, 6]))
+    keep = [replace(f, depth_m=f.depth_m * float(sag_rng.uniform(*params.sag_growth)) ** (params.weeks / 6.0))
+            if f.kind in ("rut", "depression") else f for f in scene.potholes if f.kind != "pothole"]
     repaired_ids = {potholes[i].pothole_id for i in rng.permutation(len(potholes))[: params.n_repaired]}
     features: list[PotholeTruth] = list(keep)
     events: list[tuple[PotholeTruth, PotholeTruth, str, float, float]] = []  # (old, new, status, f_depth, f_width)
