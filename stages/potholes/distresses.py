@@ -88,6 +88,9 @@ class DistressParams:
     # unevenness makes 6-8 mm sags under a 4 m straightedge on generated roads)
     depression_min_depth_m: float = 0.008
     depression_min_area_m2: float = 0.3
+    depression_ring_inner_m: float = 0.3  # a depression's road: this far around the sag found ...
+    depression_ring_outer_m: float = 1.0  # ... out to this far
+    depression_edge_frac: float = 0.2  # its outline: where it is this fraction of its depth below that road
     depression_max_depth_m: float = 0.025
     depression_min_diameter_m: float = 0.8
     depression_max_ratio: float = 0.02  # without colour: depth / diameter at most this
@@ -356,6 +359,16 @@ def classify(f: Field, candidates: list[dict], matrix: np.ndarray, p: DistressPa
     merged = _merge(extra, f.height.shape)
     for reg in merged:
         d = _judge(reg, f, pit, bump, valid, p)
+        if d is not None and d["kind"] == "depression":
+            sag = _sag(d["mask"], f, valid, p)
+            if sag is not None:
+                m, depth = sag[0], max(sag[1], d["depth_m"])
+                X, Y = f.centres()
+                cols, rows_ = np.flatnonzero(m.any(axis=0)), np.flatnonzero(m.any(axis=1))
+                d |= {"mask": m, "s_m": float(X[m].mean()), "t_m": float(Y[m].mean()), "depth_m": depth,
+                      "length_m": float(np.ptp(cols) + 1) * f.cell, "width_m": float(np.ptp(rows_) + 1) * f.cell,
+                      "area_m2": float(m.sum()) * f.cell**2, "severity_astm": severity("depression", depth),
+                      "reason": d["reason"] + f"; {1000 * sag[1]:.0f} mm below the road around it, {m.sum() * f.cell**2:.2f} m2"}
         if d is not None:
             out.append(d)
     # holes in the data
@@ -560,6 +573,39 @@ def _crop(f: Field, win: tuple[slice, slice]) -> Field:
                  c(f.chroma), f.road[win], c(f.smooth))
 
 
+def _ring_plane(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """z = a x + b y + c through a ring of cells, robustly: a neighbour's rim or a marking in it does not tilt it."""
+    a = np.column_stack([x, y, np.ones(len(x))])
+    use = np.ones(len(z), bool)
+    for _ in range(2):
+        coef, *_ = np.linalg.lstsq(a[use], z[use], rcond=None)
+        res = z - a @ coef
+        use = np.abs(res - np.median(res)) <= max(3.0 * 1.4826 * np.median(np.abs(res - np.median(res))), 1e-4)
+    return coef
+
+
+def _sag(mask: np.ndarray, f: Field, valid: np.ndarray, p: DistressParams) -> tuple[np.ndarray, float] | None:
+    """A depression measured as its own bowl (the straightedges see only its middle against a warped road): depth
+    below a plane fitted to the road 0.3-1 m (`depression_ring_*_m`) around the sag they found, extent out to where it is
+    `depression_edge_frac` of that deep."""
+    inner, outer = (max(1, int(round(v / f.cell))) for v in (p.depression_ring_inner_m, p.depression_ring_outer_m))
+    win = _window(mask, outer + 1)
+    sub = _crop(f, win)
+    X, Y = sub.centres()
+    m, v = mask[win], valid[win] & np.isfinite(sub.smooth)
+    ring = ring_of(m, inner, outer) & v
+    if ring.sum() < 12 or not (m & v).any():
+        return None
+    coef = _ring_plane(X[ring], Y[ring], sub.smooth[ring])
+    below = np.where(v, X * coef[0] + Y * coef[1] + coef[2] - sub.smooth, np.nan)
+    depth = float(np.nanmax(np.where(m, below, np.nan)))
+    deep = np.nan_to_num(below) >= max(p.depression_edge_frac * depth, 0.5 * p.pit_min_depth_m)
+    m = ndimage.binary_fill_holes(ndimage.binary_propagation(m & deep, mask=deep & ~ring) | m)
+    out = np.zeros(mask.shape, bool)
+    out[win] = m
+    return out, depth
+
+
 def _judge(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, valid: np.ndarray, p: DistressParams) -> dict | None:
     """The kind of one region, measured in a window around it."""
     if not reg.mask.any():
@@ -588,13 +634,7 @@ def _judge_window(reg: Region, f: Field, pit: np.ndarray, bump: np.ndarray, vali
     local = np.zeros(m.shape)
     win = np.ix_(*(np.flatnonzero(ndimage.binary_dilation(m, iterations=6).any(axis=a)) for a in (1, 0)))
     if ring.sum() >= 6:
-        a = np.column_stack([X[ring], Y[ring], np.ones(ring.sum())])
-        z = f.smooth[ring]
-        use = np.ones(len(z), bool)
-        for _ in range(2):  # robust: a neighbour's rim or a marking in the ring does not tilt it
-            coef, *_ = np.linalg.lstsq(a[use], z[use], rcond=None)
-            res = z - a @ coef
-            use = np.abs(res - np.median(res)) <= max(3.0 * 1.4826 * np.median(np.abs(res - np.median(res))), 1e-4)
+        coef = _ring_plane(X[ring], Y[ring], f.smooth[ring])
         local[win] = X[win] * coef[0] + Y[win] * coef[1] + coef[2] - f.smooth[win]
     local = np.where(valid, local, np.nan)
     d_in = np.nan_to_num(local[inner])

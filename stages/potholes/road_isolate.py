@@ -38,6 +38,7 @@ class RoadIsolateParams:
     above_max_m: float = 0.03  # points higher than this above the surface are clutter
     edge_cells: int = 1  # cells dropped along the road's outer edge
     below_max_m: float = 0.5  # points deeper than this below the surface are noise, not potholes
+    overhead_m: float = 1.0  # points this far above their cell's lowest are over the road (a tree's canopy)
     close_m: float = 0.3
     min_area_m2: float = 1.0
     min_sheet_fraction: float = 0.1
@@ -47,8 +48,13 @@ def road_mask(levelled: np.ndarray, params: RoadIsolateParams) -> tuple[Grid, np
     """(grid, road cells (ny, nx) bool, ground surface height per cell)."""
     grid = Grid.covering(levelled[:, :2], params.cell_m)
     flat = grid.flat_index(levelled[:, :2])
-    counts = grid.counts(flat)
     z = levelled[:, 2]
+    # a cell is judged by what lies at its bottom: the road under a tree is still road (its canopy is clutter)
+    lowest = np.full(grid.nx * grid.ny, np.inf)
+    np.minimum.at(lowest, flat, z)
+    low = z <= lowest[flat] + params.overhead_m
+    flat, z = flat[low], z[low]
+    counts = grid.counts(flat)
     mean = grid.mean(flat, z, counts)
     spread = np.sqrt(np.maximum(grid.mean(flat, z * z, counts) - mean * mean, 0.0))
     valid = counts > 0
