@@ -1,7 +1,9 @@
 """Level a road cloud: rotate the dominant (road) plane to z = 0 and the road's long axis to +x.
 
 Tiling along the road and "depth below the plane" both need this frame. The dominant plane comes
-from our MSAC on a subsample with a generous threshold (crown, grade and clutter are outliers);
+from our MSAC on a subsample with a generous threshold (crown, grade and clutter are outliers),
+refined to the Tukey M-estimate it converges to, so the frame does not flip between the lanes'
+cross slopes with the seed, the point order or the coordinates' rounding;
 the long axis from the camera path when the optional `cameras` input is given (the metric
 cameras.parquet of the survey's scale stage, centres `cx, cy` in the input cloud's frame), else
 from the principal axis of the plane's inliers. Only the transform is written; clouds stay in the
@@ -14,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.geometry.msac import fit_plane
+from stages.geometry.msac import fit_plane, refine_plane, tukey_weights
 from stages.geometry.transform import apply
 from stages.potholes.road_grid import write_transform
 from storage.pointcloud import read_cloud
@@ -43,10 +45,11 @@ def rotation_to_z(normal: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * kx + (1 - c) * (kx @ kx)
 
 
-def long_axis_angle(xy: np.ndarray) -> float:
-    """Heading of the principal axis of `xy`, signed to point along the points' original +x."""
-    centred = xy - xy.mean(axis=0)
-    _, vecs = np.linalg.eigh(centred.T @ centred)
+def long_axis_angle(xy: np.ndarray, weights: np.ndarray | None = None) -> float:
+    """Heading of the (weighted) principal axis of `xy`, signed to point along the points' original +x."""
+    w = np.ones(len(xy)) if weights is None else weights
+    centred = xy - (w @ xy) / w.sum()
+    _, vecs = np.linalg.eigh((centred * w[:, None]).T @ centred)
     axis = vecs[:, 1]
     if axis[0] < 0 or (abs(axis[0]) < 1e-9 and axis[1] < 0):
         axis = -axis
@@ -58,11 +61,17 @@ def level_transform(xyz: np.ndarray, params: LevelParams, trajectory: np.ndarray
     rng = np.random.default_rng(params.seed)
     sample = xyz if len(xyz) <= params.sample else xyz[rng.choice(len(xyz), params.sample, replace=False)]
     fit = fit_plane(sample, params.max_distance_m, seed=params.seed)
-    ratio = float(fit.inliers.mean())
+    # converged on the subsample, then on every point: which points the subsample holds (and so
+    # 0.1 mm of rounding, which reorders them) must not move the frame
+    normal, d = refine_plane(sample, fit.normal, fit.d, 2 * params.max_distance_m)
+    if len(sample) < len(xyz):
+        normal, d = refine_plane(xyz, normal, d, 2 * params.max_distance_m)
+    inliers = np.abs(xyz @ normal + d) <= params.max_distance_m
+    ratio = float(inliers.mean())
     if ratio < params.min_inlier_ratio:
         raise StageError(f"level: no dominant road plane (best plane holds {ratio:.0%} of the points)")
-    rot = rotation_to_z(fit.normal)
-    inl = sample[fit.inliers] @ rot.T
+    rot = rotation_to_z(normal)
+    inl = xyz[inliers] @ rot.T
     if trajectory is not None and len(trajectory) >= 2:
         traj = np.asarray(trajectory, dtype=np.float64)
         traj = np.column_stack([traj[:, :2], traj[:, 2] if traj.shape[1] > 2 else np.zeros(len(traj))]) @ rot.T
@@ -70,7 +79,10 @@ def level_transform(xyz: np.ndarray, params: LevelParams, trajectory: np.ndarray
         heading = float(np.arctan2(delta[1], delta[0]))
         axis_source = "trajectory"
     else:
-        heading = long_axis_angle(inl[:, :2])
+        # weighted as the plane was: a hard inlier band would let the points at its edge, which
+        # rounding moves in or out, turn the axis
+        w = tukey_weights(xyz @ normal + d, 2 * params.max_distance_m)
+        heading = long_axis_angle(xyz[w > 0] @ rot[:2].T, w[w > 0])
         axis_source = "cloud"
     c, s = np.cos(-heading), np.sin(-heading)
     yaw = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -80,8 +92,8 @@ def level_transform(xyz: np.ndarray, params: LevelParams, trajectory: np.ndarray
     moved = inl @ yaw.T
     # origin: start of the road at x = 0, its median line at y = 0, the plane at z = 0
     matrix[:3, 3] = [-moved[:, 0].min(), -np.median(moved[:, 1]), -np.median(moved[:, 2])]
-    tilt = float(np.degrees(np.arccos(min(1.0, abs(fit.normal[2])))))
-    info = {"input_to_level": matrix.tolist(), "plane": list(fit.coefficients), "inlier_ratio": ratio,
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(normal[2])))))
+    info = {"input_to_level": matrix.tolist(), "plane": [*map(float, normal), d], "inlier_ratio": ratio,
             "tilt_deg": tilt, "heading_deg": float(np.degrees(heading)), "axis_source": axis_source}
     return matrix, info
 

@@ -125,6 +125,10 @@ def import_cloud(io: StageIO, params: ImportParams) -> None:
     if len(cloud) < params.min_points:
         raise StageError(f"{source.name}: only {len(cloud)} usable points; at least {params.min_points} needed")
 
+    # the canonical order (by x, then y, then z): every later random subsample (unit guess, level,
+    # MSAC) and every keep-the-first choice (duplicates) is then a function of the points, not of the
+    # order the file happened to list them in
+    cloud = cloud.subset(np.lexsort(cloud.xyz.T[::-1]))
     header_units = cloud.meta.get("units") if cloud.meta.get("units") in UNIT_TO_M else None
     if crs_unit and cloud.meta.get("crs_source") == "given":
         header_units = crs_unit

@@ -4,6 +4,7 @@ Each tile is a window [x0, x1) in the levelled frame used for one plane fit, and
 [core_x0, core_x1): the part of the road whose potholes are measured against that tile's plane.
 For static tiles the core is the window; for sliding windows it is the central stride, so a pothole
 seen by two overlapping windows is measured once (duplicates from overlaps are merged by ownership).
+The last tile takes the remainder of the road, between a quarter and one and a quarter strides.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from storage.stage_cli import stage_main
 from storage.tables import write_table
 
 MODES = ("static", "sliding")
+MIN_TAIL = 0.25
 
 
 @dataclass(frozen=True)
@@ -39,14 +41,18 @@ def make_tiles(x: np.ndarray, params: TilesParams) -> list[dict]:
     lo, hi = float(x.min()), float(x.max())
     span = max(hi - lo, 1e-9)
     stride = params.length_m if params.mode == "static" else params.length_m * (1 - params.overlap)
-    n = max(1, math.ceil(span / stride))
+    # a remainder shorter than MIN_TAIL strides joins the last tile: a sliver tile (a millimetre of road
+    # when the span is a hair over a whole number of strides, as rounding can make it) gets an
+    # unconstrained plane, or none
+    n = max(1, math.ceil(span / stride - MIN_TAIL))
     order = np.sort(x)
     rows = []
     for i in range(n):
         core0 = lo + i * stride
         core1 = hi + 1e-9 if i == n - 1 else lo + (i + 1) * stride
         centre = 0.5 * (core0 + core1)
-        x0, x1 = (core0, core1) if params.mode == "static" else (centre - params.length_m / 2, centre + params.length_m / 2)
+        x0, x1 = (core0, core1) if params.mode == "static" else (min(centre - params.length_m / 2, core0),
+                                                                  max(centre + params.length_m / 2, core1))
         count = int(np.searchsorted(order, x1) - np.searchsorted(order, x0))
         rows.append({"tile_id": f"T{i:04d}", "mode": params.mode, "x0": x0, "x1": x1, "core_x0": core0,
                      "core_x1": core1, "n_points": count})
