@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from storage.errors import user_errors
+    from storage.errors import stop_signals_unwind, user_errors
 
     if hasattr(signal, "SIGPIPE"):
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `roadhealth ... | head` ends quietly
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.store is None:
         args.store = default_store()
     args.argv = argv
-    with user_errors() as status:
+    with user_errors() as status, stop_signals_unwind():
         status.code = int(args.func(args) or 0)
     return status.code
 

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import contextlib
+import signal
 import sys
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -14,6 +16,34 @@ class StageError(RuntimeError):
 
 class StoreError(StageError):
     """The store or its catalog could not be read or written now (busy, full, read-only)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """The process was asked to stop by a signal (SIGTERM, SIGHUP): unwound like Ctrl-C, so every flow and
+    stage run it had open ends 'killed' and its temp folders go, instead of dying with them 'running'."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+        super().__init__(f"terminated by {signal.Signals(signum).name}")
+
+
+@contextlib.contextmanager
+def stop_signals_unwind(signums=(signal.SIGTERM, signal.SIGHUP)) -> Iterator[None]:
+    """While inside, the first of these signals raises Terminated in the main thread (a second one
+    ends the process at once, as the default would); the previous handlers come back after."""
+    def handler(signum, frame):
+        signal.signal(signum, signal.SIG_DFL)
+        raise Terminated(signum)
+
+    if threading.current_thread() is not threading.main_thread():  # only the main thread takes handlers
+        yield
+        return
+    previous = {s: signal.signal(s, handler) for s in signums}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def one_line(exc: BaseException) -> str:
@@ -36,6 +66,7 @@ def user_errors() -> Iterator[ExitStatus]:
     except (StageError, ValueError, OSError, LookupError) as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)
         status.code = 1
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        status.code = 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, or Terminated: the shell's 128 + signal number
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"error: {one_line(exc) if isinstance(exc, Terminated) else 'interrupted'}", file=sys.stderr)
+        status.code = 128 + signum

@@ -111,6 +111,35 @@ def test_kill_9_at_a_point_then_the_rerun_closes_the_dead_run_and_matches(tmp_pa
     assert _potholes(store, "road") == clean
 
 
+def test_sigterm_ends_the_runs_killed_in_one_line_and_the_rerun_matches(tmp_path, road, clean):
+    store = tmp_path / "store"
+    args = ("potholes", road, "--store", store, "--survey", "road", "--out", tmp_path / "out")
+    proc = _cli(*args)
+    _wait_for(lambda: _n_runs(store) >= 3)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143 and "terminated by SIGTERM" in _one_error(err)
+    flows = _rows(store, "SELECT status, error FROM flow_runs")
+    assert len(flows) == 1 and flows[0]["status"] == "killed" and "SIGTERM" in flows[0]["error"]
+    assert {r["status"] for r in _rows(store, "SELECT status FROM runs")} <= {"ok", "killed"}
+    _all_closed(store)
+    assert not list(store.rglob("*.part"))  # no stage folder or recording left half-written
+    rc, _, err = _run(*args)
+    assert rc == 0, err
+    assert _potholes(store, "road") == clean
+
+
+def test_ctrl_c_without_a_store_exits_130_and_leaves_no_workspace(tmp_path, road):
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    proc = _cli("potholes", road, "--out", tmp_path / "out", env={"TMPDIR": str(tmp)})
+    _wait_for(lambda: list(tmp.glob(f"roadhealth-{proc.pid}-*/02-*")))
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "interrupted" in _one_error(err)
+    assert list(tmp.iterdir()) == []
+
+
 def test_a_run_killed_without_a_store_leaves_no_workspace(tmp_path, road):
     tmp = tmp_path / "tmp"
     tmp.mkdir()

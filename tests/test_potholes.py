@@ -214,3 +214,36 @@ def test_a_depression_confirmed_by_one_view_only_is_rejected(tmp_path):
     near = lambda b: [p for p in found if math.hypot(p[0] - b.x, p[1] - b.y) < 0.2 * b.radius]  # noqa: E731
     assert near(BOWLS[0]) and near(BOWLS[1]) and not near(weak)
     assert any("one_view" in r["why"] for r in run["metrics"]["rejected"])
+
+
+def _las_at(path, xyz, scale):
+    """A LAS file with the coordinates stored at `scale` metres resolution."""
+    import laspy
+
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales, header.offsets = np.full(3, scale), np.floor(xyz.min(axis=0))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz.T
+    las.write(path)
+    return path
+
+
+def test_potholes_do_not_depend_on_coordinate_rounding_or_point_order(tmp_path):
+    """The same generated road stored at 0.01 mm, at 0.1 mm and in another point order gives the same potholes."""
+    from stages.synth.cloud import CloudParams, sample_cloud
+    from stages.synth.road import RoadParams, make_road
+
+    xyz = sample_cloud(make_road(RoadParams(seed=0, length_m=20.0)), CloudParams(n_points=250_000, seed=0)).xyz
+    shuffled = xyz[np.random.default_rng(7).permutation(len(xyz))]
+    found = {}
+    for name, points, scale in (("fine", xyz, 1e-5), ("coarse", xyz, 1e-4), ("shuffled", shuffled, 1e-5)):
+        src = _las_at(tmp_path / f"{name}.las", points, scale)
+        res = pipelines.run(pipelines.PlainRunner(tmp_path / name), POTHOLES, {"input": src},
+                            {"pointcloud_import": {"units": "m"}})
+        found[name] = sorted(read_rows(res["distresses"].outputs["potholes"]), key=lambda r: r["x"])
+    assert len(found["fine"]) >= 3
+    for name in ("coarse", "shuffled"):
+        assert len(found[name]) == len(found["fine"]), name
+        for a, b in zip(found["fine"], found[name]):
+            assert abs(a["max_depth_m"] - b["max_depth_m"]) <= 0.001, (name, a, b)
+            assert math.hypot(a["x"] - b["x"], a["y"] - b["y"]) <= 0.005, (name, a, b)

@@ -77,32 +77,37 @@ def tukey_weights(residuals: np.ndarray, scale: float) -> np.ndarray:
     return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
 
 
-def refine_plane(xyz: np.ndarray, normal: np.ndarray, d: float, scale: float, max_iter: int = 300,
-                 tol: float = 1e-9) -> tuple[np.ndarray, float]:
+def refine_plane(xyz: np.ndarray, normal: np.ndarray, d: float, scale: float, graduated: int = 0,
+                 max_iter: int = 300, tol: float = 1e-9) -> tuple[np.ndarray, float]:
     """Tukey-biweight M-estimate of a plane (IRLS), started from (normal, d): weight (1 - (r/scale)^2)^2.
 
     MSAC keeps the best of its random hypotheses; on a surface that is not one plane (a crowned,
     graded road) many hypotheses score about the same, and which one wins flips with the seed,
     the point order or 0.1 mm of coordinate rounding. Iterated to convergence, the smooth weights
-    lead nearby starts to one fixed point: a plane that is a function of the points' geometry.
+    lead nearby starts to one fixed point. `graduated` > 0 first converges at 2**graduated times
+    the scale and halves it down to `scale` (graduated non-convexity): the wide cost has one basin,
+    and the estimate follows it down, so starts in either lane's basin end in the same plane, a
+    function of the points' geometry.
     """
     pts = np.asarray(xyz, dtype=np.float64)
     origin = pts.mean(axis=0)
     pts = pts - origin
     normal, d = np.asarray(normal, dtype=np.float64), float(d + normal @ origin)
-    for _ in range(max_iter):
-        w = tukey_weights(pts @ normal + d, scale)
-        if w.sum() <= 0:
-            break
-        centre = (w @ pts) / w.sum()
-        q = pts - centre
-        _, vecs = np.linalg.eigh((q * w[:, None]).T @ q)
-        new = vecs[:, 0] if vecs[2, 0] >= 0 else -vecs[:, 0]
-        new_d = float(-new @ centre)
-        done = np.abs(new - normal).max() < tol and abs(new_d - d) < tol * scale
-        normal, d = new, new_d
-        if done:
-            break
+    for level in range(graduated, -1, -1):
+        width = scale * 2.0**level
+        for _ in range(max_iter):
+            w = tukey_weights(pts @ normal + d, width)
+            if w.sum() <= 0:
+                break
+            centre = (w @ pts) / w.sum()
+            q = pts - centre
+            _, vecs = np.linalg.eigh((q * w[:, None]).T @ q)
+            new = vecs[:, 0] if vecs[2, 0] >= 0 else -vecs[:, 0]
+            new_d = float(-new @ centre)
+            done = np.abs(new - normal).max() < tol and abs(new_d - d) < tol * width
+            normal, d = new, new_d
+            if done:
+                break
     return normal, float(d - normal @ origin)
 
 

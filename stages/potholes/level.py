@@ -2,8 +2,9 @@
 
 Tiling along the road and "depth below the plane" both need this frame. The dominant plane comes
 from our MSAC on a subsample with a generous threshold (crown, grade and clutter are outliers),
-refined to the Tukey M-estimate it converges to, so the frame does not flip between the lanes'
-cross slopes with the seed, the point order or the coordinates' rounding;
+refined to a Tukey M-estimate by graduated non-convexity (from 16 to 2 times the threshold), so the
+frame does not flip between the lanes' cross slopes with the seed, the point order or the
+coordinates' rounding;
 the long axis from the camera path when the optional `cameras` input is given (the metric
 cameras.parquet of the survey's scale stage, centres `cx, cy` in the input cloud's frame), else
 from the principal axis of the plane's inliers. Only the transform is written; clouds stay in the
@@ -63,7 +64,7 @@ def level_transform(xyz: np.ndarray, params: LevelParams, trajectory: np.ndarray
     fit = fit_plane(sample, params.max_distance_m, seed=params.seed)
     # converged on the subsample, then on every point: which points the subsample holds (and so
     # 0.1 mm of rounding, which reorders them) must not move the frame
-    normal, d = refine_plane(sample, fit.normal, fit.d, 2 * params.max_distance_m)
+    normal, d = refine_plane(sample, fit.normal, fit.d, 2 * params.max_distance_m, graduated=3)
     if len(sample) < len(xyz):
         normal, d = refine_plane(xyz, normal, d, 2 * params.max_distance_m)
     inliers = np.abs(xyz @ normal + d) <= params.max_distance_m
