@@ -38,7 +38,8 @@ def cmd_survey(args: argparse.Namespace) -> int:
     params = pipelines.parse_params(SURVEY, given)
     survey_id = args.survey or drive.survey_id or Path(args.drive).stem
     with Session.open(args.store, survey_id=survey_id, survey_meta=drive.survey_meta(), flow="survey",
-                      args={"drive": str(args.drive), "param": given}) as session:
+                      args={"drive": str(args.drive), "param": given},
+                      replace_source=bool(args.survey or drive.survey_id or args.replace)) as session:
         results = run_survey(session, Path(args.drive), params, until="scale" if args.no_potholes else None)
         print(session.summary())
     for name in ("ingest", "sfm", "dense", "scale"):
@@ -56,7 +57,9 @@ def register(subparsers) -> None:
                               description=__doc__, epilog=pipelines.params_pointer(SURVEY))
     p.add_argument("drive", help="drive folder (drive.json + video.mp4 | drive.mcap | frames/), a video or an MCAP; "
                                  "the folder format is in the README")
-    p.add_argument("--survey", help="survey id (default: drive.json survey_id or the folder name)")
+    p.add_argument("--survey", help="survey id (default: drive.json survey_id or the folder name; another video "
+                                    "under an id taken from the folder name is refused unless --survey or --replace)")
+    p.add_argument("--replace", action="store_true", help="let this drive replace the source of the survey of that id")
     p.add_argument("--camera-height", type=float, default=None, metavar="M",
                    help="camera height above the road in metres: the metric scale of a bare video "
                         "(= -p scale.camera_height_m=M; default drive.json camera_height_m)")

@@ -41,6 +41,7 @@ the same values.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import datetime as dt
 import json
@@ -49,6 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from storage.atomic import sha256_path
 from storage.stage import StageError
 
 DRIVE_JSON = "drive.json"
@@ -58,6 +60,9 @@ _STRINGS = ("survey_id", "route_id", "survey_date", "source", "gnss", "cloud", "
 _UNITS = ("auto", "m", "cm", "mm", "ft", "us-ft")
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 _NUMBERS = ("camera_height_m", "camera_pitch_deg", "stereo_baseline_m", "fps")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".m4v", ".webm", ".ts")
+DRIVE_SOURCES = ("video.mp4", "drive.mcap", "frames")
 # The keys that become columns of the catalog's survey row.
 SURVEY_KEYS = ("route_id", "survey_date", "camera_height_m")
 
@@ -134,13 +139,47 @@ class Drive:
         path = self.folder / (self._get("gnss") or GNSS_CSV)
         return path if path.exists() else None
 
+    def camera_source(self, prefer: str = "") -> tuple[str, Path]:
+        """(kind, path) of the camera source: video | mcap | frames (a folder of images).
+
+        The path given, if it is a file; else `prefer`, drive.json's `source` or the first of
+        DRIVE_SOURCES in the folder; else (no drive.json) the images in it, or its first video/MCAP.
+        """
+        path = self.path
+        if not path.exists():
+            raise StageError(f"{path}: no such file or folder")
+        if path.is_file():
+            return _source_kind(path), path
+        candidates = [prefer] if prefer else [self.source] if self.source else list(DRIVE_SOURCES)
+        for name in candidates:
+            if (path / name).exists():
+                return _source_kind(path / name), path / name
+        if self.meta or prefer:
+            raise StageError(f"{path}: drive folder has none of {', '.join(candidates)}")
+        if any(p.suffix.lower() in IMAGE_SUFFIXES for p in path.iterdir()):
+            return "frames", path
+        for p in sorted(path.iterdir()):
+            if p.suffix.lower() in VIDEO_SUFFIXES + (".mcap",):
+                return _source_kind(p), p
+        raise StageError(f"{path}: no video, MCAP or image frames in this folder")
+
     def survey_meta(self) -> dict[str, Any]:
-        """The survey row's values (`Session.open(survey_meta=...)`): route, date, camera height,
-        and for a cloud drive the cloud as the source."""
+        """The survey row's values (`Session.open(survey_meta=...)`): route, date, camera height, and
+        the source: a cloud drive's cloud, or a camera drive's video, MCAP or frame folder with the
+        content hash of its bytes (a frame folder: its sorted names and files), so another drive
+        claiming the survey's id is told apart from this one."""
         out = {k: self.meta[k] for k in SURVEY_KEYS if k in self.meta}
         if self.cloud is not None:
             out["source_path"] = str(self.cloud)
+            return out
+        with contextlib.suppress(StageError):  # no camera source: ingest says so, in its words
+            _, source = self.camera_source()
+            out["source_path"], out["source_sha256"] = str(source), sha256_path(source)
         return out
+
+
+def _source_kind(path: Path) -> str:
+    return "frames" if path.is_dir() else "mcap" if path.suffix.lower() == ".mcap" else "video"
 
 
 def read_drive(path: str | Path, require_json: bool = False) -> Drive:

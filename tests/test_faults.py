@@ -132,7 +132,9 @@ def test_sigterm_ends_the_runs_killed_in_one_line_and_the_rerun_matches(tmp_path
 def test_ctrl_c_without_a_store_exits_130_and_leaves_no_workspace(tmp_path, road):
     tmp = tmp_path / "tmp"
     tmp.mkdir()
-    proc = _cli("potholes", road, "--out", tmp_path / "out", env={"TMPDIR": str(tmp)})
+    # as from a terminal: a background job of a script starts with SIGINT ignored, and Python keeps that
+    proc = _cli("potholes", road, "--out", tmp_path / "out", env={"TMPDIR": str(tmp)},
+                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     _wait_for(lambda: list(tmp.glob(f"roadhealth-{proc.pid}-*/02-*")))
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
@@ -404,11 +406,13 @@ def _import_units(tmp_path, xyz, units="auto"):
     src = write_las(tmp_path / f"in{n}.laz", Cloud(xyz))
     io = run_plain(pointcloud_import.STAGE, pointcloud_import.ImportParams(units=units), {"source": src},
                    tmp_path / f"out{n}")
-    return io.metrics["units_assumed"], read_cloud(io.outputs["cloud"]).xyz
+    metric = read_cloud(io.outputs["cloud"]).xyz
+    return io.metrics["units_assumed"], metric[np.lexsort(metric.T[::-1])]  # import keeps a canonical order
 
 
 def test_units_m_cm_mm_are_told_apart_and_an_ambiguous_foot_cloud_asks_for_units(tmp_path):
     xyz = plane_cloud(20_000).xyz
+    xyz = xyz[np.lexsort(xyz.T[::-1])]
     for unit, factor in (("m", 1.0), ("cm", 100.0), ("mm", 1000.0)):
         found, metric = _import_units(tmp_path, xyz * factor)
         assert found == unit and np.allclose(metric, xyz, atol=1e-3)
@@ -417,3 +421,32 @@ def test_units_m_cm_mm_are_told_apart_and_an_ambiguous_foot_cloud_asks_for_units
     assert "\n" not in str(err.value)
     found, metric = _import_units(tmp_path, xyz / 0.3048, units="ft")
     assert found == "ft" and np.allclose(metric, xyz, atol=1e-3)
+
+
+def _frames_drive(folder: Path, seed: int) -> Path:
+    """A camera drive of a few small frames (no drive.json: its id is the folder's name)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True)
+    for i in range(3):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    return folder
+
+
+def test_another_camera_drive_under_a_taken_survey_id_is_refused(tmp_path, capsys):
+    from flows.cli import main
+
+    store = str(tmp_path / "store")
+    a, b = _frames_drive(tmp_path / "a" / "drive", 0), _frames_drive(tmp_path / "b" / "drive", 1)
+    main(["--store", store, "survey", str(a)])  # too few frames to reconstruct; the survey keeps its source
+    capsys.readouterr()
+    (row,) = _rows(Path(store), "SELECT source_path, source_sha256 FROM surveys WHERE survey_id = 'drive'")
+    assert row["source_path"] == str(a) and len(row["source_sha256"]) == 64
+    assert main(["--store", store, "survey", str(b)]) == 1
+    assert "survey 'drive' already holds another source" in _one_error(capsys.readouterr().err)
+    main(["--store", store, "survey", str(a)])  # the same frames again are the same survey
+    assert "already holds" not in capsys.readouterr().err
+    main(["--store", store, "survey", str(b), "--replace"])
+    assert "already holds" not in capsys.readouterr().err
+    assert _rows(Path(store), "SELECT source_path FROM surveys WHERE survey_id = 'drive'") == [{"source_path": str(b)}]

@@ -29,15 +29,12 @@ import cv2
 import numpy as np
 
 from stages.survey.footage import Footage, survey_footage
-from storage.drive import read_drive, read_gnss_csv
+from storage.drive import IMAGE_SUFFIXES, read_drive, read_gnss_csv
 from storage.mcap_io import McapError, gnss_to_local, read_mcap_gnss, read_mcap_images
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
 from storage.tables import write_table
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".m4v", ".webm", ".ts")
-DRIVE_SOURCES = ("video.mp4", "drive.mcap", "frames")
 
 
 @dataclass(frozen=True)
@@ -70,32 +67,9 @@ class DriveSource:
 
 def resolve_source(path: Path, prefer: str = "") -> DriveSource:
     """Work out what a drive path is: a drive folder (drive.json), a video, a frame folder, an MCAP."""
-    path = Path(path)
-    if not path.exists():
-        raise StageError(f"{path}: no such file or folder")
     drive = read_drive(path)  # a video or MCAP file: the drive.json and gnss.csv beside it, as for its folder
-    meta, gnss = drive.meta, drive.gnss_csv
-    if path.is_file():
-        return _source_for(path, meta, gnss)
-    candidates = [prefer] if prefer else [drive.source] if drive.source else list(DRIVE_SOURCES)
-    for name in candidates:
-        cand = path / name
-        if cand.exists():
-            return _source_for(cand, meta, gnss)
-    if meta or prefer:
-        raise StageError(f"{path}: drive folder has none of {', '.join(candidates)}")
-    if any(p.suffix.lower() in IMAGE_SUFFIXES for p in path.iterdir()):
-        return DriveSource("frames", path, meta, gnss)
-    for p in sorted(path.iterdir()):
-        if p.suffix.lower() in VIDEO_SUFFIXES + (".mcap",):
-            return _source_for(p, meta, gnss)
-    raise StageError(f"{path}: no video, MCAP or image frames in this folder")
-
-
-def _source_for(path: Path, meta: dict, gnss: Path | None) -> DriveSource:
-    if path.is_dir():
-        return DriveSource("frames", path, meta, gnss)
-    return DriveSource("mcap" if path.suffix.lower() == ".mcap" else "video", path, meta, gnss)
+    kind, source = drive.camera_source(prefer)
+    return DriveSource(kind, source, drive.meta, drive.gnss_csv)
 
 
 # --- frame readers: yield (t_s, rgb or None when the frame failed to decode) ---
