@@ -1,10 +1,11 @@
 """Study 2 figures: stereo depth on real GT pairs, the report's table on held-out generated scenes,
 stereo and LiDAR refinement, the default detector's (colour proposals + classifier) precision and recall
 (held-out generated frames, and the real KITTI odometry frames against our own labels in flows/labels),
-those real frames end to end (timing, sign position stability), and SignNet (the detector=net option)
-on real photos.
+those real frames end to end (timing, sign position stability), the sign inventory on them from KITTI's
+poses (with our labels as an oracle detector, the fusion alone, and with the default detector), and SignNet
+(the detector=net option) on real photos.
 
-    python -m bench.signs [--data ../shared/data] [--out bench_out/signs] [--frames N]
+    python -m bench.signs [--data ../shared/data] [--out bench_out/signs] [--frames N] [--only SECTION ...]
 
 Prints tables of figures (not pass/fail); the targets are shown beside them.
 """
@@ -24,7 +25,7 @@ from stages.signs import rln, sign_detect, sign_net
 from stages.signs.sign_detect import box_iou
 from stages.signs.sign_eval import detection_figures, format_summary, match
 from stages.signs.stereo_depth import StereoDepthParams, fill_holes, sgbm_disparity
-from storage.kitti import KittiStereo, read_detections
+from storage.kitti import KittiStereo, read_detections, write_detections
 from storage.runner import Session
 from storage.tables import read_rows
 
@@ -169,13 +170,17 @@ def draw_detections(ds: KittiStereo, dets: list[dict], labels: list[dict], out_d
     return paths
 
 
+SECTIONS = ["stereo", "detector", "generated", "kitti", "inventory"]
+POSES = "poses_02_first20_with_time.txt"  # KITTI's ground-truth poses of those frames
+
+
 def bench_kitti(data: Path, out: Path) -> dict:
     """The default detector end to end on the KITTI odometry frames; its precision and recall against our labels
     (bench/labels); the sign inventory from the GT poses: one entry per labelled physical sign?"""
     root = data / "kitti_odom02_stereo"
     t0 = time.perf_counter()
     with Session.open(None, survey_id="bench-kitti-signs", flow="bench-signs") as session:
-        results = run_signs(session, root, poses=root / "poses_02_first20_with_time.txt")
+        results = run_signs(session, root, poses=root / POSES)
         rows = read_rows(results["sign_refine"].outputs["boxes"].path)
         dets = read_detections(results["sign_detect"].outputs["detections"].path)
         signs = read_rows(results["sign_inventory"].outputs["signs"].path)
@@ -185,14 +190,18 @@ def bench_kitti(data: Path, out: Path) -> dict:
     draw_boxes(KittiStereo.open(root), rows, out / "kitti_images")
     labels = read_detections(LABELS)
     draw_detections(KittiStereo.open(root), dets, labels, out / "kitti_detections")
-    detector = detection_figures(dets, labels)
+    return {"n_frames": len({r["frame"] for r in rows}), "n_boxes": len(rows), "wall_s": wall, "stage_s": stage_s,
+            "signs": signs, "physical": physical_signs(signs, views, labels), "detector": detection_figures(dets, labels)}
+
+
+def physical_signs(signs: list[dict], views: list[dict], labels: list[dict]) -> list[dict]:
+    """Per physical sign of our labels (their notes name it): the inventory entries whose views hit its boxes."""
     care = [g for g in labels if g["cls"] != "dontcare"]
-    physical: dict[str, list[int]] = {}  # our labels' notes name the physical sign
-    for k, g in enumerate(care):
-        physical.setdefault(g.get("note", g["cls"]), []).append(k)
+    physical: dict[str, list[dict]] = {}
+    for g in care:
+        physical.setdefault(g.get("note", g["cls"]), []).append(g)
     entries = []
-    for name, idx in physical.items():
-        lab = [care[k] for k in idx]
+    for name, lab in physical.items():
         hit_signs: dict[str, int] = {}
         for v in views:
             for g in lab:
@@ -202,8 +211,45 @@ def bench_kitti(data: Path, out: Path) -> dict:
         matched = [s for s in signs if s["sign_id"] in hit_signs]
         entries.append({"name": name, "n_label_frames": len(lab), "entries": matched,
                         "views_in_entries": [hit_signs[s["sign_id"]] for s in matched]})
-    return {"n_frames": len({r["frame"] for r in rows}), "n_boxes": len(rows), "wall_s": wall, "stage_s": stage_s,
-            "signs": signs, "physical": entries, "detector": detector}
+    return entries
+
+
+def bench_inventory(data: Path, out: Path) -> dict[str, dict]:
+    """The inventory on the KITTI frames twice: our labels' boxes as an oracle detector (the fusion alone) and
+    the default detector (end to end)."""
+    root = data / "kitti_odom02_stereo"
+    labels = read_detections(LABELS)
+    oracle = out / "oracle_detections.csv"
+    write_detections(oracle, [g for g in labels if g["cls"] != "dontcare"])
+    res = {}
+    for name, det in (("our labels as the detector", oracle), ("default detector", None)):
+        t0 = time.process_time()
+        with Session.open(None, survey_id="bench-kitti-inventory", flow="bench-signs") as session:
+            results = run_signs(session, root, detections=det, poses=root / POSES)
+            signs = read_rows(results["sign_inventory"].outputs["signs"].path)
+            views = read_rows(results["sign_inventory"].outputs["views"].path)
+            t_inv = next(r.seconds for r in session.results if r.stage == "sign_inventory")
+        res[name] = {"signs": signs, "physical": physical_signs(signs, views, labels), "cpu_s": time.process_time() - t0,
+                     "inventory_s": t_inv}
+    return res
+
+
+def print_inventory(signs: list[dict], physical: list[dict]) -> None:
+    print(f"sign inventory from the GT poses: {len(signs)} entries, {sum(s['n_views'] >= 3 for s in signs)} seen in "
+          f">= 3 frames (target: each labelled physical sign in view >= 3 frames is one entry, position std <= 2% of "
+          f"range)")
+    for e in physical:
+        desc = "; ".join(f"{s['sign_id']} {s['cls']} {s['n_views']} views (frames {s['first_frame']}-{s['last_frame']}, "
+                         f"range {s['range_min_m']:.1f}-{s['range_max_m']:.1f} m) at world "
+                         f"({s['x']:.2f}, {s['y']:.2f}, {s['z']:.2f}) std {s['position_std_m']:.2f} m = "
+                         f"{s['position_std_pct_range']:.1f}% of range, views scatter {s['view_spread_pct_range']:.1f}%, "
+                         f"reprojection {s['reproj_rms_px']:.1f} px" for s in e["entries"]) or "no entry"
+        print(f"  {e['name']} (labelled in {e['n_label_frames']} frames): {len(e['entries'])} entr"
+              f"{'y' if len(e['entries']) == 1 else 'ies'}: {desc}")
+    others = [s for s in signs if s["n_views"] >= 3 and not any(s in e["entries"] for e in physical)]
+    for s in others[:5]:
+        print(f"  unlabelled entry {s['sign_id']} {s['cls']} {s['n_views']} views, frames {s['first_frame']}-"
+              f"{s['last_frame']}, std {s['position_std_pct_range']:.1f}% of range (check the pictures)")
 
 
 def bench_detector(data: Path, out: Path, weights: Path = sign_detect.NET_WEIGHTS) -> dict:
@@ -296,8 +342,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="held-out scenes rendered with this many samples per pixel side (default 4: with 2, every "
                          "edge lands on a half pixel, a ~0.3 px disparity error no real camera has; the RLN is "
                          "trained on 4x4 windows around its signs)")
-    ap.add_argument("--skip", nargs="*", default=[], choices=["stereo", "detector", "generated", "kitti"])
+    ap.add_argument("--skip", nargs="*", default=[], choices=SECTIONS)
+    ap.add_argument("--only", nargs="*", default=None, choices=SECTIONS,
+                    help="run just these sections (e.g. --only inventory)")
     args = ap.parse_args(argv)
+    if args.only is not None:
+        args.skip = [s for s in SECTIONS if s not in args.only]
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     args.out.mkdir(parents=True, exist_ok=True)
     if "stereo" not in args.skip:
@@ -335,20 +385,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"default detector against our labels ({LABELS.name}): {format_detection(k['detector'])}; "
               f"pictures in {args.out / 'kitti_detections'}")
         print(f"{k['n_boxes']} sign boxes; pictures in {args.out / 'kitti_images'}")
-        print(f"sign inventory from the GT poses: {len(k['signs'])} entries, "
-              f"{sum(s['n_views'] >= 3 for s in k['signs'])} seen in >= 3 frames (target: each labelled physical sign "
-              f"in view >= 3 frames is one entry, position std <= 2% of range)")
-        for e in k["physical"]:
-            desc = "; ".join(f"{s['sign_id']} {s['cls']} {s['n_views']} views (frames {s['first_frame']}-{s['last_frame']}, "
-                             f"range {s['range_min_m']:.1f}-{s['range_max_m']:.1f} m) at world "
-                             f"({s['x']:.2f}, {s['y']:.2f}, {s['z']:.2f}) std {s['pos_std_m']:.2f} m = "
-                             f"{s['pos_std_pct_range']:.1f}% of range" for s in e["entries"]) or "no entry"
-            print(f"  {e['name']} (labelled in {e['n_label_frames']} frames): {len(e['entries'])} entr"
-                  f"{'y' if len(e['entries']) == 1 else 'ies'}: {desc}")
-        others = [s for s in k["signs"] if s["n_views"] >= 3 and not any(s in e["entries"] for e in k["physical"])]
-        for s in others[:5]:
-            print(f"  unlabelled entry {s['sign_id']} {s['cls']} {s['n_views']} views, frames {s['first_frame']}-"
-                  f"{s['last_frame']}, std {s['pos_std_pct_range']:.1f}% of range (check the pictures)")
+        print_inventory(k["signs"], k["physical"])
+    if "inventory" not in args.skip and (args.data / "kitti_odom02_stereo").is_dir():
+        for name, inv in bench_inventory(args.data, args.out).items():
+            print(f"\n## Sign inventory on real KITTI odometry 02 ({POSES}), {name} "
+                  f"({inv['cpu_s']:.0f} s CPU for the flow, {inv['inventory_s']:.2f} s the inventory)")
+            print_inventory(inv["signs"], inv["physical"])
     return 0
 
 

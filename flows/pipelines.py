@@ -107,7 +107,8 @@ SIGNS = Pipeline(
      Step("stages.signs.sign_refine", {"stereo": "$stereo", "boxes": "rln.boxes", "depth": "stereo_depth.depth",
                                        "masks": "sign_mask.masks"}),
      Step("stages.signs.sign_eval", {"boxes": "sign_refine.boxes", "gt": "$gt"}, when_given="gt"),
-     Step("stages.signs.sign_inventory", {"boxes": "sign_refine.boxes", "poses": "$poses"}, when_given="poses")),
+     Step("stages.signs.sign_inventory", {"boxes": "sign_refine.boxes", "poses": "$poses", "stereo": "$stereo"},
+          when_given="poses")),
     defaults={"rln_model": "stages.signs.rln:DEFAULT_WEIGHTS",  # detector_model: the default detector's (proposals)
               "detector_model": "stages.signs.sign_detect:DEFAULT_WEIGHTS"})
 

@@ -1,7 +1,6 @@
 """The sign detector SignNet: its targets and decoding agree, a tiny net trained here finds drawn signs,
 and the `detect` pipeline on a plain folder of photos (cached, recorded) and the stereo flow (its
-detector=net option; the default stays the colour proposals) use it; the sign inventory fuses per-frame
-boxes of one physical sign with the camera poses."""
+detector=net option; the default stays the colour proposals) use it (the sign inventory: tests/test_sign_inventory.py)."""
 
 from __future__ import annotations
 
@@ -194,33 +193,3 @@ def test_default_detector_is_the_proposals_and_net_an_option():
     with pytest.raises(StageError, match="detector must be one of"):
         sign_detect.STAGE.make_params({"detector": "cnn"})
 
-
-def test_inventory_fuses_the_views_of_each_physical_sign(tmp_path):
-    from stages.signs.sign_inventory import SignInventoryParams, fuse, read_poses
-
-    rng = np.random.default_rng(1)
-    signs = {"circle": np.array([3.0, -1.5, 40.0]), "rectangle": np.array([-4.0, -2.0, 30.0])}
-    lines, rows = [], []
-    for f in range(12):
-        yaw = 0.02 * f  # the car turns slowly while driving 2 m a frame
-        R = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
-        t = np.array([0.0, 0.0, 2.0 * f])
-        lines.append(f"{f * 0.1:.1f} " + " ".join(f"{v:.9f}" for v in np.hstack([R, t[:, None]]).ravel()))
-        for cls, w in signs.items():
-            cam = R.T @ (w - t)
-            if cam[2] < 4 or (cls == "rectangle" and f in (4, 5)):  # passed, or hidden for two frames
-                continue
-            cam = cam + rng.normal(0, 0.005 * cam[2], 3)
-            rows.append({"frame": f"{f:06d}", "sign_id": cls[0], "cls": cls, "x": cam[0], "y": cam[1], "z": cam[2],
-                         "w": 0.6, "h": 0.6, "t": 0.05, "yaw": -yaw, "u1": 0, "v1": 0, "u2": 1, "v2": 1, "score": 0.9})
-    (tmp_path / "poses.txt").write_text("\n".join(lines) + "\n")
-    out, views = fuse(rows, read_poses(tmp_path / "poses.txt"), SignInventoryParams())
-    assert sorted(s["cls"] for s in out) == ["circle", "rectangle"]
-    for s in out:
-        assert np.linalg.norm([s["x"], s["y"], s["z"]] - signs[s["cls"]]) < 0.3
-        assert s["pos_std_pct_range"] < 2.0 and abs(s["yaw"]) < 0.02
-    assert {s["cls"]: s["n_views"] for s in out} == {"circle": 12, "rectangle": 10}
-    assert len(views) == 22 and {v["sign_id"] for v in views} == {s["sign_id"] for s in out}
-    with pytest.raises(StageError, match="KITTI poses"):
-        (tmp_path / "bad.txt").write_text("1 2 3\n")
-        read_poses(tmp_path / "bad.txt")

@@ -300,35 +300,55 @@ def _sign_patches(rng: np.random.Generator, p: SignSceneParams, calib: StereoCal
     bottom = rng.uniform(1.8, 2.8)
     y = cam_h - bottom - h / 2
     yaw = np.deg2rad(rng.uniform(-p.max_yaw_deg, p.max_yaw_deg))
-    ax_u = np.array([np.cos(yaw), 0, -np.sin(yaw)])
-    ax_v = np.array([0.0, -1.0, 0.0])  # plate "up" is -y in the camera frame
     centre = np.array([x, y, z])
-    pts = centre + shape_outline(shape)[:, :1] * ax_u * w / 2 + shape_outline(shape)[:, 1:] * ax_v * h / 2
-    uv = np.concatenate([project(calib.P2, pts), project(calib.P3, pts)])
-    if uv[:, 0].min() < 2 or uv[:, 0].max() > p.width - 3 or uv[:, 1].min() < 2 or uv[:, 1].max() > p.height - 3:
+    box = _sign_box(calib, (p.width, p.height), shape, centre, w, h, yaw)
+    if box is None:
         return None
-    box = np.concatenate([project(calib.P2, pts).min(0), project(calib.P2, pts).max(0)])
     pad = 4
     for other in taken:
         if box[0] - pad < other[2] and other[0] < box[2] + pad and box[1] - pad < other[3] and other[1] < box[3] + pad:
             return None
-    normal = np.array([np.sin(yaw), 0, np.cos(yaw)])
     fill, border = _FACE[shape]
     if p.inverted_faces > 0 and rng.random() < p.inverted_faces:  # white plates with a coloured border
         fill, border = border, fill
-    plate = Patch(centre, ax_u, ax_v, w / 2, h / 2, shape, "sign", sign=k, colour=fill, border=border,
-                  seed=int(rng.integers(1 << 30)))
-    pole_top = centre + normal * (p.thickness_m + 0.03)
+    patches = _sign_and_pole(shape, centre, w, h, yaw, p.thickness_m, cam_h, k, fill, border, int(rng.integers(1 << 30)))
+    truth = {"cls": shape, "u1": box[0], "v1": box[1], "u2": box[2], "v2": box[3], "x": x, "y": y, "z": z,
+             "w": w, "h": h, "t": p.thickness_m, "yaw": float(yaw)}
+    taken.append(box)
+    return patches, truth
+
+
+def _plate_axis(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw), 0, -np.sin(yaw)])
+
+
+def _sign_box(calib: StereoCalib, size: tuple[int, int], shape: str, centre: np.ndarray, w: float, h: float,
+              yaw: float) -> np.ndarray | None:
+    """The plate's 2D box in the left image (u1, v1, u2, v2), None if it leaves either image."""
+    ax_u, ax_v = _plate_axis(yaw), np.array([0.0, -1.0, 0.0])  # plate "up" is -y in the camera frame
+    pts = centre + shape_outline(shape)[:, :1] * ax_u * w / 2 + shape_outline(shape)[:, 1:] * ax_v * h / 2
+    if (pts[:, 2] <= 0.5).any():
+        return None
+    uv = np.concatenate([project(calib.P2, pts), project(calib.P3, pts)])
+    if uv[:, 0].min() < 2 or uv[:, 0].max() > size[0] - 3 or uv[:, 1].min() < 2 or uv[:, 1].max() > size[1] - 3:
+        return None
+    return np.concatenate([project(calib.P2, pts).min(0), project(calib.P2, pts).max(0)])
+
+
+def _sign_and_pole(shape: str, centre: np.ndarray, w: float, h: float, yaw: float, thickness: float, cam_h: float,
+                   k: int, fill: tuple, border: tuple, seed: int) -> list[Patch]:
+    """The plate (camera frame) and its pole down to the road, the pole facing the camera."""
+    normal = np.array([np.sin(yaw), 0, np.cos(yaw)])
+    plate = Patch(centre, _plate_axis(yaw), np.array([0.0, -1.0, 0.0]), w / 2, h / 2, shape, "sign", sign=k,
+                  colour=fill, border=border, seed=seed)
+    pole_top = centre + normal * (thickness + 0.03)
     pole_len = cam_h - pole_top[1]
     view = pole_top / np.linalg.norm(pole_top)
     pole_u = np.cross(np.array([0.0, -1.0, 0.0]), view)
     pole_u /= np.linalg.norm(pole_u)
     pole = Patch(pole_top + np.array([0, pole_len / 2, 0]), pole_u, np.array([0.0, -1.0, 0.0]), 0.04, pole_len / 2,
                  "rectangle", "pole", colour=(150, 150, 155))
-    truth = {"cls": shape, "u1": box[0], "v1": box[1], "u2": box[2], "v2": box[3], "x": x, "y": y, "z": z,
-             "w": w, "h": h, "t": p.thickness_m, "yaw": float(yaw)}
-    taken.append(box)
-    return [plate, pole], truth
+    return [plate, pole]
 
 
 def lidar_scan(patches: list[Patch], rng: np.random.Generator, sigma_m: float = 0.02) -> np.ndarray:
@@ -401,4 +421,79 @@ def make_sign_scenes(params: SignSceneParams, out_dir: Path) -> list[dict]:
         truth.extend(rows)
     write_table(out_dir / "signs_truth.parquet", truth, meta={"generator": "stages.synth.signs", **asdict(params)})
     (out_dir / "scene.json").write_text(json.dumps(asdict(params), indent=2))
+    return truth
+
+
+@dataclass(frozen=True)
+class RouteSign:
+    """A sign standing beside a straight road, in the route's world frame (KITTI camera frame of the first
+    frame: x right, y down, z ahead); `height_m` 0: the shape's own aspect (rectangles 0.7 of the width)."""
+
+    shape: str
+    x: float
+    z: float
+    bottom_m: float = 2.2  # plate's lower edge above the road
+    width_m: float = 0.7
+    height_m: float = 0.0
+    yaw_deg: float = 0.0
+
+
+def make_sign_route(params: SignSceneParams, signs: list[RouteSign], out_dir: Path, step_m: float = 2.0
+                    ) -> list[dict]:
+    """A drive down a straight road past fixed signs: `n_frames` stereo frames `step_m` apart in the KITTI
+    layout, their camera-to-world poses (poses.txt, KITTI odometry format with a time column), each frame's
+    camera-frame truth (signs_truth.parquet, as make_sign_scenes) and the signs in the world
+    (signs_world.parquet). A second survey of the same route is the same call with its signs edited."""
+    if params.n_frames < 1 or params.supersample < 1 or step_m <= 0:
+        raise StageError("signs synth: need n_frames >= 1, supersample >= 1 and step_m > 0")
+    rng = np.random.default_rng(params.seed)
+    noise = _Noise(rng)
+    calib = stereo_calib(params)
+    cam_h = params.camera_height_m
+    world = _background_patches(rng, cam_h)
+    placed = []
+    for k, s in enumerate(signs):
+        if s.shape not in SHAPES:
+            raise StageError(f"signs synth: shape {s.shape!r} is not one of {', '.join(SHAPES)}")
+        h = s.height_m or {"rectangle": 0.7 * s.width_m, "triangle": s.width_m * np.sqrt(3) / 2}.get(s.shape, s.width_m)
+        placed.append((k, s, h, np.array([s.x, cam_h - s.bottom_m - h / 2, s.z]), int(rng.integers(1 << 30))))
+    for sub in ("image_2", "image_3", "calib", "label_2", "masks_2", "depth_2"):
+        (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    truth, poses = [], []
+    for f in range(params.n_frames):
+        frame, cam = f"{f:06d}", np.array([0.0, 0.0, step_m * f])
+        patches = [Patch(**{**vars(q), "origin": q.origin - cam}) for q in world]
+        rows = []
+        for k, s, h, centre, seed in placed:
+            yaw = np.deg2rad(s.yaw_deg)
+            box = _sign_box(calib, (params.width, params.height), s.shape, centre - cam, s.width_m, h, yaw)
+            if box is None or centre[2] - cam[2] < params.min_range_m:
+                continue
+            fill, border = _FACE[s.shape]
+            patches.extend(_sign_and_pole(s.shape, centre - cam, s.width_m, h, yaw, params.thickness_m, cam_h, k,
+                                          fill, border, seed))
+            x, y, z = centre - cam
+            rows.append({"frame": frame, "sign_id": k, "cls": s.shape, "u1": box[0], "v1": box[1], "u2": box[2],
+                         "v2": box[3], "x": x, "y": y, "z": z, "w": s.width_m, "h": h, "t": params.thickness_m,
+                         "yaw": float(yaw)})
+        left, labels, depth = render(patches, calib.P2, params.width, params.height, params.supersample, noise,
+                                     sign_ss=params.sign_supersample)
+        right, _, _ = render(patches, calib.P3, params.width, params.height, params.supersample, noise,
+                             sign_ss=params.sign_supersample)
+        for r in rows:
+            r["mask_pixels"] = int((labels == r["sign_id"] + 1).sum())
+        cv2.imwrite(str(out_dir / "image_2" / f"{frame}.png"), left)
+        cv2.imwrite(str(out_dir / "image_3" / f"{frame}.png"), right)
+        cv2.imwrite(str(out_dir / "masks_2" / f"{frame}.png"), labels)
+        cv2.imwrite(str(out_dir / "depth_2" / f"{frame}.png"), np.clip(depth * 256, 0, 65535).astype(np.uint16))
+        write_calib(out_dir / "calib" / f"{frame}.txt", calib)
+        write_labels(out_dir / "label_2" / f"{frame}.txt", rows)
+        poses.append(" ".join(f"{v:.9g}" for v in [0.1 * f, *np.hstack([np.eye(3), cam[:, None]]).ravel()]))
+        truth.extend(rows)
+    (out_dir / "poses.txt").write_text("\n".join(poses) + "\n")
+    write_table(out_dir / "signs_truth.parquet", truth, meta={"generator": "stages.synth.signs.make_sign_route"})
+    write_table(out_dir / "signs_world.parquet",
+                [{"sign_id": k, "cls": s.shape, "x": float(c[0]), "y": float(c[1]), "z": float(c[2]), "w": s.width_m,
+                  "h": h, "yaw": float(np.deg2rad(s.yaw_deg)),
+                  "n_frames": sum(r["sign_id"] == k for r in truth)} for k, s, h, c, _ in placed])
     return truth

@@ -1,0 +1,97 @@
+"""The sign inventory: per-frame boxes of one physical sign fused with the camera poses into one sign
+(gaps, a mislabelled shape, gross stereo outliers), georeferenced with a CRS."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stages.signs.sign_inventory import SignInventoryParams, fuse, read_poses
+from stages.synth.signs import SignSceneParams, stereo_calib
+from storage.stage import StageError
+
+CALIB = stereo_calib(SignSceneParams())  # KITTI's full-size left/right cameras
+
+
+def _drive(tmp_path, signs: dict, n: int = 14, turn: float = 0.02, seed: int = 1, enu: bool = False):
+    """Boxes a stereo camera would report driving 2 m a frame past `signs` (world centres): bearings within
+    0.5 px, disparities within 0.3 px, except a two-frame gap, one frame calling the circle a diamond and two
+    views whose stereo depth is background's; and the poses file."""
+    rng = np.random.default_rng(seed)
+    fx, fb, cx, cy = CALIB.fx, CALIB.fx * CALIB.baseline, CALIB.cx, CALIB.cy
+    to_world = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]) if enu else np.eye(3)  # camera axes -> world
+    origin = np.array([456000.0, 5430000.0, 110.0]) if enu else np.zeros(3)
+    lines, rows = [], []
+    for f in range(n):
+        yaw = turn * f  # the car turns slowly while driving 2 m a frame
+        R = to_world @ np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+        t = origin + to_world @ np.array([0.0, 0.0, 2.0 * f])
+        lines.append(f"{f * 0.1:.1f} " + " ".join(f"{v:.9f}" for v in np.hstack([R, t[:, None]]).ravel()))
+        for cls, w in signs.items():
+            cam = R.T @ (w - t)
+            if cam[2] < 6 or (cls == "rectangle" and f in (4, 5)):  # passed, or hidden for two frames
+                continue
+            u = fx * cam[0] / cam[2] + rng.normal(0, 0.5)
+            v = fx * cam[1] / cam[2] + rng.normal(0, 0.5)
+            d = fb / cam[2] + rng.normal(0, 0.3)
+            if (cls, f) in (("circle", 3), ("triangle", 6)):
+                d *= 0.45  # the wall behind the plate
+            z = fb / d
+            side = 0.7 * fx / cam[2]
+            rows.append({"frame": f"{f:06d}", "sign_id": cls[0], "cls": "diamond" if (cls, f) == ("circle", 7) else cls,
+                         "x": u * z / fx, "y": v * z / fx, "z": z, "w": 0.7, "h": 0.7, "t": 0.03, "yaw": -yaw,
+                         "u1": cx + u - side / 2, "v1": cy + v - side / 2, "u2": cx + u + side / 2,
+                         "v2": cy + v + side / 2, "score": 0.9})
+    (tmp_path / "poses.txt").write_text("\n".join(lines) + "\n")
+    return rows, read_poses(tmp_path / "poses.txt")
+
+
+def test_inventory_is_one_entry_per_sign_within_a_fraction_of_range(tmp_path):
+    signs = {"circle": np.array([3.0, -1.5, 40.0]), "rectangle": np.array([-4.0, -2.0, 30.0]),
+             "triangle": np.array([3.6, -1.5, 40.5])}  # beside the circle, further on
+    rows, poses = _drive(tmp_path, signs)
+    out, views = fuse(rows, poses, lambda frame: CALIB, SignInventoryParams())
+    assert sorted(s["cls"] for s in out) == ["circle", "rectangle", "triangle"]
+    n_boxes = {cls: sum(r["sign_id"] == cls[0] for r in rows) for cls in signs}
+    for s in out:
+        truth = signs[s["cls"]]
+        err = np.linalg.norm([s["x"] - truth[0], s["y"] - truth[1], s["z"] - truth[2]])
+        assert s["n_views"] == n_boxes[s["cls"]]  # every view, across the gap and the mislabelled frame
+        assert err < 0.01 * s["range_min_m"]  # the outliers do not pull it
+        assert s["position_std_pct_range"] < 2.0 and err < 3 * s["position_std_m"]  # honest uncertainty
+        assert s["lat"] is None and abs(s["facing_deg"] - 180) < 2  # plates face the oncoming car
+    assert len(views) == len(rows) and {v["sign_id"] for v in views} == {s["sign_id"] for s in out}
+    # the views' own stereo positions scatter far more than the fused position's error
+    assert max(s["view_spread_m"] for s in out) > 5 * max(s["position_std_m"] for s in out)
+
+
+def test_fragments_merge_and_other_signs_stay_apart(tmp_path):
+    rows, poses = _drive(tmp_path, {"circle": np.array([3.0, -1.5, 40.0])}, n=14)
+    late = [r for r in rows if int(r["frame"]) < 3 or int(r["frame"]) > 10]  # lost for 8 frames
+    out, _ = fuse(late, poses, lambda frame: CALIB, SignInventoryParams(max_gap_frames=2))
+    assert len(out) == 1 and out[0]["n_views"] == len(late)
+    # the same boxes shifted 1.5 m sideways in the world: a second sign, not more views of the first
+    other = [{**r, "frame": r["frame"], "x": r["x"] + 1.5, "sign_id": "o"} for r in late]
+    out, _ = fuse(late + other, poses, lambda frame: CALIB, SignInventoryParams())
+    assert len(out) == 2 and all(s["n_views"] == len(late) for s in out)
+
+
+def test_inventory_in_a_projected_crs_has_lat_lon(tmp_path):
+    import pyproj
+
+    centre = np.array([456003.0, 5430040.0, 111.5])  # UTM 32N, near Karlsruhe; east, north, up
+    rows, poses = _drive(tmp_path, {"circle": centre}, turn=0.0, enu=True)
+    (s,), _ = fuse(rows, poses, lambda frame: CALIB, SignInventoryParams(crs="EPSG:32632"))
+    assert np.allclose([s["x"], s["y"], s["z"]], centre, atol=0.3)
+    lon, lat = pyproj.Transformer.from_crs("EPSG:32632", "EPSG:4326", always_xy=True).transform(*centre[:2])
+    assert abs(s["lat"] - lat) < 3e-6 and abs(s["lon"] - lon) < 5e-6 and 49.0 < lat < 49.1  # within 0.3 m
+    assert abs(s["facing_deg"] - 180) < 2  # facing south, towards the car driving north
+
+
+def test_bad_poses_are_one_line(tmp_path):
+    (tmp_path / "bad.txt").write_text("1 2 3\n")
+    with pytest.raises(StageError, match="KITTI poses"):
+        read_poses(tmp_path / "bad.txt")
+    rows, poses = _drive(tmp_path, {"circle": np.array([3.0, -1.5, 40.0])})
+    with pytest.raises(StageError, match="no pose"):
+        fuse(rows, poses[:3], lambda frame: CALIB, SignInventoryParams())
