@@ -121,7 +121,11 @@ COMPARE = Pipeline(
     "compare", "two surveys' pothole tables of one route -> matched potholes (tracks and growth)",
     (Step("stages.potholes.pothole_match", {"previous": "$previous", "current": "$current"}),))
 
-PIPELINES = {p.name: p for p in (POTHOLES, SURVEY, SIGNS, DETECT, COMPARE)}
+SIGN_COMPARE = Pipeline(
+    "sign_compare", "two surveys' sign inventories of one route -> kept, moved, missing and new signs",
+    (Step("stages.signs.sign_match", {"previous": "$previous", "current": "$current"}),))
+
+PIPELINES = {p.name: p for p in (POTHOLES, SURVEY, SIGNS, DETECT, COMPARE, SIGN_COMPARE)}
 
 
 # ---------------------------------------------------------------------------------------- params

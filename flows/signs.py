@@ -1,6 +1,8 @@
 """`roadhealth signs`: traffic signs in 3D from KITTI-layout stereo (Study 2), and its generator and training.
 
     roadhealth signs DATA_DIR --out DIR [--store STORE] [--detections FILE] [--gt FILE] [--lidar]
+                          [--poses FILE [--crs EPSG] [--route R --date D]]
+    roadhealth signs compare SURVEY [--previous SURVEY] --store STORE   (repeat survey: kept, moved, missing, new)
     roadhealth signs detect IMAGES --out DIR [--store STORE] [--model FILE] [-p detect_images.KEY=VALUE]
     roadhealth signs synth --out DIR [--frames N] [--seed S] [--lidar] [--backgrounds KITTI_DIR]
     roadhealth signs train-rln --out DIR [--scenes N] [--frames N] [--epochs E]
@@ -8,8 +10,10 @@
     roadhealth signs train-detector --gtsdb DIR [--out FILE] [--steps N]   (SignNet, detector=net)
     roadhealth signs train-depth --out FILE [--scenes N] [--epochs E]
 
-stereo_depth -> sign_detect -> sign_mask -> sign_project -> rln -> sign_refine [-> sign_eval], each
-a stage run through a Session (cached, recorded and indexed with --store; a throwaway workspace without).
+stereo_depth -> sign_detect -> sign_mask -> sign_project -> rln -> sign_refine [-> sign_eval]
+[-> sign_inventory], each a stage run through a Session (cached, recorded and indexed with --store; a
+throwaway workspace without). With --poses, a store, --route and --date, a route's later survey is
+compared with its previous sign survey as soon as its inventory is indexed (`signs compare` by hand).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from pathlib import Path
 
 from flows import pipelines
 from flows.cli import param_option, requested_store, store_option
-from flows.pipelines import DETECT, SIGNS
+from flows.pipelines import DETECT, SIGN_COMPARE, SIGNS
 
 STEP_COLOURS = {"gt": (255, 255, 255), "init": (255, 120, 0), "rln": (0, 220, 255), "refined": (0, 200, 0)}
 
@@ -95,10 +99,15 @@ def cmd_run(args) -> int:
                "detector_model": args.detector, "poses": args.poses}
     if args.lidar:
         params.setdefault("sign_refine", {})["source"] = "lidar"
+    if args.crs:
+        params.setdefault("sign_inventory", {})["crs"] = args.crs
+    meta = {"source_path": str(data), **({"route_id": args.route} if args.route else {}),
+            **({"survey_date": args.date} if args.date else {})}
+    store = requested_store(args)
     if args.frames:
         for step in ("stereo_depth", "sign_detect"):
             params.setdefault(step, {})["frames"] = args.frames
-    with Session.open(requested_store(args), survey_id=survey, flow="signs", survey_meta={"source_path": str(data)},
+    with Session.open(store, survey_id=survey, flow="signs", survey_meta=meta,
                       args={"data": str(data), **{k: str(v) for k, v in sources.items()}, "lidar": args.lidar,
                             "param": args.param}) as session:
         results = run_signs(session, data, params, **sources)
@@ -125,6 +134,63 @@ def cmd_run(args) -> int:
         signs = read_rows(args.out / "signs.parquet")
         print(f"inventory: {len(signs)} physical sign(s), {sum(s['n_views'] >= 3 for s in signs)} seen in >= 3 frames: "
               f"{args.out / 'signs.parquet'} (views behind each: {args.out / 'sign_views.parquet'})")
+        if store is not None and args.route and args.date:
+            from storage.store import Store
+
+            st = Store(store)
+            if st.catalog.previous_sign_survey(survey):
+                print_changes(compare_signs(st, survey))
+    return 0
+
+
+def signs_artifact(store, survey_id: str):
+    """The survey's latest sign inventory: the one the catalog's `signs` rows were indexed from."""
+    from storage.runner import Artifact
+    from storage.stage import StageError
+
+    row = store.catalog.latest_signs_artifact(survey_id)
+    if row is None:
+        raise StageError(f"survey {survey_id!r} has no sign inventory in {store.root}; run `roadhealth signs "
+                         f"DATA_DIR --poses FILE --store ...` first")
+    return Artifact(row["artifact_id"], store.resolve(row["path"]), "signs", "signs")
+
+
+def compare_signs(store, current: str, previous: str | None = None, params: dict | None = None) -> dict:
+    """Match `current`'s signs against `previous` (default: the route's previous sign survey) and record the
+    tracks and changes in the catalog (`sign_tracks`, `sign_history`)."""
+    from storage.runner import Session
+    from storage.stage import StageError
+    from storage.tables import read_rows
+
+    previous = previous or store.catalog.previous_sign_survey(current)
+    if previous is None:
+        raise StageError(f"survey {current!r} has no earlier sign survey of its route to compare with")
+    inputs = {"previous": signs_artifact(store, previous), "current": signs_artifact(store, current)}
+    with Session.open(store, survey_id=current, flow="sign_compare", args={"previous": previous}) as session:
+        result = pipelines.run(session, SIGN_COMPARE, inputs, params)["sign_match"]
+    matches = read_rows(result.outputs["matches"].path)
+    tracks = store.catalog.record_sign_tracks(previous, current, result.run_id, matches)
+    return {"previous": previous, "current": current, "result": result, "matches": matches, "tracks": tracks}
+
+
+def print_changes(out: dict) -> None:
+    m = out["result"].metrics
+    print(f"signs of {out['current']} vs {out['previous']}: " + ", ".join(
+        f"{m[f'n_{s}']} {s}" for s in ("kept", "moved", "missing", "new")))
+    for r in out["matches"]:
+        if r["status"] != "kept":
+            dist = f" by {r['distance_m']:.2f} m (threshold {r['moved_threshold_m']:.2f} m)" if r["distance_m"] else ""
+            print(f"  {r['status']:7s} {r['cls']:9s} {r['sign_id'] or r['previous_sign_id']} at "
+                  f"({r['x']:.1f}, {r['y']:.1f}, {r['z']:.1f}){dist}")
+
+
+def cmd_compare(args) -> int:
+    from storage.store import Store
+
+    params = pipelines.parse_params(SIGN_COMPARE, args.param)
+    print_changes(compare_signs(Store(args.store), args.survey, args.previous, params))
+    print(f"\nquery it:  roadhealth --store {args.store} sql \"SELECT * FROM sign_history WHERE survey_id="
+          f"'{args.survey}'\"")
     return 0
 
 
@@ -379,6 +445,11 @@ def register(subparsers) -> None:
     run.add_argument("--lidar", action="store_true", help="refine on velodyne/ points instead of stereo")
     run.add_argument("--poses", type=Path, default=None,
                      help="KITTI poses file (camera-to-world, one line a frame): fuse the boxes into a sign inventory")
+    run.add_argument("--crs", default="", help="the poses' world frame is this projected CRS (x east, y north, z up; "
+                                               "e.g. EPSG:32632): signs get lat/lon; = -p sign_inventory.crs=...")
+    run.add_argument("--route", default=None, help="route id: a later survey of the route is compared with its "
+                                                   "previous sign survey (with --store, --poses and --date)")
+    run.add_argument("--date", default=None, help="survey date (YYYY-MM-DD)")
     run.add_argument("--rln", type=Path, default=None, help="RLN checkpoint (default: the shipped weights)")
     run.add_argument("--detector", type=Path, default=None,
                      help="sign detector checkpoint for sign_detect's detector (default proposals: SignClassifier "
@@ -391,6 +462,16 @@ def register(subparsers) -> None:
     param_option(run, "E.g. -p sign_mask.grabcut_iters=5 -p stereo_depth.num_disparities=192.")
     store_option(run)
     run.set_defaults(func=cmd_run)
+
+    cmp = sub.add_parser("compare", help="match a survey's signs to the previous sign survey of its route",
+                         description="kept, moved, missing and new signs of a repeat survey (catalog: sign_tracks, "
+                                     "sign_history)", epilog=pipelines.params_pointer(SIGN_COMPARE),
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    cmp.add_argument("survey", help="the current survey id")
+    cmp.add_argument("--previous", default=None, help="survey to compare with (default: the route's previous one)")
+    param_option(cmp, "E.g. -p sign_match.moved_min_m=0.5.")
+    store_option(cmp)
+    cmp.set_defaults(func=cmd_compare)
 
     det = sub.add_parser("detect", help="traffic signs on a folder of photos (JPEG/PNG, no calibration)",
                          description="traffic signs on a folder of photos: DIR/detections.parquet (frame = file stem, "

@@ -25,7 +25,7 @@ import duckdb
 
 from storage.errors import StoreError, one_line
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -144,17 +144,41 @@ MIGRATIONS: list[list[str]] = [
             x DOUBLE, y DOUBLE, z DOUBLE, depth_m DOUBLE, length_m DOUBLE, width_m DOUBLE, area_m2 DOUBLE,
             severity_astm VARCHAR, confidence DOUBLE, outline_wkt VARCHAR, pothole_id VARCHAR, reason VARCHAR)""",
     ],
+    [  # 6 -> 7: the sign inventory (one row per physical sign per survey), the boxes behind each sign, and
+        # each sign's track across surveys of its route (kept, moved, new; missing rows name the previous sign)
+        """CREATE TABLE signs (
+            survey_id VARCHAR, run_id VARCHAR, artifact_id VARCHAR, sign_id VARCHAR, cls VARCHAR, category VARCHAR,
+            x DOUBLE, y DOUBLE, z DOUBLE, lat DOUBLE, lon DOUBLE, width_m DOUBLE, height_m DOUBLE,
+            facing_deg DOUBLE, first_frame VARCHAR, last_frame VARCHAR, n_views INTEGER, position_std_m DOUBLE,
+            std_x DOUBLE, std_y DOUBLE, std_z DOUBLE, view_spread_m DOUBLE, reproj_rms_px DOUBLE,
+            range_min_m DOUBLE, range_max_m DOUBLE, score DOUBLE)""",
+        """CREATE TABLE sign_views (
+            survey_id VARCHAR, run_id VARCHAR, artifact_id VARCHAR, sign_id VARCHAR, frame VARCHAR,
+            box_sign_id VARCHAR, cls VARCHAR, u1 DOUBLE, v1 DOUBLE, u2 DOUBLE, v2 DOUBLE, score DOUBLE,
+            range_m DOUBLE, wx DOUBLE, wy DOUBLE, wz DOUBLE, deviation_m DOUBLE, reproj_px DOUBLE)""",
+        """CREATE TABLE sign_tracks (
+            track_id VARCHAR, survey_id VARCHAR, sign_id VARCHAR, run_id VARCHAR, status VARCHAR,
+            distance_m DOUBLE, moved_threshold_m DOUBLE, previous_survey_id VARCHAR, previous_sign_id VARCHAR)""",
+        """CREATE VIEW sign_history AS
+            SELECT t.track_id, t.status, t.distance_m, t.previous_survey_id, t.previous_sign_id,
+                   s.route_id, s.survey_date, g.*
+            FROM signs g JOIN surveys s USING (survey_id)
+            LEFT JOIN sign_tracks t ON t.survey_id = g.survey_id AND t.sign_id = g.sign_id
+            ORDER BY t.track_id, s.survey_date""",
+    ],
 ]
 
 
 # Artifact kinds whose rows are indexed into a domain table: the current result per survey.
-DOMAIN_TABLES = {"potholes": "potholes", "sign_boxes": "sign_boxes", "distresses": "distresses"}
+DOMAIN_TABLES = {"potholes": "potholes", "sign_boxes": "sign_boxes", "distresses": "distresses", "signs": "signs",
+                 "sign_views": "sign_views"}
 # Rows that depend on a survey's domain rows and go stale when those are replaced.
-DEPENDENT_ROWS = {"potholes": ("pothole_tracks",)}
+DEPENDENT_ROWS = {"potholes": ("pothole_tracks",), "signs": ("sign_tracks",)}
 # The pothole tables stage runs produced or reused, with the survey and finish time of the run.
 _POTHOLE_RESULTS = """SELECT a.artifact_id, a.path, r.survey_id, r.finished_at FROM artifacts a
     JOIN run_outputs o ON o.artifact_id = a.artifact_id JOIN runs r ON r.run_id = o.run_id
     WHERE a.kind = 'potholes' AND r.status IN ('ok', 'cached')"""
+_SIGN_RESULTS = _POTHOLE_RESULTS.replace("a.kind = 'potholes'", "a.kind = 'signs'")
 
 
 def index_domain_rows(con: duckdb.DuckDBPyConnection, kind: str, survey_id: str, run_id: str,
@@ -621,6 +645,48 @@ class Catalog:
                FROM pothole_history h LEFT JOIN artifacts a USING (artifact_id)
                WHERE (?::VARCHAR IS NULL OR h.route_id = ?) AND (?::DATE IS NULL OR h.survey_date >= ?)
                ORDER BY h.route_id, h.survey_date, h.survey_id, h.pothole_id""", [route_id, route_id, since, since])
+
+    # ------------------------------------------------------------------ signs
+    def previous_sign_survey(self, survey_id: str) -> str | None:
+        """The latest earlier survey of the same route that has a sign inventory (even an empty one)."""
+        rows = self.rows(
+            f"""SELECT p.survey_id FROM surveys p JOIN surveys c ON p.route_id = c.route_id
+                WHERE c.survey_id = ? AND p.survey_id <> c.survey_id AND p.survey_date < c.survey_date
+                  AND p.survey_id IN (SELECT survey_id FROM ({_SIGN_RESULTS}))
+                ORDER BY p.survey_date DESC LIMIT 1""", [survey_id])
+        return rows[0]["survey_id"] if rows else None
+
+    def latest_signs_artifact(self, survey_id: str) -> dict | None:
+        """The survey's newest sign inventory (artifact_id, path): the one its `signs` rows came from."""
+        rows = self.rows(f"SELECT * FROM ({_SIGN_RESULTS}) WHERE survey_id = ? ORDER BY finished_at DESC LIMIT 1",
+                         [survey_id])
+        return rows[0] if rows else None
+
+    def record_sign_tracks(self, previous_survey: str, current_survey: str, run_id: str,
+                           matches: list[dict]) -> dict[str, str]:
+        """The comparison's rows in `sign_tracks`: each current sign keeps its predecessor's track (kept,
+        moved) or starts one (new); a previous sign not found again is a `missing` row of the current survey
+        on its track. The previous survey's tracks are created on first use. Returns sign id -> track id."""
+        with self.write() as con:
+            prev_tracks = dict(con.execute("SELECT sign_id, track_id FROM sign_tracks WHERE survey_id = ? "
+                                           "AND sign_id IS NOT NULL", [previous_survey]).fetchall())
+            if not prev_tracks:
+                for (sid,) in con.execute("SELECT sign_id FROM signs WHERE survey_id = ?", [previous_survey]).fetchall():
+                    prev_tracks[sid] = f"{previous_survey}:{sid}"
+                    con.execute("INSERT INTO sign_tracks VALUES (?, ?, ?, ?, 'new', NULL, NULL, NULL, NULL)",
+                                [prev_tracks[sid], previous_survey, sid, run_id])
+            con.execute("DELETE FROM sign_tracks WHERE survey_id = ?", [current_survey])
+            assigned = {}
+            for m in matches:
+                sid, prev = m.get("sign_id"), m.get("previous_sign_id")
+                track = prev_tracks.get(prev) if prev is not None else None
+                track = track or f"{current_survey}:{sid}"
+                if sid is not None:
+                    assigned[sid] = track
+                con.execute("INSERT INTO sign_tracks VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                            [track, current_survey, sid, run_id, m["status"], m.get("distance_m"),
+                             m.get("moved_threshold_m"), previous_survey if prev is not None else None, prev])
+        return assigned
 
     # ------------------------------------------------------------------ garbage collection
     def lineage_edges(self) -> list[tuple[str, str]]:

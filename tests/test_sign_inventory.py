@@ -9,6 +9,7 @@ import pytest
 from stages.signs.sign_inventory import SignInventoryParams, fuse, read_poses
 from stages.synth.signs import SignSceneParams, stereo_calib
 from storage.stage import StageError
+from storage.tables import read_rows
 
 CALIB = stereo_calib(SignSceneParams())  # KITTI's full-size left/right cameras
 
@@ -95,3 +96,45 @@ def test_bad_poses_are_one_line(tmp_path):
     rows, poses = _drive(tmp_path, {"circle": np.array([3.0, -1.5, 40.0])})
     with pytest.raises(StageError, match="no pose"):
         fuse(rows, poses[:3], lambda frame: CALIB, SignInventoryParams())
+
+
+def test_repeat_survey_finds_the_kept_moved_missing_and_new_signs(tmp_path):
+    """Two drives down one generated road: the circle moved 2 m, the octagon taken down, a diamond put up.
+    The second survey's inventory is compared with the first's as soon as it is indexed."""
+    import torch
+
+    from flows.cli import main
+    from stages.synth.signs import RouteSign, make_sign_route
+    from storage.catalog import Catalog
+
+    torch.set_num_threads(1)
+    small = SignSceneParams(n_frames=5, seed=1, width=621, height=188, fx=360.77, supersample=1)
+    before = [RouteSign("circle", -4.0, 30.0), RouteSign("rectangle", 4.5, 36.0, width_m=0.9),
+              RouteSign("octagon", 5.0, 25.0)]
+    after = [RouteSign("circle", -6.0, 30.0), before[1], RouteSign("diamond", -4.0, 34.0)]
+    store = tmp_path / "store"
+    for name, signs, date in (("a", before, "2026-03-01"), ("b", after, "2026-09-01")):
+        make_sign_route(small, signs, tmp_path / name, step_m=3.0)
+        assert main(["signs", str(tmp_path / name), "--out", str(tmp_path / f"out_{name}"), "--detections",
+                     str(tmp_path / name / "signs_truth.parquet"), "--poses", str(tmp_path / name / "poses.txt"), "--store",
+                     str(store), "--survey", name, "--route", "r1", "--date", date]) == 0
+    cat = Catalog(store / "catalog.duckdb", read_only=True)
+    signs = cat.rows("SELECT survey_id, sign_id, cls, x, z, n_views, position_std_m FROM signs ORDER BY survey_id, x")
+    assert [(s["survey_id"], s["cls"]) for s in signs] == [
+        ("a", "circle"), ("a", "rectangle"), ("a", "octagon"), ("b", "circle"), ("b", "diamond"), ("b", "rectangle")]
+    world = {name: read_rows(tmp_path / name / "signs_world.parquet") for name in ("a", "b")}
+    for s in signs:  # each inventory entry is within 2 % of range of its generated sign
+        truth = min(world[s["survey_id"]], key=lambda w: np.hypot(w["x"] - s["x"], w["z"] - s["z"]))
+        assert np.hypot(truth["x"] - s["x"], truth["z"] - s["z"]) < 0.02 * truth["z"]
+    changes = cat.rows("SELECT status, round(x) AS x, round(z) AS z, track_id, distance_m FROM sign_tracks t "
+                       "LEFT JOIN signs g USING (survey_id, sign_id) WHERE t.survey_id = 'b' ORDER BY status")
+    assert [c["status"] for c in changes] == ["kept", "missing", "moved", "new"]
+    kept, missing, moved, new = changes
+    assert (kept["x"], kept["z"]) == (4.0, 36.0) or (kept["x"], kept["z"]) == (5.0, 36.0)
+    assert 1.7 < moved["distance_m"] < 2.3 and moved["track_id"].startswith("a:")  # the circle's track goes on
+    assert missing["x"] is None and new["track_id"].startswith("b:")
+    history = cat.rows("SELECT survey_id, status FROM sign_history WHERE track_id = ? ORDER BY survey_date",
+                       [moved["track_id"]])
+    assert [(h["survey_id"], h["status"]) for h in history] == [("a", "new"), ("b", "moved")]
+    assert cat.rows("SELECT count(*) AS n FROM sign_views WHERE survey_id = 'b'")[0]["n"] == sum(
+        s["n_views"] for s in signs if s["survey_id"] == "b")

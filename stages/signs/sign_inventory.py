@@ -30,6 +30,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
+import pyarrow as pa
 from scipy.optimize import least_squares, linear_sum_assignment
 
 from stages.signs.sign_geometry import box_corners
@@ -37,6 +38,20 @@ from storage.kitti import KittiStereo
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
 from storage.tables import read_rows, write_table
+
+_TEXT = ("sign_id", "cls", "category", "first_frame", "last_frame", "frame", "box_sign_id")
+SIGN_COLUMNS = ("sign_id", "cls", "category", "x", "y", "z", "lat", "lon", "width_m", "height_m", "thickness_m",
+                "facing_deg", "yaw", "first_frame", "last_frame", "n_views", "position_std_m", "std_x", "std_y",
+                "std_z", "position_std_pct_range", "view_spread_m", "view_spread_pct_range", "reproj_rms_px",
+                "range_min_m", "range_max_m", "score")
+VIEW_COLUMNS = ("sign_id", "frame", "box_sign_id", "cls", "u1", "v1", "u2", "v2", "score", "range_m", "wx", "wy", "wz",
+                "deviation_m", "reproj_px", "depth_sigma_m")
+
+
+def schema(columns: tuple[str, ...]) -> pa.Schema:
+    """Typed columns, so an empty inventory (or one whose lat/lon are all NULL) has its table's types."""
+    return pa.schema([(c, pa.string() if c in _TEXT else pa.int64() if c == "n_views" else pa.float64())
+                      for c in columns])
 
 
 @dataclass(frozen=True)
@@ -317,8 +332,9 @@ def sign_inventory(io: StageIO, params: SignInventoryParams) -> None:
     poses = read_poses(io.input("poses"))
     ds = KittiStereo.open(io.input("stereo"))
     signs, views = fuse(rows, poses, ds.calib, params)
-    write_table(io.output("signs", "signs.parquet", kind="signs"), signs, meta={"crs": params.crs} if params.crs else None)
-    write_table(io.output("views", "sign_views.parquet", kind="sign_views"), views)
+    write_table(io.output("signs", "signs.parquet", kind="signs"), signs, meta={"crs": params.crs} if params.crs else None,
+                schema=schema(SIGN_COLUMNS))
+    write_table(io.output("views", "sign_views.parquet", kind="sign_views"), views, schema=schema(VIEW_COLUMNS))
     if signs and not params.crs:
         boxes = np.array([[s[k] for k in ("x", "y", "z", "width_m", "height_m", "thickness_m", "yaw")] for s in signs])
         corners = box_corners(boxes)
