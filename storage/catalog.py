@@ -664,9 +664,10 @@ class Catalog:
 
     def record_sign_tracks(self, previous_survey: str, current_survey: str, run_id: str,
                            matches: list[dict]) -> dict[str, str]:
-        """The comparison's rows in `sign_tracks`: each current sign keeps its predecessor's track (kept,
-        moved) or starts one (new); a previous sign not found again is a `missing` row of the current survey
-        on its track. The previous survey's tracks are created on first use. Returns sign id -> track id."""
+        """The comparison's rows in `sign_tracks` (previous_survey_id: the survey compared with): each current
+        sign keeps its predecessor's track (kept, moved) or starts one (new); a previous sign not found again
+        is a `missing` row of the current survey on its track. The previous survey's tracks are created on
+        first use (status new, no previous survey). Returns sign id -> track id."""
         with self.write() as con:
             prev_tracks = dict(con.execute("SELECT sign_id, track_id FROM sign_tracks WHERE survey_id = ? "
                                            "AND sign_id IS NOT NULL", [previous_survey]).fetchall())
@@ -685,7 +686,7 @@ class Catalog:
                     assigned[sid] = track
                 con.execute("INSERT INTO sign_tracks VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                             [track, current_survey, sid, run_id, m["status"], m.get("distance_m"),
-                             m.get("moved_threshold_m"), previous_survey if prev is not None else None, prev])
+                             m.get("moved_threshold_m"), previous_survey, prev])
         return assigned
 
     # ------------------------------------------------------------------ garbage collection

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -100,7 +102,11 @@ def test_bad_poses_are_one_line(tmp_path):
 
 def test_repeat_survey_finds_the_kept_moved_missing_and_new_signs(tmp_path):
     """Two drives down one generated road: the circle moved 2 m, the octagon taken down, a diamond put up.
-    The second survey's inventory is compared with the first's as soon as it is indexed."""
+    The second survey's inventory is compared with the first's as soon as it is indexed; the README's sign
+    queries answer on that store."""
+    import re
+    import shlex
+
     import torch
 
     from flows.cli import main
@@ -112,29 +118,37 @@ def test_repeat_survey_finds_the_kept_moved_missing_and_new_signs(tmp_path):
     before = [RouteSign("circle", -4.0, 30.0), RouteSign("rectangle", 4.5, 36.0, width_m=0.9),
               RouteSign("octagon", 5.0, 25.0)]
     after = [RouteSign("circle", -6.0, 30.0), before[1], RouteSign("diamond", -4.0, 34.0)]
-    store = tmp_path / "store"
-    for name, signs, date in (("a", before, "2026-03-01"), ("b", after, "2026-09-01")):
-        make_sign_route(small, signs, tmp_path / name, step_m=3.0)
-        assert main(["signs", str(tmp_path / name), "--out", str(tmp_path / f"out_{name}"), "--detections",
-                     str(tmp_path / name / "signs_truth.parquet"), "--poses", str(tmp_path / name / "poses.txt"), "--store",
-                     str(store), "--survey", name, "--route", "r1", "--date", date]) == 0
+    store, a, b = tmp_path / "store", "r1-signs-2026-03-01", "r1-signs-2026-09-01"  # the README's route and survey
+    for survey, signs in ((a, before), (b, after)):
+        make_sign_route(small, signs, tmp_path / survey, step_m=3.0)
+        assert main(["signs", str(tmp_path / survey), "--out", str(tmp_path / f"out_{survey}"), "--detections",
+                     str(tmp_path / survey / "signs_truth.parquet"), "--poses", str(tmp_path / survey / "poses.txt"),
+                     "--store", str(store), "--survey", survey, "--route", "r1", "--date", survey[-10:]]) == 0
     cat = Catalog(store / "catalog.duckdb", read_only=True)
-    signs = cat.rows("SELECT survey_id, sign_id, cls, x, z, n_views, position_std_m FROM signs ORDER BY survey_id, x")
+    signs = cat.rows("SELECT survey_id, sign_id, cls, x, z, n_views FROM signs ORDER BY survey_id, x")
     assert [(s["survey_id"], s["cls"]) for s in signs] == [
-        ("a", "circle"), ("a", "rectangle"), ("a", "octagon"), ("b", "circle"), ("b", "diamond"), ("b", "rectangle")]
-    world = {name: read_rows(tmp_path / name / "signs_world.parquet") for name in ("a", "b")}
+        (a, "circle"), (a, "rectangle"), (a, "octagon"), (b, "circle"), (b, "diamond"), (b, "rectangle")]
     for s in signs:  # each inventory entry is within 2 % of range of its generated sign
-        truth = min(world[s["survey_id"]], key=lambda w: np.hypot(w["x"] - s["x"], w["z"] - s["z"]))
+        world = read_rows(tmp_path / s["survey_id"] / "signs_world.parquet")
+        truth = min(world, key=lambda w: np.hypot(w["x"] - s["x"], w["z"] - s["z"]))
         assert np.hypot(truth["x"] - s["x"], truth["z"] - s["z"]) < 0.02 * truth["z"]
-    changes = cat.rows("SELECT status, round(x) AS x, round(z) AS z, track_id, distance_m FROM sign_tracks t "
-                       "LEFT JOIN signs g USING (survey_id, sign_id) WHERE t.survey_id = 'b' ORDER BY status")
+    changes = cat.rows("SELECT status, x, track_id, distance_m, previous_survey_id FROM sign_tracks t "
+                       "LEFT JOIN signs g USING (survey_id, sign_id) WHERE t.survey_id = ? ORDER BY status", [b])
     assert [c["status"] for c in changes] == ["kept", "missing", "moved", "new"]
     kept, missing, moved, new = changes
-    assert (kept["x"], kept["z"]) == (4.0, 36.0) or (kept["x"], kept["z"]) == (5.0, 36.0)
-    assert 1.7 < moved["distance_m"] < 2.3 and moved["track_id"].startswith("a:")  # the circle's track goes on
-    assert missing["x"] is None and new["track_id"].startswith("b:")
+    assert abs(kept["x"] - 4.5) < 0.5 and all(c["previous_survey_id"] == a for c in changes)
+    assert 1.7 < moved["distance_m"] < 2.3 and moved["track_id"].startswith(a)  # the circle's track goes on
+    assert missing["x"] is None and new["track_id"].startswith(b)
     history = cat.rows("SELECT survey_id, status FROM sign_history WHERE track_id = ? ORDER BY survey_date",
                        [moved["track_id"]])
-    assert [(h["survey_id"], h["status"]) for h in history] == [("a", "new"), ("b", "moved")]
-    assert cat.rows("SELECT count(*) AS n FROM sign_views WHERE survey_id = 'b'")[0]["n"] == sum(
-        s["n_views"] for s in signs if s["survey_id"] == "b")
+    assert [(h["survey_id"], h["status"]) for h in history] == [(a, "new"), (b, "moved")]
+    assert cat.rows("SELECT count(*) AS n FROM sign_views WHERE survey_id = ?", [b])[0]["n"] == sum(
+        s["n_views"] for s in signs if s["survey_id"] == b)
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    queries = [shlex.split(line)[2] for line in re.findall(r"^roadhealth sql \"SELECT.*\"$", readme, re.M)
+               if "sign" in line]
+    assert len(queries) == 3
+    latest, changed, boxes = (cat.rows(q) for q in queries)
+    assert {r["survey_id"] for r in latest} == {b} and len(latest) == 3
+    assert sorted(r["status"] for r in changed) == ["missing", "moved", "new"]
+    assert len(boxes) == next(s["n_views"] for s in signs if (s["survey_id"], s["sign_id"]) == (b, "sign0000"))
