@@ -170,7 +170,7 @@ def draw_detections(ds: KittiStereo, dets: list[dict], labels: list[dict], out_d
     return paths
 
 
-SECTIONS = ["stereo", "detector", "generated", "kitti", "inventory"]
+SECTIONS = ["stereo", "detector", "generated", "kitti", "inventory", "route"]
 POSES = "poses_02_first20_with_time.txt"  # KITTI's ground-truth poses of those frames
 
 
@@ -232,6 +232,60 @@ def bench_inventory(data: Path, out: Path) -> dict[str, dict]:
         res[name] = {"signs": signs, "physical": physical_signs(signs, views, labels), "cpu_s": time.process_time() - t0,
                      "inventory_s": t_inv}
     return res
+
+
+ROUTE_SIGNS = (("circle", -4.0, 25.0), ("rectangle", 4.5, 30.0), ("triangle", -5.0, 40.0), ("octagon", 5.5, 45.0),
+               ("diamond", -4.5, 55.0), ("rectangle", 6.0, 60.0), ("circle", 5.0, 70.0), ("triangle", -6.0, 80.0))
+
+
+def bench_route(out: Path, frames: int = 12) -> dict[str, list[dict]]:
+    """The inventory on a generated drive past fixed signs (exact world truth, KITTI-size cameras 2 m a
+    frame): with the truth's boxes as the detector (the fusion alone) and with the default detector."""
+    from stages.synth.signs import RouteSign, SignSceneParams, make_sign_route
+
+    route = out / "route"
+    signs = [RouteSign(shape, x, z, yaw_deg=10.0 * (k % 3 - 1)) for k, (shape, x, z) in enumerate(ROUTE_SIGNS)]
+    make_sign_route(SignSceneParams(n_frames=frames, seed=950, supersample=1, sign_supersample=4), signs, route)
+    world = read_rows(route / "signs_world.parquet")
+    res = {}
+    for name, det in (("truth boxes as the detector", route / "signs_truth.parquet"), ("default detector", None)):
+        with Session.open(None, survey_id="bench-route-inventory", flow="bench-signs") as session:
+            results = run_signs(session, route, detections=det, poses=route / "poses.txt")
+            entries = read_rows(results["sign_inventory"].outputs["signs"].path)
+            views = read_rows(results["sign_inventory"].outputs["views"].path)
+        truth = read_rows(route / "signs_truth.parquet")
+        rows = []
+        for w in world:
+            mine = {(t["frame"], t["sign_id"]) for t in truth if t["sign_id"] == w["sign_id"]}
+            boxes = {(t["frame"], (t["u1"], t["v1"], t["u2"], t["v2"])) for t in truth if (t["frame"], t["sign_id"]) in mine}
+            hit = {v["sign_id"] for v in views for f, b in boxes
+                   if v["frame"] == f and box_iou([v["u1"], v["v1"], v["u2"], v["v2"]], list(b))[0, 0] >= 0.5}
+            got = [e for e in entries if e["sign_id"] in hit]
+            err = [float(np.linalg.norm([e["x"] - w["x"], e["y"] - w["y"], e["z"] - w["z"]])) for e in got]
+            rows.append({**w, "entries": got, "err_m": err})
+        res[name] = rows
+    return res
+
+
+def print_route(res: dict[str, list[dict]]) -> None:
+    for name, rows in res.items():
+        print(f"\n## Sign inventory on a generated drive past {len(rows)} fixed signs (exact truth), {name}")
+        print(f"{'sign':10s} {'world x, z':>12s} {'frames':>6s} {'entries':>7s} {'views':>9s} {'error m':>8s} "
+              f"{'% range':>8s} {'std m':>6s} {'views scatter %':>15s}")
+        def cells(values, fmt: str) -> str:
+            return "/".join(format(v, fmt) for v in values) or "-"
+
+        for r in rows:
+            e = r["entries"]
+            pct = [100 * v / x["range_min_m"] for v, x in zip(r["err_m"], e)]
+            print(f"{r['cls']:10s} {r['x']:5.1f}, {r['z']:5.1f} {r['n_frames']:6d} {len(e):7d} "
+                  f"{cells([x['n_views'] for x in e], 'd'):>9s} {cells(r['err_m'], '.2f'):>8s} {cells(pct, '.1f'):>8s} "
+                  f"{cells([x['position_std_m'] for x in e], '.2f'):>6s} "
+                  f"{cells([x['view_spread_pct_range'] for x in e], '.1f'):>15s}")
+        seen = [r for r in rows if r["n_frames"] >= 3]
+        one = [r for r in seen if len(r["entries"]) == 1]
+        print(f"signs in view >= 3 frames: {len(seen)}; one entry each: {len(one)}; of those within 2% of range "
+              f"(nearest view): {sum(r['err_m'][0] <= 0.02 * r['entries'][0]['range_min_m'] for r in one)}")
 
 
 def print_inventory(signs: list[dict], physical: list[dict]) -> None:
@@ -386,6 +440,8 @@ def main(argv: list[str] | None = None) -> int:
               f"pictures in {args.out / 'kitti_detections'}")
         print(f"{k['n_boxes']} sign boxes; pictures in {args.out / 'kitti_images'}")
         print_inventory(k["signs"], k["physical"])
+    if "route" not in args.skip:
+        print_route(bench_route(args.out))
     if "inventory" not in args.skip and (args.data / "kitti_odom02_stereo").is_dir():
         for name, inv in bench_inventory(args.data, args.out).items():
             print(f"\n## Sign inventory on real KITTI odometry 02 ({POSES}), {name} "
