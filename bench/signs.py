@@ -1,10 +1,12 @@
 """Study 2 figures: stereo depth on real GT pairs, the report's table on held-out generated scenes,
 stereo and LiDAR refinement, the flow's detector's precision and recall (held-out generated frames,
 and the real KITTI odometry frames against our own labels in bench/labels), those real frames end to
-end (timing, sign position stability), and the default detector (colour proposals + SignVerifier) on
-real photos it never saw (GTSDB validation split, KITTI labels, sign-free frames, speed).
+end (timing, sign position stability), the sign inventory on them from KITTI's poses (with our labels
+as an oracle detector, the fusion alone, and with the default detector) and on a generated drive past
+fixed signs, and the default detector (colour proposals + SignVerifier) on real photos it never saw
+(GTSDB validation split, KITTI labels, sign-free frames, speed).
 
-    python -m bench.signs [--data ../shared/data] [--out bench_out/signs] [--frames N]
+    python -m bench.signs [--data ../shared/data] [--out bench_out/signs] [--frames N] [--only SECTION ...]
     python -m bench.signs --only detector           (the detector on real photos only)
     python -m bench.signs --only generated --flow-detector proposals   (the flow with another detector)
 
@@ -26,7 +28,7 @@ from stages.signs import rln, sign_detect, sign_net, sign_verifier
 from stages.signs.sign_detect import box_iou
 from stages.signs.sign_eval import detection_figures, format_summary, match
 from stages.signs.stereo_depth import StereoDepthParams, fill_holes, sgbm_disparity
-from storage.kitti import KittiStereo, read_detections
+from storage.kitti import KittiStereo, read_detections, write_detections
 from storage.runner import Session
 from storage.tables import read_rows
 
@@ -172,14 +174,17 @@ def draw_detections(ds: KittiStereo, dets: list[dict], labels: list[dict], out_d
     return paths
 
 
+SECTIONS = ["stereo", "detector", "generated", "kitti", "inventory", "route"]
+POSES = "poses_02_first20_with_time.txt"  # KITTI's ground-truth poses of those frames
+
+
 def bench_kitti(data: Path, out: Path, detector: str = sign_detect.SignDetectParams.detector) -> dict:
     """The default detector end to end on the KITTI odometry frames; its precision and recall against our labels
     (bench/labels); the sign inventory from the GT poses: one entry per labelled physical sign?"""
     root = data / "kitti_odom02_stereo"
     t0 = time.perf_counter()
     with Session.open(None, survey_id="bench-kitti-signs", flow="bench-signs") as session:
-        results = run_signs(session, root, {"sign_detect": {"detector": detector}},
-                            poses=root / "poses_02_first20_with_time.txt")
+        results = run_signs(session, root, {"sign_detect": {"detector": detector}}, poses=root / POSES)
         rows = read_rows(results["sign_refine"].outputs["boxes"].path)
         dets = read_detections(results["sign_detect"].outputs["detections"].path)
         signs = read_rows(results["sign_inventory"].outputs["signs"].path)
@@ -189,14 +194,18 @@ def bench_kitti(data: Path, out: Path, detector: str = sign_detect.SignDetectPar
     draw_boxes(KittiStereo.open(root), rows, out / "kitti_images")
     labels = read_detections(LABELS)
     draw_detections(KittiStereo.open(root), dets, labels, out / "kitti_detections")
-    detector = detection_figures(dets, labels)
+    return {"n_frames": len({r["frame"] for r in rows}), "n_boxes": len(rows), "wall_s": wall, "stage_s": stage_s,
+            "signs": signs, "physical": physical_signs(signs, views, labels), "detector": detection_figures(dets, labels)}
+
+
+def physical_signs(signs: list[dict], views: list[dict], labels: list[dict]) -> list[dict]:
+    """Per physical sign of our labels (their notes name it): the inventory entries whose views hit its boxes."""
     care = [g for g in labels if g["cls"] != "dontcare"]
-    physical: dict[str, list[int]] = {}  # our labels' notes name the physical sign
-    for k, g in enumerate(care):
-        physical.setdefault(g.get("note", g["cls"]), []).append(k)
+    physical: dict[str, list[dict]] = {}
+    for g in care:
+        physical.setdefault(g.get("note", g["cls"]), []).append(g)
     entries = []
-    for name, idx in physical.items():
-        lab = [care[k] for k in idx]
+    for name, lab in physical.items():
         hit_signs: dict[str, int] = {}
         for v in views:
             for g in lab:
@@ -206,8 +215,99 @@ def bench_kitti(data: Path, out: Path, detector: str = sign_detect.SignDetectPar
         matched = [s for s in signs if s["sign_id"] in hit_signs]
         entries.append({"name": name, "n_label_frames": len(lab), "entries": matched,
                         "views_in_entries": [hit_signs[s["sign_id"]] for s in matched]})
-    return {"n_frames": len({r["frame"] for r in rows}), "n_boxes": len(rows), "wall_s": wall, "stage_s": stage_s,
-            "signs": signs, "physical": entries, "detector": detector}
+    return entries
+
+
+def bench_inventory(data: Path, out: Path) -> dict[str, dict]:
+    """The inventory on the KITTI frames twice: our labels' boxes as an oracle detector (the fusion alone) and
+    the default detector (end to end)."""
+    root = data / "kitti_odom02_stereo"
+    labels = read_detections(LABELS)
+    oracle = out / "oracle_detections.csv"
+    write_detections(oracle, [g for g in labels if g["cls"] != "dontcare"])
+    res = {}
+    for name, det in (("our labels as the detector", oracle), ("default detector", None)):
+        t0 = time.process_time()
+        with Session.open(None, survey_id="bench-kitti-inventory", flow="bench-signs") as session:
+            results = run_signs(session, root, detections=det, poses=root / POSES)
+            signs = read_rows(results["sign_inventory"].outputs["signs"].path)
+            views = read_rows(results["sign_inventory"].outputs["views"].path)
+            t_inv = next(r.seconds for r in session.results if r.stage == "sign_inventory")
+        res[name] = {"signs": signs, "physical": physical_signs(signs, views, labels), "cpu_s": time.process_time() - t0,
+                     "inventory_s": t_inv}
+    return res
+
+
+ROUTE_SIGNS = (("circle", -4.0, 25.0), ("rectangle", 4.5, 30.0), ("triangle", -5.0, 40.0), ("octagon", 5.5, 45.0),
+               ("diamond", -4.5, 55.0), ("rectangle", 6.0, 60.0), ("circle", 5.0, 70.0), ("triangle", -6.0, 80.0))
+
+
+def bench_route(out: Path, frames: int = 12) -> dict[str, list[dict]]:
+    """The inventory on a generated drive past fixed signs (exact world truth, KITTI-size cameras 2 m a
+    frame): with the truth's boxes as the detector (the fusion alone) and with the default detector."""
+    from stages.synth.signs import RouteSign, SignSceneParams, make_sign_route
+
+    route = out / "route"
+    signs = [RouteSign(shape, x, z, yaw_deg=10.0 * (k % 3 - 1)) for k, (shape, x, z) in enumerate(ROUTE_SIGNS)]
+    make_sign_route(SignSceneParams(n_frames=frames, seed=950, supersample=1, sign_supersample=4), signs, route)
+    world = read_rows(route / "signs_world.parquet")
+    res = {}
+    for name, det in (("truth boxes as the detector", route / "signs_truth.parquet"), ("default detector", None)):
+        with Session.open(None, survey_id="bench-route-inventory", flow="bench-signs") as session:
+            results = run_signs(session, route, detections=det, poses=route / "poses.txt")
+            entries = read_rows(results["sign_inventory"].outputs["signs"].path)
+            views = read_rows(results["sign_inventory"].outputs["views"].path)
+        truth = read_rows(route / "signs_truth.parquet")
+        rows = []
+        for w in world:
+            mine = {(t["frame"], t["sign_id"]) for t in truth if t["sign_id"] == w["sign_id"]}
+            boxes = {(t["frame"], (t["u1"], t["v1"], t["u2"], t["v2"])) for t in truth if (t["frame"], t["sign_id"]) in mine}
+            hit = {v["sign_id"] for v in views for f, b in boxes
+                   if v["frame"] == f and box_iou([v["u1"], v["v1"], v["u2"], v["v2"]], list(b))[0, 0] >= 0.5}
+            got = [e for e in entries if e["sign_id"] in hit]
+            err = [float(np.linalg.norm([e["x"] - w["x"], e["y"] - w["y"], e["z"] - w["z"]])) for e in got]
+            rows.append({**w, "entries": got, "err_m": err})
+        res[name] = rows
+    return res
+
+
+def print_route(res: dict[str, list[dict]]) -> None:
+    for name, rows in res.items():
+        print(f"\n## Sign inventory on a generated drive past {len(rows)} fixed signs (exact truth), {name}")
+        print(f"{'sign':10s} {'world x, z':>12s} {'frames':>6s} {'entries':>7s} {'views':>9s} {'error m':>8s} "
+              f"{'% range':>8s} {'std m':>6s} {'views scatter %':>15s}")
+        def cells(values, fmt: str) -> str:
+            return "/".join(format(v, fmt) for v in values) or "-"
+
+        for r in rows:
+            e = r["entries"]
+            pct = [100 * v / x["range_min_m"] for v, x in zip(r["err_m"], e)]
+            print(f"{r['cls']:10s} {r['x']:5.1f}, {r['z']:5.1f} {r['n_frames']:6d} {len(e):7d} "
+                  f"{cells([x['n_views'] for x in e], 'd'):>9s} {cells(r['err_m'], '.2f'):>8s} {cells(pct, '.1f'):>8s} "
+                  f"{cells([x['position_std_m'] for x in e], '.2f'):>6s} "
+                  f"{cells([x['view_spread_pct_range'] for x in e], '.1f'):>15s}")
+        seen = [r for r in rows if r["n_frames"] >= 3]
+        one = [r for r in seen if len(r["entries"]) == 1]
+        print(f"signs in view >= 3 frames: {len(seen)}; one entry each: {len(one)}; of those within 2% of range "
+              f"(nearest view): {sum(r['err_m'][0] <= 0.02 * r['entries'][0]['range_min_m'] for r in one)}")
+
+
+def print_inventory(signs: list[dict], physical: list[dict]) -> None:
+    print(f"sign inventory from the GT poses: {len(signs)} entries, {sum(s['n_views'] >= 3 for s in signs)} seen in "
+          f">= 3 frames (target: each labelled physical sign in view >= 3 frames is one entry, position std <= 2% of "
+          f"range)")
+    for e in physical:
+        desc = "; ".join(f"{s['sign_id']} {s['cls']} {s['n_views']} views (frames {s['first_frame']}-{s['last_frame']}, "
+                         f"range {s['range_min_m']:.1f}-{s['range_max_m']:.1f} m) at world "
+                         f"({s['x']:.2f}, {s['y']:.2f}, {s['z']:.2f}) std {s['position_std_m']:.2f} m = "
+                         f"{s['position_std_pct_range']:.1f}% of range, views scatter {s['view_spread_pct_range']:.1f}%, "
+                         f"reprojection {s['reproj_rms_px']:.1f} px" for s in e["entries"]) or "no entry"
+        print(f"  {e['name']} (labelled in {e['n_label_frames']} frames): {len(e['entries'])} entr"
+              f"{'y' if len(e['entries']) == 1 else 'ies'}: {desc}")
+    others = [s for s in signs if s["n_views"] >= 3 and not any(s in e["entries"] for e in physical)]
+    for s in others[:5]:
+        print(f"  unlabelled entry {s['sign_id']} {s['cls']} {s['n_views']} views, frames {s['first_frame']}-"
+              f"{s['last_frame']}, std {s['position_std_pct_range']:.1f}% of range (check the pictures)")
 
 
 def bench_detector(data: Path, weights: Path = sign_detect.DEFAULT_WEIGHTS) -> dict:
@@ -305,17 +405,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="held-out scenes rendered with this many samples per pixel side (default 4: with 2, every "
                          "edge lands on a half pixel, a ~0.3 px disparity error no real camera has; the RLN is "
                          "trained on 4x4 windows around its signs)")
-    parts = ["stereo", "detector", "generated", "kitti"]
-    ap.add_argument("--skip", nargs="*", default=[], choices=parts)
-    ap.add_argument("--only", nargs="*", default=None, choices=parts, help="run only these parts (e.g. --only detector)")
+    ap.add_argument("--skip", nargs="*", default=[], choices=SECTIONS)
+    ap.add_argument("--only", nargs="*", default=None, choices=SECTIONS,
+                    help="run just these sections (e.g. --only inventory)")
     ap.add_argument("--detector", type=Path, default=sign_detect.DEFAULT_WEIGHTS,
-                    help="weights for the detector part (default: the stereo flow's default detector's; "
+                    help="weights for the detector section (default: the stereo flow's default detector's; "
                          "stages/signs/weights/sign_net.pt: SignNet)")
     ap.add_argument("--flow-detector", choices=sign_detect.DETECTORS, default=sign_detect.SignDetectParams.detector,
                     help="sign_detect's detector in the generated and KITTI flows (default: the flow's default)")
     args = ap.parse_args(argv)
     if args.only is not None:
-        args.skip = [x for x in parts if x not in args.only]
+        args.skip = [s for s in SECTIONS if s not in args.only]
     torch.set_num_threads(1)  # tiny nets: one thread is faster than two on a shared CPU
     args.out.mkdir(parents=True, exist_ok=True)
     if "stereo" not in args.skip:
@@ -355,20 +455,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"detector against our labels ({LABELS.name}): {format_detection(k['detector'])}; "
               f"pictures in {args.out / 'kitti_detections'}")
         print(f"{k['n_boxes']} sign boxes; pictures in {args.out / 'kitti_images'}")
-        print(f"sign inventory from the GT poses: {len(k['signs'])} entries, "
-              f"{sum(s['n_views'] >= 3 for s in k['signs'])} seen in >= 3 frames (target: each labelled physical sign "
-              f"in view >= 3 frames is one entry, position std <= 2% of range)")
-        for e in k["physical"]:
-            desc = "; ".join(f"{s['sign_id']} {s['cls']} {s['n_views']} views (frames {s['first_frame']}-{s['last_frame']}, "
-                             f"range {s['range_min_m']:.1f}-{s['range_max_m']:.1f} m) at world "
-                             f"({s['x']:.2f}, {s['y']:.2f}, {s['z']:.2f}) std {s['pos_std_m']:.2f} m = "
-                             f"{s['pos_std_pct_range']:.1f}% of range" for s in e["entries"]) or "no entry"
-            print(f"  {e['name']} (labelled in {e['n_label_frames']} frames): {len(e['entries'])} entr"
-                  f"{'y' if len(e['entries']) == 1 else 'ies'}: {desc}")
-        others = [s for s in k["signs"] if s["n_views"] >= 3 and not any(s in e["entries"] for e in k["physical"])]
-        for s in others[:5]:
-            print(f"  unlabelled entry {s['sign_id']} {s['cls']} {s['n_views']} views, frames {s['first_frame']}-"
-                  f"{s['last_frame']}, std {s['pos_std_pct_range']:.1f}% of range (check the pictures)")
+        print_inventory(k["signs"], k["physical"])
+    if "route" not in args.skip:
+        print_route(bench_route(args.out))
+    if "inventory" not in args.skip and (args.data / "kitti_odom02_stereo").is_dir():
+        for name, inv in bench_inventory(args.data, args.out).items():
+            print(f"\n## Sign inventory on real KITTI odometry 02 ({POSES}), {name} "
+                  f"({inv['cpu_s']:.0f} s CPU for the flow, {inv['inventory_s']:.2f} s the inventory)")
+            print_inventory(inv["signs"], inv["physical"])
     return 0
 
 

@@ -107,7 +107,8 @@ SIGNS = Pipeline(
      Step("stages.signs.sign_refine", {"stereo": "$stereo", "boxes": "rln.boxes", "depth": "stereo_depth.depth",
                                        "masks": "sign_mask.masks"}),
      Step("stages.signs.sign_eval", {"boxes": "sign_refine.boxes", "gt": "$gt"}, when_given="gt"),
-     Step("stages.signs.sign_inventory", {"boxes": "sign_refine.boxes", "poses": "$poses"}, when_given="poses")),
+     Step("stages.signs.sign_inventory", {"boxes": "sign_refine.boxes", "poses": "$poses", "stereo": "$stereo"},
+          when_given="poses")),
     defaults={"rln_model": "stages.signs.rln:DEFAULT_WEIGHTS",  # detector_model: the default detector's (verifier)
               "detector_model": "stages.signs.sign_detect:DEFAULT_WEIGHTS"})
 
@@ -122,7 +123,11 @@ COMPARE = Pipeline(
      Step("stages.potholes.distress_match", {"previous": "$previous_distresses", "current": "$current_distresses",
                                              "matches": "pothole_match.matches"}, when_given="current_distresses")))
 
-PIPELINES = {p.name: p for p in (POTHOLES, SURVEY, SIGNS, DETECT, COMPARE)}
+SIGN_COMPARE = Pipeline(
+    "sign_compare", "two surveys' sign inventories of one route -> kept, moved, missing and new signs",
+    (Step("stages.signs.sign_match", {"previous": "$previous", "current": "$current"}),))
+
+PIPELINES = {p.name: p for p in (POTHOLES, SURVEY, SIGNS, DETECT, COMPARE, SIGN_COMPARE)}
 
 
 @dataclass(frozen=True)
