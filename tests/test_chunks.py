@@ -63,7 +63,10 @@ def test_a_pothole_on_a_cut_is_found_once_and_whole(drive):
     assert all(len(near(rows, p["x"], p["y"], r)) == 1 for rows in drive["chunks"])  # both chunks saw it ...
     merged, whole = near(drive["merged"], p["x"], p["y"], r), near(drive["whole"], p["x"], p["y"], r)
     assert len(merged) == 1 and len(whole) == 1  # ... the survey has it once
-    assert abs(merged[0]["max_depth_m"] - whole[0]["max_depth_m"]) <= 0.001
+    # each within the pothole bench's 1 mm of the truth (so within 2 mm of each other: a chunk's own road
+    # plane, fitted over a shorter stretch, may put it a millimetre the other side)
+    assert abs(merged[0]["max_depth_m"] - p["max_depth_m"]) <= 0.001
+    assert abs(whole[0]["max_depth_m"] - p["max_depth_m"]) <= 0.001
     assert abs(merged[0]["area_m2"] - whole[0]["area_m2"]) <= 0.1 * whole[0]["area_m2"]
 
 

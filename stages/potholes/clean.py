@@ -84,6 +84,10 @@ def clean(io: StageIO, params: CleanParams) -> None:
         cloud = cloud.subset(finite)
     if len(cloud) < params.min_points:
         raise StageError(f"clean: only {len(cloud)} usable points; at least {params.min_points} needed")
+    # the canonical order (by x, then y, then z) for every chain (an imported cloud, a chunk of one, a
+    # survey's): each later random subsample (level, MSAC) and keep-the-first choice (duplicates) is then
+    # a function of the points, not of the order a file happened to list them in
+    cloud = cloud.subset(np.lexsort(cloud.xyz.T[::-1]))
     n_in = len(cloud)
     keep = unique_voxels(cloud.xyz, params.voxel_m if params.voxel_m > 0 else 1e-5)
     n_dup = n_in - len(keep)

@@ -177,10 +177,6 @@ def import_cloud(io: StageIO, params: ImportParams) -> None:
     n_read = len(cloud)
     cloud, n_bad = finite_part(cloud, params, source.name)
     check_count(len(cloud), n_read, n_bad, params, source.name)
-    # the canonical order (by x, then y, then z): every later random subsample (unit guess, level,
-    # MSAC) and every keep-the-first choice (duplicates) is then a function of the points, not of the
-    # order the file happened to list them in
-    cloud = cloud.subset(np.lexsort(cloud.xyz.T[::-1]))
     meta = metric_meta(cloud.meta, cloud.xyz, params, source.name, io)
     out = Cloud(xyz=cloud.xyz * meta["input_to_m"], rgb=cloud.rgb, extra=cloud.extra, meta=meta)
     write_las(io.output("cloud", "cloud.laz", kind="pointcloud"), out)
