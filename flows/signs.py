@@ -392,6 +392,8 @@ def cmd_train_detector(args) -> int:
     command = " ".join(["roadhealth", "signs", "train-detector", *args.argv[args.argv.index("train-detector") + 1:]])
     if not (args.gtsdb / "gt.txt").is_file():
         raise StageError(f"{args.gtsdb}: no gt.txt (a GTSDB folder: gt.txt and images/*.jpg)")
+    if args.proposer is not None and not args.proposer.is_file():
+        raise StageError(f"{args.proposer}: no such proposer weights (SignNet's, e.g. stages/signs/weights/sign_net.pt)")
     if args.kind == "verifier":
         torch.set_num_threads(2)
         out = args.out or sign_detect.VERIFIER_WEIGHTS
@@ -400,7 +402,7 @@ def cmd_train_detector(args) -> int:
                             inverted_faces=args.inverted_faces)
             fig = sign_verifier.train_and_report(args.gtsdb, out, dirs, negatives, epochs=args.epochs or 10,
                                                  seed=0 if args.seed is None else args.seed, n_val=args.val,
-                                                 command=command)
+                                                 proposer_path=args.proposer, command=command)
         print(f"sign detector (proposals + SignVerifier): {fig['n_train_images']} GTSDB photos, {fig['n_crops']} crops, "
               f"{fig['epochs']} epochs in {fig['train_seconds']:.0f} s ({fig['train_cpu_seconds']:.0f} CPU s, "
               f"{fig['threads']} threads, {fig['device']}); validation split ({fig['n_val_images']} photos, "
@@ -575,6 +577,9 @@ def register(subparsers) -> None:
                      help="GTSDB folder (gt.txt and images/*.jpg, e.g. ../shared/data/gtsdb_train)")
     net.add_argument("--kind", choices=("verifier", "net"), default="verifier",
                      help="verifier: colour proposals + SignVerifier (the default detector); net: SignNet")
+    net.add_argument("--proposer", type=Path, default=None, metavar="SIGNNET_PT",
+                     help="SignNet weights (trained on the same split, e.g. stages/signs/weights/sign_net.pt) whose "
+                          "boxes join the colour proposals, in training and after; they go into the verifier's file")
     net.add_argument("--steps", type=int, default=2000, help="SignNet's training batches")
     net.add_argument("--batch", type=int, default=16)
     net.add_argument("--crop", type=int, default=160, help="training crop side (px of the half-size photo)")

@@ -35,7 +35,11 @@ def test_folder_and_its_files_read_the_same_drive(tmp_path):
     assert d.stereo_pairs == ((0, 1),) and d.stereo_baseline_m == 0.3
     assert d.gnss_csv == folder / "gnss.csv"
     assert read_gnss_csv(d.gnss_csv) == [(0.0, 52.0, 5.0, 0.0), (1.5, 52.0001, 5.0, 10.0)]
-    assert d.survey_meta() == {"route_id": "r1", "survey_date": "2026-10-13", "camera_height_m": 1.5}
+    import hashlib
+
+    video = folder / "video.mp4"  # the camera source, with the hash of its bytes: another video is another survey
+    assert d.survey_meta() == {"route_id": "r1", "survey_date": "2026-10-13", "camera_height_m": 1.5,
+                               "source_path": str(video), "source_sha256": hashlib.sha256(video.read_bytes()).hexdigest()}
     beside = read_drive(folder / "video.mp4")
     assert beside.folder == folder and beside.path == folder / "video.mp4" and beside.meta == meta
 

@@ -41,7 +41,7 @@ def test_water_mirrors_the_sky(scene):
 
 def test_low_contrast_asphalt_keeps_its_mean_and_loses_its_grain(scene):
     full, worn = _frame(scene), _frame(scene, asphalt_contrast=0.3)
-    road = (slice(H - 30, H), slice(W // 2 - 30, W // 2 + 30))  # the lane ahead of the camera
+    road = (slice(H - 30, H), slice(W // 2 + 5, W // 2 + 55))  # the lane ahead of the camera, right of the centre line
     grain = [cv2.Laplacian(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), cv2.CV_32F)[road].std() for f in (full, worn)]
     assert grain[1] < 0.45 * grain[0]
     assert abs(worn[road].mean() - full[road].mean()) < 12

@@ -107,7 +107,7 @@ def test_proposals_cover_drawn_signs_and_stay_sign_sized():
 
 
 def test_tiny_verifier_finds_drawn_signs_in_unseen_photos(tiny_verifier):
-    net, _ = sign_verifier.load(tiny_verifier, torch.device("cpu"))
+    net, _, _ = sign_verifier.load(tiny_verifier, torch.device("cpu"))
     rng = np.random.default_rng(7)
     truth, dets = {}, []
     for k in range(6):
@@ -124,13 +124,13 @@ def test_shipped_detector_finds_real_signs_it_never_saw():
     """The shipped weights on three photos of their own GTSDB validation split (real signs, real boxes)."""
     from stages.signs.sign_detect import VERIFIER_WEIGHTS
 
-    net, ckpt = sign_verifier.load(VERIFIER_WEIGHTS, torch.device("cpu"))
+    net, ckpt, proposer = sign_verifier.load(VERIFIER_WEIGHTS, torch.device("cpu"))
     _, boxes = sign_net.read_gtsdb(GTSDB)
     stems = [s for s in ckpt["val_stems"] if boxes.get(s)][:3]
     hits = 0
     for s in stems:
         gt = sign_verifier.gtsdb_truth(boxes[s])[0]
-        dets = sign_verifier.detect(net, cv2.imread(str(GTSDB / "images" / f"{s}.jpg")))
+        dets = sign_verifier.detect(net, cv2.imread(str(GTSDB / "images" / f"{s}.jpg")), proposer=proposer)
         got = np.array([[d["u1"], d["v1"], d["u2"], d["v2"]] for d in dets]).reshape(-1, 4)
         hits += int((box_iou(gt, got).max(1) >= 0.5).sum()) if len(got) else 0
     assert hits >= 0.6 * sum(len(boxes[s]) for s in stems)

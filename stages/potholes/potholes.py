@@ -133,26 +133,13 @@ class Surface:
 
 
 def auto_cell(xy: np.ndarray, points_per_cell: float) -> float:
-    """Cell size giving about `points_per_cell` points in an occupied cell (density from a 10x coarser grid),
-    to two significant digits: a cell a millionth larger shifts the grid a millimetre 20 m down the road,
-    which moves a small deep pothole's depth by millimetres, so the cell must not follow every point."""
+    """Cell size giving about `points_per_cell` points in an occupied cell (density from a 10x coarser grid).
+    The median of whole counts moves in steps, so the cell does not follow every point (a cell a millionth
+    larger shifts the grid a millimetre 20 m down the road: a small deep pothole's depth by millimetres)."""
     probe = Grid.covering(xy, 0.05 if np.ptp(xy[:, 0]) > 2 else max(float(np.ptp(xy[:, 0])) / 40, 1e-3))
     counts = probe.counts(probe.flat_index(xy))
-    density = interpolated_median(counts[counts > 0]) / probe.cell**2
-    return float(f"{np.clip(math.sqrt(points_per_cell / density), 0.002, 0.1):.2g}")
-
-
-def interpolated_median(counts: np.ndarray) -> float:
-    """Median of integer counts, interpolated within the median's unit class (grouped-data median).
-
-    The plain median of counts jumps a whole count (a cell size 10-20% off) when a few points cross a
-    cell edge, e.g. under 0.1 mm of coordinate rounding; this one moves as little as the counts do.
-    """
-    freq = np.bincount(counts)
-    cum = np.cumsum(freq) / len(counts)
-    m = int(np.searchsorted(cum, 0.5))  # the median count: cum[m - 1] < 0.5 <= cum[m]
-    below = float(cum[m - 1]) if m > 0 else 0.0
-    return m - 0.5 + (0.5 - below) / (float(cum[m]) - below)
+    density = float(np.median(counts[counts > 0])) / probe.cell**2
+    return float(np.clip(math.sqrt(points_per_cell / density), 0.002, 0.1))
 
 
 def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, cell: float,
@@ -283,7 +270,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         edge = ndimage.binary_dilation(core, growth) & valid & (np.nan_to_num(depth) > params.edge_depth_m)
         grown = ndimage.binary_propagation(core, mask=edge)
         filled = ndimage.binary_fill_holes(ndimage.binary_opening(grown) | core)
-    water, shore_depth = _water_filled(X, Y, height, valid, depth, filled, hole, params)
+    water, shore_depth = _water_filled(X, Y, height, valid, depth, filled, hole, rim_rms, params)
     mirrored = False
     if water:
         filled = ndimage.binary_fill_holes(filled | hole)
@@ -365,8 +352,10 @@ def _sky_in_it(rgb: np.ndarray, valid: np.ndarray, depth: np.ndarray, filled: np
 
 
 def _water_filled(X: np.ndarray, Y: np.ndarray, height: np.ndarray, valid: np.ndarray, depth: np.ndarray,
-                  filled: np.ndarray, hole: np.ndarray, params: PotholeParams) -> tuple[bool, float]:
-    """(whether the hole in a candidate is standing water, the depth of its waterline): see the module doc."""
+                  filled: np.ndarray, hole: np.ndarray, rim_rms: float, params: PotholeParams) -> tuple[bool, float]:
+    """(whether the hole in a candidate is standing water, the depth of its waterline): see the module doc.
+    The wall seen above the water may reach below the waterline by the cloud's noise (`rim_rms`, the rim's
+    residual): its 95th percentile of depth by up to three of it (cells straddling the waterline add to that)."""
     if not hole.any() or hole.sum() < params.water_min_share * (filled | hole).sum():
         return False, 0.0
     shore = ndimage.binary_dilation(hole, disk(1)) & valid & ~hole
@@ -382,7 +371,8 @@ def _water_filled(X: np.ndarray, Y: np.ndarray, height: np.ndarray, valid: np.nd
     seen = filled & valid & ~shore
     deepest_seen = float(np.nanpercentile(depth[seen], 95)) if seen.sum() >= 4 else waterline
     water = (level_rms <= max(0.003, 0.15 * waterline)
-             and deepest_seen <= waterline + max(params.rim_depth_m, 0.25 * waterline))
+             and deepest_seen <= waterline + max(params.rim_depth_m, 0.25 * waterline,
+                                                 3.0 * rim_rms if math.isfinite(rim_rms) else 0.0))
     return water, waterline
 
 

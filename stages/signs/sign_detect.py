@@ -206,10 +206,10 @@ class Detector:
         from stages.signs import sign_verifier
 
         self.device = sign_net.pick_device()
-        self.net = self.scripted = self.verifier = None
+        self.net = self.scripted = self.verifier = self.proposer = None
         errors = (ValueError, OSError, RuntimeError, KeyError, TypeError, AttributeError)
         try:
-            self.verifier, _ = sign_verifier.load(path, self.device)
+            self.verifier, _, self.proposer = sign_verifier.load(path, self.device)
         except errors:
             try:
                 self.net, _ = sign_net.load(path, self.device)
@@ -228,7 +228,8 @@ class Detector:
             from stages.signs import sign_verifier
 
             return sign_verifier.detect(self.verifier, img, sign_verifier.VerifierParams(
-                min_score=p.min_score, nms_iou=p.nms_iou, min_side_px=p.min_side_px, proposal_height=p.max_height))
+                min_score=p.min_score, nms_iou=p.nms_iou, min_side_px=p.min_side_px, proposal_height=p.max_height),
+                self.proposer)
         rows = []
         for d in sign_net.detect_image(self.net, img, p.min_score, p.max_height, self.device):
             if min(d["u2"] - d["u1"], d["v2"] - d["v1"]) >= p.min_side_px:

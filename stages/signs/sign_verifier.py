@@ -5,7 +5,9 @@ AP 0.6 in our CPU budget, while German signs are saturated red, blue or yellow f
 that colour thresholds find almost all of. So proposals are cheap: connected regions of sign colours
 (HSV ranges and normalised-colour channels at two thresholds, which keep the dim, hazy red of real
 photos), and pairs of touching regions (a face of two colours), found at most `proposal_height` rows
-high. Each proposal's 32x32 crop (with context around the box) goes to SignVerifier, a small CNN that
+high, and the boxes of a second proposer, SignNet (a one-stage net: it finds the faded, shadowed and
+white-on-grey signs colour misses; its weights travel inside this checkpoint). On the GTSDB validation
+split colour alone proposes 70% of the signs, SignNet 82%, the two together 90%. Each proposal's 32x32 crop (with context around the box) goes to SignVerifier, a small CNN that
 says background or which sign shape, which of GTSDB's 43 classes, and how to move the box onto the
 sign; a second look at the moved box gives the final score. It is trained on GTSDB photos (their
 boxes jittered, and their proposals: the hard negatives), on drawn plates pasted into them (the
@@ -47,6 +49,8 @@ class VerifierParams:
     white_max_sat: int = 45  # white plate pixels: saturation at most this (OpenCV 0..255) ...
     white_min_val: int = 180  # ... and value at least this
     proposal_height: int = 400  # taller images are proposed at this height (GTSDB's 800 rows: half size)
+    net_height: int = 800  # the proposer net (SignNet) sees images at most this tall ...
+    net_min_score: float = 0.05  # ... and proposes its boxes scoring at least this
 
 
 # ---------------------------------------------------------------- proposals
@@ -109,6 +113,18 @@ def proposals(img: np.ndarray, p: VerifierParams = VerifierParams()) -> np.ndarr
     _, first = np.unique(np.c_[np.round(boxes / cell[:, None]), np.round(np.log2(cell) * 2)], axis=0,
                          return_index=True)
     return boxes[np.sort(first)]
+
+
+def net_proposals(proposer: sign_net.SignNet | None, img: np.ndarray, p: VerifierParams) -> np.ndarray:
+    """The proposer net's boxes (n, 4), none without one."""
+    if proposer is None:
+        return np.zeros((0, 4))
+    dets = sign_net.detect_image(proposer, img, p.net_min_score, p.net_height)
+    return np.array([[d["u1"], d["v1"], d["u2"], d["v2"]] for d in dets], float).reshape(-1, 4)
+
+
+def all_proposals(img: np.ndarray, p: VerifierParams, proposer: sign_net.SignNet | None) -> np.ndarray:
+    return np.concatenate([proposals(img, p), net_proposals(proposer, img, p)])
 
 
 def greedy_nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
@@ -193,10 +209,11 @@ def _verify(net: SignVerifier, img: np.ndarray, boxes: np.ndarray, device) -> tu
     return torch.cat(shape).numpy(), torch.cat(cls).numpy(), torch.cat(box).numpy().astype(np.float64)
 
 
-def detect(net: SignVerifier, img: np.ndarray, p: VerifierParams = VerifierParams()) -> list[dict]:
+def detect(net: SignVerifier, img: np.ndarray, p: VerifierParams = VerifierParams(),
+           proposer: sign_net.SignNet | None = None) -> list[dict]:
     """Sign boxes of one BGR image in its own pixels (pixel centres at integers), best first: proposals
-    verified, moved by the verifier, verified again at the moved box."""
-    boxes = proposals(img, p)
+    (colour, and the proposer net's) verified, moved by the verifier, verified again at the moved box."""
+    boxes = all_proposals(img, p, proposer)
     if not len(boxes):
         return []
     device = next(net.parameters()).device
@@ -256,10 +273,10 @@ def jitter(boxes: np.ndarray, n: int, rng: np.random.Generator, shift: float = 0
 
 def image_samples(img: np.ndarray, gt: np.ndarray, gt_shape: np.ndarray, gt_cls: np.ndarray,
                   rng: np.random.Generator, p: VerifierParams, n_jitter: int = 10, n_neg: int = 120,
-                  n_random: int = 20) -> Samples:
+                  n_random: int = 20, proposer: sign_net.SignNet | None = None) -> Samples:
     """Crops of one photo: its signs jittered, its proposals (near a sign: that sign; far from all: the
     hard negatives, at most n_neg), and random boxes."""
-    props = proposals(img, p)
+    props = all_proposals(img, p, proposer)
     H, W = img.shape[:2]
     side = np.exp(rng.uniform(np.log(10), np.log(100), (n_random, 1)))
     corner = rng.uniform([0, 0], [W - 10, H - 10], (n_random, 2))
@@ -310,7 +327,8 @@ def pasted_samples(img: np.ndarray, rng: np.random.Generator, p: VerifierParams,
                          n_jitter=6, n_neg=20, n_random=0)
 
 
-def scene_samples(scene_dir: Path, rng: np.random.Generator, p: VerifierParams) -> Samples:
+def scene_samples(scene_dir: Path, rng: np.random.Generator, p: VerifierParams,
+                  proposer: sign_net.SignNet | None = None) -> Samples:
     """Crops of a generated stereo scene folder's left frames (truth: signs_truth.parquet)."""
     from storage.kitti import KittiStereo
     from storage.tables import read_rows
@@ -323,11 +341,12 @@ def scene_samples(scene_dir: Path, rng: np.random.Generator, p: VerifierParams) 
         gt = np.array([[r["u1"], r["v1"], r["u2"], r["v2"]] for r in rows], float).reshape(-1, 4)
         shape = np.array([CLASSES.index(r["cls"]) for r in rows], np.int64)
         parts.append(image_samples(ds.image(frame, 2), gt, shape, np.full(len(gt), -1, np.int64), rng, p,
-                                   n_jitter=4, n_neg=60))
+                                   n_jitter=4, n_neg=60, proposer=proposer))
     return Samples.cat(parts)
 
 
-def negative_samples(paths: list[Path], rng: np.random.Generator, p: VerifierParams) -> Samples:
+def negative_samples(paths: list[Path], rng: np.random.Generator, p: VerifierParams,
+                     proposer: sign_net.SignNet | None = None) -> Samples:
     """Every crop of sign-free photos is background (their proposals: walls, cars, lights)."""
     parts = []
     for path in paths:
@@ -335,7 +354,7 @@ def negative_samples(paths: list[Path], rng: np.random.Generator, p: VerifierPar
         if img is None:
             raise ValueError(f"{path}: not an image")
         parts.append(image_samples(img, np.zeros((0, 4)), np.zeros(0, np.int64), np.zeros(0, np.int64), rng, p,
-                                   n_neg=400, n_random=40))
+                                   n_neg=400, n_random=40, proposer=proposer))
     return Samples.cat(parts)
 
 
@@ -399,21 +418,37 @@ def fit(net: SignVerifier, data: Samples, epochs: int, batch: int, lr: float, se
     return rows
 
 
-def save(net: SignVerifier, path: Path, meta: dict) -> None:
+def _half(net: nn.Module) -> dict:
+    return {k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}
+
+
+def _full(state: dict) -> dict:
+    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+
+
+def save(net: SignVerifier, path: Path, meta: dict, proposer: sign_net.SignNet | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}
+    extra = {"proposer": {"width": proposer.width, "model": _half(proposer)}} if proposer is not None else {}
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"kind": "SignVerifier", "width": net.width, "model": state, **meta}, tmp)
+    torch.save({"kind": "SignVerifier", "width": net.width, "model": _half(net), **extra, **meta}, tmp)
     tmp.replace(path)
 
 
-def load(path: Path, device: torch.device | None = None) -> tuple[SignVerifier, dict]:
+def load(path: Path, device: torch.device | None = None
+         ) -> tuple[SignVerifier, dict, sign_net.SignNet | None]:
+    """The verifier, its checkpoint and its proposer net (None when it was trained without one)."""
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(ckpt, dict) or ckpt.get("kind") != "SignVerifier":
         raise ValueError(f"{path}: not SignVerifier weights")
+    device = device or sign_net.pick_device()
     net = SignVerifier(int(ckpt["width"]))
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()})
-    return net.eval().to(device or sign_net.pick_device()), ckpt
+    net.load_state_dict(_full(ckpt["model"]))
+    proposer = None
+    if "proposer" in ckpt:
+        proposer = sign_net.SignNet(int(ckpt["proposer"]["width"]))
+        proposer.load_state_dict(_full(ckpt["proposer"]["model"]))
+        proposer = proposer.eval().to(device)
+    return net.eval().to(device), ckpt, proposer
 
 
 def evaluate(detector, paths: list[Path], truth: dict[str, np.ndarray]) -> dict:
@@ -431,9 +466,10 @@ def evaluate(detector, paths: list[Path], truth: dict[str, np.ndarray]) -> dict:
 
 def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: list[Path], epochs: int = 10,
                      batch: int = 128, seed: int = 0, n_val: int = 120, width: int = 16, lr: float = 3e-3,
-                     command: str = "", log=print) -> dict:
+                     proposer_path: Path | None = None, command: str = "", log=print) -> dict:
     """Build the crops, train, measure on the GTSDB validation split; write the weights (with their
-    command and figures), a metrics json and the loss and PR curves beside them."""
+    command and figures, and the proposer net's weights when one is given: SignNet, trained on the same
+    split, so it has not seen the validation photos either), a metrics json and the loss and PR curves."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     p = VerifierParams()
@@ -441,14 +477,20 @@ def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: 
     images, boxes = sign_net.read_gtsdb(gtsdb)
     by_stem = {q.stem: q for q in images}
     train_stems, val_stems = sign_net.split_gtsdb(sorted(by_stem), seed, n_val)
+    proposer = None
+    if proposer_path is not None:
+        proposer, pckpt = sign_net.load(proposer_path)
+        if pckpt.get("val_stems") and set(pckpt["val_stems"]) != set(val_stems):
+            raise ValueError(f"{proposer_path}: its validation split is not this one (seed {seed}, {n_val} photos): "
+                             "it has seen photos we measure on")
     parts = []
     for s in train_stems:
         img = cv2.imread(str(by_stem[s]))
-        parts.append(image_samples(img, *gtsdb_truth(boxes[s]), rng, p))
+        parts.append(image_samples(img, *gtsdb_truth(boxes[s]), rng, p, proposer=proposer))
         parts.append(pasted_samples(img, rng, p))
-    parts += [scene_samples(d, rng, p) for d in scene_dirs]
+    parts += [scene_samples(d, rng, p, proposer) for d in scene_dirs]
     if negatives:
-        parts.append(negative_samples(negatives, rng, p))
+        parts.append(negative_samples(negatives, rng, p, proposer))
     data = Samples.cat(parts)
     crops_s = time.perf_counter() - t0
     log(f"{len(data.shape)} crops ({int((data.shape > 0).sum())} of signs) in {crops_s:.0f} s")
@@ -457,20 +499,21 @@ def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: 
     train_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     truth = {s: gtsdb_truth(boxes[s])[0] for s in val_stems}
     low = VerifierParams(min_score=0.05)
-    ev = evaluate(lambda img: detect(net, img, low), [by_stem[s] for s in val_stems], truth)
+    ev = evaluate(lambda img: detect(net, img, low, proposer), [by_stem[s] for s in val_stems], truth)
     op = sign_net.operating_point(ev, 0.9)
     figures = {"command": command, "seed": seed, "epochs": epochs, "batch": batch, "width": width, "lr": lr,
                "device": str(sign_net.pick_device()), "threads": torch.get_num_threads(),
                "train_seconds": train_s, "train_cpu_seconds": cpu_s, "crop_seconds": crops_s,
                "n_crops": len(data.shape), "n_sign_crops": int((data.shape > 0).sum()),
                "n_train_images": len(train_stems), "n_scene_dirs": len(scene_dirs),
-               "negatives": [q.name for q in negatives], "n_val_images": len(val_stems), "val_boxes": ev["n_boxes"],
+               "negatives": [q.name for q in negatives],
+               "proposer": proposer_path.name if proposer_path is not None else None, "n_val_images": len(val_stems), "val_boxes": ev["n_boxes"],
                "val_ap50": ev["ap50"], "val_max_recall": float(ev["recall"][-1]) if len(ev["recall"]) else 0.0,
                "val_seconds_per_image": ev["seconds_per_image"], "score_at_precision_0.9": op["threshold"],
                "val_recall_at_precision_0.9": op["recall"],
                "loss_first": float(np.mean([r["loss"] for r in rows[:20]])),
                "loss_last": float(np.mean([r["loss"] for r in rows[-50:]]))}
-    save(net, out, {"figures": figures, "val_stems": val_stems})
+    save(net, out, {"figures": figures, "val_stems": val_stems}, proposer)
     loss_png, pr_png = sign_net.plot_curves(rows, ev, out.parent, out.stem,
                                             title="sign verifier training (GTSDB, pasted plates, generated scenes)")
     figures.update({"weights": str(out), "bytes": out.stat().st_size, "loss_png": str(loss_png), "pr_png": str(pr_png)})
