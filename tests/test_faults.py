@@ -138,7 +138,7 @@ def test_ctrl_c_without_a_store_exits_130_and_leaves_no_workspace(tmp_path, road
     _wait_for(lambda: list(tmp.glob(f"roadhealth-{proc.pid}-*/02-*")))
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and "interrupted" in _one_error(err)
+    assert proc.returncode == 130 and "interrupted" in _one_error(err), err
     assert list(tmp.iterdir()) == []
 
 

@@ -134,12 +134,26 @@ class Surface:
 
 def auto_cell(xy: np.ndarray, points_per_cell: float) -> float:
     """Cell size giving about `points_per_cell` points in an occupied cell (density from a 10x coarser grid).
-    The median of whole counts moves in steps, so the cell does not follow every point (a cell a millionth
-    larger shifts the grid a millimetre 20 m down the road: a small deep pothole's depth by millimetres)."""
+    To two significant digits: a cell a millionth larger shifts the grid a millimetre 20 m down the road,
+    which moves a small deep pothole's depth by millimetres, so the cell must not follow every point; from
+    an interpolated median, so it follows the density itself and a chunk of a road gets the road's cell."""
     probe = Grid.covering(xy, 0.05 if np.ptp(xy[:, 0]) > 2 else max(float(np.ptp(xy[:, 0])) / 40, 1e-3))
     counts = probe.counts(probe.flat_index(xy))
-    density = float(np.median(counts[counts > 0])) / probe.cell**2
-    return float(np.clip(math.sqrt(points_per_cell / density), 0.002, 0.1))
+    density = interpolated_median(counts[counts > 0]) / probe.cell**2
+    return float(f"{np.clip(math.sqrt(points_per_cell / density), 0.002, 0.1):.2g}")
+
+
+def interpolated_median(counts: np.ndarray) -> float:
+    """Median of integer counts, interpolated within the median's unit class (grouped-data median).
+
+    The plain median of counts jumps a whole count (a cell size 10-20% off) when a few points cross a
+    cell edge, e.g. under 0.1 mm of coordinate rounding; this one moves as little as the counts do.
+    """
+    freq = np.bincount(counts)
+    cum = np.cumsum(freq) / len(counts)
+    m = int(np.searchsorted(cum, 0.5))  # the median count: cum[m - 1] < 0.5 <= cum[m]
+    below = float(cum[m - 1]) if m > 0 else 0.0
+    return m - 0.5 + (0.5 - below) / (float(cum[m]) - below)
 
 
 def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, cell: float,
