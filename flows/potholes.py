@@ -81,9 +81,7 @@ def cmd_potholes(args) -> int:
           f"road area {results['road_isolate'].metrics.get('road_area_m2', 0):.1f} m^2; "
           f"{results['distresses'].metrics.get('n_potholes')} pothole(s); rejected {found.get('n_rejected')}; "
           f"distresses {results['distresses'].metrics.get('n_distresses')}")
-    for r in session.results:
-        for w in r.warnings:
-            print(f"warning ({r.stage}): {w}")
+    print_warnings(session)
     print(f"wrote {', '.join(EXPORTS)} to {args.out}")
     return 0
 
@@ -107,11 +105,15 @@ def chunked(session, args, params: dict) -> int:
           f"{split.get('n_points')} points in {split.get('n_chunks')} chunks of {split.get('core_m')} m "
           f"(+{params['chunk_split'].get('overlap_m', 'default')} m overlap) along {split.get('length_m')} m; "
           f"{merged.get('n_potholes')} pothole(s); distresses {merged.get('n_distresses')}")
+    print_warnings(session)
+    print(f"wrote potholes.parquet, distresses.parquet, chunk_plan.json, heatmaps/ to {args.out}")
+    return 0
+
+
+def print_warnings(session) -> None:
     for r in session.results:
         for w in r.warnings:
             print(f"warning ({r.stage}): {w}")
-    print(f"wrote potholes.parquet, distresses.parquet, chunk_plan.json, heatmaps/ to {args.out}")
-    return 0
 
 
 def crs_option(p) -> None:

@@ -66,7 +66,9 @@ def level_transform(xyz: np.ndarray, params: LevelParams, trajectory: np.ndarray
     # 0.1 mm of rounding, which reorders them) must not move the frame
     normal, d = refine_plane(sample, fit.normal, fit.d, 2 * params.max_distance_m, graduated=3)
     if len(sample) < len(xyz):
-        normal, d = refine_plane(xyz, normal, d, 2 * params.max_distance_m)
+        # to 1e-7 in the normal (5 um at 50 m) and d: 1e-9 takes 100 more passes over every point for
+        # a micrometre
+        normal, d = refine_plane(xyz, normal, d, 2 * params.max_distance_m, tol=1e-7)
     inliers = np.abs(xyz @ normal + d) <= params.max_distance_m
     ratio = float(inliers.mean())
     if ratio < params.min_inlier_ratio:

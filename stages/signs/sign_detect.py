@@ -20,7 +20,7 @@ labels} out, as torchvision detectors return).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -56,7 +56,7 @@ class SignDetectParams:
     white_min_val: int = 180  # ... and value at least this
     frames: str = ""
     detector: str = "verifier"  # "verifier" (proposals + SignVerifier), "proposals" (+ SignClassifier), "net" (SignNet)
-    net_min_score: float = 0.5  # the learned detectors' (verifier, net) params
+    net_min_score: float = -1.0  # the learned detectors' (verifier, net) params; -1: the weights' operating point
     net_nms_iou: float = 0.5
     net_min_side_px: float = 4.0
     max_height: int = 400  # SignNet: images taller than this are scaled down to it first
@@ -70,7 +70,9 @@ class SignDetectParams:
 class NetParams:
     """SignNet's detection params (the stereo flow's `net_*`, and detect_images's)."""
 
-    min_score: float = 0.5  # GTSDB validation split: precision 0.57, recall 0.65 (python -m bench signs)
+    # -1: the weights' own operating point: a SignVerifier checkpoint's score at precision 0.9 on its GTSDB
+    # validation split (sign_verifier.pt: 0.996, recall 0.82 there), SignNet's 0.5 (precision 0.57, recall 0.65)
+    min_score: float = -1.0
     max_height: int = 400  # images taller than this are scaled down to it first (GTSDB's 800 rows: half size)
     nms_iou: float = 0.5
     min_side_px: float = 4.0
@@ -207,9 +209,13 @@ class Detector:
 
         self.device = sign_net.pick_device()
         self.net = self.scripted = self.verifier = self.proposer = None
+        self.operating_score = 0.5
         errors = (ValueError, OSError, RuntimeError, KeyError, TypeError, AttributeError)
         try:
-            self.verifier, _, self.proposer = sign_verifier.load(path, self.device)
+            self.verifier, ckpt, self.proposer = sign_verifier.load(path, self.device)
+            # the verifier's scores pile up near 1 (KITTI at 0.5: 498 false positives in 20 frames; at its
+            # precision-0.9 point on GTSDB: 3)
+            self.operating_score = float(ckpt.get("figures", {}).get("score_at_precision_0.9", 0.5))
         except errors:
             try:
                 self.net, _ = sign_net.load(path, self.device)
@@ -221,7 +227,11 @@ class Detector:
                                      "(the proposals' classifier weights go with detector=proposals)") from None
         self.source = "torchscript" if self.scripted is not None else "signnet" if self.net is not None else "verifier"
 
+    def min_score(self, p: NetParams) -> float:
+        return p.min_score if p.min_score >= 0 else self.operating_score
+
     def __call__(self, img: np.ndarray, p: NetParams) -> list[dict]:
+        p = replace(p, min_score=self.min_score(p))
         if self.scripted is not None:
             return detect_torchscript(self.scripted, img, p, self.device)
         if self.verifier is not None:
