@@ -99,9 +99,11 @@ def nightly(inbox: Path, store: Path, extra: list[str]) -> tuple[float, float, s
 
 
 def results(store: Path) -> tuple[list, list]:
+    # to a micrometre, a square micrometre, a cubic millimetre: a worker's single-threaded sums differ from the
+    # serial run's two-threaded ones in the last bits (volumes in 1e-12 m^3)
     cat = Catalog(store / "catalog.duckdb")
     potholes = cat.query("""SELECT survey_id, pothole_id, round(x, 6), round(y, 6), round(max_depth_m, 9),
-                                   round(area_m2, 9), round(volume_m3, 12), severity_astm, round(lat, 10), round(lon, 10)
+                                   round(area_m2, 9), round(volume_m3, 9), severity_astm, round(lat, 10), round(lon, 10)
                             FROM potholes ORDER BY ALL""")[1]
     tracks = cat.query("SELECT survey_id, pothole_id, track_id, previous_survey_id, previous_pothole_id "
                        "FROM pothole_tracks ORDER BY ALL")[1]
