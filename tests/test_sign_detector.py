@@ -106,16 +106,20 @@ def test_proposals_cover_drawn_signs_and_stay_sign_sized():
     assert np.mean(np.array(found) >= 0.5) >= 0.8, found
 
 
-def test_tiny_verifier_finds_drawn_signs_in_unseen_photos(tiny_verifier):
-    net, _, _ = sign_verifier.load(tiny_verifier, torch.device("cpu"))
+def _ap_on_drawn_photos(detect) -> float:
+    """Class-agnostic AP of `detect(img) -> boxes` on six photos with drawn signs it never saw (seed 7)."""
     rng = np.random.default_rng(7)
     truth, dets = {}, []
     for k in range(6):
         img, boxes = _photo_with_signs(rng)
         truth[str(k)] = boxes
-        dets += [(str(k), d["score"], np.array([d["u1"], d["v1"], d["u2"], d["v2"]]))
-                 for d in sign_verifier.detect(net, img, sign_verifier.VerifierParams(min_score=0.05))]
-    ap, *_ = sign_net.average_precision(dets, truth)
+        dets += [(str(k), d["score"], np.array([d["u1"], d["v1"], d["u2"], d["v2"]])) for d in detect(img)]
+    return sign_net.average_precision(dets, truth)[0]
+
+
+def test_tiny_verifier_finds_drawn_signs_in_unseen_photos(tiny_verifier):
+    net, _, _ = sign_verifier.load(tiny_verifier, torch.device("cpu"))
+    ap = _ap_on_drawn_photos(lambda img: sign_verifier.detect(net, img, sign_verifier.VerifierParams(min_score=0.05)))
     assert ap >= 0.5, ap
 
 
@@ -167,14 +171,7 @@ def test_gtsdb_classes_map_to_categories_and_shapes():
 
 def test_tiny_detector_finds_drawn_signs_in_unseen_photos(tiny_detector):
     net, _ = sign_net.load(tiny_detector, torch.device("cpu"))
-    rng = np.random.default_rng(7)
-    truth, dets = {}, []
-    for k in range(6):
-        img, boxes = _photo_with_signs(rng)
-        truth[str(k)] = boxes
-        dets += [(str(k), d["score"], np.array([d["u1"], d["v1"], d["u2"], d["v2"]]))
-                 for d in sign_net.detect_image(net, img, 0.05)]
-    ap, *_ = sign_net.average_precision(dets, truth)
+    ap = _ap_on_drawn_photos(lambda img: sign_net.detect_image(net, img, 0.05))
     assert ap >= 0.5, ap
 
 

@@ -134,15 +134,21 @@ def _plausible(box: np.ndarray, area: float, p: SignDetectParams, img_h: int) ->
                 and area >= 0.2 * w * h)
 
 
-def crops(img: np.ndarray, boxes: np.ndarray, pad: float = 0.15) -> torch.Tensor:
-    """Normalised (n, 3, 32, 32) crops of the boxes, padded by a fraction of their size."""
-    out = np.zeros((len(boxes), CROP, CROP, 3), np.float32)
+def warp_crops(img: np.ndarray, boxes: np.ndarray, pad: float, flags: int = cv2.INTER_AREA) -> np.ndarray:
+    """(n, CROP, CROP, 3) crops (the image's dtype) of the boxes, padded by `pad` of their size on each side."""
+    out = np.zeros((len(boxes), CROP, CROP, 3), img.dtype)
+    dst = np.float32([[0, 0], [CROP, 0], [0, CROP]])
     for i, (u1, v1, u2, v2) in enumerate(boxes):
         du, dv = (u2 - u1) * pad, (v2 - v1) * pad
         src = np.float32([[u1 - du, v1 - dv], [u2 + du, v1 - dv], [u1 - du, v2 + dv]])
-        dst = np.float32([[0, 0], [CROP, 0], [0, CROP]])
-        out[i] = cv2.warpAffine(img, cv2.getAffineTransform(src, dst), (CROP, CROP), flags=cv2.INTER_AREA,
+        out[i] = cv2.warpAffine(img, cv2.getAffineTransform(src, dst), (CROP, CROP), flags=flags,
                                 borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
+def crops(img: np.ndarray, boxes: np.ndarray, pad: float = 0.15) -> torch.Tensor:
+    """Normalised (n, 3, 32, 32) crops of the boxes, padded by a fraction of their size."""
+    out = warp_crops(img, boxes, pad).astype(np.float32)
     return torch.from_numpy(out / 255.0 - 0.5).permute(0, 3, 1, 2).contiguous()
 
 

@@ -445,19 +445,27 @@ def average_precision(dets: list[tuple[str, float, np.ndarray]], truth: dict[str
     return ap, precision, recall, np.array([d[1] for d in dets])
 
 
+def half_state(net: nn.Module) -> dict:
+    """The net's weights in half precision: the shipped files at half their size."""
+    return {k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}
+
+
+def from_half(net: nn.Module, state: dict, device: torch.device | None = None) -> nn.Module:
+    """`net` with a `half_state` loaded back in full precision, in eval mode on `device`."""
+    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    return net.eval().to(device or pick_device())
+
+
 def save(net: SignNet, path: Path, meta: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}
-    torch.save({"kind": "SignNet", "width": net.width, "model": state, **meta}, path)
+    torch.save({"kind": "SignNet", "width": net.width, "model": half_state(net), **meta}, path)
 
 
 def load(path: Path, device: torch.device | None = None) -> tuple[SignNet, dict]:
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(ckpt, dict) or ckpt.get("kind") != "SignNet":
         raise ValueError(f"{path}: not SignNet weights")
-    net = SignNet(int(ckpt["width"]))
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()})
-    return net.eval().to(device or pick_device()), ckpt
+    return from_half(SignNet(int(ckpt["width"])), ckpt["model"], device), ckpt
 
 
 def evaluate(net: SignNet, paths: list[Path], truth: dict[str, np.ndarray], max_height: int = 400,

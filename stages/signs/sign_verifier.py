@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from stages.signs import sign_net
-from stages.signs.sign_detect import _HSV_RANGES, CLASSES, box_iou
+from stages.signs.sign_detect import _HSV_RANGES, CLASSES, box_iou, warp_crops
 
 CROP = 32
 PAD = 0.3  # the crop covers the box and this fraction of its size on each side
@@ -142,14 +142,7 @@ def greedy_nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
 
 def crop_u8(img: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """(n, 32, 32, 3) uint8 crops of the boxes with PAD context on each side."""
-    out = np.zeros((len(boxes), CROP, CROP, 3), np.uint8)
-    for k, (u1, v1, u2, v2) in enumerate(boxes):
-        du, dv = (u2 - u1) * PAD, (v2 - v1) * PAD
-        src = np.float32([[u1 - du, v1 - dv], [u2 + du, v1 - dv], [u1 - du, v2 + dv]])
-        dst = np.float32([[0, 0], [CROP, 0], [0, CROP]])
-        out[k] = cv2.warpAffine(img, cv2.getAffineTransform(src, dst), (CROP, CROP), flags=cv2.INTER_LINEAR,
-                                borderMode=cv2.BORDER_REPLICATE)
-    return out
+    return warp_crops(img.astype(np.uint8, copy=False), boxes, PAD, cv2.INTER_LINEAR)
 
 
 def to_input(crops: np.ndarray) -> torch.Tensor:
@@ -418,19 +411,11 @@ def fit(net: SignVerifier, data: Samples, epochs: int, batch: int, lr: float, se
     return rows
 
 
-def _half(net: nn.Module) -> dict:
-    return {k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}
-
-
-def _full(state: dict) -> dict:
-    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
-
-
 def save(net: SignVerifier, path: Path, meta: dict, proposer: sign_net.SignNet | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    extra = {"proposer": {"width": proposer.width, "model": _half(proposer)}} if proposer is not None else {}
+    extra = {"proposer": {"width": proposer.width, "model": sign_net.half_state(proposer)}} if proposer is not None else {}
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"kind": "SignVerifier", "width": net.width, "model": _half(net), **extra, **meta}, tmp)
+    torch.save({"kind": "SignVerifier", "width": net.width, "model": sign_net.half_state(net), **extra, **meta}, tmp)
     tmp.replace(path)
 
 
@@ -440,15 +425,10 @@ def load(path: Path, device: torch.device | None = None
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(ckpt, dict) or ckpt.get("kind") != "SignVerifier":
         raise ValueError(f"{path}: not SignVerifier weights")
-    device = device or sign_net.pick_device()
-    net = SignVerifier(int(ckpt["width"]))
-    net.load_state_dict(_full(ckpt["model"]))
-    proposer = None
-    if "proposer" in ckpt:
-        proposer = sign_net.SignNet(int(ckpt["proposer"]["width"]))
-        proposer.load_state_dict(_full(ckpt["proposer"]["model"]))
-        proposer = proposer.eval().to(device)
-    return net.eval().to(device), ckpt, proposer
+    net = sign_net.from_half(SignVerifier(int(ckpt["width"])), ckpt["model"], device)
+    proposer = sign_net.from_half(sign_net.SignNet(int(ckpt["proposer"]["width"])), ckpt["proposer"]["model"],
+                                  device) if "proposer" in ckpt else None
+    return net, ckpt, proposer
 
 
 def evaluate(detector, paths: list[Path], truth: dict[str, np.ndarray]) -> dict:
