@@ -14,6 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from storage.errors import one_line
+
+FLUSH_TIMEOUT_S = 60.0  # a healthy disk takes seconds for a recording of hundreds of MB
+
 
 class RerunRecorder:
     """Implements storage.stage.Recorder on a rerun RecordingStream saved to a file.
@@ -297,8 +301,14 @@ class RerunRecorder:
         self._clear_stale()
         self.stream.send_blueprint(default_blueprint(self._logged, self._hidden, self._images, self.prefix,
                                                        self.title, self._bounds, self._view_names))
-        self.stream.flush()
-        self.stream.disconnect()
+        try:
+            # bounded: after its file sink failed (a full disk) rerun's flush waits forever
+            self.stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except Exception as exc:  # rerun raises a plain error on timeout
+            raise OSError(f"recording: not written within {FLUSH_TIMEOUT_S:.0f} s ({one_line(exc)}); "
+                          "is the store's disk full?") from exc
+        finally:
+            self.stream.disconnect()
 
 
 def survey_origin(xyz: np.ndarray) -> np.ndarray:
