@@ -27,6 +27,31 @@ class Terminated(KeyboardInterrupt):
         super().__init__(f"terminated by {signal.Signals(signum).name}")
 
 
+def stop_in(exc: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C or stop signal an error was raised from, if any: native code (a pybind11 module that
+    was importing, a C callback) turns the KeyboardInterrupt it caught into an error of its own."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+@contextlib.contextmanager
+def stops_kept() -> Iterator[None]:
+    """Inside, an error raised from a Ctrl-C or stop signal is raised as that interrupt again, so the run
+    ends 'killed' with the shell's 130/143 instead of 'failed' with a trace."""
+    try:
+        yield
+    except Exception as exc:
+        stop = stop_in(exc)
+        if stop is None:
+            raise
+        raise stop from None
+
+
 @contextlib.contextmanager
 def stop_signals_unwind(signums=(signal.SIGTERM, signal.SIGHUP)) -> Iterator[None]:
     """While inside, the first of these signals raises Terminated in the main thread (a second one
@@ -62,7 +87,8 @@ def user_errors() -> Iterator[ExitStatus]:
     """Catch the errors a user can cause (bad files, bad params) and print them as one line."""
     status = ExitStatus()
     try:
-        yield status
+        with stops_kept():
+            yield status
     except (StageError, ValueError, OSError, LookupError) as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)
         status.code = 1

@@ -27,7 +27,7 @@ from storage import provenance
 from storage.artifact import Artifact, StageResult
 from storage.atomic import atomic_dir, sha256_path
 from storage.catalog import CatalogBusy, to_json
-from storage.errors import StoreError, one_line
+from storage.errors import StoreError, one_line, stops_kept
 from storage.stage import NullRecorder, Stage, StageError, StageIO, canonical_json, params_dict
 from storage.store import Store, artifact_stats
 
@@ -212,7 +212,8 @@ class Session:
         self._open_run = run_id
         t0 = time.perf_counter()
         try:
-            out = self._execute(stage, params, resolved, key)
+            with stops_kept():
+                out = self._execute(stage, params, resolved, key)
         except BaseException as exc:
             self._record_failure(stage, run_id, exc, time.perf_counter() - t0)
             raise
@@ -291,7 +292,8 @@ class Session:
         t0 = time.perf_counter()
         io = StageIO(inputs=paths, outdir=outdir, rec=self.recorder)
         outdir.mkdir(parents=True, exist_ok=True)
-        stage.fn(io, params)
+        with stops_kept():
+            stage.fn(io, params)
         absent = [n for n in stage.outputs if n not in io.outputs]
         if absent:
             raise StageError(f"{stage.name}: did not write output(s) {', '.join(absent)}")

@@ -102,6 +102,26 @@ def test_failed_stage_leaves_nothing_visible(tmp_path, cloud_file):
     assert cat.rows("SELECT count(*) AS n FROM artifacts WHERE NOT external") == [{"n": 0}]
 
 
+def test_an_interrupt_that_native_code_turned_into_its_own_error_ends_the_run_killed(tmp_path, cloud_file):
+    def import_interrupted(io, params):
+        try:
+            raise KeyboardInterrupt  # Ctrl-C while a pybind11 module initialises...
+        except KeyboardInterrupt as exc:
+            raise ImportError("initialization failed") from exc  # ...which pybind11 reports as this
+
+    stage = Stage(name="importing", fn=import_interrupted, params=DecimateParams, inputs=("cloud",), outputs=("cloud",))
+    store = tmp_path / "store"
+    with pytest.raises(KeyboardInterrupt):
+        with Session.open(store, survey_id="s1") as s:
+            s.run(stage, DecimateParams(), {"cloud": cloud_file})
+    cat = Catalog(store / "catalog.duckdb")
+    assert cat.rows("SELECT status FROM runs") == [{"status": "killed"}]
+    assert cat.rows("SELECT status FROM flow_runs") == [{"status": "killed"}]
+    with pytest.raises(KeyboardInterrupt):
+        with Session.open(None, survey_id="s1") as s:
+            s.run(stage, DecimateParams(), {"cloud": cloud_file})
+
+
 SLOW_STAGE_SCRIPT = textwrap.dedent("""
     import sys, time
     from dataclasses import dataclass
