@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from potholes_fixture import BOWLS, DIP, HOLE, road_patch
+from potholes_fixture import BOWLS, DIP, HOLE, Bowl, road_patch
 
 from flows import pipelines
 from flows.pipelines import POTHOLES
@@ -163,6 +163,24 @@ def test_cli_on_a_millimetre_ply_writes_every_output_in_metres(tmp_path, capsys)
     found = to_level(rows, matrix)  # metres, in the input's axes
     assert all(min(math.hypot(p[0] - b.x, p[1] - b.y) for p in found) < 0.2 * b.radius for b in BOWLS)
     assert table_meta(out / "potholes.parquet")["units_assumed"] == "mm"
+
+
+SMALL_BOWLS = (Bowl(3.0, 0.8, 0.09, 0.045), Bowl(7.5, -1.0, 0.4, 0.06), Bowl(11.0, 0.3, 0.1, 0.035))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_sparse_cloud_finds_small_potholes_and_no_blunder_is_one(tmp_path, seed):
+    # ~450 points/m2 (a 10 M-point kilometre): cells of about 9 cm, so an 18 cm pothole is two cells across,
+    # and an outlier left alone in its cell would smooth into a one-cell hole
+    xyz, matrix = road_patch(n=40_000, seed=seed, bowls=SMALL_BOWLS, hole=None)
+    out = run_chain(tmp_path, xyz)
+    rows = read_rows(out["p_potholes"])
+    found = to_level(rows, matrix)
+    assert len(rows) == len(SMALL_BOWLS), [(round(p[0], 2), round(p[1], 2)) for p in found]
+    for b in SMALL_BOWLS:
+        k = int(np.argmin([math.hypot(p[0] - b.x, p[1] - b.y) for p in found]))
+        assert math.hypot(found[k][0] - b.x, found[k][1] - b.y) < b.radius  # within a cell
+        assert abs(rows[k]["max_depth_m"] - b.depth) < 0.5 * b.depth  # two cells across: floor and walls averaged
 
 
 def test_flat_road_gives_an_empty_typed_table(tmp_path):

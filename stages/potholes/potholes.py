@@ -74,11 +74,15 @@ class PotholeParams:
     surface_sigma_m: float = 0.3
     coarse_sigma_m: float = 1.0
     min_depth_m: float = 0.013  # ASTM D6433's shallowest pothole class
+    seed_sigma_cells: float = 0.5  # candidates seed where the depth smoothed over this many cells >= min_depth_m
     rim_depth_m: float = 0.004  # a depression's cells are at least this deep ...
     edge_depth_m: float = 0.0025  # ... and its outline grows out to where it is this shallow
     max_growth_m: float = 0.15
     blunder_m: float = 0.015  # points this far off their cell's mean are ignored
     min_diameter_m: float = 0.10  # ASTM D6433's narrowest pothole class
+    # points deeper than min_depth_m below the rim a pothole needs: in a sparse cloud one blunder that
+    # outlier removal left, alone in its cell, would otherwise smooth into a one-cell hole 15-35 mm deep
+    min_support_points: int = 3
     ring_m: float = 0.08
     min_coverage: float = 0.85
     deep_m: float = 0.04  # candidates at least this deep need only deep_min_coverage
@@ -86,11 +90,15 @@ class PotholeParams:
     min_views: float = 1.05  # mean views_agreeing of a candidate's points, when the cloud has it
     min_density_ratio: float = 0.35
     # max depth: the deepest point of the depth surface smoothed over min(depth_sigma_m, depth_sigma_frac x
-    # diameter), at least a cell. The deepest of a wide pothole's many noisy cells is biased deep by the
-    # noise (rendered drive, 1.1-1.6 m potholes 40-60 mm deep: +7..13 mm at one cell, +2..6 mm at 5 cm)
+    # diameter), at least a cell (half a cell for a pothole under 4 cells across). The deepest of a wide
+    # pothole's many noisy cells is biased deep by the noise (rendered drive, 1.1-1.6 m potholes 40-60 mm
+    # deep: +7..13 mm at one cell, +2..6 mm at 5 cm)
     depth_sigma_m: float = 0.05
     depth_sigma_frac: float = 0.1
     water_min_area_m2: float = 0.03  # a hole in the data this big, enclosed by the road, may be standing water
+    # ... and at most this big: a bigger hole is where something stood on the road (a parked car's footprint,
+    # 4 m2 on the generated roads; its flat shore's noise read as a 10 mm waterline), not a puddle in a pothole
+    water_max_area_m2: float = 2.0
     water_min_share: float = 0.3  # ... of a pothole's area at least, to make it water-filled
     water_sky_chroma: float = 0.12  # water mirroring the sky: bluer than the road around it by this (B - R) / grey
 
@@ -122,14 +130,14 @@ class Surface:
     def depth(self) -> np.ndarray:
         return self.surface - self.height
 
-    def holes(self, min_area_m2: float) -> np.ndarray:
-        """Holes in the data enclosed by the road, of at least `min_area_m2` each (water, occlusions)."""
+    def holes(self, min_area_m2: float, max_area_m2: float) -> np.ndarray:
+        """Holes in the data enclosed by the road, of `min_area_m2` to `max_area_m2` each (water, occlusions)."""
         gap = self.road & ~ndimage.binary_closing(self.valid, structure=np.ones((3, 3)))
         labels, n = ndimage.label(gap)
         if n == 0:
             return gap
-        big = np.flatnonzero(np.bincount(labels.ravel())[1:] * self.grid.cell**2 >= min_area_m2) + 1
-        return np.isin(labels, big)
+        area = np.bincount(labels.ravel())[1:] * self.grid.cell**2
+        return np.isin(labels, np.flatnonzero((area >= min_area_m2) & (area <= max_area_m2)) + 1)
 
 
 def auto_cell(xy: np.ndarray, points_per_cell: float) -> float:
@@ -184,6 +192,17 @@ def disk(radius: int) -> np.ndarray:
     return np.hypot(*np.mgrid[-radius:radius + 1, -radius:radius + 1]) <= radius
 
 
+def window_points(surf: Surface, win: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The points in a window of the grid: (row, col) of each one's cell in the window, and its height."""
+    nx = surf.grid.nx
+    sy, sx = win
+    lo, hi = np.searchsorted(surf.point_cell, [sy.start * nx, sy.stop * nx])
+    cells, heights = surf.point_cell[lo:hi], surf.point_height[lo:hi]
+    iy, ix = cells // nx - sy.start, cells % nx - sx.start
+    keep = (ix >= 0) & (ix < sx.stop - sx.start)
+    return iy[keep], ix[keep], heights[keep]
+
+
 def deep_fraction(surf: Surface, win: tuple[slice, slice], local: np.ndarray, level: float) -> np.ndarray:
     """Per cell of the window: the fraction of its points deeper than `level` below the local surface.
 
@@ -191,19 +210,21 @@ def deep_fraction(surf: Surface, win: tuple[slice, slice], local: np.ndarray, le
     a low contour of mean depths outward by up to half a cell at a steep wall (and median-unbiased
     under symmetric noise). NaN where a cell has no points.
     """
-    nx = surf.grid.nx
-    sy, sx = win
-    lo, hi = np.searchsorted(surf.point_cell, [sy.start * nx, sy.stop * nx])
-    cells, heights = surf.point_cell[lo:hi], surf.point_height[lo:hi]
-    iy, ix = cells // nx - sy.start, cells % nx - sx.start
-    keep = (ix >= 0) & (ix < sx.stop - sx.start)
+    iy, ix, heights = window_points(surf, win)
     shape = local.shape
-    lc = iy[keep] * shape[1] + ix[keep]
-    deeper = (local.ravel()[lc] - heights[keep]) > level
+    lc = iy * shape[1] + ix
+    deeper = (local.ravel()[lc] - heights) > level
     n = np.bincount(lc, minlength=local.size)
     k = np.bincount(lc, weights=deeper.astype(np.float64), minlength=local.size)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(n > 0, k / np.maximum(n, 1), np.nan).reshape(shape)
+
+
+def deep_points(surf: Surface, win: tuple[slice, slice], local: np.ndarray, cells: np.ndarray, level: float) -> int:
+    """How many points of the window's `cells` lie deeper than `level` below the local surface."""
+    iy, ix, heights = window_points(surf, win)
+    inside = cells[iy, ix]
+    return int(np.count_nonzero(local[iy[inside], ix[inside]] - heights[inside] > level))
 
 
 def rim_outline(field: np.ndarray, region: np.ndarray, level: float) -> np.ndarray:
@@ -236,8 +257,8 @@ class Candidate:
 def candidates(surf: Surface, params: PotholeParams, report_cells: np.ndarray | None) -> list[Candidate]:
     valid = surf.valid
     depth = np.where(valid, surf.depth, np.nan)
-    smooth = np.where(valid, masked_smooth(depth, valid, 1.0), np.nan)
-    holes = surf.holes(params.water_min_area_m2) if report_cells is None else np.zeros(valid.shape, bool)
+    smooth = np.where(valid, masked_smooth(depth, valid, params.seed_sigma_cells), np.nan)
+    holes = surf.holes(params.water_min_area_m2, params.water_max_area_m2) if report_cells is None else np.zeros(valid.shape, bool)
     if report_cells is not None:
         mask = report_cells
     else:
@@ -302,10 +323,13 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     outline = rim_outline(deep_fraction(surf, win, local, params.edge_depth_m), filled, 0.5)
     area = abs(polygon_area(outline)) * cell_area if len(outline) else float(filled.sum()) * cell_area
     diameter = math.sqrt(4 * area / math.pi)
-    sigma = max(1.0, min(params.depth_sigma_m, params.depth_sigma_frac * diameter) / g.cell)
+    # a pothole only a few cells across (a sparse cloud's coarse cells) is smoothed less and its floor fitted
+    # on 3x3 cells, or its bowl would be averaged with the road around it (0.17 m, 47 mm deep at 7 cm cells: 10 mm)
+    across = diameter / g.cell
+    sigma = max(min(1.0, max(across / 4, 0.5)), min(params.depth_sigma_m, params.depth_sigma_frac * diameter) / g.cell)
     smooth = np.where(valid, masked_smooth(depth, valid, sigma), np.nan)
     d_in = np.clip(depth[inside], 0.0, None)
-    max_depth = deepest(depth, smooth, inside, max(2, int(round(sigma)))) if inside.any() else 0.0
+    max_depth = deepest(depth, smooth, inside, max(1 if across < 4 else 2, int(round(sigma)))) if inside.any() else 0.0
     if water:  # the floor is under the water: the waterline is what can be measured, a lower bound
         max_depth = shore_depth if mirrored else max(max_depth, shore_depth)
     volume = float(d_in.sum()) * cell_area * (filled.sum() / max(inside.sum(), 1))
@@ -332,6 +356,8 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         reasons.append("shallow")
     if diameter < params.min_diameter_m:
         reasons.append("small")
+    if not water and deep_points(surf, win, local, inside, params.min_depth_m) < params.min_support_points:
+        reasons.append("unsupported")
     return {"s_m": float(centre[0]), "t_m": float(centre[1]), "z_level": z, "max_depth_m": max_depth,
             "mean_depth_m": float(d_in.mean()) if len(d_in) else 0.0, "area_m2": area, "volume_m3": volume,
             "diameter_m": diameter, "length_m": float(length), "width_m": float(width),
