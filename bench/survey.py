@@ -106,22 +106,30 @@ def _rms_mm(e: np.ndarray) -> float:
     return 1000 * float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan")
 
 
-def _matches(truth: list[dict], found: list[dict], drive: Path, results: dict) -> list[tuple[dict, dict | None]]:
-    """Each true pothole with the nearest reported one whose centre (in the true frame) lies within half its
-    diameter (at least 0.2 m), or None."""
+def _in_truth_frame(found: list[dict], drive: Path, results: dict) -> np.ndarray:
+    """(N, 2) centres of reported potholes in the generator's frame (the cameras aligned rigidly to the truth)."""
     cams = [c for c in read_rows(results["scale"].outputs["cameras"].path) if c["model"] == 0]
     frames = read_rows(results["ingest"].outputs["frames"].path)
     truth_poses = {r["frame"]: r for r in read_rows(drive / "poses.parquet")}
     _, R, t = align_to_truth(cams, truth_poses, frames, with_scale=False)
+    xyz = np.array([[f.get("x", np.nan), f.get("y", np.nan), f.get("z", 0.0)] for f in found]).reshape(-1, 3)
+    return (xyz @ R.T + t)[:, :2]
+
+
+def _near(tp: dict, xy: np.ndarray) -> np.ndarray:
+    """Distances of `xy` to a true pothole's centre, and whether each is within half its diameter (>= 0.2 m)."""
+    d = np.hypot(xy[:, 0] - tp["x"], xy[:, 1] - tp["y"])
+    return d, d < max(0.5 * tp["diameter_m"], 0.2)
+
+
+def _matches(truth: list[dict], found: list[dict], drive: Path, results: dict) -> list[tuple[dict, dict | None]]:
+    """Each true pothole with the nearest reported one whose centre (in the true frame) lies within half its
+    diameter (at least 0.2 m), or None."""
+    xy = _in_truth_frame(found, drive, results)
     out = []
     for tp in truth:
-        best = None
-        for f in found:
-            xyz = np.array([f.get("x", np.nan), f.get("y", np.nan), f.get("z", 0.0)]) @ R.T + t
-            d = np.hypot(xyz[0] - tp["x"], xyz[1] - tp["y"])
-            if d < max(0.5 * tp["diameter_m"], 0.2) and (best is None or d < best[0]):
-                best = (d, f)
-        out.append((tp, None if best is None else best[1]))
+        d, ok = _near(tp, xy)
+        out.append((tp, found[int(np.argmin(np.where(ok, d, np.inf)))] if ok.any() else None))
     return out
 
 
@@ -137,6 +145,11 @@ def pothole_figures(drive: Path, results: dict) -> dict:
         return {"potholes_truth": 0}
     pairs = [(tp, f) for tp, f in _matches(truth, found, drive, results) if f is not None]
     depth_err = [abs(f.get("max_depth_m", np.nan) - tp["max_depth_m"]) for tp, f in pairs]
+    # precision: a reported pothole is true when it lies on any true pothole (of any size, water-filled or not)
+    xy = _in_truth_frame(found, drive, results)
+    on_one = np.zeros(len(found), bool)
+    for tp in (r for r in read_rows(drive / "truth_potholes.parquet") if r["is_pothole"]):
+        on_one |= _near(tp, xy)[1]
     origin = json.loads((drive / "drive.json").read_text()).get("gnss_origin")
     map_err = []
     for tp, f in pairs:
@@ -144,6 +157,8 @@ def pothole_figures(drive: Path, results: dict) -> dict:
             east, north = gnss_to_local(f["lat"], f["lon"], origin["lat"], origin["lon"])
             map_err.append(float(np.hypot(east - tp["x"], north - tp["y"])))
     return {"potholes_truth": len(truth), "potholes_found": len(found), "recall": len(pairs) / len(truth),
+            "found_on_a_true_pothole": int(on_one.sum()),
+            "precision": float(on_one.mean()) if len(found) else float("nan"),
             "max_depth_err_med_mm": 1000 * float(np.median(depth_err)) if depth_err else float("nan"),
             **({"latlon_err_med_m": float(np.median(map_err)), "latlon_err_max_m": float(np.max(map_err))}
                if map_err else {})}
