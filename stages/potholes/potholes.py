@@ -74,10 +74,10 @@ class PotholeParams:
     surface_sigma_m: float = 0.3
     coarse_sigma_m: float = 1.0
     min_depth_m: float = 0.013  # ASTM D6433's shallowest pothole class
-    # candidates seed where the depth smoothed over this (a Gaussian's sigma) is >= min_depth_m: in metres, not
-    # cells, so a sparse cloud's coarse cells keep a small pothole's peak and a dense survey's fine cells smooth
-    # its correlated noise as much
-    seed_sigma_m: float = 0.035
+    # candidates seed where the depth smoothed over this fraction of min_diameter_m (a Gaussian's sigma) is at
+    # least min_depth_m: a length, not cells, so a sparse cloud's coarse cells keep a small pothole's peak and a
+    # dense survey's fine cells smooth its correlated noise as much
+    seed_sigma_frac: float = 0.35
     rim_depth_m: float = 0.004  # a depression's cells are at least this deep ...
     edge_depth_m: float = 0.0025  # ... and its outline grows out to where it is this shallow
     max_growth_m: float = 0.15
@@ -260,7 +260,7 @@ class Candidate:
 def candidates(surf: Surface, params: PotholeParams, report_cells: np.ndarray | None) -> list[Candidate]:
     valid = surf.valid
     depth = np.where(valid, surf.depth, np.nan)
-    smooth = np.where(valid, masked_smooth(depth, valid, params.seed_sigma_m / surf.grid.cell), np.nan)
+    smooth = np.where(valid, masked_smooth(depth, valid, params.seed_sigma_frac * params.min_diameter_m / surf.grid.cell), np.nan)
     holes = surf.holes(params.water_min_area_m2, params.water_max_area_m2) if report_cells is None else np.zeros(valid.shape, bool)
     if report_cells is not None:
         mask = report_cells
