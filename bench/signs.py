@@ -317,8 +317,7 @@ def bench_detector(data: Path, weights: Path = sign_detect.DEFAULT_WEIGHTS) -> d
     score and the best recall at precision >= 0.8), sign-free KITTI frames (false positives), its speed."""
     det = sign_detect.Detector(weights)
     ckpt = torch.load(weights, map_location="cpu", weights_only=True)
-    p, low = sign_detect.NetParams(), sign_detect.NetParams(min_score=0.05)
-    p = sign_detect.NetParams(min_score=det.min_score(p))
+    p, low = det.resolve(sign_detect.NetParams()), sign_detect.NetParams(min_score=0.05)
     res: dict = {"figures": ckpt.get("figures", {}), "bytes": weights.stat().st_size, "min_score": p.min_score,
                  "source": det.source, "weights": weights.name}
     gtsdb = data / "gtsdb_train"

@@ -56,9 +56,9 @@ class SignDetectParams:
     white_min_val: int = 180  # ... and value at least this
     frames: str = ""
     detector: str = "verifier"  # "verifier" (proposals + SignVerifier), "proposals" (+ SignClassifier), "net" (SignNet)
-    net_min_score: float = -1.0  # the learned detectors' (verifier, net) params; -1: the weights' operating point
-    net_nms_iou: float = 0.5
-    net_min_side_px: float = 4.0
+    net_min_score: float = -1.0  # the learned detectors' (verifier, net) params; -1: the detector's own (NetParams)
+    net_nms_iou: float = -1.0
+    net_min_side_px: float = -1.0
     max_height: int = 400  # SignNet: images taller than this are scaled down to it first
 
     def __post_init__(self):
@@ -68,14 +68,16 @@ class SignDetectParams:
 
 @dataclass(frozen=True)
 class NetParams:
-    """SignNet's detection params (the stereo flow's `net_*`, and detect_images's)."""
+    """The learned detectors' params (the stereo flow's `net_*`, and detect_images's). -1: the detector's
+    own, the values its weights were measured with (SignVerifier's NMS IoU 0.3 and sides >= 5 px differ from
+    SignNet's 0.5 and 4 px; giving the verifier SignNet's cost 0.009 AP on the GTSDB validation split)."""
 
     # -1: the weights' own operating point: a SignVerifier checkpoint's score at precision 0.9 on its GTSDB
     # validation split (sign_verifier.pt: 0.996, recall 0.82 there), SignNet's 0.5 (precision 0.57, recall 0.65)
     min_score: float = -1.0
     max_height: int = 400  # images taller than this are scaled down to it first (GTSDB's 800 rows: half size)
-    nms_iou: float = 0.5
-    min_side_px: float = 4.0
+    nms_iou: float = -1.0
+    min_side_px: float = -1.0
 
     @classmethod
     def of(cls, p: SignDetectParams) -> NetParams:
@@ -233,11 +235,18 @@ class Detector:
                                      "(the proposals' classifier weights go with detector=proposals)") from None
         self.source = "torchscript" if self.scripted is not None else "signnet" if self.net is not None else "verifier"
 
-    def min_score(self, p: NetParams) -> float:
-        return p.min_score if p.min_score >= 0 else self.operating_score
+    def resolve(self, p: NetParams) -> NetParams:
+        """`p` with its -1s replaced by this detector's own values."""
+        if self.verifier is not None:
+            from stages.signs.sign_verifier import VerifierParams
+
+            own = NetParams(self.operating_score, p.max_height, VerifierParams.nms_iou, VerifierParams.min_side_px)
+        else:
+            own = NetParams(self.operating_score, p.max_height, 0.5, 4.0)
+        return replace(p, **{f: getattr(own, f) for f in ("min_score", "nms_iou", "min_side_px") if getattr(p, f) < 0})
 
     def __call__(self, img: np.ndarray, p: NetParams) -> list[dict]:
-        p = replace(p, min_score=self.min_score(p))
+        p = self.resolve(p)
         if self.scripted is not None:
             return detect_torchscript(self.scripted, img, p, self.device)
         if self.verifier is not None:
