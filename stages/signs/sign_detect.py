@@ -234,6 +234,9 @@ class Detector:
                     raise StageError(f"{path}: neither SignVerifier nor SignNet weights nor a TorchScript detector "
                                      "(the proposals' classifier weights go with detector=proposals)") from None
         self.source = "torchscript" if self.scripted is not None else "signnet" if self.net is not None else "verifier"
+        for net in (self.verifier, self.proposer, self.net):  # channels-last weights, as their inputs are
+            if net is not None:
+                sign_net.fold_batchnorm(net).to(memory_format=torch.channels_last)
 
     def resolve(self, p: NetParams) -> NetParams:
         """`p` with its -1s replaced by this detector's own values."""

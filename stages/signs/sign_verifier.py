@@ -191,11 +191,14 @@ def apply_deltas(boxes: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.c_[cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2]
 
 
-def _verify(net: SignVerifier, img: np.ndarray, boxes: np.ndarray, device) -> tuple[np.ndarray, ...]:
+def _verify(net: SignVerifier, img: np.ndarray, boxes: np.ndarray, device, batch: int = 64
+            ) -> tuple[np.ndarray, ...]:
+    """Shape and class probabilities and box deltas of the boxes' crops, `batch` crops at a time (on CPU 64
+    crops run 3x faster than 1024: their activations stay in the cache)."""
     shape, cls, box = [], [], []
-    with torch.no_grad():
-        for k in range(0, len(boxes), 1024):
-            s, c, b = net(to_input(crop_u8(img, boxes[k:k + 1024])).to(device))
+    with torch.inference_mode():
+        for k in range(0, len(boxes), batch):
+            s, c, b = net(to_input(crop_u8(img, boxes[k:k + batch])).to(device))
             shape.append(torch.softmax(s, 1).cpu())
             cls.append(torch.softmax(c, 1).cpu())
             box.append(b.cpu())
