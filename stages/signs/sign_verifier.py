@@ -76,7 +76,7 @@ def proposals(img: np.ndarray, p: VerifierParams = VerifierParams()) -> np.ndarr
     scale = min(1.0, p.proposal_height / H)
     small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else img
     kernel = np.ones((3, 3), np.uint8)
-    regions, grow, hsv_family = [], [], []
+    regions, grow = [], []
     for k, m in enumerate(_colour_masks(small, p)):
         m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, kernel)
         _, _, st, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
@@ -84,15 +84,15 @@ def proposals(img: np.ndarray, p: VerifierParams = VerifierParams()) -> np.ndarr
         side = np.maximum(st[:, 2], st[:, 3])
         regions.append(st[(side >= 3) & (side <= p.max_side_frac * small.shape[0])])
         grow.append(np.full(len(regions[-1]), k in _YELLOW))
-        hsv_family.append(np.full(len(regions[-1]), k < 4))
+    n_hue = sum(len(r) for r in regions[:4])  # the HSV masks' regions come first
     st = np.concatenate(regions).astype(np.float64)
     reg = np.c_[st[:, 0] - 0.5, st[:, 1] - 0.5, st[:, 0] + st[:, 2] - 0.5, st[:, 1] + st[:, 3] - 0.5]
     area = st[:, 4]
     gap = 1.5
-    touch = ((reg[:, None, 0] - gap <= reg[None, :, 2]) & (reg[None, :, 0] - gap <= reg[:, None, 2])
-             & (reg[:, None, 1] - gap <= reg[None, :, 3]) & (reg[None, :, 1] - gap <= reg[:, None, 3]))
-    hue = np.concatenate(hsv_family)  # unions of the HSV regions only (two-colour faces: plates, discs)
-    i, j = np.nonzero(np.triu(touch & hue[:, None] & hue[None, :], 1))
+    hue = reg[:n_hue]  # unions of the HSV regions only (two-colour faces: plates, discs)
+    touch = ((hue[:, None, 0] - gap <= hue[None, :, 2]) & (hue[None, :, 0] - gap <= hue[:, None, 2])
+             & (hue[:, None, 1] - gap <= hue[None, :, 3]) & (hue[None, :, 1] - gap <= hue[:, None, 3]))
+    i, j = np.nonzero(np.triu(touch, 1))
     union = np.c_[np.minimum(reg[i, :2], reg[j, :2]), np.maximum(reg[i, 2:], reg[j, 2:])]
     y = np.concatenate(grow)  # a yellow core inside a white border (priority road): its box grown to the border
     c, half = (reg[y, :2] + reg[y, 2:]) / 2, (reg[y, 2:] - reg[y, :2]) * 0.8
@@ -146,7 +146,8 @@ def crop_u8(img: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 
 
 def to_input(crops: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(crops).permute(0, 3, 1, 2).float() / 255.0 - 0.5
+    """The crops as the verifier's input: centred on 0, channels-last as they are in memory."""
+    return torch.from_numpy(crops).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
 
 
 # ---------------------------------------------------------------- the verifier
