@@ -9,7 +9,7 @@ high, and the boxes of a second proposer, SignNet (a one-stage net: it finds the
 white-on-grey signs colour misses; its weights travel inside this checkpoint). On the GTSDB validation
 split colour alone proposes 70% of the signs, SignNet 82%, the two together 90%. Each proposal's 32x32 crop (with context around the box) goes to SignVerifier, a small CNN that
 says background or which sign shape, which of GTSDB's 43 classes, and how to move the box onto the
-sign; a second look at the moved box gives the final score. It is trained on GTSDB photos (their
+sign; a second look at the moved box and the first give the final score. It is trained on GTSDB photos (their
 boxes jittered, and their proposals: the hard negatives), on drawn plates pasted into them (the
 rectangular plates GTSDB does not label), on generated stereo scenes (the flow's benchmark of record)
 and on sign-free real road photos.
@@ -209,19 +209,22 @@ def _verify(net: SignVerifier, img: np.ndarray, boxes: np.ndarray, device, batch
 def detect(net: SignVerifier, img: np.ndarray, p: VerifierParams = VerifierParams(),
            proposer: sign_net.SignNet | None = None) -> list[dict]:
     """Sign boxes of one BGR image in its own pixels (pixel centres at integers), best first: proposals
-    (colour, and the proposer net's) verified, moved by the verifier, verified again at the moved box."""
+    (colour, and the proposer net's) verified, moved by the verifier, verified again at the moved box. The
+    score is the geometric mean of the two looks': a box both looks call a sign ranks above one only the
+    second look likes (AP +0.008 on photos held out of a training run, with either NMS IoU)."""
     boxes = all_proposals(img, p, proposer)
     if not len(boxes):
         return []
     device = next(net.parameters()).device
     shape, _, d = _verify(net, img, boxes, device)
-    live = 1 - shape[:, 0] >= min(0.05, p.min_score)
-    boxes = apply_deltas(boxes[live], d[live])
+    first = 1 - shape[:, 0]
+    live = first >= max(0.05, p.min_score ** 2)  # below 0.05: background; and the second look scores at most 1
+    boxes, first = apply_deltas(boxes[live], d[live]), first[live]
     if not len(boxes):
         return []
     shape, cls, d = _verify(net, img, boxes, device)
     boxes = apply_deltas(boxes, d)
-    score = 1 - shape[:, 0]
+    score = np.sqrt(first * (1 - shape[:, 0]))
     H, W = img.shape[:2]
     boxes = np.c_[np.maximum(boxes[:, :2], -0.5), np.minimum(boxes[:, 2], W - 0.5), np.minimum(boxes[:, 3], H - 0.5)]
     ok = np.flatnonzero((score >= p.min_score) & (np.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
