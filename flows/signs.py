@@ -400,7 +400,7 @@ def cmd_train_detector(args) -> int:
         with tempfile.TemporaryDirectory(prefix="det-scenes-") as work:
             dirs = generate(Path(work), args.scenes, args.frames, 500, args.backgrounds,
                             inverted_faces=args.inverted_faces)
-            fig = sign_verifier.train_and_report(args.gtsdb, out, dirs, negatives, epochs=args.epochs or 10,
+            fig = sign_verifier.train_and_report(args.gtsdb, out, dirs, negatives, epochs=args.epochs or 20,
                                                  seed=0 if args.seed is None else args.seed, n_val=args.val,
                                                  proposer_path=args.proposer, command=command)
         print(f"sign detector (proposals + SignVerifier): {fig['n_train_images']} GTSDB photos, {fig['n_crops']} crops, "
@@ -566,7 +566,7 @@ def register(subparsers) -> None:
     det.add_argument("--seed", type=int, default=None, help="default 500 (generated scenes) or 0 (--gtsdb)")
     det.add_argument("--scenes", type=int, default=6, help="generated scene folders (seeds 500+)")
     det.add_argument("--frames", type=int, default=8)
-    det.add_argument("--epochs", type=int, default=None, help="default 10 (SignVerifier) or 12 (classifier)")
+    det.add_argument("--epochs", type=int, default=None, help="default 20 (SignVerifier) or 12 (classifier)")
     det.add_argument("--backgrounds", default="")
     det.add_argument("--negatives", nargs="*", default=[], metavar="IMAGE_OR_DIR",
                      help="real photos without any traffic sign (PNG files or folders): their proposals are background")

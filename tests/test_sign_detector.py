@@ -123,6 +123,36 @@ def test_tiny_verifier_finds_drawn_signs_in_unseen_photos(tiny_verifier):
     assert ap >= 0.5, ap
 
 
+def test_a_higher_min_score_keeps_the_same_boxes(tiny_verifier):
+    """Above a threshold, detection at it gives the boxes detection at 0.05 gives (the second look skipped
+    where the first is too low to reach it)."""
+    net, _, _ = sign_verifier.load(tiny_verifier, torch.device("cpu"))
+    img, _ = _photo_with_signs(np.random.default_rng(3))
+    low = sign_verifier.detect(net, img, sign_verifier.VerifierParams(min_score=0.05))
+    t = float(np.median([d["score"] for d in low]))
+    high = sign_verifier.detect(net, img, sign_verifier.VerifierParams(min_score=t))
+    rows = lambda dets: np.array([[d[k] for k in ("u1", "v1", "u2", "v2", "score")] for d in dets])  # noqa: E731
+    want = rows([d for d in low if d["score"] >= t])
+    assert len(high) == len(want) > 0
+    np.testing.assert_allclose(rows(high), want, atol=1e-5)  # batches of other sizes: float rounding
+
+
+def test_detector_takes_the_verifiers_own_params_and_folds_batchnorm(tiny_verifier):
+    from stages.signs.sign_detect import Detector, NetParams
+
+    det = Detector(tiny_verifier)
+    own = det.resolve(NetParams(min_score=0.2))
+    assert (own.min_score, own.nms_iou, own.min_side_px) == (0.2, sign_verifier.VerifierParams.nms_iou,
+                                                             sign_verifier.VerifierParams.min_side_px)
+    assert det.resolve(NetParams(nms_iou=0.6, min_side_px=3.0)).nms_iou == 0.6
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in det.verifier.modules())
+    net, _, _ = sign_verifier.load(tiny_verifier, torch.device("cpu"))
+    x = torch.rand(5, 3, sign_verifier.CROP, sign_verifier.CROP) - 0.5
+    with torch.inference_mode():
+        for a, b in zip(net(x), det.verifier(x.contiguous(memory_format=torch.channels_last))):
+            torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
 @pytest.mark.skipif(not (GTSDB / "gt.txt").is_file(), reason="no GTSDB sample in ../shared/data")
 def test_shipped_detector_finds_real_signs_it_never_saw():
     """The shipped weights on three photos of their own GTSDB validation split (real signs, real boxes)."""

@@ -451,7 +451,7 @@ def evaluate(detector, paths: list[Path], truth: dict[str, np.ndarray]) -> dict:
             "n_images": len(paths), "n_boxes": int(sum(len(v) for v in truth.values()))}
 
 
-def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: list[Path], epochs: int = 10,
+def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: list[Path], epochs: int = 20,
                      batch: int = 128, seed: int = 0, n_val: int = 120, width: int = 16, lr: float = 3e-3,
                      proposer_path: Path | None = None, command: str = "", log=print) -> dict:
     """Build the crops, train, measure on the GTSDB validation split; write the weights (with their
