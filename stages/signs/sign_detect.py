@@ -73,7 +73,7 @@ class NetParams:
     SignNet's 0.5 and 4 px; giving the verifier SignNet's cost 0.009 AP on the GTSDB validation split)."""
 
     # -1: the weights' own operating point: a SignVerifier checkpoint's score at precision 0.9 on its GTSDB
-    # validation split (sign_verifier.pt: 0.996, recall 0.82 there), SignNet's 0.5 (precision 0.57, recall 0.65)
+    # validation split (sign_verifier.pt: 0.971, recall 0.89 there), SignNet's 0.5 (precision 0.57, recall 0.65)
     min_score: float = -1.0
     max_height: int = 400  # images taller than this are scaled down to it first (GTSDB's 800 rows: half size)
     nms_iou: float = -1.0
@@ -245,7 +245,7 @@ class Detector:
 
             own = NetParams(self.operating_score, p.max_height, VerifierParams.nms_iou, VerifierParams.min_side_px)
         else:
-            own = NetParams(self.operating_score, p.max_height, 0.5, 4.0)
+            own = NetParams(self.operating_score, p.max_height, 0.5, 4.0)  # SignNet's (TorchScript: min_score only)
         return replace(p, **{f: getattr(own, f) for f in ("min_score", "nms_iou", "min_side_px") if getattr(p, f) < 0})
 
     def __call__(self, img: np.ndarray, p: NetParams) -> list[dict]:
