@@ -9,7 +9,7 @@ high, and the boxes of a second proposer, SignNet (a one-stage net: it finds the
 white-on-grey signs colour misses; its weights travel inside this checkpoint). On the GTSDB validation
 split colour alone proposes 70% of the signs, SignNet 82%, the two together 90%. Each proposal's 32x32 crop (with context around the box) goes to SignVerifier, a small CNN that
 says background or which sign shape, which of GTSDB's 43 classes, and how to move the box onto the
-sign; a second look at the moved box gives the final score. It is trained on GTSDB photos (their
+sign; a second look at the moved box and the first give the final score. It is trained on GTSDB photos (their
 boxes jittered, and their proposals: the hard negatives), on drawn plates pasted into them (the
 rectangular plates GTSDB does not label), on generated stereo scenes (the flow's benchmark of record)
 and on sign-free real road photos.
@@ -76,7 +76,7 @@ def proposals(img: np.ndarray, p: VerifierParams = VerifierParams()) -> np.ndarr
     scale = min(1.0, p.proposal_height / H)
     small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else img
     kernel = np.ones((3, 3), np.uint8)
-    regions, grow, hsv_family = [], [], []
+    regions, grow = [], []
     for k, m in enumerate(_colour_masks(small, p)):
         m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, kernel)
         _, _, st, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
@@ -84,20 +84,24 @@ def proposals(img: np.ndarray, p: VerifierParams = VerifierParams()) -> np.ndarr
         side = np.maximum(st[:, 2], st[:, 3])
         regions.append(st[(side >= 3) & (side <= p.max_side_frac * small.shape[0])])
         grow.append(np.full(len(regions[-1]), k in _YELLOW))
-        hsv_family.append(np.full(len(regions[-1]), k < 4))
+    n_hue = sum(len(r) for r in regions[:4])  # the HSV masks' regions come first
     st = np.concatenate(regions).astype(np.float64)
     reg = np.c_[st[:, 0] - 0.5, st[:, 1] - 0.5, st[:, 0] + st[:, 2] - 0.5, st[:, 1] + st[:, 3] - 0.5]
     area = st[:, 4]
     gap = 1.5
-    touch = ((reg[:, None, 0] - gap <= reg[None, :, 2]) & (reg[None, :, 0] - gap <= reg[:, None, 2])
-             & (reg[:, None, 1] - gap <= reg[None, :, 3]) & (reg[None, :, 1] - gap <= reg[:, None, 3]))
-    hue = np.concatenate(hsv_family)  # unions of the HSV regions only (two-colour faces: plates, discs)
-    i, j = np.nonzero(np.triu(touch & hue[:, None] & hue[None, :], 1))
+    hue = reg[:n_hue]  # unions of the HSV regions only (two-colour faces: plates, discs)
+    touch = ((hue[:, None, 0] - gap <= hue[None, :, 2]) & (hue[None, :, 0] - gap <= hue[:, None, 2])
+             & (hue[:, None, 1] - gap <= hue[None, :, 3]) & (hue[None, :, 1] - gap <= hue[:, None, 3]))
+    i, j = np.nonzero(np.triu(touch, 1))
     union = np.c_[np.minimum(reg[i, :2], reg[j, :2]), np.maximum(reg[i, 2:], reg[j, 2:])]
-    y = np.concatenate(grow)  # a yellow core inside a white border (priority road): its box grown to the border
-    c, half = (reg[y, :2] + reg[y, 2:]) / 2, (reg[y, 2:] - reg[y, :2]) * 0.8
     w, h = reg[:, 2] - reg[:, 0], reg[:, 3] - reg[:, 1]
-    tall, wide = h > 1.6 * w, w > 1.6 * h  # two signs above one another (or side by side) merged: each one
+    aspect = np.maximum(w / h, h / w)
+    # A yellow core inside a white border (priority road): its box grown to the border. Two signs above one
+    # another (or side by side) merged: each one. Only from about square cores and from regions up to 2.6:1
+    # (not the ends of poles and facades): a sixth fewer proposals, the same AP on 96 held-in training photos.
+    y = np.concatenate(grow) & (aspect <= 1.5)
+    c, half = (reg[y, :2] + reg[y, 2:]) / 2, (reg[y, 2:] - reg[y, :2]) * 0.8
+    tall, wide = (h > 1.6 * w) & (aspect <= 2.6), (w > 1.6 * h) & (aspect <= 2.6)
     top, left = np.c_[reg[tall, :3], reg[tall, 1] + w[tall]], np.c_[reg[wide, :2], reg[wide, 0] + h[wide], reg[wide, 3]]
     bottom = np.c_[reg[tall, 0], reg[tall, 3] - w[tall], reg[tall, 2:]]
     right = np.c_[reg[wide, 2] - h[wide], reg[wide, 1], reg[wide, 2:]]
@@ -146,7 +150,8 @@ def crop_u8(img: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 
 
 def to_input(crops: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(crops).permute(0, 3, 1, 2).float() / 255.0 - 0.5
+    """The crops as the verifier's input: centred on 0, channels-last as they are in memory."""
+    return torch.from_numpy(crops).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
 
 
 # ---------------------------------------------------------------- the verifier
@@ -191,11 +196,14 @@ def apply_deltas(boxes: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.c_[cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2]
 
 
-def _verify(net: SignVerifier, img: np.ndarray, boxes: np.ndarray, device) -> tuple[np.ndarray, ...]:
+def _verify(net: SignVerifier, img: np.ndarray, boxes: np.ndarray, device, batch: int = 64
+            ) -> tuple[np.ndarray, ...]:
+    """Shape and class probabilities and box deltas of the boxes' crops, `batch` crops at a time (on CPU 64
+    crops run 3x faster than 1024: their activations stay in the cache)."""
     shape, cls, box = [], [], []
-    with torch.no_grad():
-        for k in range(0, len(boxes), 1024):
-            s, c, b = net(to_input(crop_u8(img, boxes[k:k + 1024])).to(device))
+    with torch.inference_mode():
+        for k in range(0, len(boxes), batch):
+            s, c, b = net(to_input(crop_u8(img, boxes[k:k + batch])).to(device))
             shape.append(torch.softmax(s, 1).cpu())
             cls.append(torch.softmax(c, 1).cpu())
             box.append(b.cpu())
@@ -205,19 +213,22 @@ def _verify(net: SignVerifier, img: np.ndarray, boxes: np.ndarray, device) -> tu
 def detect(net: SignVerifier, img: np.ndarray, p: VerifierParams = VerifierParams(),
            proposer: sign_net.SignNet | None = None) -> list[dict]:
     """Sign boxes of one BGR image in its own pixels (pixel centres at integers), best first: proposals
-    (colour, and the proposer net's) verified, moved by the verifier, verified again at the moved box."""
+    (colour, and the proposer net's) verified, moved by the verifier, verified again at the moved box. The
+    score is the geometric mean of the two looks': a box both looks call a sign ranks above one only the
+    second look likes (AP +0.008 on photos held out of a training run, with either NMS IoU)."""
     boxes = all_proposals(img, p, proposer)
     if not len(boxes):
         return []
     device = next(net.parameters()).device
     shape, _, d = _verify(net, img, boxes, device)
-    live = 1 - shape[:, 0] >= min(0.05, p.min_score)
-    boxes = apply_deltas(boxes[live], d[live])
+    first = 1 - shape[:, 0]
+    live = first >= max(0.05, p.min_score ** 2)  # below 0.05: background; and the second look scores at most 1
+    boxes, first = apply_deltas(boxes[live], d[live]), first[live]
     if not len(boxes):
         return []
     shape, cls, d = _verify(net, img, boxes, device)
     boxes = apply_deltas(boxes, d)
-    score = 1 - shape[:, 0]
+    score = np.sqrt(first * (1 - shape[:, 0]))
     H, W = img.shape[:2]
     boxes = np.c_[np.maximum(boxes[:, :2], -0.5), np.minimum(boxes[:, 2], W - 0.5), np.minimum(boxes[:, 3], H - 0.5)]
     ok = np.flatnonzero((score >= p.min_score) & (np.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
@@ -444,7 +455,7 @@ def evaluate(detector, paths: list[Path], truth: dict[str, np.ndarray]) -> dict:
             "n_images": len(paths), "n_boxes": int(sum(len(v) for v in truth.values()))}
 
 
-def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: list[Path], epochs: int = 10,
+def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: list[Path], epochs: int = 20,
                      batch: int = 128, seed: int = 0, n_val: int = 120, width: int = 16, lr: float = 3e-3,
                      proposer_path: Path | None = None, command: str = "", log=print) -> dict:
     """Build the crops, train, measure on the GTSDB validation split; write the weights (with their
