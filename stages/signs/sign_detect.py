@@ -73,7 +73,7 @@ class NetParams:
     SignNet's 0.5 and 4 px; giving the verifier SignNet's cost 0.009 AP on the GTSDB validation split)."""
 
     # -1: the weights' own operating point: a SignVerifier checkpoint's score at precision 0.9 on its GTSDB
-    # validation split (sign_verifier.pt: 0.969, recall 0.91 there), SignNet's 0.5 (precision 0.57, recall 0.65)
+    # validation split (sign_verifier.pt: 0.971, recall 0.89 there), SignNet's 0.5 (precision 0.57, recall 0.65)
     min_score: float = -1.0
     max_height: int = 400  # images taller than this are scaled down to it first (GTSDB's 800 rows: half size)
     nms_iou: float = -1.0
