@@ -94,14 +94,10 @@ def proposals(img: np.ndarray, p: VerifierParams = VerifierParams()) -> np.ndarr
              & (hue[:, None, 1] - gap <= hue[None, :, 3]) & (hue[None, :, 1] - gap <= hue[:, None, 3]))
     i, j = np.nonzero(np.triu(touch, 1))
     union = np.c_[np.minimum(reg[i, :2], reg[j, :2]), np.maximum(reg[i, 2:], reg[j, 2:])]
-    w, h = reg[:, 2] - reg[:, 0], reg[:, 3] - reg[:, 1]
-    aspect = np.maximum(w / h, h / w)
-    # A yellow core inside a white border (priority road): its box grown to the border. Two signs above one
-    # another (or side by side) merged: each one. Only from about square cores and from regions up to 2.6:1
-    # (not the ends of poles and facades): a sixth fewer proposals, the same AP on 96 held-in training photos.
-    y = np.concatenate(grow) & (aspect <= 1.5)
+    y = np.concatenate(grow)  # a yellow core inside a white border (priority road): its box grown to the border
     c, half = (reg[y, :2] + reg[y, 2:]) / 2, (reg[y, 2:] - reg[y, :2]) * 0.8
-    tall, wide = (h > 1.6 * w) & (aspect <= 2.6), (w > 1.6 * h) & (aspect <= 2.6)
+    w, h = reg[:, 2] - reg[:, 0], reg[:, 3] - reg[:, 1]
+    tall, wide = h > 1.6 * w, w > 1.6 * h  # two signs above one another (or side by side) merged: each one
     top, left = np.c_[reg[tall, :3], reg[tall, 1] + w[tall]], np.c_[reg[wide, :2], reg[wide, 0] + h[wide], reg[wide, 3]]
     bottom = np.c_[reg[tall, 0], reg[tall, 3] - w[tall], reg[tall, 2:]]
     right = np.c_[reg[wide, 2] - h[wide], reg[wide, 1], reg[wide, 2:]]
