@@ -273,6 +273,7 @@ def _one_water_pothole(run, matrix, z_rim, z_water):
     near = [r for r, p in zip(rows, found) if math.hypot(p[0] - b.x, p[1] - b.y) < 0.5 * b.radius]
     assert len(near) == 1 and near[0]["water_filled"]
     assert 0.3 * (z_rim - z_water) < near[0]["max_depth_m"] <= b.depth  # the waterline: a lower bound
+    assert abs(near[0]["area_m2"] - b.area) < 0.3 * b.area  # the outline goes round the water, not inside the wall
     others = [r for r, p in zip(rows, found) if math.hypot(p[0] - b.x, p[1] - b.y) >= 0.5 * b.radius]
     assert len(others) == len(BOWLS) - 1 and not any(r["water_filled"] for r in others)
 

@@ -323,7 +323,10 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     around = float(surf.counts[win][ring_ok].mean()) if ring_ok.any() else median_count
     density_ratio = float(surf.counts[win][inside].mean() / around) if inside.any() else 0.0
     cell_area = g.cell**2
-    outline = rim_outline(deep_fraction(surf, win, local, params.edge_depth_m), filled, 0.5)
+    deep = deep_fraction(surf, win, local, params.edge_depth_m)
+    if water:  # the water's surface gave no points: it is inside the rim, or the contour may go round another dip
+        deep = np.where(hole, 1.0, deep)
+    outline = rim_outline(deep, filled, 0.5)
     area = abs(polygon_area(outline)) * cell_area if len(outline) else float(filled.sum()) * cell_area
     diameter = math.sqrt(4 * area / math.pi)
     # a pothole only a few cells across (a sparse cloud's coarse cells) is smoothed less and its floor fitted
