@@ -30,13 +30,14 @@ class RerunRecorder:
     Subtrees declared with `frame(path, matrix)` are in a frame of their own (e.g. the SfM frame),
     tied to the world by the transform logged there.
 
-    Clouds above `max_points` are logged as an even subsample (and say so), camera images downsampled to
+    Clouds above `max_points` are logged as an even subsample (and say so; a viewer redraws every shown point
+    each frame while a recording loads, and a software renderer is slow at it), camera images downsampled to
     `max_image_width` (JPEG), depth maps without an image to `max_depth_width` (float16), so years of
     nightly recordings stay a size one can keep; the full data are artifacts in the store. `close()`
     sends the default layout (a blueprint) drawn from what was logged.
     """
 
-    def __init__(self, path: str | os.PathLike, recording_id: str, world_prefix: str, max_points: int = 300_000,
+    def __init__(self, path: str | os.PathLike, recording_id: str, world_prefix: str, max_points: int = 100_000,
                  max_image_width: int = 480, max_depth_width: int = 320, title: str = ""):
         import rerun as rr
 
@@ -204,8 +205,12 @@ class RerunRecorder:
                                                 albedo_factor=colors if single else None))
 
     def image(self, path, image) -> None:
+        """An array, or an image file logged as it is (a PNG stays compressed: a viewer decodes it when shown)."""
         entity = self._seen(self._entity(path), "Image")
-        self.stream.log(entity, self._rr.Image(np.asarray(image)))
+        if isinstance(image, str | os.PathLike):
+            self.stream.log(entity, self._rr.EncodedImage(path=image))
+        else:
+            self.stream.log(entity, self._rr.Image(np.asarray(image)))
 
     def depth(self, path, depth, meter: float = 1.0) -> None:
         entity = self._seen(self._entity(path), "DepthImage")
@@ -395,12 +400,14 @@ def _under(entity: str, root: str) -> bool:
 
 def default_hidden(logged: dict[str, str], prefix: str) -> list[str]:
     """What the default 3D view hides: every stage's cloud but the last (the final road) of each part of the run
-    (the survey, or each chunk of a long one under `chunks/<k>`, whose roads replace the survey-level cloud),
-    the SfM frame (its clouds, path and depth maps, placed by a similarity only), the tiles' inlier samples."""
+    (the survey, or each chunk of a long one under `chunks/<k>`, whose roads replace the survey-level cloud;
+    the SfM clouds are no such part, else they hid a survey's road), the SfM frame (its clouds, path and depth
+    maps, placed by a similarity only), the tiles' inlier samples."""
     scopes: dict[str, list[str]] = {}
     for e, kind in logged.items():
-        if kind == "Points3D" and e.startswith(f"{prefix}/") and "/cloud/" in e[len(prefix):]:
-            scopes.setdefault(e[:e.index("/cloud/", len(prefix))], []).append(e)
+        scope = e.rpartition("/cloud/")[0]
+        if kind == "Points3D" and (scope == prefix or scope.startswith(f"{prefix}/chunks/")):
+            scopes.setdefault(scope, []).append(e)
     chunked = any(scope != prefix for scope in scopes)
     clouds = [e for scope, es in scopes.items() for e in (es if chunked and scope == prefix else es[:-1])]
     sfm = [f"{prefix}/sfm"] if any(_under(e, f"{prefix}/sfm") for e in logged) else []
@@ -450,7 +457,8 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
         views3d.append(rrb.Spatial3DView(
             origin=f"/{root}", name=f"3D {root}", contents=["$origin/**", *(f"- /{e}" for e in flat if _under(e, root))],
             overrides={f"/{e}": rrb.EntityBehavior(visible=False) for e in off if _under(e, root)},
-            eye_controls=rrb.EyeControls3D(**eye) if eye else None))
+            eye_controls=rrb.EyeControls3D(**eye) if eye else None,
+            background=[32, 32, 32]))  # dark in the web viewer too, whose light default hides a road white at 0 mm
     cams, depths = [], []
     for p in pinholes:
         depth = [e for e in logged if e == f"{p}/depth"]
@@ -476,9 +484,11 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
     else:  # a cloud job: the world beside its tables, the heatmap below (a road is long: the map is wide)
         top = _stack(rrb.Horizontal, [_stack(rrb.Vertical, views3d, [1] * len(views3d)), bottom], [3, 2])
         root = _stack(rrb.Vertical, [top, _tabs([*maps, *depths])], [3, 1])
-    timeline = "frame" if images else "stage"
+    # a camera job opens paused on the frame timeline's first frame (where every stage's data are): following,
+    # the viewer decoded and drew each keyframe as it arrived; the stage timeline follows to the last stage
+    time = {"timeline": "frame", "play_state": "paused"} if images else {"timeline": "stage", "play_state": "following"}
     return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="collapsed", timeline=timeline, play_state="following"))
+                         rrb.TimePanel(state="collapsed", **time))
 
 
 def _stack(kind, parts: list, shares: list[int]):

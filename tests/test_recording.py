@@ -92,6 +92,17 @@ def test_pothole_job_recording_opens_on_the_road_and_outlines(tmp_path, capsys):
     assert focus["class"] == "3D" and focus["origin"] == "/world/p1"
 
 
+def test_a_surveys_sfm_cloud_does_not_hide_its_road():
+    """SfM's sparse cloud is under `sfm/cloud/`, not a chunk's `chunks/<k>/cloud/`: the final road stays shown."""
+    from storage.recording import default_hidden
+
+    logged = {f"world/s/cloud/{c}": "Points3D" for c in ("imported", "clean", "road", "elevation")}
+    logged["world/s/sfm/cloud/sparse"] = "Points3D"
+    hidden = default_hidden(logged, "world/s")
+    assert "world/s/cloud/elevation" not in hidden and "world/s/sfm" in hidden
+    assert {"world/s/cloud/imported", "world/s/cloud/clean", "world/s/cloud/road"} <= set(hidden)
+
+
 def test_sign_job_recording_has_one_camera_with_its_boxes_on_the_frame_timeline(tmp_path):
     from flows.cli import main
     from stages.synth.signs import SignSceneParams, make_sign_scenes

@@ -93,9 +93,7 @@ def heatmap(io: StageIO, params: HeatmapParams) -> None:
     io.metric("grid_shape", list(elevation.shape))
     io.rec.heatmap("heatmap/elevation_mm", elevation * 1000.0,
                    colour_limit_mm([p["max_depth_m"] for p in potholes], params.range_mm), unit="mm")
-    from PIL import Image
-
-    io.rec.image("heatmap/png", np.asarray(Image.open(path).convert("RGB")))
+    io.rec.image("heatmap/png", path)
 
 
 STAGE = Stage(name="heatmap", fn=heatmap, params=HeatmapParams, inputs=("grid", "potholes"), outputs=("heatmap",),
