@@ -142,9 +142,12 @@ def main(argv: list[str] | None = None) -> int:
         from bench.webviewer import open_in_web_viewer
 
         try:
-            web, _ = open_in_web_viewer(path, timeout_s=args.web_timeout)
-            row("web (Chromium, SwiftShader WebGL): content drawn", web["drawn"], "< 10")
-            row("web: drawn in full (to one screenshot)", web["settled"], "< 10")
+            web, png = open_in_web_viewer(path, timeout_s=args.web_timeout)
+            shot = path.with_suffix(".web.png")
+            shot.write_bytes(png)  # to see that what settled is the default view, not a welcome or error screen
+            row("web (Chromium, SwiftShader WebGL): content drawn", web["drawn"], "< 10",
+                note="within 2% of the pixels of the settled picture")
+            row("web: drawn in full (then unchanged for 5 s)", web["settled"], "< 10", note=str(shot))
         except NoViewer as e:
             print(f"skipped the web viewer: {e}")
         except TimeoutError as e:  # SwiftShader on a loaded machine: no frame at all within the wait

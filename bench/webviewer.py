@@ -141,33 +141,36 @@ def _stop(proc: subprocess.Popen) -> None:
     proc.wait(timeout=30)
 
 
-def drawn_fraction(png: bytes) -> float:
-    """The share of bright pixels: the viewer's loading screens are dark, a drawn road or image is not."""
+def _grey(png: bytes):
     import io
 
     import numpy as np
     from PIL import Image
 
-    grey = np.asarray(Image.open(io.BytesIO(png)).convert("L"))
-    return float((grey > 90).mean())
+    return np.asarray(Image.open(io.BytesIO(png)).convert("L").reduce(4), dtype=np.int16)
 
 
-def open_in_web_viewer(recording: str | Path, timeout_s: float = 180.0, poll_s: float = 0.5) -> tuple[dict, bytes]:
-    """Seconds from starting Chromium on the viewer's URL until `drawn` (the first screenshot with the recording's
-    content on it: over 3% bright pixels) and `settled` (the first of two identical screenshots after it);
-    and the last screenshot."""
+def open_in_web_viewer(recording: str | Path, timeout_s: float = 180.0, poll_s: float = 0.5, quiet_s: float = 5.0,
+                       close: float = 0.02) -> tuple[dict, bytes]:
+    """Seconds from starting Chromium on the viewer's URL until `settled` (the first screenshot of the picture
+    that then stayed unchanged for `quiet_s`: the default view drawn in full; while data arrive the viewer
+    redraws, its time bar grows and its latency counter ticks, and a loaded machine can stall the stream for a
+    screenshot or two) and `drawn` (the first screenshot within `close` (share of pixels) of that picture: its
+    content on screen; the light welcome and error screens no longer pass for it); and that picture."""
     with web_viewer(recording) as (page, t0):
-        out, previous, seen = {}, None, None
+        shots, since = [], 0.0
         while time.perf_counter() - t0 < timeout_s:
             try:
                 png, at = page.screenshot(), time.perf_counter() - t0
             except TimeoutError:
                 break
-            if drawn_fraction(png) > 0.03:
-                out.setdefault("drawn", at)
-                if png == previous:
-                    out["settled"] = seen
-                    return out, png
-            previous, seen = png, at
+            if not shots or png != shots[-1][1]:
+                shots.append((at, png))
+                since = at
+            elif at - since >= quiet_s:
+                final = _grey(png)
+                drawn = next(t for t, p in shots if (abs(_grey(p) - final) > 24).mean() < close)
+                return {"drawn": drawn, "settled": since}, png
             time.sleep(poll_s)
-        raise TimeoutError(f"{recording}: the web viewer had not drawn it after {timeout_s:.0f} s ({out})")
+        raise TimeoutError(f"{recording}: the web viewer had not settled after {timeout_s:.0f} s "
+                           f"({len(shots)} pictures)")
