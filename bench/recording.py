@@ -3,11 +3,11 @@ under 10 s in the web viewer on this machine), its size and entity count.
 
     python -m bench.recording [--keyframes 300] [--points 600000] [--work DIR] [--data ../shared/data]
 
-The recording is made through the real code paths: the potholes pipeline on a generated road (clouds, tile
-planes, outlines, heatmap, tables) into a store session's recorder, then what the survey stages log on it
-(sfm's sparse cloud and path in its own frame, dense's depth maps on `sfm/camera`, scale's keyframes with
-their pinholes on `camera`), the keyframe images taken from the real walk video in the data folder (a
-generated picture where it is missing). It is then opened in the native viewer, headless, drawing with the
+The recording is made through the real code paths, in the survey flow's order: into a store session's
+recorder what the survey stages log (sfm's sparse cloud and path in its own frame, dense's depth maps on
+`sfm/camera`, scale's keyframes with their pinholes on `camera`), the keyframe images taken from the real
+walk video in the data folder (a generated picture where it is missing), then the potholes pipeline on a
+generated road (clouds, tile planes, outlines, heatmap, tables). It is then opened in the native viewer, headless, drawing with the
 machine's Vulkan adapter (Mesa's lavapipe, software, without a GPU; bench/viewer.py), and timed to the
 first frame drawn in full. Without a viewer that can draw here the table says so and the bench skips.
 """
@@ -74,7 +74,6 @@ def make_recording(work: Path, keyframes: int, points: int, data: Path) -> tuple
     R = np.stack([right, np.cross(forward, right), forward])
     shutil.rmtree(work / "store", ignore_errors=True)  # a fresh store: cached steps would log nothing
     with Session.open(work / "store", survey_id="kf", survey_meta={"source": "bench.recording"}) as session:
-        pipelines.run(session, pipelines.POTHOLES, {"input": road / "cloud.laz"}, {"pointcloud_import": {"units": "m"}})
         rec = session.recorder
         centres = np.c_[np.linspace(0.0, length, keyframes), np.full(keyframes, 3.5), np.full(keyframes, 1.6)]
         sfm_to_metric = np.diag([2.0, 2.0, 2.0, 1.0])  # the SfM frame at half scale
@@ -90,6 +89,8 @@ def make_recording(work: Path, keyframes: int, points: int, data: Path) -> tuple
             rec.camera("camera", K, (R, t), (W, H), image=rgb)
             if i % 2 == 0:  # dense's reference views
                 rec.camera("sfm/camera", K, (R, t / 2), depth=road_depth(R, t, K) / 2)
+        # then the pothole stages on the metric cloud, as in the survey flow (a viewer gets the data in this order)
+        pipelines.run(session, pipelines.POTHOLES, {"input": road / "cloud.laz"}, {"pointcloud_import": {"units": "m"}})
     size = session.recording_path.stat().st_size
     return session.recording_path, {"keyframes": keyframes, "road_m": length, "cloud_points": points, "bytes": size}
 
