@@ -122,10 +122,9 @@ def _near(tp: dict, xy: np.ndarray) -> np.ndarray:
     return d, d < max(0.5 * tp["diameter_m"], 0.2)
 
 
-def _matches(truth: list[dict], found: list[dict], drive: Path, results: dict) -> list[tuple[dict, dict | None]]:
-    """Each true pothole with the nearest reported one whose centre (in the true frame) lies within half its
-    diameter (at least 0.2 m), or None."""
-    xy = _in_truth_frame(found, drive, results)
+def _matches(truth: list[dict], found: list[dict], xy: np.ndarray) -> list[tuple[dict, dict | None]]:
+    """Each true pothole with the nearest reported one whose centre (`xy`, in the true frame) lies within half
+    its diameter (at least 0.2 m), or None."""
     out = []
     for tp in truth:
         d, ok = _near(tp, xy)
@@ -143,10 +142,10 @@ def pothole_figures(drive: Path, results: dict) -> dict:
     found = read_rows(results["distresses"].outputs["potholes"].path)
     if not truth:
         return {"potholes_truth": 0}
-    pairs = [(tp, f) for tp, f in _matches(truth, found, drive, results) if f is not None]
+    xy = _in_truth_frame(found, drive, results)
+    pairs = [(tp, f) for tp, f in _matches(truth, found, xy) if f is not None]
     depth_err = [abs(f.get("max_depth_m", np.nan) - tp["max_depth_m"]) for tp, f in pairs]
     # precision: a reported pothole is true when it lies on any true pothole (of any size, water-filled or not)
-    xy = _in_truth_frame(found, drive, results)
     on_one = np.zeros(len(found), bool)
     for tp in (r for r in read_rows(drive / "truth_potholes.parquet") if r["is_pothole"]):
         on_one |= _near(tp, xy)[1]
@@ -180,7 +179,7 @@ def water_figures(drive: Path, results: dict, ahead_m: float = 8.0) -> dict:
     if not truth:
         return {}
     found = read_rows(results["distresses"].outputs["potholes"].path)
-    pairs = [(tp, f) for tp, f in _matches(truth, found, drive, results) if f is not None]
+    pairs = [(tp, f) for tp, f in _matches(truth, found, _in_truth_frame(found, drive, results)) if f is not None]
     return {"water_truth": len(truth), "water_found": len(pairs),
             "water_flagged": sum(bool(f.get("water_filled")) for _, f in pairs),
             "water_depth_mm": " ".join(f"{1000 * f['max_depth_m']:.0f}/{1000 * tp['max_depth_m']:.0f}"

@@ -74,6 +74,13 @@ def _disk_full(exc: BaseException) -> bool:
     return (isinstance(exc, OSError) and exc.errno == errno.ENOSPC) or "No space left on device" in str(exc)
 
 
+def _call(stage: Stage, io: StageIO, params) -> None:
+    """The stage's own code, stored run or not; an interrupt that native code in it re-raised as its own error
+    is the interrupt again, so the run ends killed."""
+    with stops_kept():
+        stage.fn(io, params)
+
+
 def _closing_status(exc: BaseException) -> str:
     """How a flow run that raised ends: interrupted or asked to exit is 'killed', the rest 'failed'."""
     return "killed" if isinstance(exc, KeyboardInterrupt | SystemExit) else "failed"
@@ -212,8 +219,7 @@ class Session:
         self._open_run = run_id
         t0 = time.perf_counter()
         try:
-            with stops_kept():
-                out = self._execute(stage, params, resolved, key)
+            out = self._execute(stage, params, resolved, key)
         except BaseException as exc:
             self._record_failure(stage, run_id, exc, time.perf_counter() - t0)
             raise
@@ -246,7 +252,7 @@ class Session:
         final_dir = self.store.stage_dir(self.survey_id, stage.name, key.cache_key)
         with atomic_dir(final_dir) as tmp:
             io = StageIO(inputs={n: a.path for n, a in resolved.items()}, outdir=tmp, rec=self.recorder)
-            stage.fn(io, params)
+            _call(stage, io, params)
             absent = [n for n in stage.outputs if n not in io.outputs or not io.outputs[n].exists()]
             if absent:
                 raise StageError(f"{stage.name}: did not write output(s) {', '.join(absent)}")
@@ -292,8 +298,7 @@ class Session:
         t0 = time.perf_counter()
         io = StageIO(inputs=paths, outdir=outdir, rec=self.recorder)
         outdir.mkdir(parents=True, exist_ok=True)
-        with stops_kept():
-            stage.fn(io, params)
+        _call(stage, io, params)
         absent = [n for n in stage.outputs if n not in io.outputs]
         if absent:
             raise StageError(f"{stage.name}: did not write output(s) {', '.join(absent)}")

@@ -206,14 +206,14 @@ def window_points(surf: Surface, win: tuple[slice, slice]) -> tuple[np.ndarray, 
     return iy[keep], ix[keep], heights[keep]
 
 
-def deep_fraction(surf: Surface, win: tuple[slice, slice], local: np.ndarray, level: float) -> np.ndarray:
+def deep_fraction(points: tuple[np.ndarray, np.ndarray, np.ndarray], local: np.ndarray, level: float) -> np.ndarray:
     """Per cell of the window: the fraction of its points deeper than `level` below the local surface.
 
     Its 0.5 contour is the `level` iso-line of the true surface, free of the cell-mean blur that pushes
     a low contour of mean depths outward by up to half a cell at a steep wall (and median-unbiased
-    under symmetric noise). NaN where a cell has no points.
+    under symmetric noise). NaN where a cell has no points. `points`: the window's, from `window_points`.
     """
-    iy, ix, heights = window_points(surf, win)
+    iy, ix, heights = points
     shape = local.shape
     lc = iy * shape[1] + ix
     deeper = (local.ravel()[lc] - heights) > level
@@ -223,9 +223,10 @@ def deep_fraction(surf: Surface, win: tuple[slice, slice], local: np.ndarray, le
         return np.where(n > 0, k / np.maximum(n, 1), np.nan).reshape(shape)
 
 
-def deep_points(surf: Surface, win: tuple[slice, slice], local: np.ndarray, cells: np.ndarray, level: float) -> int:
-    """How many points of the window's `cells` lie deeper than `level` below the local surface."""
-    iy, ix, heights = window_points(surf, win)
+def deep_points(points: tuple[np.ndarray, np.ndarray, np.ndarray], local: np.ndarray, cells: np.ndarray,
+                level: float) -> int:
+    """How many of the window's `points` (`window_points`) in `cells` lie deeper than `level` below the local surface."""
+    iy, ix, heights = points
     inside = cells[iy, ix]
     return int(np.count_nonzero(local[iy[inside], ix[inside]] - heights[inside] > level))
 
@@ -323,7 +324,8 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     around = float(surf.counts[win][ring_ok].mean()) if ring_ok.any() else median_count
     density_ratio = float(surf.counts[win][inside].mean() / around) if inside.any() else 0.0
     cell_area = g.cell**2
-    deep = deep_fraction(surf, win, local, params.edge_depth_m)
+    points = window_points(surf, win)
+    deep = deep_fraction(points, local, params.edge_depth_m)
     if water:  # the water's surface gave no points: it is inside the rim, or the contour may go round another dip
         deep = np.where(hole, 1.0, deep)
     outline = rim_outline(deep, filled, 0.5)
@@ -332,7 +334,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     # a pothole only a few cells across (a sparse cloud's coarse cells) is smoothed less and its floor fitted
     # on 3x3 cells, or its bowl would be averaged with the road around it (0.17 m, 47 mm deep at 7 cm cells: 10 mm)
     across = diameter / g.cell
-    sigma = max(min(1.0, max(across / 4, 0.5)), min(params.depth_sigma_m, params.depth_sigma_frac * diameter) / g.cell)
+    sigma = max(float(np.clip(across / 4, 0.5, 1.0)), min(params.depth_sigma_m, params.depth_sigma_frac * diameter) / g.cell)
     smooth = np.where(valid, masked_smooth(depth, valid, sigma), np.nan)
     d_in = np.clip(depth[inside], 0.0, None)
     max_depth = deepest(depth, smooth, inside, max(1 if across < 4 else 2, int(round(sigma)))) if inside.any() else 0.0
@@ -362,7 +364,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         reasons.append("shallow")
     if diameter < params.min_diameter_m:
         reasons.append("small")
-    if not water and deep_points(surf, win, local, inside, params.min_depth_m) < params.min_support_points:
+    if not water and deep_points(points, local, inside, params.min_depth_m) < params.min_support_points:
         reasons.append("unsupported")
     return {"s_m": float(centre[0]), "t_m": float(centre[1]), "z_level": z, "max_depth_m": max_depth,
             "mean_depth_m": float(d_in.mean()) if len(d_in) else 0.0, "area_m2": area, "volume_m3": volume,
