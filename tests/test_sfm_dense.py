@@ -159,6 +159,33 @@ def test_road_plane_guarded_by_the_drives_camera_height():
     assert abs(found - 1.5) < 0.01  # a road band near the expected height is measured, not replaced
 
 
+def test_road_up_follows_the_sparse_road_under_a_rolled_hand_held_camera():
+    """A walker's camera rolled 30 degrees over a tilted road: the image-up prior is 11 to 21 degrees off,
+    the sparse road under each camera puts its up within a degree of the road's normal."""
+    from scipy.spatial.transform import Rotation
+
+    from stages.geometry.road_up import road_up_vectors
+
+    rng = np.random.default_rng(1)
+    normal = Rotation.from_euler("y", 5, degrees=True).apply([0.0, 0.0, 1.0])  # a 5 degree cross slope
+    e1 = np.cross(normal, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    xy = rng.uniform([-3, -1], [3, 12], (3000, 2))
+    road = xy[:, :1] * e1 + xy[:, 1:] * e2 + rng.normal(0, 0.003, (3000, 1)) * normal
+    kerb = np.column_stack([rng.uniform(3, 3.2, 300), rng.uniform(-1, 12, 300), rng.uniform(0, 1, 300)])
+    centres = np.array([1.2 * normal + s * e2 for s in np.linspace(0, 8, 9)])
+    look = Rotation.from_euler("x", -120, degrees=True)  # camera z ahead and down, y down the road's image
+    rotations = [(Rotation.from_euler("z", 30 * (-1) ** i, degrees=True) * look).as_matrix().T for i in range(9)]
+
+    def off_deg(ups):
+        return np.degrees(np.arccos(np.clip(np.abs(ups @ normal), -1, 1)))
+
+    assert off_deg(road_up_vectors(rotations, centres)).min() > 10  # the no-roll prior: 11 and 21 degrees off
+    fitted = road_up_vectors(rotations, centres, np.vstack([road, kerb]))
+    assert off_deg(fitted).max() < 1.0 and (fitted @ normal > 0).all()
+
+
 def test_survey_recording_has_one_camera_entity_in_the_metric_frame(drive, reconstruction, tmp_path):
     """sfm, dense and scale logging into one real .rrd: one camera entity with a pinhole and an image per
     keyframe on the frame timeline, the SfM frame tied to the metric one, entities not per frame."""

@@ -30,7 +30,8 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from stages.geometry.msac import fit_plane
-from stages.survey.sfm import camera_matrices, read_cameras, road_up_vectors
+from stages.geometry.road_up import road_up_vectors
+from stages.survey.sfm import camera_matrices, read_cameras
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
@@ -367,7 +368,7 @@ def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, 
     neighbours each used and its scene unit; views without neighbours, sweep hypotheses or road pixels are
     skipped, and so are the pixels of static overlays."""
     centres = np.array([v.centre for v in views])
-    ups = road_up_vectors([v.R for v in views], centres)
+    ups = road_up_vectors([v.R for v in views], centres, sparse_xyz)
     depths: dict[int, np.ndarray] = {}
     confs: dict[int, np.ndarray] = {}
     units: list[float] = []

@@ -29,8 +29,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.geometry.msac import fit_plane
+from stages.geometry.road_up import road_up_vectors
 from stages.geometry.transform import umeyama
-from stages.survey.sfm import camera_matrices, read_cameras, road_up_vectors
+from stages.survey.sfm import camera_matrices, read_cameras
 from storage.pointcloud import read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main

@@ -468,22 +468,6 @@ def camera_matrices(row: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return K, R, np.array([row["tx"], row["ty"], row["tz"]])
 
 
-def road_up_vectors(rotations: list[np.ndarray], centres: np.ndarray) -> np.ndarray:
-    """Per camera, road 'up' in world coordinates: the image-up axis made orthogonal to the travel direction.
-
-    A survey camera does not roll and moves along the road, so the road normal lies in the camera's
-    y-z plane and is perpendicular to the direction of travel, whatever the pitch.
-    """
-    ups = []
-    for i, R in enumerate(rotations):
-        a, b = centres[max(i - 1, 0)], centres[min(i + 1, len(centres) - 1)]
-        travel = (b - a) / max(np.linalg.norm(b - a), 1e-12)
-        up = -R[1]  # camera -y axis in world coordinates
-        up = up - (up @ travel) * travel
-        ups.append(up / np.linalg.norm(up))
-    return np.array(ups)
-
-
 STAGE = Stage(name="sfm", fn=sfm, params=SfmParams, inputs=("frames",), outputs=("cameras", "sparse"))
 
 if __name__ == "__main__":
