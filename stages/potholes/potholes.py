@@ -314,7 +314,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     if water:
         filled = ndimage.binary_fill_holes(filled | hole)
     elif surf.rgb is not None:  # water that gave depths: the mirror image of the sky and the rim, below the water
-        water, shore_depth = _sky_in_it(surf.rgb[win], valid, depth, filled, g.cell, params)
+        water, shore_depth = _sky_in_it(surf.rgb[win], valid, depth, filled, hole, g.cell, params)
         mirrored = water
     ring = ndimage.binary_dilation(filled, disk(ring_cells + 1)) & ~ndimage.binary_dilation(filled, disk(1))
     footprint = (filled | ring) & surf.road[win] & ~(hole & water)
@@ -374,8 +374,8 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
             "outline_level": outline_xy, "local": local, "filled": filled, "water_filled": water}
 
 
-def _sky_in_it(rgb: np.ndarray, valid: np.ndarray, depth: np.ndarray, filled: np.ndarray, cell: float,
-               params: PotholeParams) -> tuple[bool, float]:
+def _sky_in_it(rgb: np.ndarray, valid: np.ndarray, depth: np.ndarray, filled: np.ndarray, hole: np.ndarray,
+               cell: float, params: PotholeParams) -> tuple[bool, float]:
     """(whether a candidate's inside is sky-coloured water, the depth of its shore): standing water that
     mirrors the sky gives the dense matcher the sky's gradient and the mirrored rim, so it has depths, at or
     below the water (a mirror image lies as far below it as the rim above). Sky-coloured: bluer than the road
@@ -390,8 +390,10 @@ def _sky_in_it(rgb: np.ndarray, valid: np.ndarray, depth: np.ndarray, filled: np
         return False, 0.0
     sky = inside & (chroma >= np.median(chroma[ring]) + params.water_sky_chroma) & (grey >= np.median(grey[ring]))
     sky = ndimage.binary_opening(sky)
-    # the sky shows in the middle of the water only (at its edge the mirror holds the rim): a smaller share will do
-    if sky.sum() < max(params.water_min_share / 4 * filled.sum(), params.water_min_area_m2 / cell**2):
+    # the sky shows in the middle of the water only (at its edge the mirror holds the rim): a smaller share will
+    # do; where the water gave no points at all (a hole in the data beside it) that is water's surface too
+    least = params.water_min_area_m2 / cell**2
+    if sky.sum() < least or sky.sum() + (hole & ~filled).sum() < max(params.water_min_share / 4 * filled.sum(), least):
         return False, 0.0
     shore = ndimage.binary_dilation(sky, disk(1)) & inside & ~sky
     if shore.sum() < 4:
