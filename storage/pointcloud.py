@@ -65,12 +65,13 @@ class Cloud:
 
 
 def _las_scale(xyz: np.ndarray) -> float:
-    """Finest power-of-ten scale (<= 0.1 mm for metric clouds) that keeps int32 coordinates in range."""
+    """Finest power-of-ten scale that keeps int32 coordinates in range: 0.1 mm or finer for a metric cloud under
+    200 km, coarser only for a wider one (an SfM cloud with a point triangulated from near-parallel rays)."""
     if len(xyz) == 0:
         return 1e-4
     extent = float(np.max(xyz.max(axis=0) - np.floor(xyz.min(axis=0)))) if len(xyz) > 1 else 1.0  # from the offset
     needed = max(extent, 1e-6) / 2.0e9
-    return min(1e-4, 10.0 ** math.ceil(math.log10(needed)))
+    return 10.0 ** math.ceil(math.log10(needed))
 
 
 def _las_header(meta: dict, has_rgb: bool, extra: dict[str, np.dtype], scale: float, offsets: np.ndarray):

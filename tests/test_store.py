@@ -244,6 +244,16 @@ def test_bad_input_gives_one_line_error_and_nothing_stored(tmp_path, cli, case):
         assert cat.rows("SELECT count(*) AS n FROM artifacts WHERE NOT external") == [{"n": 0}]
 
 
+def test_a_cloud_wider_than_int32_at_a_tenth_of_a_millimetre_is_written_and_read_back(tmp_path):
+    """An SfM sparse cloud once held a point 10^6 units out (near-parallel rays): LAS at 0.1 mm overflowed."""
+    cloud = plane_cloud(1000)
+    cloud.xyz[0] = [3.0e6, -2.0e5, 1.0e6]
+    back = read_cloud(write_las(tmp_path / "wide.las", cloud))
+    assert np.abs(back.xyz - cloud.xyz).max() < 1e-2
+    near = read_cloud(write_las(tmp_path / "near.las", plane_cloud(1000)))
+    assert np.abs(near.xyz - plane_cloud(1000).xyz).max() < 1e-7  # an ordinary cloud keeps its fine scale
+
+
 def test_units_detected_and_converted(tmp_path, cli):
     mm = write_las(tmp_path / "mm.laz", plane_cloud(20_000, scale=1000.0))
     store = tmp_path / "store"
