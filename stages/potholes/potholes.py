@@ -19,7 +19,9 @@
    shallow (15-25 mm). When the cloud comes from our dense stage, each point says how many other
    depth maps agreed with it (`views_agreeing`); a candidate whose points were confirmed by one view
    only, on average, was seen too poorly to be measured (rendered drives: 6 of 9 false positives at
-   1.00-1.01, true potholes at 1.10 or more). Confidence combines coverage, density and depth-to-noise.
+   1.00-1.01, true potholes at 1.10 or more). A candidate whose max depth is under `min_depth_snr` times
+   its rim's RMS residual is the road's roughness or the cloud's noise ("noise"). Confidence combines
+   coverage, density and depth-to-noise.
 5. Water: standing water in a pothole mirrors the sky, so the cloud has a hole where its surface is. A
    hole in the data enclosed by the road (at least `water_min_area_m2`) joins the candidate around it (or
    is one). It is water when it is at least `water_min_share` of the pothole, its shore below the local
@@ -86,6 +88,11 @@ class PotholeParams:
     # points deeper than min_depth_m below the rim a pothole needs: in a sparse cloud one blunder that
     # outlier removal left, alone in its cell, would otherwise smooth into a one-cell hole 15-35 mm deep
     min_support_points: int = 3
+    # a pothole's max depth at least this many times its rim's RMS residual: the road's own roughness and the
+    # cloud's noise make dips of a few of it (a worn real road at 1 m camera height: a '44 mm pothole' with a
+    # 21 mm RMS rim). At 4 a true 106 mm pothole that a forward camera saw only from 4-6 m away (measured 20 mm,
+    # rim 5.4 mm) went too; water is exempt, its depth is a lower bound
+    min_depth_snr: float = 3.0
     ring_m: float = 0.08
     min_coverage: float = 0.85
     deep_m: float = 0.04  # candidates at least this deep need only deep_min_coverage
@@ -364,6 +371,8 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         reasons.append("shallow")
     if diameter < params.min_diameter_m:
         reasons.append("small")
+    if not water and math.isfinite(rim_rms) and max_depth < params.min_depth_snr * rim_rms:
+        reasons.append("noise")
     if not water and deep_points(points, local, inside, params.min_depth_m) < params.min_support_points:
         reasons.append("unsupported")
     return {"s_m": float(centre[0]), "t_m": float(centre[1]), "z_level": z, "max_depth_m": max_depth,
