@@ -2,6 +2,7 @@
 under 10 s in the web viewer on this machine), its size and entity count.
 
     python -m bench.recording [--keyframes 300] [--points 600000] [--work DIR] [--data ../shared/data]
+                              [--recording FILE.rrd] [--no-native] [--web [--via grpc|http]]
 
 The recording is made through the real code paths, in the survey flow's order: into a store session's
 recorder what the survey stages log (sfm's sparse cloud and path in its own frame, dense's depth maps on
@@ -10,6 +11,12 @@ walk video in the data folder (a generated picture where it is missing), then th
 generated road (clouds, tile planes, outlines, heatmap, tables). It is then opened in the native viewer, headless, drawing with the
 machine's Vulkan adapter (Mesa's lavapipe, software, without a GPU; bench/viewer.py), and timed to the
 first frame drawn in full. Without a viewer that can draw here the table says so and the bench skips.
+
+With --web, an empty recording (the viewer's own start-up) and the survey's are each opened twice in the web
+viewer in headless Chromium (SwiftShader WebGL; bench/webviewer.py): cold (a new profile) and warm (a second
+browser on that profile), with where the time went from the DevTools events (page, the viewer's wasm
+downloaded and started, the recording's bytes received, the content drawn), the frames the viewer drew
+until then and the browser's CPU seconds (which depend less on what else the machine runs than seconds do).
 """
 
 from __future__ import annotations
@@ -95,6 +102,42 @@ def make_recording(work: Path, keyframes: int, points: int, data: Path) -> tuple
     return session.recording_path, {"keyframes": keyframes, "road_m": length, "cloud_points": points, "bytes": size}
 
 
+WEB_COLUMNS = {"load": "load", "page_loaded": "page", "wasm_downloaded": "wasm got", "wasm_started": "wasm run",
+               "data_first": "data 1st", "data_last": "data end", "drawn": "drawn", "settled": "settled",
+               "frames": "frames", "frame_median_s": "s/frame", "cpu": "CPU s"}
+
+
+def web_table(path: Path, via: str, timeout_s: float) -> None:
+    """Time the web viewer on an empty recording and on `path`, cold and warm, and print where the time went:
+    seconds from the navigation to each step (bench.webviewer.phases), frames drawn until the content was
+    and the median time of one, the browser's CPU seconds until then."""
+    from bench.viewer import NoViewer
+    from bench.webviewer import cold_and_warm, empty_recording
+
+    print(f"\nweb viewer (headless Chromium, SwiftShader WebGL), via {via}; seconds from the navigation, target "
+          f"drawn < 10 s; load: the 1-min load average at the start, on {os.cpu_count()} cores")
+    print("| recording | open | " + " | ".join(WEB_COLUMNS.values()) + " | wasm cached |")
+    print("|---|---|" + "---:|" * len(WEB_COLUMNS) + "---|")
+    empty = empty_recording(Path(tempfile.mkdtemp(prefix="bench-recording-")) / "empty.rrd")
+    for rec in (empty, path):
+        try:
+            opens = cold_and_warm(rec, via, timeout_s)
+        except NoViewer as e:
+            print(f"skipped the web viewer: {e}")
+            return
+        except TimeoutError as e:  # SwiftShader on a loaded machine: no frame at all within the wait
+            print(f"| {rec.name} | - | not within {timeout_s:.0f} s ({str(e)[:80]}) |")
+            continue
+        for which, t, png in opens:
+            t["cpu"] = sum(v for k, v in t.items() if k.startswith("cpu_"))
+            shot = rec.with_suffix(f".web-{which}.png")
+            shot.write_bytes(png)  # to see that what settled is the default view, not a welcome or error screen
+            cells = [f"{t[k]:.2f}" if isinstance(t.get(k), float) else str(t.get(k, "-")) for k in WEB_COLUMNS]
+            print(f"| {rec.name} | {which} | " + " | ".join(cells) + f" | {t.get('wasm_from_cache', '-')} |",
+                  flush=True)
+    print(f"(settled pictures: {path.with_suffix('.web-cold.png')} and beside it)")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--keyframes", type=int, default=300)
@@ -104,6 +147,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--recording", type=Path, default=None, help="time opening this .rrd instead of making one")
     ap.add_argument("--web", action="store_true", help="also time the web viewer in headless Chromium")
     ap.add_argument("--web-timeout", type=float, default=300.0, help="seconds to wait for the web viewer")
+    ap.add_argument("--via", choices=("grpc", "http"), default="grpc",
+                    help="how the web viewer gets the .rrd: rerun's gRPC proxy (as `roadhealth open --web`) or a "
+                         "static file over plain HTTP")
+    ap.add_argument("--no-native", action="store_true", help="skip the native viewer")
     args = ap.parse_args(argv)
     from bench.viewer import NoViewer, adapter_name, open_and_settle, open_viewer, view_reports
     from storage.recording import blueprint_views, entity_summary
@@ -130,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name:<64} | {shown} | {target:>6} |{' ' + note if note else ''}", flush=True)
 
     try:
+        if args.no_native:
+            raise NoViewer("--no-native")
         with open_viewer() as viewer:
             adapter = adapter_name(viewer)
             timing = open_and_settle(viewer, [str(path)])
@@ -140,20 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     except NoViewer as e:
         print(f"skipped the native viewer: {e}")
     if args.web:
-        from bench.webviewer import open_in_web_viewer
-
-        try:
-            web, png = open_in_web_viewer(path, timeout_s=args.web_timeout)
-            shot = path.with_suffix(".web.png")
-            shot.write_bytes(png)  # to see that what settled is the default view, not a welcome or error screen
-            row("web (Chromium, SwiftShader WebGL): content drawn", web["drawn"], "< 10",
-                note="within 2% of the pixels of the settled picture")
-            row("web: drawn in full (then unchanged for 5 s)", web["settled"], "< 10", note=str(shot))
-        except NoViewer as e:
-            print(f"skipped the web viewer: {e}")
-        except TimeoutError as e:  # SwiftShader on a loaded machine: no frame at all within the wait
-            row("web (Chromium, SwiftShader WebGL): content drawn", None, "< 10",
-                note=f"not within {args.web_timeout:.0f} s ({str(e)[:80]})")
+        web_table(path, args.via, args.web_timeout)
     return 0
 
 
