@@ -138,6 +138,26 @@ def web_table(path: Path, via: str, timeout_s: float) -> None:
     print(f"(settled pictures: {path.with_suffix('.web-cold.png')} and beside it)")
 
 
+def native_table(path: Path) -> None:
+    """Time the native viewer, headless, on `path` and print it (or why it was skipped)."""
+    from bench.viewer import NoViewer, adapter_name, open_and_settle, open_viewer, view_reports
+
+    print(f"\nseconds to open {path.name} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+    print(f"| {'viewer: what':<64} | {'seconds':>7} |")
+    print(f"|{'-' * 66}|{'-' * 9}|")
+    try:
+        with open_viewer() as viewer:
+            adapter = adapter_name(viewer)
+            timing = open_and_settle(viewer, [str(path)])
+            reports = view_reports(viewer)
+    except NoViewer as e:
+        print(f"skipped the native viewer: {e}")
+        return
+    print(f"| {f'native, headless ({adapter}): nothing left loading':<64} | {timing['loaded']:7.1f} |")
+    print(f"| {'native: first frame drawn in full (to one screenshot)':<64} | {timing['settled']:7.1f} | "
+          f"view errors: {'; '.join(reports) or 'none'}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--keyframes", type=int, default=300)
@@ -152,7 +172,6 @@ def main(argv: list[str] | None = None) -> int:
                          "static file over plain HTTP")
     ap.add_argument("--no-native", action="store_true", help="skip the native viewer")
     args = ap.parse_args(argv)
-    from bench.viewer import NoViewer, adapter_name, open_and_settle, open_viewer, view_reports
     from storage.recording import blueprint_views, entity_summary
 
     if args.recording:
@@ -168,26 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{path}")
     for k, v in made.items():
         print(f"  {k:<14} {v:.1f}" if isinstance(v, float) else f"  {k:<14} {v}")
-    print(f"\nseconds to open {path.name} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
-    print(f"| {'viewer: what':<64} | {'seconds':>7} | target |")
-    print(f"|{'-' * 66}|{'-' * 9}|--------|")
-
-    def row(name: str, seconds: float | None, target: str = "", note: str = "") -> None:
-        shown = f"{seconds:7.1f}" if seconds is not None else f"{'-':>7}"
-        print(f"| {name:<64} | {shown} | {target:>6} |{' ' + note if note else ''}", flush=True)
-
-    try:
-        if args.no_native:
-            raise NoViewer("--no-native")
-        with open_viewer() as viewer:
-            adapter = adapter_name(viewer)
-            timing = open_and_settle(viewer, [str(path)])
-            reports = view_reports(viewer)
-        row(f"native, headless ({adapter}): nothing left loading", timing["loaded"])
-        row("native: first frame drawn in full (to one screenshot)", timing["settled"],
-            note=f"view errors: {'; '.join(reports) or 'none'}")
-    except NoViewer as e:
-        print(f"skipped the native viewer: {e}")
+    if not args.no_native:
+        native_table(path)
     if args.web:
         web_table(path, args.via, args.web_timeout)
     return 0
