@@ -458,9 +458,6 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
             origin=f"/{root}", name=f"3D {root}", contents=["$origin/**", *(f"- /{e}" for e in flat if _under(e, root))],
             overrides={f"/{e}": rrb.EntityBehavior(visible=False) for e in off if _under(e, root)},
             eye_controls=rrb.EyeControls3D(**eye) if eye else None,
-            # no ground grid: software WebGL (SwiftShader) shades it over the whole view in every frame, about
-            # half of a frame's time while a survey loads (bench.recording --web); the road is the ground
-            line_grid=rrb.LineGrid3D(visible=False),
             background=[32, 32, 32]))  # dark in the web viewer too, whose light default hides a road white at 0 mm
     cams, depths = [], []
     for p in pinholes:
@@ -561,13 +558,13 @@ def values_at(path: str | os.PathLike, entity: str, component: str, times, timel
 
 def blueprint_views(path: str | os.PathLike) -> list[dict]:
     """The views of the layout sent with an .rrd: [{"class": "3D", "origin": ..., "name": ..., "hidden":
-    [entities the view hides], "grid": whether a 3D view draws its ground grid, where the layout says}, ...]."""
+    [entities the view hides]}, ...]."""
     from rerun.chunk import RrdReader
 
     reader = RrdReader(str(path))
     views: dict[str, dict] = defaultdict(lambda: {"hidden": []})
     names = {"ViewBlueprint:class_identifier": "class", "ViewBlueprint:space_origin": "origin",
-             "ViewBlueprint:display_name": "name", "LineGrid3D:visible": "grid"}
+             "ViewBlueprint:display_name": "name"}
     for store in reader.blueprints():
         for chunk in reader.stream(store=store):
             entity = str(chunk.entity_path)
@@ -580,7 +577,7 @@ def blueprint_views(path: str | os.PathLike) -> list[dict]:
                 if name not in names and name != "EntityBehavior:visible":
                     continue
                 values = [v for v in column.flatten().to_pylist() if v is not None]
-                if name in names and (len(parts) == 3 or parts[3:] == ["LineGrid3D"]) and values:
+                if name in names and len(parts) == 3 and values:
                     view[names[name]] = values[-1]
                 elif name == "EntityBehavior:visible" and values and not values[-1]:
                     over = entity.split("/ViewContents/overrides/", 1)[-1].removesuffix("/visualizers")

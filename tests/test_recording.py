@@ -75,7 +75,6 @@ def test_pothole_job_recording_opens_on_the_road_and_outlines(tmp_path, capsys):
     assert {"/world/p1/cloud/imported", "/world/p1/cloud/clean", "/world/p1/cloud/road",
             "/world/p1/potholes/rejected"} <= hidden
     assert "/world/p1/cloud/elevation" not in hidden  # the final road, coloured by elevation to its surface
-    assert views["3D"]["grid"] is False  # software WebGL shades a ground grid over the whole view each frame
     assert summary["/world/p1/cloud/elevation"]["colors"] == summary["/world/p1/cloud/road"]["positions"]
     plane = next(e for e in summary if e.endswith("/plane"))
     assert summary[plane]["albedo_factor"] == 1  # coloured by its residual, not white
