@@ -16,7 +16,7 @@ With --web, an empty recording (the viewer's own start-up) and the survey's are 
 viewer in headless Chromium (SwiftShader WebGL; bench/webviewer.py): cold (a new profile) and warm (a second
 browser on that profile), with where the time went from the DevTools events (page, the viewer's wasm
 downloaded and started, the recording's bytes received, the content drawn), the frames the viewer drew
-until then and the browser's CPU seconds (which depend less on what else the machine runs than seconds do).
+until then and the browser's CPU seconds from its first picture until then.
 """
 
 from __future__ import annotations

@@ -151,8 +151,7 @@ def _file_server(folder: Path):
 def browser(profile: Path, width: int = 1600, height: int = 900):
     """(DevTools page on about:blank, seconds Chromium took to start, its CPU seconds so far by process type):
     headless Chromium drawing WebGL with SwiftShader, on the profile folder `profile` (its HTTP cache: a
-    second browser on it opens warm), stopped on exit. CPU seconds, unlike wall seconds, hardly depend on
-    what else the machine runs."""
+    second browser on it opens warm), stopped on exit."""
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if not chromium:
         raise NoViewer("no chromium (apt-get install -y chromium) for the web-viewer timing")
