@@ -354,6 +354,38 @@ def test_shape_yaw_from_a_rendered_circle_sign(yaw_deg):
     assert np.degrees(both) > abs(yaw_deg - bearing) > 20
 
 
+@pytest.mark.parametrize("yaw_deg", [25.0, -25.0])
+def test_rectangle_yaw_from_its_top_and_bottom_edges(yaw_deg):
+    """A rectangular plate at 20 m turned 25 deg, where disparity says little: its top and bottom edges each
+    point at the vanishing point of the plate's horizontal lines, and with a near-blind stereo term the
+    two edges give the yaw within a few degrees (the bottom edge read on the flipped image must come
+    back with its slope and row in the image's own orientation)."""
+    from stages.synth.signs import Patch, _background_patches, _Noise, render
+
+    rng = np.random.default_rng(2)
+    calib = stereo_calib(SignSceneParams(width=480, height=200))
+    yaw = np.radians(yaw_deg)
+    centre = np.array([2.0, -1.6, 20.0])
+    plate = Patch(centre, np.array([np.cos(yaw), 0, -np.sin(yaw)]), np.array([0.0, -1.0, 0.0]), 0.6, 0.4,
+                  "rectangle", "sign", sign=0, colour=(160, 70, 10), border=(245, 245, 245), seed=3)
+    img, labels, _ = render(_background_patches(rng, 1.65)[:4] + [plate], calib.P2, 480, 200, 4, _Noise(rng))
+    ys, xs = np.nonzero(labels == 1)
+    y0, x0 = ys.min(), xs.min()
+    mask = labels[y0:ys.max() + 1, x0:xs.max() + 1] == 1
+    p = sign_refine.SignRefineParams()
+    edges = sign_refine.plate_edges(img, mask, (x0, y0), p.edge_px, bottom=True)
+    assert len(edges) == 2
+    for s, um, vm, sigma in edges:  # each edge on the line toward the vanishing point of its own row
+        model = (vm - calib.cy) * np.sin(yaw) / ((um - calib.cx) * np.sin(yaw) + calib.fx * np.cos(yaw))
+        assert abs(s - model) < max(3 * sigma, 0.004)
+    top, bottom = edges
+    assert bottom[2] > top[2] + 10  # the bottom edge lies below the top one in image rows
+    blind = (float(sign_refine.upright_slope(calib, centre, 0.0)), 1.0)  # stereo: no information
+    got, _, _ = sign_refine.combine_yaw(calib, None, centre, "rectangle", 0.0, np.radians(90.0), p, slope=blind,
+                                        edges=edges)
+    assert abs(np.degrees(got) - yaw_deg) < 4.0
+
+
 def test_far_range_guard_reads_the_fits_own_uncertainty():
     """Two upright planes at 25 deg: near, the disparity slope fixes the yaw; at 55 m a slope error of
     0.2 px across a 0.6 m sign leaves the yaw open, and the refined box falls back to facing the road."""

@@ -27,10 +27,13 @@ SGBM's disparities are integer-ish and noisy at the 0.1-0.3 px level, while a si
 20-30 m changes its disparity by about 0.2 px across its width. So the slope is refined on the image
 pair itself (`photometric`): the disparity line d = a u + c that best matches the right image to the
 left inside the mask (stereo_depth.fit_disparity_plane, all the plate's pixels at once), combined
-with SGBM's slope by their variances. A rectangle's top edge adds a monocular cue: an upright plate's
-horizontal edges point at their vanishing point on the horizon, cx - fx cot(yaw), so the edge's image
-slope, measured to sub-pixel rows per column, gives the yaw (`edge_yaw`; an edge slope no yaw within
-`max_abs_yaw_deg` can give is taken for a mask that missed the plate's edge and left out).
+with SGBM's slope by their variances. A rectangle's top and bottom edges add a monocular cue: an upright
+plate's horizontal edges point at their vanishing point on the horizon, cx - fx cot(yaw), so each edge's
+image slope, measured to sub-pixel rows per column, gives the yaw (`edge_yaw`, `bottom_edge`; an edge
+slope no yaw within `max_abs_yaw_deg` can give is taken for a mask that missed the plate's edge and left
+out). On generated rectangles the photometric slope is off by about 0.2 px across the plate (0.04 px on
+the other shapes; the cause is not known), the edges by about 0.15 px, so rectangles weight the edges
+more (`photo_slope_rect_px`, `edge_px`).
 
 Far-range guard: the combined cost's 1-sigma span (the yaws within 1 of its minimum) is the yaw's
 own uncertainty; wider than `guard_sigma_deg`, or an implausible yaw, and the box keeps yaw 0
@@ -78,11 +81,13 @@ class SignRefineParams:
     aspect_rel_floor: float = 0.005  # ... plus this fraction of the aspect (mask and shape biases)
     stereo_slope_px: float = 0.2  # error of the disparity difference across a sign (correlated errors)
     edge_yaw: bool = True  # stereo: a rectangle's top edge slope (its vanishing point) as a yaw cue
-    edge_px: float = 0.3  # error of the top edge's height difference across the sign
+    edge_px: float = 0.15  # error of an edge's height difference across the sign (median 0.14 px on generated scenes)
+    bottom_edge: bool = True  # the bottom edge's slope as a second such cue
     guard_sigma_deg: float = 15.0  # stereo: a yaw less certain than this (1 sigma) falls back to 0
     photometric: bool = True  # stereo: refine the disparity plane on the image pair inside the mask
     photo_blur_px: float = 0.8
     photo_slope_px: float = 0.1  # error of the photometric disparity difference across a sign (render/optics bias)
+    photo_slope_rect_px: float = 0.2  # ... on rectangles: median 0.21 px on generated scenes (others 0.04; not root-caused)
     seed: int = 0
 
 
@@ -224,6 +229,22 @@ def top_edge(img: np.ndarray, mask: np.ndarray, origin: tuple[int, int], floor_p
     return float(sol[0]), float(um), float(sol[1]), float(np.hypot(sigma, floor_px / np.ptp(pts[:, 0])))
 
 
+def plate_edges(img: np.ndarray, mask: np.ndarray, origin: tuple[int, int], floor_px: float, bottom: bool
+                ) -> list[tuple[float, float, float, float]]:
+    """The plate's top edge and, with `bottom`, its bottom edge (`top_edge` on the image turned upside
+    down), each an image line (slope, u, v, slope error) in the image's own rows.
+
+    Both horizontal edges point at the same vanishing point, but from different heights above the
+    horizon, so the bottom edge is a second, independent measure of the yaw (the pole below the plate
+    is a different colour, so the edge keeps its contrast there)."""
+    edges = [top_edge(img, mask, origin, floor_px)]
+    if bottom:
+        flipped = top_edge(img[::-1], mask[::-1], (origin[0], img.shape[0] - origin[1] - mask.shape[0]), floor_px)
+        edges.append(None if flipped is None else
+                     (-flipped[0], flipped[1], img.shape[0] - 1 - flipped[2], flipped[3]))
+    return [e for e in edges if e is not None]
+
+
 def upright_slope(calib: StereoCalib, centre: np.ndarray, yaw) -> np.ndarray:
     """Disparity slope dd/du of an upright plane through `centre` (reference frame) at each yaw."""
     x, _, z = np.asarray(centre, dtype=np.float64) + calib.t2
@@ -233,10 +254,10 @@ def upright_slope(calib: StereoCalib, centre: np.ndarray, yaw) -> np.ndarray:
 
 def combine_yaw(calib: StereoCalib, box2d, centre: np.ndarray, shape: str, yaw_plane: float, sigma_plane: float,
                 p: SignRefineParams, slope: tuple[float, float] | None = None,
-                edge: tuple[float, float, float, float] | None = None) -> tuple[float, float, float]:
+                edges: list[tuple[float, float, float, float]] = ()) -> tuple[float, float, float]:
     """The yaw that best agrees with the outline's aspect (the tight 2D box `box2d`, a sign of `shape`
     at `centre`; None or a shape of unknown aspect leaves this cue out), the plane's yaw and a rectangle's
-    top `edge` (slope, point u, v, slope error), each weighted by its uncertainty: (yaw, the aspect-only
+    horizontal `edges` (each slope, point u, v, slope error), each weighted by its uncertainty: (yaw, the aspect-only
     |yaw| relative to the frontal pose or nan where the aspect is uninformative, the yaw's 1-sigma
     half-width), radians.
 
@@ -248,8 +269,7 @@ def combine_yaw(calib: StereoCalib, box2d, centre: np.ndarray, shape: str, yaw_p
         cost = ((upright_slope(calib, centre, grid) - slope[0]) / slope[1]) ** 2
     else:
         cost = ((grid - yaw_plane) / sigma_plane) ** 2
-    if edge is not None:  # a horizontal plate edge (slope s through (um, vm)) points at its vanishing point
-        s, um, vm, sigma_s = edge
+    for s, um, vm, sigma_s in edges:  # a horizontal plate edge (slope s through (um, vm)) points at its vanishing point
         sn, cs = np.sin(grid), np.cos(grid)
         model = (vm - calib.cy) * sn / ((um - calib.cx) * sn + calib.fx * cs)
         plausible = model[np.abs(grid) <= np.radians(p.max_abs_yaw_deg)]
@@ -273,15 +293,15 @@ def combine_yaw(calib: StereoCalib, box2d, centre: np.ndarray, shape: str, yaw_p
 
 def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: float, p: SignRefineParams,
                rng: np.random.Generator, uvd: bool, thickness: float, shape: str = "",
-               tight2d=None, pair: tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]] | None = None
-               ) -> tuple[np.ndarray, dict] | None:
+               tight2d=None, pair: tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]] | None = None,
+               rectangular: bool = False) -> tuple[np.ndarray, dict] | None:
     """The box rotated to the sign's plane, centred on it and sized so it spans `extent2d` (the previous
     step's 2D box), and fit figures; None if the fit is unusable.
 
     `points` are 3D (LiDAR) or (u, v, disparity) rows (stereo, `uvd`). With a `shape` of known aspect
     and the mask's `tight2d` box, the stereo plane's yaw is combined with the outline's aspect. With the
     rectified `pair` (left, right, the sign's mask and its origin), the stereo slope is refined on the images
-    and a rectangle's top edge gives its vanishing point.
+    and, for a `rectangular` plate, its top and bottom edges give their vanishing point.
     """
     if len(points) < p.min_points:
         return None
@@ -300,7 +320,8 @@ def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: floa
             start = slope * (mu.mean() - uc) + dc  # the SGBM line's disparity at the mask's centre
             plane = fit_disparity_plane(left, right, mu, mv, (slope, 0.0, start), blur_px=p.photo_blur_px)
         if plane is not None:  # both slopes, weighted by their variances (SGBM's is independent of the images')
-            sigma_photo = float(np.hypot(plane.sigma[0], p.photo_slope_px / max(np.ptp(mu), 1.0)))
+            floor = p.photo_slope_rect_px if rectangular else p.photo_slope_px
+            sigma_photo = float(np.hypot(plane.sigma[0], floor / max(np.ptp(mu), 1.0)))
             w_photo, w_sgbm = sigma_photo ** -2, sigma_slope ** -2
             slope = (w_photo * plane.a + w_sgbm * slope) / (w_photo + w_sgbm)
             sigma_slope = float((w_photo + w_sgbm) ** -0.5)
@@ -326,11 +347,11 @@ def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: floa
         tc = point if tight2d is None else ray_plane(
             calib, np.array([(tight2d[0] + tight2d[2]) / 2]), np.array([(tight2d[1] + tight2d[3]) / 2]),
             centroid, np.array([0.0, 0.0, 1.0]))[0]  # the sign's centre at the plane's depth
-        edge = top_edge(pair[0], pair[2], pair[3], p.edge_px) if pair is not None and p.edge_yaw \
-            and shape == "rectangle" else None
+        edges = plate_edges(pair[0], pair[2], pair[3], p.edge_px, p.bottom_edge) if pair is not None and p.edge_yaw \
+            and rectangular else []
         yaw, shape_only, sigma = combine_yaw(calib, tight2d if known else None, tc, shape, yaw, sigma, p,
-                                             slope=(slope, sigma_slope), edge=edge)
-        info["edge_slope"] = float("nan") if edge is None else edge[0]
+                                             slope=(slope, sigma_slope), edges=edges)
+        info["edge_slope"] = edges[0][0] if edges else float("nan")
         guarded = bool(np.degrees(sigma) > p.guard_sigma_deg or abs(np.degrees(yaw)) > p.max_abs_yaw_deg)
         if guarded:  # the cues cannot tell the yaw (or tell an implausible one): the default pose, facing along the road
             yaw = 0.0
@@ -419,8 +440,11 @@ def sign_refine(io: StageIO, params: SignRefineParams) -> None:
             pair = None
         extent2d = [r[f"{prev[0]}_{k}"] for k in ("ru1", "rv1", "ru2", "rv2")]
         shape = sign_shape(r["cls"], polys[r["det_index"]], box2d) if polys is not None else ""
+        # a plate the detector calls a rectangle keeps its edge cue when the outline disagrees (sign_shape gives
+        # "": a rectangle's outline polygon with a clipped corner reads as another shape)
+        rectangular = shape == "rectangle" or (not shape and r["cls"] == "rectangle")
         refined = refine_box(calib, extent2d, pts, threshold, params, rng, uvd=params.source == "stereo",
-                             thickness=box[5], shape=shape, tight2d=box2d, pair=pair)
+                             thickness=box[5], shape=shape, tight2d=box2d, pair=pair, rectangular=rectangular)
         xyz = backproject(calib, pts[:, 0], pts[:, 1], calib.fx * calib.baseline / pts[:, 2]) \
             if params.source == "stereo" else pts
         points.setdefault(frame, []).append(xyz)
