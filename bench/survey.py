@@ -137,8 +137,8 @@ def pothole_figures(drive: Path, results: dict) -> dict:
     GNSS georeference of those found against the generator's map."""
     if "potholes" not in results:
         return {}
-    truth = [r for r in read_rows(drive / "truth_potholes.parquet")
-             if r["is_pothole"] and not r["water_filled"] and r["max_depth_m"] >= 0.04 and r["diameter_m"] >= 0.3]
+    true_potholes = [r for r in read_rows(drive / "truth_potholes.parquet") if r["is_pothole"]]
+    truth = [r for r in true_potholes if not r["water_filled"] and r["max_depth_m"] >= 0.04 and r["diameter_m"] >= 0.3]
     found = read_rows(results["distresses"].outputs["potholes"].path)
     if not truth:
         return {"potholes_truth": 0}
@@ -147,7 +147,7 @@ def pothole_figures(drive: Path, results: dict) -> dict:
     depth_err = [abs(f.get("max_depth_m", np.nan) - tp["max_depth_m"]) for tp, f in pairs]
     # precision: a reported pothole is true when it lies on any true pothole (of any size, water-filled or not)
     on_one = np.zeros(len(found), bool)
-    for tp in (r for r in read_rows(drive / "truth_potholes.parquet") if r["is_pothole"]):
+    for tp in true_potholes:
         on_one |= _near(tp, xy)[1]
     origin = json.loads((drive / "drive.json").read_text()).get("gnss_origin")
     map_err = []
