@@ -304,16 +304,37 @@ class RerunRecorder:
         if self.origin is None:
             self.set_origin(np.zeros(3))
         self._clear_stale()
-        self.stream.send_blueprint(default_blueprint(self._logged, self._hidden, self._images, self.prefix,
-                                                       self.title, self._bounds, self._view_names))
+        _flush(self.stream)
+        self._layout_first(default_blueprint(self._logged, self._hidden, self._images, self.prefix,
+                                             self.title, self._bounds, self._view_names))
+
+    def _layout_first(self, blueprint) -> None:
+        """Rewrite the file with the layout at its head. Sent last, it reached a viewer after all the data,
+        which meanwhile drew its own guess (every stage's cloud, each depth map as 3D points), in software
+        WebGL at about a second a frame: with the layout first the web viewer draws only what it shows."""
+        from rerun.chunk import RrdReader
+
+        part = self.path.with_name(self.path.name + ".layout")
+        stream = self._rr.RecordingStream("roadhealth", recording_id=self.stream.get_recording_id())
         try:
-            # bounded: after its file sink failed (a full disk) rerun's flush waits forever
-            self.stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
-        except Exception as exc:  # rerun raises a plain error on timeout
-            raise OSError(f"recording: not written within {FLUSH_TIMEOUT_S:.0f} s ({one_line(exc)}); "
-                          "is the store's disk full?") from exc
+            stream.save(str(part))
+            stream.send_blueprint(blueprint)
+            stream.send_chunks(RrdReader(str(self.path)).stream())
+            _flush(stream)
+            os.replace(part, self.path)
         finally:
-            self.stream.disconnect()
+            part.unlink(missing_ok=True)
+
+
+def _flush(stream) -> None:
+    try:
+        # bounded: after its file sink failed (a full disk) rerun's flush waits forever
+        stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
+    except Exception as exc:  # rerun raises a plain error on timeout
+        raise OSError(f"recording: not written within {FLUSH_TIMEOUT_S:.0f} s ({one_line(exc)}); "
+                      "is the store's disk full?") from exc
+    finally:
+        stream.disconnect()
 
 
 def survey_origin(xyz: np.ndarray) -> np.ndarray:

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 
 from stages.potholes import pointcloud_import
@@ -80,6 +84,11 @@ def test_pothole_job_recording_opens_on_the_road_and_outlines(tmp_path, capsys):
     assert summary[plane]["albedo_factor"] == 1  # coloured by its residual, not white
     assert len(blueprint_views(path)) <= 6
     assert [v["origin"] for v in blueprint_views(path) if v["class"] == "3D"] == ["/world/p1"]  # one world
+    # the layout is at the file's head: a viewer reading it draws the layout's views, not its own guess, while
+    # the clouds arrive (rerun's own reader, printing the file's messages in order)
+    printed = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "print", str(path)],
+                             capture_output=True, text=True, check=True).stdout
+    assert 0 < printed.index("Blueprint,") < printed.index(" - /world/p1/")
 
     from flows.cli import main
 
