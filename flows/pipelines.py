@@ -93,7 +93,9 @@ SURVEY = Pipeline(
      Step("stages.survey.sfm", {"frames": "ingest.frames"}),
      Step("stages.survey.dense", {"frames": "ingest.frames", "cameras": "sfm.cameras", "sparse": "sfm.sparse"}),
      Step("stages.survey.scale", {"cloud": "dense.cloud", "cameras": "sfm.cameras", "frames": "ingest.frames"}),
-     *_pothole_steps("scale.cloud", cameras="scale.cameras")))
+     *_pothole_steps("scale.cloud", cameras="scale.cameras"),
+     Step("stages.survey.pothole_views", {"potholes": "distresses.potholes", "cameras": "scale.cameras",
+                                          "frames": "ingest.frames"})))
 
 SIGNS = Pipeline(
     "signs", "KITTI-layout stereo frames -> traffic signs as 3D boxes",
@@ -320,8 +322,8 @@ def make_rules() -> str:
             lines.append(f"{out}/{s.name}.out: {' '.join(deps)} | setup")
             lines.append(f"\t$(call run_step,{p.name},{s.name})")
         lines.append(f"SOURCES_{p.name} = " + " ".join(f"--source {n}=$({n.upper()})" for n in p.sources))
-        lines.append(f"{p.name}: {out}/{p.steps[-1].name}.out")
-        lines.append("\t@cat $<")
+        lines.append(f"{p.name}: " + " ".join(f"{out}/{s.name}.out" for s in p.steps))  # every step: a leaf too
+        lines.append("\t@cat $(lastword $^)")
         lines.append("")
     lines.append(f".PHONY: {' '.join(PIPELINES)}")
     return "\n".join(lines) + "\n"

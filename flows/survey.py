@@ -49,6 +49,8 @@ def cmd_survey(args: argparse.Namespace) -> int:
     if "distresses" in results:
         print(f"potholes: {results['distresses'].outputs['potholes'].path}")
         print(f"distresses: {results['distresses'].outputs['distresses'].path}")
+    if "pothole_views" in results:
+        print(f"evidence: {results['pothole_views'].outputs['evidence'].path} (each pothole on its nearest keyframe)")
     return 0
 
 

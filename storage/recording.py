@@ -456,7 +456,7 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
                       view_names: dict[str, str] | None = None):
     """The layout a recording opens to, from what was logged: a 3D view per world (the final road, the
     potholes' outlines, the tile planes, the cameras), the camera images with their 2D marks and depth maps
-    on the `frame` timeline, the heatmap, the tables and the stage log. A fixed handful of views, however
+    on the `frame` timeline, a survey's evidence mosaic, the heatmap, the tables and the stage log. A fixed handful of views, however
     many frames, tiles or potholes there are; the side panels collapsed, so the views have the window.
     `bounds` (entity -> logged positions' min, max) aims the 3D view at the final road; `view_names` (entity
     -> name) names a view (a heatmap's colour range)."""
@@ -490,17 +490,21 @@ def default_blueprint(logged: dict[str, str], hidden: set[str], images: set[str]
         if depth:
             depths.append(rrb.Spatial2DView(origin=f"/{p}", name=f"{camera} depth", contents=[f"/{d}" for d in depth]))
     names = view_names or {}
+    # a survey's evidence mosaic (each pothole on the keyframe nearest it) opens beside the world, before the camera
+    evidence = [rrb.Spatial2DView(origin=f"/{e}", name="evidence") for e in flat
+                if logged[e] == "Image" and e.endswith("/evidence")]
     maps = [rrb.Spatial2DView(origin=f"/{e}", name=names.get(e, e.rsplit("/", 1)[-1])) for e in flat
-            if logged[e] == "Image"]
+            if logged[e] == "Image" and not e.endswith("/evidence")]
     maps += [rrb.Spatial2DView(origin=f"/{e}", name=e.rsplit("/", 1)[-1]) for e in flat if logged[e] == "DepthImage"]
     docs = [rrb.TextDocumentView(origin=f"/{e}", name=e.rsplit("/", 2)[-2]) for e in flat if logged[e] == "TextDocument"]
     logs = [rrb.TextLogView(origin="/", name="stage log")] if any(k == "TextLog" for k in logged.values()) else []
     bottom = _tabs([*docs, *logs])
+    maps = maps if cams else [*evidence, *maps]
     if not views3d and not cams and not maps and not depths:
         return rrb.Blueprint(bottom or rrb.TextLogView(origin="/", name=title or "log"))
     if cams:  # a survey or a stereo job: the world and its tables beside the camera image above its depth and maps
         left = _stack(rrb.Vertical, [*views3d, bottom], [3] * len(views3d) + [1])
-        right = _stack(rrb.Vertical, [_tabs(cams), _tabs([*maps, *depths])], [1, 1])
+        right = _stack(rrb.Vertical, [_tabs([*evidence, *cams]), _tabs([*maps, *depths])], [1, 1])
         root = _stack(rrb.Horizontal, [left, right], [1, 1])
     else:  # a cloud job: the world beside its tables, the heatmap below (a road is long: the map is wide)
         top = _stack(rrb.Horizontal, [_stack(rrb.Vertical, views3d, [1] * len(views3d)), bottom], [3, 2])

@@ -295,3 +295,64 @@ def test_metric_frame_is_put_on_the_map_by_gnss(drive, reconstruction, metric):
         true_xy.append((-R.T @ t)[:2])
     errs = np.hypot(east - np.array(true_xy)[:, 0], north - np.array(true_xy)[:, 1])
     assert len(errs) >= 5 and np.median(errs) < 0.3, errs
+
+
+def test_each_pothole_is_drawn_on_the_keyframes_that_saw_it(drive, reconstruction, metric, tmp_path):
+    """The truth potholes moved into the metric frame and projected with the SfM cameras land where the true
+    cameras see them in the keyframes; the recording draws them on the camera image at those frames only and
+    opens beside the world on the evidence mosaic."""
+    import cv2
+
+    from stages.survey import pothole_views
+    from stages.survey.sfm import camera_matrices
+    from storage.recording import RerunRecorder, blueprint_views, logged_values, values_at
+
+    _, m = metric
+    frames_path = reconstruction["ingest"].outputs["frames"]
+    frames = read_rows(frames_path)
+    cams = [r for r in read_rows(m.outputs["cameras"]) if r["model"] == 0]
+    truth = {r["frame"]: r for r in read_rows(drive / "drive" / "poses.parquet")}
+    _, R, t = align_to_truth(cams, truth, frames, with_scale=False)  # metric -> the scene's world
+    circle = np.c_[np.cos(np.linspace(0, 2 * np.pi, 24, endpoint=False)), np.sin(np.linspace(0, 2 * np.pi, 24, endpoint=False))]
+    potholes, centres = [], {}
+    for p in read_rows(drive / "drive" / "truth_potholes.parquet") + [  # every feature: the drive is 10 m
+            {"pothole_id": "behind", "x": -60.0, "y": 0.0, "z": 0.0, "diameter_m": 0.5, "max_depth_m": 0.05,
+             "severity_astm": "medium"}]:
+        ring = np.c_[p["x"] + p["diameter_m"] / 2 * circle[:, 0], p["y"] + p["diameter_m"] / 2 * circle[:, 1],
+                     np.full(len(circle), p["z"])]
+        ring_m = (ring - t) @ R  # into the metric frame
+        centres[str(p["pothole_id"])] = np.array([p["x"], p["y"], p["z"]])
+        potholes.append({"pothole_id": str(p["pothole_id"]), **dict(zip("xyz", ring_m.mean(axis=0))),
+                         "outline_wkt": "POLYGON((" + ", ".join(f"{x} {y}" for x, y in ring_m[:, :2]) + "))",
+                         "max_depth_m": abs(p["max_depth_m"]), "severity_astm": p["severity_astm"], "water_filled": False})
+    write_table(tmp_path / "potholes.parquet", potholes)
+    rec = RerunRecorder(tmp_path / "survey.rrd", "rid", "world/sv")
+    rec.set_stage(1, "scale")
+    d, _ = metric
+    run_plain(scale.STAGE, scale.ScaleParams(), {"cloud": d.outputs["cloud"], "cameras": reconstruction["sfm"].outputs["cameras"],
+                                                  "frames": frames_path}, tmp_path / "scale", rec=rec)
+    rec.set_stage(2, "pothole_views")
+    io = run_plain(pothole_views.STAGE, pothole_views.PotholeViewsParams(),
+                   {"potholes": tmp_path / "potholes.parquet", "cameras": m.outputs["cameras"], "frames": frames_path},
+                   tmp_path / "views", rec=rec)
+    rec.close()
+    views = read_rows(io.outputs["views"])
+    assert "behind" in io.metrics["potholes_unseen"] and io.metrics["potholes_seen"] >= 2, io.metrics
+    h, w = cv2.imread(str(frames_path.parent / frames[0]["image"])).shape[:2]
+    for v in views:  # where the true camera of that frame sees the pothole's centre
+        K, Rt, tt = camera_matrices(truth[v["frame_index"]])
+        K[:2] *= w / truth[v["frame_index"]]["width"]
+        uv = K @ (Rt @ centres[v["pothole_id"]] + tt)
+        box = np.array([v["u2"] - v["u1"], v["v2"] - v["v1"]])
+        off = np.abs(uv[:2] / uv[2] - [(v["u1"] + v["u2"]) / 2, (v["v1"] + v["v2"]) / 2])
+        assert (off < 0.1 * box + 2).all(), (v, off, box)  # within 2.5 px here; a keyframe off moves it 5+
+    evidence = cv2.imread(str(io.outputs["evidence"]))
+    assert evidence.shape[0] >= 180 and sum(v["evidence"] for v in views) == io.metrics["potholes_seen"]
+    path = tmp_path / "survey.rrd"
+    marked = sorted({v["frame_index"] for v in views})
+    unmarked = [f["frame_index"] for f in frames if f["frame_index"] not in marked]
+    shown = values_at(path, "/world/sv/camera/image/potholes", "LineStrips2D:strips", [marked[0], *unmarked[:3]])
+    assert shown[marked[0]] and not any(shown[f] for f in unmarked[:3]), shown  # drawn at its frames only
+    assert any("mm" in label for label in logged_values(path, "/world/sv/camera/image/potholes", "LineStrips2D:labels"))
+    names = [v["name"] for v in blueprint_views(path)]
+    assert names.index("evidence") < names.index("camera")  # the evidence tab opens, the camera is beside it
