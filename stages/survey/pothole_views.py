@@ -95,9 +95,11 @@ def evidence_tile(image: np.ndarray, seen: dict, params: PotholeViewsParams) -> 
     colour = tuple(int(c) for c in SEVERITY_RGB.get(p["severity_astm"], (255, 0, 255)))
     ring = np.round((seen["uv"] - [x0, y0]) * scale).astype(np.int32)
     cv2.polylines(tile, [ring], True, colour, 2, cv2.LINE_AA)
-    for text, y, size in ((_label(p), 16, 0.5), (f"keyframe {seen['keyframe']}, {seen['range_m']:.1f} m", th - 8, 0.4)):
-        cv2.putText(tile, text, (5, y), cv2.FONT_HERSHEY_SIMPLEX, size, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(tile, text, (5, y), cv2.FONT_HERSHEY_SIMPLEX, size, (255, 255, 255), 1, cv2.LINE_AA)
+    for text, top in ((_label(p), True), (f"keyframe {seen['keyframe']}, {seen['range_m']:.1f} m", False)):
+        (tw_, th_), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        y = th_ + 4 if top else th - base - 3
+        cv2.rectangle(tile, (0, y - th_ - 3), (tw_ + 8, y + base + 1), (0, 0, 0), -1)
+        cv2.putText(tile, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     return tile
 
 
