@@ -6,7 +6,8 @@ plus the real samples in ../shared/data. Prints the figures of the survey's targ
 
 --trap renders the drive with one of the generator's traps of real footage as well (TRAPS: a skyline at
 infinity over a forward drive, letterbox bars with a watermark in them, both, water mirroring the sky in
-potholes, low-contrast asphalt, a bonnet in view, camera-shake blur), judged against the same truth.
+potholes (under a blue sky, or an overcast one: `overcast`, grey water as in the real walk clip), low-contrast
+asphalt, a bonnet in view, camera-shake blur), judged against the same truth.
 
 Road coverage (road_coverage) is the issue's figure: of the road within 8 m of the camera path that a registered
 camera had in its picture (a rendered drive: the truth's carriageway; a real clip: everything within 8 m, its
@@ -37,12 +38,14 @@ TRAPS = {"skyline": {"backdrop": True},
          "footage": {"backdrop": True, "letterbox_px": 60, "watermark": "(c) RoadCam 2026-12-15 12:04:33"},
          # water mirroring the sky in four of the deep potholes (two of them >= 40 mm, >= 0.3 m, in view of a 6 s drive)
          "water": {"water_mirror": True, "start_s": 18.0},
+         # the same under an overcast sky: the water mirrors grey, as the real walk clip's pools do
+         "overcast": {"water_mirror": True, "overcast": True, "start_s": 18.0},
          # worn grey asphalt: its grain at 30% of the contrast (the real 15-frame sequence's road looks so)
          "lowcontrast": {"asphalt_contrast": 0.3},
          "bonnet": {"bonnet_px": 54},  # the car's bonnet over the bottom 15% of the picture
          "blur": {"shake_blur_px": 9.0}}  # camera shake smearing one frame in four
 # road options of the traps (stages.synth.road.RoadParams), beside the rendering's
-TRAP_ROADS = {"water": {"n_water": 4}}
+TRAP_ROADS = {"water": {"n_water": 4}, "overcast": {"n_water": 4}}
 
 
 def _pose_points(rows: list[dict]) -> np.ndarray:

@@ -39,6 +39,18 @@ def test_water_mirrors_the_sky(scene):
     assert sky.std(0).max() < 15  # the sky's smooth gradient: nothing for a matcher to hold on to
 
 
+def test_under_an_overcast_sky_water_mirrors_grey(scene):
+    """The real walk clip's pools: the mirrored sky is bright but not blue, so no colour tells it from the road."""
+    plain, grey = _frame(scene, overcast=True), _frame(scene, water_mirror=True, overcast=True)
+    water = np.abs(grey - plain).max(2) > 20
+    assert 20 < water.sum() < 0.05 * W * H
+    mirror, road = grey[water], plain[water]
+    assert mirror.mean() > road.mean() + 40  # brighter than the asphalt under it
+    assert np.abs(mirror[:, 2] - mirror[:, 0]).mean() < 12  # but grey: blue minus red as little as on the road
+    sky = plain[: H // 6].reshape(-1, 3)
+    assert np.abs(sky[:, 2] - sky[:, 0]).mean() < 12 and sky.mean() > 150
+
+
 def test_low_contrast_asphalt_keeps_its_mean_and_loses_its_grain(scene):
     full, worn = _frame(scene), _frame(scene, asphalt_contrast=0.3)
     road = (slice(H - 30, H), slice(W // 2 + 5, W // 2 + 55))  # the lane ahead of the camera, right of the centre line

@@ -24,6 +24,9 @@ import numpy as np
 SUN = np.array([0.35, -0.25, 0.90]) / np.linalg.norm([0.35, -0.25, 0.90])
 SKY_TOP = np.array([120.0, 160.0, 215.0])
 SKY_HORIZON = np.array([200.0, 215.0, 230.0])
+# an overcast sky: grey, brighter towards the horizon, no blue to tell its mirror image from the road by
+OVERCAST_TOP = np.array([168.0, 172.0, 178.0])
+OVERCAST_HORIZON = np.array([212.0, 213.0, 215.0])
 RENDER_THREADS = 2
 ASPHALT_MEAN = np.array([92.0, 92.0, 94.0], np.float32)  # about the mean of the scene's asphalt albedo
 
@@ -51,6 +54,7 @@ class RenderParams:
     letterbox_px: int = 0  # black bars of this height above and below the picture (the video is taller)
     watermark: str = ""  # text burnt in at a fixed place: in the lower bar when letterboxed, else bottom right
     water_mirror: bool = False  # standing water mirrors the sky and what stands around it (else a dark surface)
+    overcast: bool = False  # a grey sky (mirrored grey in standing water) instead of a blue one
     asphalt_contrast: float = 1.0  # the carriageway's grain and blotches at this share of their contrast (paint kept)
     bonnet_px: int = 0  # the car's bonnet over the bottom of the picture, this many rows high at its middle
     shake_blur_px: float = 0.0  # a random quarter of the frames smeared by camera shake over this many pixels
@@ -178,6 +182,7 @@ class Renderer:
         import open3d as o3d
 
         self.scene, self.p = scene, p
+        self.sky_colours = (OVERCAST_TOP, OVERCAST_HORIZON) if p.overcast else (SKY_TOP, SKY_HORIZON)
         verts, tris, _, owner = scene.mesh_parts(p.mesh_res_m)
         self.texture = _drive_texture(scene, p)
         self.on_ground = np.asarray(owner) < 0
@@ -200,7 +205,8 @@ class Renderer:
         self.rays_cam = np.stack([(u - intr["cx"]) / intr["fx"], (v - intr["cy"]) / intr["fy"],
                                   np.ones_like(u)], -1).reshape(-1, 3).astype(np.float32)
         rows = np.arange(p.height)[:, None] / max(p.height - 1, 1)
-        sky = (SKY_HORIZON + (SKY_TOP - SKY_HORIZON) * (1 - rows)).astype(np.float32)
+        top, horizon = self.sky_colours
+        sky = (horizon + (top - horizon) * (1 - rows)).astype(np.float32)
         self.sky = np.broadcast_to(sky[:, None, :], (p.height, p.width, 3)).reshape(-1, 3)
         self.timings = {"raycast_s": 0.0, "shade_s": 0.0}  # summed over frames (and threads)
         self._lock = threading.Lock()
@@ -276,7 +282,8 @@ class Renderer:
         t_hit = ans["t_hit"].numpy()
         el = np.arcsin(np.clip(d[:, 2], 0, 1))
         seen = np.clip(el / np.radians(30.0), 0, 1)[:, None]
-        out = (SKY_HORIZON + (SKY_TOP - SKY_HORIZON) * seen).astype(np.float32)
+        top, horizon = self.sky_colours
+        out = (horizon + (top - horizon) * seen).astype(np.float32)
         if self.p.backdrop:
             far = _skyline(d)
             ok = np.isfinite(far[:, 0])
