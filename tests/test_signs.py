@@ -330,7 +330,7 @@ def test_shape_yaw_from_a_rendered_circle_sign(yaw_deg):
     centre = np.array([1.5, -1.2, 20.0])
     plate = Patch(centre, np.array([np.cos(yaw), 0, -np.sin(yaw)]), np.array([0.0, -1.0, 0.0]), 0.4, 0.4, "circle",
                   "sign", sign=0, colour=(245, 245, 245), border=(30, 30, 200), seed=3)
-    img, labels, _ = render(_background_patches(rng, 1.65)[:4] + [plate], calib.P2, 320, 160, 2, _Noise(rng))
+    img, labels, _ = render(_background_patches(rng, 1.65)[:4] + [plate], calib.P2, 320, 160, 4, _Noise(rng))
     ys, xs = np.nonzero(labels == 1)
     truth = np.array([xs.min() - 3, ys.min() - 3, xs.max() + 3, ys.max() + 3], float)
     mask, (x0, y0), s = grabcut_mask(img, truth, SignMaskParams())
@@ -384,6 +384,50 @@ def test_rectangle_yaw_from_its_top_and_bottom_edges(yaw_deg):
     got, _, _ = sign_refine.combine_yaw(calib, None, centre, "rectangle", 0.0, np.radians(90.0), p, slope=blind,
                                         edges=edges)
     assert abs(np.degrees(got) - yaw_deg) < 4.0
+
+
+def test_photometric_slope_of_a_rendered_rectangle_is_unbiased():
+    """A rectangular plate at 22 m turned 21 deg: the photometric disparity slope across it within 0.1 px of
+    the truth. Its vertical sides are where the slope is read, and on a plain ss x ss sampling grid their
+    coverage is quantized to 1/ss px identically on every row, a bias of ~0.5 px across this plate (the
+    generator's rotated grid puts the samples on ss^2 distinct columns)."""
+    from stages.synth.signs import _FACE, _background_patches, _Noise, _sign_and_pole, render
+
+    rng = np.random.default_rng(5)
+    calib = stereo_calib(SignSceneParams(width=480, height=200))
+    yaw, centre = np.radians(21.35), np.array([1.85, -1.6, 21.7])
+    scene = _background_patches(rng, 1.65)[:4] + _sign_and_pole("rectangle", centre, 0.7, 0.7, yaw, 0.02, 1.65, 0,
+                                                                *_FACE["rectangle"], 8)
+    noise = _Noise(rng)
+    left, labels, depth = render(scene, calib.P2, 480, 200, 4, noise)
+    right, _, _ = render(scene, calib.P3, 480, 200, 4, noise)
+    vs, us = np.nonzero(cv2.erode((labels == 1).astype(np.uint8), np.ones((3, 3), np.uint8)))
+    truth = float(sign_refine.upright_slope(calib, centre, yaw))
+    start = calib.fx * calib.baseline / depth[int(vs.mean()), int(us.mean())] + 0.2
+    fit = stereo_depth.fit_disparity_plane(left, right, us, vs, (0.5 * truth, 0.0, start))
+    assert abs(fit.a - truth) * np.ptp(us) < 0.1
+
+
+def test_an_edge_at_odds_with_the_other_cues_is_left_out():
+    """A rectangle at 25 m turned -25 deg whose top edge is bent 0.8 px across the plate (5 sigma) (a mask that cut a
+    corner): the yaw follows the bottom edge and the stereo slope, and stays as certain as they make it."""
+    calib = stereo_calib(SignSceneParams())
+    p = sign_refine.SignRefineParams()
+    yaw, centre = np.radians(-25.0), np.array([3.0, -1.2, 25.0])
+    width_px = 0.6 * calib.fx / centre[2]
+
+    def edge(v_off: float, bend_px: float) -> tuple[float, float, float, float]:
+        um, vm = project(calib.P2, centre[None])[0] + [0.0, v_off]
+        s = (vm - calib.cy) * np.sin(yaw) / ((um - calib.cx) * np.sin(yaw) + calib.fx * np.cos(yaw))
+        return s + bend_px / width_px, um, vm, p.edge_px / width_px
+
+    stereo = (float(sign_refine.upright_slope(calib, centre, yaw)), 0.2 / width_px)
+    good, _, sigma_good = sign_refine.combine_yaw(calib, None, centre, "rectangle", 0.0, 1.0, p, slope=stereo,
+                                                  edges=[edge(8.0, 0.0)])
+    got, _, sigma = sign_refine.combine_yaw(calib, None, centre, "rectangle", 0.0, 1.0, p, slope=stereo,
+                                            edges=[edge(-8.0, 0.8), edge(8.0, 0.0)])
+    assert abs(np.degrees(got - yaw)) < 3.0 and abs(got - good) < np.radians(0.5)
+    assert sigma < sigma_good + np.radians(0.5)
 
 
 def test_far_range_guard_reads_the_fits_own_uncertainty():

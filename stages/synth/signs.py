@@ -230,6 +230,13 @@ def _render_window(patches: list[Patch], P: np.ndarray, window: tuple[int, int, 
     us = (np.arange(u0, u1)[:, None] + offs[None]).ravel()
     vs = (np.arange(v0, v1)[:, None] + offs[None]).ravel()
     uu, vv = np.meshgrid(us, vs)
+    # rotated grid: each sub-row's samples shifted by a fraction of a sub-pixel step (and each sub-column's
+    # vertically), so a pixel's ss x ss samples fall on ss^2 distinct columns and rows; on a plain grid a
+    # vertical edge's coverage is quantized to 1/ss px identically on every row, which biases a plate's
+    # disparity slope by ~0.2 px across it (rectangles' vertical sides). The shift stays within the
+    # pixel's sub-cell, so `cast`'s raster pruning on (us, vs) still holds.
+    uu = uu + ((np.arange(len(vs)) % ss + 0.5) / ss - 0.5)[:, None] / ss
+    vv = vv + ((np.arange(len(us)) % ss + 0.5) / ss - 0.5)[None, :] / ss
     dirs = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], -1) @ np.linalg.inv(K).T
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     t, idx = cast(patches, centre, dirs, P, (us, vs))
