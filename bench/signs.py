@@ -139,8 +139,8 @@ def by_range(rows: list[dict]) -> list[str]:
             lines.append(f"  {lo:>2}-{hi:<2} m: {len(sel):3d} signs  centre err {np.mean(ce):5.2f}% of range "
                          f"(median {np.median(ce):5.2f}%)  yaw init {np.mean([r['yaw_err_init'] for r in sel]):5.1f} "
                          f"-> refined {np.mean([r['yaw_err_refined'] for r in sel]):5.1f} deg "
-                         f"(known-aspect shapes {np.mean(known) if known else np.nan:4.1f}, rectangles "
-                         f"{np.mean(rect) if rect else np.nan:4.1f})  reproj "
+                         f"(known-aspect shapes {np.mean(known) if known else np.nan:4.1f} n={len(known)}, rectangles "
+                         f"{np.mean(rect) if rect else np.nan:4.1f} n={len(rect)})  reproj "
                          f"{np.mean([r['reproj_error_init'] for r in sel]):5.2f}% -> "
                          f"{np.mean([r['reproj_error_rln'] for r in sel]):5.2f}%")
     return lines
@@ -399,7 +399,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.signs", description=__doc__)
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--out", type=Path, default=Path("bench_out/signs"))
-    ap.add_argument("--sets", type=int, default=3, help="held-out generated scene folders")
+    ap.add_argument("--sets", type=int, default=6,
+                    help="held-out generated scene folders (seeds 900+; 6: ~20 rectangles at 15-30 m, 3 gave 11)")
     ap.add_argument("--frames", type=int, default=8, help="frames per held-out folder")
     ap.add_argument("--supersample", type=int, default=4,
                     help="held-out scenes rendered with this many samples per pixel side (default 4: with 2, every "

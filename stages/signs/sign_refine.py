@@ -31,9 +31,8 @@ with SGBM's slope by their variances. A rectangle's top and bottom edges add a m
 plate's horizontal edges point at their vanishing point on the horizon, cx - fx cot(yaw), so each edge's
 image slope, measured to sub-pixel rows per column, gives the yaw (`edge_yaw`, `bottom_edge`; an edge
 slope no yaw within `max_abs_yaw_deg` can give is taken for a mask that missed the plate's edge and left
-out). On generated rectangles the photometric slope is off by about 0.2 px across the plate (0.04 px on
-the other shapes; the cause is not known), the edges by about 0.15 px, so rectangles weight the edges
-more (`photo_slope_rect_px`, `edge_px`).
+out, and of two edges at odds with each other and the stereo slope, the one the others disagree with
+most, `consistent_edges`). The edges' error is about 0.15 px across the plate (`edge_px`).
 
 Far-range guard: the combined cost's 1-sigma span (the yaws within 1 of its minimum) is the yaw's
 own uncertainty; wider than `guard_sigma_deg`, or an implausible yaw, and the box keeps yaw 0
@@ -83,11 +82,11 @@ class SignRefineParams:
     edge_yaw: bool = True  # stereo: a rectangle's top edge slope (its vanishing point) as a yaw cue
     edge_px: float = 0.15  # error of an edge's height difference across the sign (median 0.14 px on generated scenes)
     bottom_edge: bool = True  # the bottom edge's slope as a second such cue
+    edge_outlier_sigma: float = 3.0  # cues this many sigmas apart (best cost above its square) drop an edge
     guard_sigma_deg: float = 15.0  # stereo: a yaw less certain than this (1 sigma) falls back to 0
     photometric: bool = True  # stereo: refine the disparity plane on the image pair inside the mask
     photo_blur_px: float = 0.8
     photo_slope_px: float = 0.1  # error of the photometric disparity difference across a sign (render/optics bias)
-    photo_slope_rect_px: float = 0.2  # ... on rectangles: median 0.21 px on generated scenes (others 0.04; not root-caused)
     seed: int = 0
 
 
@@ -269,12 +268,14 @@ def combine_yaw(calib: StereoCalib, box2d, centre: np.ndarray, shape: str, yaw_p
         cost = ((upright_slope(calib, centre, grid) - slope[0]) / slope[1]) ** 2
     else:
         cost = ((grid - yaw_plane) / sigma_plane) ** 2
+    edge_terms = []
     for s, um, vm, sigma_s in edges:  # a horizontal plate edge (slope s through (um, vm)) points at its vanishing point
         sn, cs = np.sin(grid), np.cos(grid)
         model = (vm - calib.cy) * sn / ((um - calib.cx) * sn + calib.fx * cs)
         plausible = model[np.abs(grid) <= np.radians(p.max_abs_yaw_deg)]
         if plausible.min() - 2 * sigma_s <= s <= plausible.max() + 2 * sigma_s:  # else not the plate's edge
-            cost = cost + ((model - s) / sigma_s) ** 2
+            edge_terms.append(((model - s) / sigma_s) ** 2)
+    cost = cost + consistent_edges(cost, edge_terms, p.edge_outlier_sigma)
     shape_only = float("nan")
     if box2d is not None and shape in SHAPE_ASPECT:
         u1, v1, u2, v2 = box2d
@@ -289,6 +290,20 @@ def combine_yaw(calib: StereoCalib, box2d, centre: np.ndarray, shape: str, yaw_p
     best = float(grid[np.argmin(cost)])
     within = grid[cost <= cost.min() + 1.0]
     return best, shape_only, float(np.ptp(within) / 2 + np.radians(0.125))
+
+
+def consistent_edges(cost: np.ndarray, terms: list[np.ndarray], outlier_sigma: float) -> np.ndarray:
+    """The sum of the edge cost terms (each over the yaw grid) that agree with the other cues (`cost`): while
+    the best combined cost is above `outlier_sigma` squared (the cues cannot all be right), the edge whose
+    removal lowers it most is left out.
+
+    A mask that cuts a plate's corner, or a pole or background of the plate's colour beside one edge, bends
+    that edge's line by a pixel or more; summed in, it drags the yaw, or widens the cost so that the guard
+    gives up, although the other edge and the stereo slope still tell it."""
+    terms = list(terms)
+    while terms and (cost + sum(terms)).min() > outlier_sigma ** 2:
+        terms.pop(int(np.argmin([(cost + sum(terms) - t).min() for t in terms])))
+    return sum(terms, np.zeros_like(cost))
 
 
 def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: float, p: SignRefineParams,
@@ -320,8 +335,7 @@ def refine_box(calib: StereoCalib, extent2d, points: np.ndarray, threshold: floa
             start = slope * (mu.mean() - uc) + dc  # the SGBM line's disparity at the mask's centre
             plane = fit_disparity_plane(left, right, mu, mv, (slope, 0.0, start), blur_px=p.photo_blur_px)
         if plane is not None:  # both slopes, weighted by their variances (SGBM's is independent of the images')
-            floor = p.photo_slope_rect_px if rectangular else p.photo_slope_px
-            sigma_photo = float(np.hypot(plane.sigma[0], floor / max(np.ptp(mu), 1.0)))
+            sigma_photo = float(np.hypot(plane.sigma[0], p.photo_slope_px / max(np.ptp(mu), 1.0)))
             w_photo, w_sgbm = sigma_photo ** -2, sigma_slope ** -2
             slope = (w_photo * plane.a + w_sgbm * slope) / (w_photo + w_sgbm)
             sigma_slope = float((w_photo + w_sgbm) ** -0.5)
