@@ -301,6 +301,27 @@ def test_water_whose_mirror_gave_depths_is_found_by_the_sky_in_it(tmp_path):
     _one_water_pothole(run, matrix, z_rim, z_water)
 
 
+def test_water_mirroring_an_overcast_sky_is_found_beside_its_hole(tmp_path):
+    """Under a grey sky the mirror is no bluer than the road, only brighter, and its flat middle gives the matcher
+    nothing: the bright mirror beside that hole in the data is water. A bright line across a dry bowl, with no
+    hole beside it, is paint, not sky."""
+    xyz, matrix, lv, wet, z_water, z_rim = _water_in_a_bowl()
+    b, dry = BOWLS[1], BOWLS[0]
+    rng = np.random.default_rng(5)
+    rgb = np.clip(rng.normal(92, 12, (len(xyz), 1)) * [1.0, 1.0, 1.02], 0, 255)  # grey asphalt
+    middle = wet & (np.hypot(lv[:, 0] - b.x, lv[:, 1] - b.y) < 0.5 * b.radius)  # the flat grey sky: no depths
+    mirror = wet & ~middle
+    xyz = xyz.copy()
+    lv_mirror = lv[mirror].copy()
+    lv_mirror[:, 2] = z_water - rng.uniform(0, 1, mirror.sum()) * (z_rim - z_water)
+    xyz[mirror] = lv_mirror @ matrix[:3, :3].T + matrix[:3, 3]
+    rgb[mirror] = rng.normal([196, 198, 201], 8, (mirror.sum(), 3))  # the overcast sky near the horizon, mirrored
+    paint = (np.abs(lv[:, 1] - dry.y) < 0.06) & (np.abs(lv[:, 0] - dry.x) < 1.5 * dry.radius)
+    rgb[paint] = rng.normal([205, 205, 203], 8, (paint.sum(), 3))
+    run = run_chain(tmp_path, xyz[~middle], rgb=np.clip(rgb[~middle], 0, 255).astype(np.uint8))
+    _one_water_pothole(run, matrix, z_rim, z_water)
+
+
 def _las_at(path, xyz, scale):
     """A LAS file with the coordinates stored at `scale` metres resolution."""
     import laspy

@@ -111,6 +111,9 @@ class PotholeParams:
     water_max_area_m2: float = 2.0
     water_min_share: float = 0.3  # ... of a pothole's area at least, to make it water-filled
     water_sky_chroma: float = 0.12  # water mirroring the sky: bluer than the road around it by this (B - R) / grey
+    # ... or, an overcast sky, as grey as the road but brighter by this many grey levels, next to a hole in the
+    # data (the mirrored sky's flat middle gives the matcher nothing): the real walk clip's pools
+    water_sky_bright: float = 40.0
 
 
 @dataclass
@@ -388,8 +391,10 @@ def _sky_in_it(rgb: np.ndarray, valid: np.ndarray, depth: np.ndarray, filled: np
     """(whether a candidate's inside is sky-coloured water, the depth of its shore): standing water that
     mirrors the sky gives the dense matcher the sky's gradient and the mirrored rim, so it has depths, at or
     below the water (a mirror image lies as far below it as the rim above). Sky-coloured: bluer than the road
-    around it by `water_sky_chroma` (blue minus red over grey) and not darker. The depth is the shore's, the
-    inside cells' next to the rest of the pothole: a lower bound, never the mirror's."""
+    around it by `water_sky_chroma` (blue minus red over grey) and not darker; or, an overcast sky, no bluer
+    but brighter by `water_sky_bright` and beside a hole in the data (the grey sky's flat middle), so that a
+    lane line or a lid across a dry pothole is no sky. The depth is the shore's, the inside cells' next to
+    the rest of the pothole: a lower bound, never the mirror's."""
     grey = rgb.mean(axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
         chroma = (rgb[..., 2] - rgb[..., 0]) / np.maximum(grey, 1.0)
@@ -397,12 +402,17 @@ def _sky_in_it(rgb: np.ndarray, valid: np.ndarray, depth: np.ndarray, filled: np
     inside = filled & valid
     if ring.sum() < 8 or inside.sum() < 8:
         return False, 0.0
-    sky = inside & (chroma >= np.median(chroma[ring]) + params.water_sky_chroma) & (grey >= np.median(grey[ring]))
-    sky = ndimage.binary_opening(sky)
+    blue = chroma >= np.median(chroma[ring]) + params.water_sky_chroma
+    grey_sky = (np.abs(chroma - np.median(chroma[ring])) < params.water_sky_chroma) & (
+        grey >= np.median(grey[ring]) + params.water_sky_bright)
+    sky = ndimage.binary_opening(inside & blue & (grey >= np.median(grey[ring])))
+    overcast, _ = ndimage.label(ndimage.binary_opening(inside & grey_sky))
+    beside_hole = np.unique(overcast[ndimage.binary_dilation(hole, disk(2)) & (overcast > 0)])
+    sky |= np.isin(overcast, beside_hole[beside_hole > 0])
     # the sky shows in the middle of the water only (at its edge the mirror holds the rim): a smaller share will
-    # do; where the water gave no points at all (a hole in the data beside it) that is water's surface too
+    # do; where the water gave no points at all (a hole in the data in or beside it) that is its surface too
     least = params.water_min_area_m2 / cell**2
-    if sky.sum() < least or sky.sum() + (hole & ~filled).sum() < max(params.water_min_share / 4 * filled.sum(), least):
+    if sky.sum() < least or sky.sum() + hole.sum() < max(params.water_min_share / 4 * filled.sum(), least):
         return False, 0.0
     shore = ndimage.binary_dilation(sky, disk(1)) & inside & ~sky
     if shore.sum() < 4:
