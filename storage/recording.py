@@ -528,7 +528,7 @@ def _stack(kind, parts: list, shares: list[int]):
 def _tabs(views: list):
     import rerun.blueprint as rrb
 
-    return None if not views else views[0] if len(views) == 1 else rrb.Tabs(*views)
+    return None if not views else views[0] if len(views) == 1 else rrb.Tabs(*views, active_tab=0)
 
 
 def read_recording(path: str | os.PathLike) -> dict[str, list]:
@@ -597,6 +597,7 @@ def blueprint_views(path: str | os.PathLike) -> list[dict]:
             if len(parts) < 3 or parts[1] != "view":
                 continue
             view = views["/".join(parts[:3])]
+            view["entity"] = "/".join(parts[:3])
             batch = chunk.to_record_batch()
             for name, column in zip(batch.schema.names, batch.columns):
                 if name not in names and name != "EntityBehavior:visible":
@@ -608,6 +609,25 @@ def blueprint_views(path: str | os.PathLike) -> list[dict]:
                     over = entity.split("/ViewContents/overrides/", 1)[-1].removesuffix("/visualizers")
                     view["hidden"].append("/" + over)
     return [v for v in views.values() if "class" in v]
+
+
+def blueprint_tabs(path: str | os.PathLike) -> list[list[str]]:
+    """The layout's tab groups, each the names of its views in order (the first is the one that opens)."""
+    from rerun.chunk import RrdReader
+
+    names = {v["entity"]: v.get("name", "") for v in blueprint_views(path)}
+    reader = RrdReader(str(path))
+    out = []
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store):
+            if not str(chunk.entity_path).startswith("/container/"):
+                continue
+            batch = chunk.to_record_batch()
+            cols = dict(zip(batch.schema.names, batch.columns))
+            kind = cols.get("ContainerBlueprint:container_kind")
+            if kind is not None and kind.flatten().to_pylist()[-1] == 1:  # rerun's ContainerKind.Tabs
+                out.append([names.get("/" + c, c) for c in cols["ContainerBlueprint:contents"].flatten().to_pylist()])
+    return out
 
 
 def survey_origins(path: str | os.PathLike) -> dict[str, np.ndarray]:

@@ -305,7 +305,7 @@ def test_each_pothole_is_drawn_on_the_keyframes_that_saw_it(drive, reconstructio
 
     from stages.survey import pothole_views
     from stages.survey.sfm import camera_matrices
-    from storage.recording import RerunRecorder, blueprint_views, logged_values, values_at
+    from storage.recording import RerunRecorder, blueprint_tabs, logged_values, values_at
 
     _, m = metric
     frames_path = reconstruction["ingest"].outputs["frames"]
@@ -354,5 +354,4 @@ def test_each_pothole_is_drawn_on_the_keyframes_that_saw_it(drive, reconstructio
     shown = values_at(path, "/world/sv/camera/image/potholes", "LineStrips2D:strips", [marked[0], *unmarked[:3]])
     assert shown[marked[0]] and not any(shown[f] for f in unmarked[:3]), shown  # drawn at its frames only
     assert any("mm" in label for label in logged_values(path, "/world/sv/camera/image/potholes", "LineStrips2D:labels"))
-    names = [v["name"] for v in blueprint_views(path)]
-    assert names.index("evidence") < names.index("camera")  # the evidence tab opens, the camera is beside it
+    assert ["evidence", "camera"] in blueprint_tabs(path)  # the evidence tab opens, the live camera beside it
