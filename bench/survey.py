@@ -427,8 +427,8 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work, args.param, args.seed, trap))
             _print_table(rows[-1:])
     if args.real:
-        rows.append(run_real("laila_scene2", DATA / "pothole_road_seq_laila" / "Scene2", work, args.param,
-                             **{"ingest.target_motion": 0.0, "dense.mode": "road"}))
+        rows.append(run_real("laila_scene2", DATA / "pothole_road_seq_laila" / "Scene2", work, args.param))
+        # the first 60 keyframes: over the whole clip SfM's model bends and level finds no road (bench.real SURVEYS)
         rows.append(run_real("walk_video_20s", DATA / "pothole_videos" / "damaged_road_walk_prabhakarsharma.mp4",
                              work, args.param, **{"ingest.max_keyframes": 60}))
         rows.append(run_real("fox", DATA / "sfm_fox_instantngp" / "images", work, args.param, fox_pose_figures,

@@ -36,7 +36,7 @@ def _ingest(tmp_path, drive, **params):
 
 def test_video_keyframes_follow_motion(tmp_path):
     write_video(tmp_path / "v.mp4", iter(_moving(40)), fps=20)
-    io = _ingest(tmp_path, tmp_path / "v.mp4", target_motion=0.1)
+    io = _ingest(tmp_path, tmp_path / "v.mp4", target_motion=0.1, min_keyframes=0)
     rows = read_rows(io.outputs["frames"])
     assert io.metrics["frames_read"] == 40 and io.metrics["frames_failed"] == 0
     # 3 px per frame on a 160 px width: a keyframe every ~6 frames (0.1 * 160 / 3)
@@ -51,7 +51,7 @@ def test_blurred_frames_are_skipped(tmp_path):
     blurred = {12, 13, 18, 19, 24, 25}
     frames = [cv2.GaussianBlur(f, (0, 0), 4) if i in blurred else f for i, f in enumerate(frames)]
     write_video(tmp_path / "v.mp4", iter(frames), fps=20)
-    rows = read_rows(_ingest(tmp_path, tmp_path / "v.mp4", target_motion=0.1).outputs["frames"])
+    rows = read_rows(_ingest(tmp_path, tmp_path / "v.mp4", target_motion=0.1, min_keyframes=0).outputs["frames"])
     assert not blurred & {r["frame_index"] for r in rows}
 
 
@@ -65,6 +65,18 @@ def test_frame_folder_and_mixed_resolutions(tmp_path):
     cv2.imwrite(str(folder / "100.png"), np.zeros((H + 2, W, 3), np.uint8))
     with pytest.raises(StageError, match="mixed resolutions"):
         _ingest(tmp_path, folder)
+
+
+def test_a_short_sequence_is_not_thinned_below_what_sfm_can_chain(tmp_path):
+    """12 stills 2 px apart on a 160 px width: the default target (8 px) would keep 3; the floor keeps all."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, f in enumerate(_moving(12, 2.0)):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), f)
+    assert _ingest(tmp_path / "plain", folder, min_keyframes=0).metrics["frames_kept"] <= 4
+    io = _ingest(tmp_path, folder)
+    assert io.metrics["frames_kept"] >= 10 and io.metrics["target_motion"] < IngestParams().target_motion
+    assert len(list((io.outputs["frames"].parent / "keyframes").glob("kf_*.jpg"))) == io.metrics["frames_kept"]
 
 
 def test_still_camera_is_an_error(tmp_path):

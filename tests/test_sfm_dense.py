@@ -159,6 +159,23 @@ def test_road_plane_guarded_by_the_drives_camera_height():
     assert abs(found - 1.5) < 0.01  # a road band near the expected height is measured, not replaced
 
 
+def test_road_beyond_every_keyframes_range_is_swept_by_the_views_nearest_to_it():
+    """Three level cameras 1 height apart over a flat road (y down): road that some camera sees within max_range
+    is swept only within max_range; the road ahead of the last one, which no camera sees nearer, out to far_range."""
+    K = np.array([[228.5, 0, 160], [0, 228.5, 90], [0, 0, 1.0]])
+    views = [dense.View(k, K, np.eye(3), np.array([0.0, 0.0, -z]), np.zeros((180, 320), np.float32),
+                        np.zeros((180, 320, 3), np.uint8)) for k, z in enumerate((0.0, 1.0, 2.0))]
+    p = dense.DenseParams(max_range=4.0, far_range=12.0)  # the test's own far range
+    rows = np.arange(91, 180)
+    ground = 228.5 / (rows + 0.5 - 90)  # depth of the road seen by each row of the centre column
+    first, last = (dense._road_mask(v, np.array([0.0, 1.0, 0.0]), 1.0, 1.0, views, p)[rows, 160]
+                   for v in (views[0], views[2]))
+    assert last[ground < 10.5].all() and not last[ground > 12.1].any()  # ahead of the last: out to far_range
+    assert not first[(ground > 4.1) & (ground < 5.5)].any()  # ... there the last camera sees it within max_range
+    assert first[(ground > 7.0) & (ground < 10.5)].all()  # beyond, within max_range of the best view: checked
+    assert first[ground < 3.9].all()
+
+
 def test_road_up_follows_the_sparse_road_under_a_rolled_hand_held_camera():
     """A walker's camera rolled 30 degrees over a tilted road: the image-up prior is 11 to 21 degrees off,
     the sparse road under each camera puts its up within a degree of the road's normal."""
@@ -246,7 +263,8 @@ def test_forward_motion_under_a_static_horizon_makes_keyframes(trap_drive):
     assert io.metrics["frames_kept"] >= 8, io.metrics  # a keyframe every ~1 m or less (10 m driven)
     # the strongest corners alone (the rule before) sit on the skyline and do not move: hardly a keyframe
     with pytest.raises(StageError, match="moved .* m by GNSS but the images gave 1 keyframe"):
-        run_plain(ingest.STAGE, ingest.IngestParams(parallax_factor=0, gnss_spacing_m=0, mask_overlays=False),
+        run_plain(ingest.STAGE, ingest.IngestParams(parallax_factor=0, gnss_spacing_m=0, mask_overlays=False,
+                                                  min_keyframes=0),
                   {"drive": drive}, trap_drive / "old")
     # GNSS alone keeps a camera that travels from being 'still'
     io = run_plain(ingest.STAGE, ingest.IngestParams(parallax_factor=0, mask_overlays=False), {"drive": drive},

@@ -54,6 +54,11 @@ class DenseParams:
     # keyframes, and farther heights are worse (rendered drive, median |error|: 6 mm below 4.5 m, 8 mm at 6-8 m,
     # 12 mm at 8-11 m, 22 mm beyond)
     max_range: float = 4.0
+    # ... and road that no keyframe sees within max_range, out to this many camera heights, in the views nearest to
+    # it: the road ahead of the last keyframe and beside a short path is seen no closer. On one rendered drive's
+    # SfM (recall/precision, road covered within 8 m): 0.67/1.00 76% without, 1.00/0.80 87% at 7, 1.00/0.50 88% at
+    # 12 (ghost potholes in the far road); a real 15-still sequence: 42% at 7, 66% at 12
+    far_range: float = 7.0
     window: int = 7  # ZNCC window (pixels, odd)
     min_zncc: float = 0.6
     min_texture: float = 2.0  # grey-level std in the window below which a pixel is not matched
@@ -275,13 +280,39 @@ def hypotheses(ref: View, up_world: np.ndarray, sparse_xyz: np.ndarray, p: Dense
     raise StageError(f"dense: unknown mode {p.mode!r}; use road or fronto")
 
 
-def _road_mask(ref: View, normal: np.ndarray, offset: float, unit: float, p: DenseParams) -> np.ndarray:
-    """Pixels worth matching: in road mode those whose road point is within max_range camera heights."""
+def _nearest_view(points: np.ndarray, views: list[View]) -> np.ndarray:
+    """Per world point: its distance from the nearest camera that has it in its picture (inf where none has)."""
+    best = np.full(len(points), np.inf)
+    for v in views:
+        cam = points @ v.R.T + v.t
+        h, w = v.grey.shape
+        uv = cam[:, :2] / np.maximum(cam[:, 2:3], 1e-9) * [v.K[0, 0], v.K[1, 1]] + v.K[:2, 2]
+        seen = (cam[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        best[seen] = np.minimum(best[seen], np.linalg.norm(cam[seen], axis=1))
+    return best
+
+
+def _road_mask(ref: View, normal: np.ndarray, offset: float, unit: float, views: list[View], p: DenseParams,
+               step: int = 4) -> np.ndarray:
+    """Pixels worth matching. Road mode: those whose road point is within max_range camera heights; and road that no
+    camera sees within max_range (ahead of the last keyframe, beside a short path), up to far_range, in the views
+    within max_range of the nearest one that sees it (the best views of it there are, and neighbours to check
+    them). Which camera sees a road point nearest is worked out on every `step`-th pixel (a `step` px block each)."""
     h, w = ref.grey.shape
     if p.mode != "road":
         return np.ones((h, w), bool)
-    depth = offset / (pixel_rays(ref.K, h, w) @ normal)
-    return (depth > 0) & (depth < p.max_range * unit)
+    rays = pixel_rays(ref.K, h, w)
+    depth = offset / (rays @ normal)
+    near = (depth > 0) & (depth < p.max_range * unit)
+    far = (depth > 0) & (depth < p.far_range * unit) & ~near
+    coarse = far[::step, ::step].copy()
+    if coarse.any():
+        cam = rays[::step, ::step][coarse] * depth[::step, ::step][coarse, None]
+        seen_from = _nearest_view((cam - ref.t) @ ref.R, views)
+        dist = np.linalg.norm(cam, axis=1)
+        coarse[coarse] = (seen_from > p.max_range * unit) & (dist <= seen_from + p.max_range * unit)
+        far &= np.repeat(np.repeat(coarse, step, 0), step, 1)[:h, :w]
+    return near | far
 
 
 def consistent(views: list[View], depths: dict[int, np.ndarray], i: int, neighbours: list[int], p: DenseParams
@@ -387,7 +418,7 @@ def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, 
         if not nb or hyp is None:
             continue
         normal, offsets, unit = hyp
-        keep = _road_mask(views[i], normal, float(offsets[len(offsets) // 2]), unit, params)
+        keep = _road_mask(views[i], normal, float(offsets[len(offsets) // 2]), unit, views, params)
         if views[i].scene is not None:
             keep &= views[i].scene
         rows_used = np.flatnonzero(keep.any(1))

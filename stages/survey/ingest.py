@@ -22,7 +22,7 @@ the sfm stage and the dense sweep leave out.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -47,6 +47,10 @@ class IngestParams:
     blur_ratio: float = 0.6  # reject a frame sharper than this fraction of its neighbours' median
     max_wait: int = 4  # frames to wait past the target for a sharp one
     max_keyframes: int = 0  # 0 = no limit
+    # fewer keyframes than this (or than the clip has frames) from a moving camera: the target is lowered and the
+    # drive read again. SfM matches a keyframe with its 8 neighbours; a real 15-still sequence kept 4 at the
+    # default target and SfM built no model (all 15 with the floor); a rendered 2 s drive keeps 13, untouched
+    min_keyframes: int = 10
     analysis_width: int = 320
     still_motion: float = 0.01  # whole-drive motion below this fraction of the width = still camera
     source: str = ""  # in a drive folder: video.mp4 | drive.mcap | frames (default: first present)
@@ -259,19 +263,12 @@ def read_gnss(src: DriveSource) -> list[tuple[float, float, float, float]]:
     return []
 
 
-def ingest(io: StageIO, params: IngestParams) -> None:
-    """Pick keyframes from a drive and write them with their times (and GNSS) as frames.parquet."""
-    if params.rotate not in ("auto", "0", "90", "180", "270"):
-        raise StageError(f"ingest: rotate must be auto, 0, 90, 180 or 270 (counter-clockwise), got {params.rotate!r}")
-    src = resolve_source(io.input("drive"), params.source)
-    table_path = io.output("frames", "frames.parquet", kind="frames")
-    kf_dir = table_path.parent / "keyframes"
-    kf_dir.mkdir(exist_ok=True)
-    fixes = read_gnss(src)
-    track = gnss_track(fixes)
-    footage = survey_footage((rgb for _, rgb in iter_frames(src, params.rotate)), params.crop_bars,
-                             params.mask_overlays) if params.crop_bars or params.mask_overlays else None
-    selector = KeyframeSelector(params, _analysis_mask(footage, params.analysis_width))
+def _select(src: DriveSource, params: IngestParams, target: float, footage: Footage | None, track, kf_dir: Path,
+            io: StageIO) -> tuple[list[dict], dict]:
+    """One pass over the drive: the keyframes for motion `target`, written into `kf_dir`; and what was read."""
+    for old in kf_dir.glob("kf_*.jpg"):
+        old.unlink()
+    selector = KeyframeSelector(replace(params, target_motion=target), _analysis_mask(footage, params.analysis_width))
     rows: list[dict] = []
     n_read = n_failed = 0
     shape, t_first, t_last = None, None, 0.0
@@ -293,7 +290,7 @@ def ingest(io: StageIO, params: IngestParams) -> None:
         if not keep:
             continue
         name = f"keyframes/kf_{len(rows):05d}.jpg"
-        cv2.imwrite(str(table_path.parent / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+        cv2.imwrite(str(kf_dir.parent / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                     [cv2.IMWRITE_JPEG_QUALITY, params.jpeg_quality])
         rows.append({"keyframe": len(rows), "frame_index": index, "t_s": t_s, "image": name,
                      "sharpness": sharp, "motion": motion})
@@ -303,22 +300,56 @@ def ingest(io: StageIO, params: IngestParams) -> None:
     if n_read == 0:
         raise StageError(f"{src.path}: zero frames could be decoded ({n_failed} failed)")
     travelled = _track_length(track, t_first, t_last) if track is not None else 0.0
-    moving = selector.total_motion >= params.still_motion or travelled >= params.gnss_still_m
+    return rows, {"n_read": n_read, "n_failed": n_failed, "shape": shape, "travelled": travelled,
+                  "total_motion": selector.total_motion}
+
+
+def ingest(io: StageIO, params: IngestParams) -> None:
+    """Pick keyframes from a drive and write them with their times (and GNSS) as frames.parquet."""
+    if params.rotate not in ("auto", "0", "90", "180", "270"):
+        raise StageError(f"ingest: rotate must be auto, 0, 90, 180 or 270 (counter-clockwise), got {params.rotate!r}")
+    src = resolve_source(io.input("drive"), params.source)
+    table_path = io.output("frames", "frames.parquet", kind="frames")
+    kf_dir = table_path.parent / "keyframes"
+    kf_dir.mkdir(exist_ok=True)
+    fixes = read_gnss(src)
+    track = gnss_track(fixes)
+    footage = survey_footage((rgb for _, rgb in iter_frames(src, params.rotate)), params.crop_bars,
+                             params.mask_overlays) if params.crop_bars or params.mask_overlays else None
+    target = params.target_motion
+    rows, seen = _select(src, params, target, footage, track, kf_dir, io)
+    moving = seen["total_motion"] >= params.still_motion or seen["travelled"] >= params.gnss_still_m
+    floor = min(params.min_keyframes, seen["n_read"], params.max_keyframes or seen["n_read"])
+    if moving and len(rows) < floor and target > 0:
+        # the motion target thins a short or slow clip below what SfM can chain: aim at twice the floor once, from
+        # the motion measured (keyframes ~ total motion / target; tracked corners undercount forward motion, and
+        # the real 15-still sequence aimed at the floor lost its second still and with it SfM's first pair), then
+        # take every sharp frame
+        for lower in (target * max(len(rows) - 1, 1) / (2 * floor), 0.0):
+            target = lower
+            rows, seen = _select(src, params, target, footage, track, kf_dir, io)
+            if len(rows) >= floor:
+                break
+        io.warn(f"ingest: the motion target {params.target_motion} kept fewer than {floor} keyframes; "
+                f"lowered to {target:.3g} ({len(rows)} keyframes)")
+    n_read, n_failed, travelled = seen["n_read"], seen["n_failed"], seen["travelled"]
+    moving = seen["total_motion"] >= params.still_motion or travelled >= params.gnss_still_m
     if len(rows) < 2 and travelled >= params.gnss_still_m:
         raise StageError(f"{src.path}: the camera moved {travelled:.1f} m by GNSS but the images gave {len(rows)} "
                          f"keyframe(s) of {n_read} frames: pass a smaller -p ingest.target_motion (now "
                          f"{params.target_motion}) or -p ingest.gnss_spacing_m=M")
     if len(rows) < 2 or not moving:
         raise StageError(f"{src.path}: still camera: {n_read} frames but no motion between them "
-                         f"(total {selector.total_motion:.3f} of the image width"
+                         f"(total {seen['total_motion']:.3f} of the image width"
                          + (f", {travelled:.1f} m by GNSS)" if track is not None else ")"))
     _add_gnss(rows, fixes)
+    shape = seen["shape"]
     meta = {"source": str(src.path), "source_kind": src.kind, "frames_read": n_read, "frames_failed": n_failed,
-            "frames_kept": len(rows), "width": int(_kept_width(shape, footage)),
+            "frames_kept": len(rows), "target_motion": target, "width": int(_kept_width(shape, footage)),
             "height": int(_kept_height(shape, footage)), "drive": src.meta}
     meta.update(_footage_meta(footage, table_path.parent))
     write_table(table_path, rows, meta=meta)
-    for key in ("frames_read", "frames_failed", "frames_kept"):
+    for key in ("frames_read", "frames_failed", "frames_kept", "target_motion"):
         io.metric(key, meta[key])
     io.metric("crop", meta["crop"])
     io.metric("masked_fraction", meta["masked_fraction"])
