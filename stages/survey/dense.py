@@ -55,10 +55,11 @@ class DenseParams:
     # 12 mm at 8-11 m, 22 mm beyond)
     max_range: float = 4.0
     # ... and road that no keyframe sees within max_range, out to this many camera heights, in the views nearest to
-    # it: the road ahead of the last keyframe and beside a short path is seen no closer. On one rendered drive's
-    # SfM (recall/precision, road covered within 8 m): 0.67/1.00 76% without, 1.00/0.80 87% at 7, 1.00/0.50 88% at
-    # 12 (ghost potholes in the far road); a real 15-still sequence: 42% at 7, 66% at 12
-    far_range: float = 7.0
+    # it: the road ahead of the last keyframe and beside a short path is seen no closer. Off by default (at most
+    # max_range): on one rendered drive's SfM (recall/precision, road covered within 8 m) 0.67/1.00 76% without,
+    # 1.00/0.80 87% at 7, 1.00/0.50 88% at 12 (ghost potholes in the far road); a real 15-still sequence: 42% at
+    # 7, 66% at 12. For short sequences whose keyframes see the road only from afar, at the cost of false holes
+    far_range: float = 0.0
     window: int = 7  # ZNCC window (pixels, odd)
     min_zncc: float = 0.6
     min_texture: float = 2.0  # grey-level std in the window below which a pixel is not matched
