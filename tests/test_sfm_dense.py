@@ -176,6 +176,18 @@ def test_road_beyond_every_keyframes_range_is_swept_by_the_views_nearest_to_it()
     assert first[ground < 3.9].all()
 
 
+def test_stills_far_apart_are_each_a_reference_and_swept_farther():
+    """A video's keyframes (a third of a camera height apart) alternate as references within max_range; stills
+    0.9 camera heights apart (the real 15-still sequence) are each a reference, the road kept out to
+    sparse_max_range: between them each stretch of road is seen from afar only."""
+    p = dense.DenseParams()
+    video = np.c_[np.arange(20) * 0.5, np.zeros(20), np.zeros(20)]
+    stills = np.c_[np.arange(15) * 1.35, np.zeros(15), np.zeros(15)]
+    assert dense.sweep_plan(video, 1.5, p) == (p.ref_stride, p)
+    stride, sparse = dense.sweep_plan(stills, 1.5, p)
+    assert stride == 1 and sparse.max_range == p.sparse_max_range > p.max_range
+
+
 def test_road_up_follows_the_sparse_road_under_a_rolled_hand_held_camera():
     """A walker's camera rolled 30 degrees over a tilted road: the image-up prior is 11 to 21 degrees off,
     the sparse road under each camera puts its up within a degree of the road's normal."""

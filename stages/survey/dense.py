@@ -17,7 +17,7 @@ Runs on CUDA when torch sees a GPU, else on the CPU threads allowed.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 # Before torch loads libgomp (flows/cli.py does the same for the whole command): with the default active
 # wait its threads spin for each other, and on a loaded 2-core machine one sweep took 8.9 s on 2 threads
@@ -72,6 +72,10 @@ class DenseParams:
     # are far apart (a real 15-frame sequence, 0.9 camera heights apart: 57% of the depths consistent, 80% with
     # every keyframe a reference; a rendered drive's keyframes are 0.34 apart)
     stride_max_spacing: float = 0.5
+    # ... and there the sweep keeps road out to this many camera heights instead of max_range: between keyframes
+    # that far apart each stretch of road is seen from afar only (the real 15-still sequence: 22% of the road
+    # within 8 m covered at max_range 4, 72% at 12); a video's keyframes are closer, and keep max_range
+    sparse_max_range: float = 12.0
     threads: int = 2
     model: int = 0  # SfM model to densify
 
@@ -394,6 +398,16 @@ def dense(io: StageIO, params: DenseParams) -> None:
         io.rec.camera("sfm/camera", views[i].K, (views[i].R, views[i].t), depth=depth)
 
 
+def sweep_plan(centres: np.ndarray, camera_height: float | None, params: DenseParams) -> tuple[int, DenseParams]:
+    """(every how many keyframes a reference, the params to sweep with): keyframes closer than
+    `stride_max_spacing` camera heights (a video) are references by `ref_stride` and keep `max_range`; farther
+    apart (stills) every keyframe is one and the road is kept out to `sparse_max_range`."""
+    spacing = float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1))) / (camera_height or np.inf)
+    if spacing < params.stride_max_spacing:
+        return max(1, params.ref_stride), params
+    return 1, replace(params, max_range=max(params.max_range, params.sparse_max_range))
+
+
 def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, device, progress
                 ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, list[int]], list[float]]:
     """Plane-sweep depth and confidence for every `ref_stride`-th view (every view of sparse keyframes), with the
@@ -409,8 +423,7 @@ def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, 
     if params.mode == "road":  # the camera height over the whole drive guards each view's road plane
         planes = [local_road_plane(views[i], sparse_xyz, ups[i]) for i in range(0, len(views), max(1, params.ref_stride))]
         expected = float(np.median([pl[1] for pl in planes if pl is not None])) if any(planes) else None
-    spacing = float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1))) / (expected or np.inf)
-    stride = max(1, params.ref_stride) if spacing < params.stride_max_spacing else 1
+    stride, params = sweep_plan(centres, expected, params)
     refs = list(range(0, len(views), stride))
     for n_done, i in enumerate(refs):
         progress.update("dense: reference views", n_done, len(refs))
