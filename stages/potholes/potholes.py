@@ -402,10 +402,10 @@ def _sky_in_it(rgb: np.ndarray, valid: np.ndarray, depth: np.ndarray, filled: np
     inside = filled & valid
     if ring.sum() < 8 or inside.sum() < 8:
         return False, 0.0
-    blue = chroma >= np.median(chroma[ring]) + params.water_sky_chroma
-    grey_sky = (np.abs(chroma - np.median(chroma[ring])) < params.water_sky_chroma) & (
-        grey >= np.median(grey[ring]) + params.water_sky_bright)
-    sky = ndimage.binary_opening(inside & blue & (grey >= np.median(grey[ring])))
+    road_chroma, road_grey = np.median(chroma[ring]), np.median(grey[ring])
+    blue = chroma >= road_chroma + params.water_sky_chroma
+    grey_sky = (np.abs(chroma - road_chroma) < params.water_sky_chroma) & (grey >= road_grey + params.water_sky_bright)
+    sky = ndimage.binary_opening(inside & blue & (grey >= road_grey))
     overcast, _ = ndimage.label(ndimage.binary_opening(inside & grey_sky))
     beside_hole = np.unique(overcast[ndimage.binary_dilation(hole, disk(2)) & (overcast > 0)])
     sky |= np.isin(overcast, beside_hole[beside_hole > 0])

@@ -304,6 +304,11 @@ def _select(src: DriveSource, params: IngestParams, target: float, footage: Foot
                   "total_motion": selector.total_motion}
 
 
+def _moving(seen: dict, params: IngestParams) -> bool:
+    """Whether a pass over the drive saw a moving camera: image motion at its keyframes, or GNSS distance."""
+    return seen["total_motion"] >= params.still_motion or seen["travelled"] >= params.gnss_still_m
+
+
 def ingest(io: StageIO, params: IngestParams) -> None:
     """Pick keyframes from a drive and write them with their times (and GNSS) as frames.parquet."""
     if params.rotate not in ("auto", "0", "90", "180", "270"):
@@ -318,9 +323,8 @@ def ingest(io: StageIO, params: IngestParams) -> None:
                              params.mask_overlays) if params.crop_bars or params.mask_overlays else None
     target = params.target_motion
     rows, seen = _select(src, params, target, footage, track, kf_dir, io)
-    moving = seen["total_motion"] >= params.still_motion or seen["travelled"] >= params.gnss_still_m
     floor = min(params.min_keyframes, seen["n_read"], params.max_keyframes or seen["n_read"])
-    if moving and len(rows) < floor and target > 0:
+    if _moving(seen, params) and len(rows) < floor and target > 0:
         # the motion target thins a short or slow clip below what SfM can chain: aim at twice the floor once, from
         # the motion measured (keyframes ~ total motion / target; tracked corners undercount forward motion, and
         # the real 15-still sequence aimed at the floor lost its second still and with it SfM's first pair), then
@@ -333,7 +337,7 @@ def ingest(io: StageIO, params: IngestParams) -> None:
         io.warn(f"ingest: the motion target {params.target_motion} kept fewer than {floor} keyframes; "
                 f"lowered to {target:.3g} ({len(rows)} keyframes)")
     n_read, n_failed, travelled = seen["n_read"], seen["n_failed"], seen["travelled"]
-    moving = seen["total_motion"] >= params.still_motion or travelled >= params.gnss_still_m
+    moving = _moving(seen, params)
     if len(rows) < 2 and travelled >= params.gnss_still_m:
         raise StageError(f"{src.path}: the camera moved {travelled:.1f} m by GNSS but the images gave {len(rows)} "
                          f"keyframe(s) of {n_read} frames: pass a smaller -p ingest.target_motion (now "

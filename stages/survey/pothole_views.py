@@ -48,6 +48,13 @@ def sightings(potholes: list[dict], cameras: list[dict], sizes: dict[int, tuple[
               params: PotholeViewsParams) -> list[dict]:
     """Every (pothole, keyframe) where the keyframe saw the pothole whole, with its outline in the picture's
     pixels (`sizes`: keyframe -> the picture's width, height; the camera rows' intrinsics are scaled to it)."""
+    views = []  # (keyframe, picture size, K scaled to it, R, t, centre), once per camera
+    for cam in cameras:
+        if cam["keyframe"] in sizes:
+            w, h = sizes[cam["keyframe"]]
+            K, R, t = camera_matrices(cam)
+            K[:2] *= w / float(cam["width"])
+            views.append((cam["keyframe"], (w, h), K, R, t, -R.T @ t))
     out = []
     for p in potholes:
         ring = parse_wkt(p.get("outline_wkt") or "")
@@ -55,20 +62,15 @@ def sightings(potholes: list[dict], cameras: list[dict], sizes: dict[int, tuple[
             continue
         ring3 = np.column_stack([ring, np.full(len(ring), p["z"])])
         centre = np.array([p["x"], p["y"], p["z"]])
-        for cam in cameras:
-            if cam["keyframe"] not in sizes:
-                continue
-            w, h = sizes[cam["keyframe"]]
-            K, R, t = camera_matrices(cam)
-            K[:2] *= w / float(cam["width"])
-            distance = float(np.linalg.norm(centre - (-R.T @ t)))
+        for keyframe, (w, h), K, R, t, camera_centre in views:
+            distance = float(np.linalg.norm(centre - camera_centre))
             uv = project(K, R, t, ring3) if distance <= params.max_range_m else None
             if uv is None:
                 continue
             lo, hi = uv.min(axis=0), uv.max(axis=0)
             inside = (lo >= params.margin_px).all() and (hi <= [w - params.margin_px, h - params.margin_px]).all()
             if inside and (hi - lo).max() >= params.min_size_px:
-                out.append({"pothole": p, "keyframe": cam["keyframe"], "range_m": distance, "uv": uv})
+                out.append({"pothole": p, "keyframe": keyframe, "range_m": distance, "uv": uv})
     return out
 
 
