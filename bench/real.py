@@ -356,12 +356,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 # (source under the data root, survey options as in bench_survey --real, assumed camera height m or None);
-# laila and walk run on the defaults but for one cap: over the whole 40 s walk the mapper's single model bends (the
-# camera's height over the dense road falls from 1.1 to -0.4 camera heights along it) and level finds no road
-# plane, so walk stops at its first 60 keyframes (about 15 s); fox is no road (fronto) and keeps all 50 photos
+# laila and walk run on the defaults; fox is no road (fronto) and keeps all 50 photos
 SURVEYS = {
     "laila": ("pothole_road_seq_laila/Scene2", [], 1.0),
-    "walk": ("pothole_videos/damaged_road_walk_prabhakarsharma.mp4", ["ingest.max_keyframes=60"], 1.2),
+    "walk": ("pothole_videos/damaged_road_walk_prabhakarsharma.mp4", [], 1.2),
     "fox": ("sfm_fox_instantngp/images", ["ingest.target_motion=0.0", "dense.mode=fronto"], None),
 }
 

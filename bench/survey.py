@@ -431,9 +431,8 @@ def main(argv: list[str] | None = None) -> int:
             _print_table(rows[-1:])
     if args.real:
         rows.append(run_real("laila_scene2", DATA / "pothole_road_seq_laila" / "Scene2", work, args.param))
-        # the first 60 keyframes: over the whole clip SfM's model bends and level finds no road (bench.real SURVEYS)
-        rows.append(run_real("walk_video_20s", DATA / "pothole_videos" / "damaged_road_walk_prabhakarsharma.mp4",
-                             work, args.param, **{"ingest.max_keyframes": 60}))
+        rows.append(run_real("walk_video_40s", DATA / "pothole_videos" / "damaged_road_walk_prabhakarsharma.mp4",
+                             work, args.param))
         rows.append(run_real("fox", DATA / "sfm_fox_instantngp" / "images", work, args.param, fox_pose_figures,
                              **{"ingest.target_motion": 0.0, "dense.mode": "fronto"}))
         _print_table(rows[-3:])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -67,17 +68,34 @@ def test_sfm_is_reproducible(drive, reconstruction, tmp_path):
     assert np.array_equal(poses(again), poses(reconstruction["sfm"]))
 
 
-def test_sfm_follows_the_true_path(drive, reconstruction):
-    io = reconstruction["sfm"]
-    cams = [r for r in read_rows(io.outputs["cameras"]) if r["model"] == 0]
-    truth = {r["frame"]: r for r in read_rows(drive / "drive" / "poses.parquet")}
-    frames = read_rows(reconstruction["ingest"].outputs["frames"])
+def path_error(sfm_io, frames_path, drive_dir) -> float:
+    """RMS of model 0's camera centres from the true ones after a similarity, as a fraction of the path length."""
+    cams = [r for r in read_rows(sfm_io.outputs["cameras"]) if r["model"] == 0]
+    truth = {r["frame"]: r for r in read_rows(drive_dir / "poses.parquet")}
+    frames = read_rows(frames_path)
     s, R, t = align_to_truth(cams, truth, frames, with_scale=True)
     frame_of = {f["keyframe"]: f["frame_index"] for f in frames}
     est = s * np.array([[c["cx"], c["cy"], c["cz"]] for c in cams]) @ R.T + t
     true = np.array([[truth[frame_of[c["keyframe"]]][k] for k in ("cx", "cy", "cz")] for c in cams])
     path = np.linalg.norm(np.diff(true, axis=0), axis=1).sum()
-    assert np.sqrt(np.mean(np.sum((est - true) ** 2, axis=1))) < 0.05 * path
+    return float(np.sqrt(np.mean(np.sum((est - true) ** 2, axis=1))) / path)
+
+
+def test_sfm_follows_the_true_path(drive, reconstruction):
+    assert path_error(reconstruction["sfm"], reconstruction["ingest"].outputs["frames"], drive / "drive") < 0.05
+
+
+def test_known_intrinsics_without_gnss_map_globally(drive, tmp_path):
+    """A forward drive with its intrinsics but no GNSS (a dash cam given --focal-px) goes to global SfM: COLMAP's
+    incremental mapper falls into the road plane's two-fold ambiguity there (this drive's path 20% off)."""
+    bare = tmp_path / "drive"
+    shutil.copytree(drive / "drive", bare)
+    (bare / "gnss.csv").unlink()
+    frames = run_plain(ingest.STAGE, ingest.IngestParams(), {"drive": bare}, tmp_path / "ingest").outputs["frames"]
+    io = run_plain(sfm.STAGE, sfm.SfmParams(), {"frames": frames}, tmp_path / "sfm")
+    assert io.metrics["pose_init"] == "global" and io.metrics["n_models"] == 1, io.metrics
+    assert io.metrics["registered_fraction"] >= 0.95, io.metrics
+    assert path_error(io, frames, bare) < 0.03  # 0.010 here; the incremental mapper's 0.204
 
 
 @pytest.fixture(scope="module")
@@ -292,13 +310,7 @@ def test_sfm_on_the_cropped_trap_drive(trap_drive):
     cams = read_rows(io.outputs["cameras"])
     # drive.json gives the letterboxed frame's intrinsics; the crop moved the principal point with the picture
     assert all(abs(c["ppy"] - (90 + 24 - 26)) < 1e-6 and abs(c["fx"] - 228.5) < 0.1 for c in cams)
-    truth = {r["frame"]: r for r in read_rows(trap_drive / "drive" / "poses.parquet")}
-    rows = read_rows(frames)
-    s, R, t = align_to_truth(cams, truth, rows, with_scale=True)
-    frame_of = {f["keyframe"]: f["frame_index"] for f in rows}
-    est = s * np.array([[c["cx"], c["cy"], c["cz"]] for c in cams]) @ R.T + t
-    true = np.array([[truth[frame_of[c["keyframe"]]][k] for k in ("cx", "cy", "cz")] for c in cams])
-    assert np.sqrt(np.mean(np.sum((est - true) ** 2, axis=1))) < 0.05 * np.linalg.norm(np.diff(true, axis=0), axis=1).sum()
+    assert path_error(io, frames, trap_drive / "drive") < 0.05
 
 
 def test_metric_frame_is_put_on_the_map_by_gnss(drive, reconstruction, metric):

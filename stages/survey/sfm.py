@@ -1,4 +1,5 @@
-"""Structure from motion with pycolmap: SIFT, sequential matching, incremental mapping.
+"""Structure from motion with pycolmap: SIFT, sequential matching, then GNSS-initialised BA, global or
+incremental mapping.
 
 Monocular SfM gives camera poses and a sparse cloud up to an unknown similarity; the dense and
 scale stages build on it. Known intrinsics (from drive.json) are held fixed, which makes a
@@ -36,9 +37,12 @@ class SfmParams:
     use_known_intrinsics: bool = True
     focal_px: float = 0.0  # a bare video's focal length in pixels (principal point at the picture's centre); 0 = none
     # auto: GNSS + mounting pitch initial poses refined by bundle adjustment when the drive has both (survey
-    # vehicles do), else COLMAP's incremental mapper. On road drives the mapper falls into the planar
-    # two-fold ambiguity (a 'diving' camera) on part of the drive; GNSS-initialised BA does not.
-    pose_init: str = "auto"  # auto | gnss | mapper
+    # vehicles do); else, with known intrinsics, global SfM (GLOMAP: rotation averaging, then every keyframe
+    # positioned at once); else COLMAP's incremental mapper, which estimates the lens. On road drives the
+    # incremental mapper falls into the planar two-fold ambiguity (a 'diving' camera): on the rendered 10 s drive
+    # without its GNSS, with the true intrinsics, its path was 20.8% of the path length off (RMS after a
+    # similarity), global SfM's 0.07%. Without intrinsics global SfM's focal went astray there (1242 px for 457)
+    pose_init: str = "auto"  # auto | gnss | global | mapper
     camera_pitch_deg: float | None = None  # mounting pitch (negative looks down); None: from drive.json
     gnss_window: int = 6  # keyframes each side for the local line fit that smooths GNSS positions and heading
     ba_rounds: int = 4
@@ -56,6 +60,12 @@ class SfmParams:
     # GNSS fixes as position priors (metres, 1 sigma horizontal; 0 = off); with them the SfM frame is local
     # ENU metres. Off by default: on rendered drives they did not remove the planar-ambiguity error.
     gnss_prior_sigma_m: float = 0.0
+    # From this many keyframes on (0 = never), COLMAP's global BA runs first on a reduced set of points (those
+    # that other points already constrain are left out, then refined with the poses fixed). On the real 40 s walk
+    # (144 keyframes) mapping took 221 s instead of 490 and its one model stopped bending (level's road plane held
+    # 63% of the dense cloud instead of 7%); on laila's 15 stills, where BA is cheap anyway, it gave 16 pothole
+    # calls instead of 7, the extra ones 7-9 m away on flat road: small models keep every point
+    ba_prune_points_from: int = 50
     mapper_options: dict = field(default_factory=dict)  # extra IncrementalPipelineOptions, dotted keys
     # when the mapper splits the drive and its largest model holds less than this share of the keyframes, map
     # once more with relaxed registration (fewer inliers, forward-motion initial pairs) and keep the larger model
@@ -231,7 +241,7 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         n_priors = _write_gnss_priors(db, rows, params.gnss_prior_sigma_m) if params.gnss_prior_sigma_m > 0 else 0
         _match_sequential(db, params)
         io.progress.update("sfm: features and matching", 2, 2)
-        options = _mapper_options(params, intr, n_priors)
+        options = _mapper_options(params, intr, n_priors, len(names))
         pitch = _mount_pitch(meta, params)
         pose_init = _pose_init(params, intr, pitch, rows)
         models, mapping = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params, io.progress)
@@ -288,7 +298,7 @@ def _match_sequential(db: Path, params: SfmParams) -> None:
                               verification_options=verification, device=pycolmap.Device.cpu)
 
 
-def _mapper_options(params: SfmParams, intr: dict | None, n_priors: int):
+def _mapper_options(params: SfmParams, intr: dict | None, n_priors: int, n_keyframes: int):
     """COLMAP's incremental mapper options from the params (checked even when the mapper is not run)."""
     import pycolmap
 
@@ -301,6 +311,7 @@ def _mapper_options(params: SfmParams, intr: dict | None, n_priors: int):
         options.use_prior_position = True
         options.use_robust_loss_on_prior_position = True
     options.ba_refine_sensor_from_rig = False  # one camera: nothing to refine, and BA turns rank-deficient
+    options.mapper.ba_global_ignore_redundant_points3D = 0 < params.ba_prune_points_from <= n_keyframes
     for key, value in params.mapper_options.items():
         _set_option(options, key, value)
     options.mapper.init_min_tri_angle = params.init_min_tri_angle
@@ -315,25 +326,29 @@ def _mapper_options(params: SfmParams, intr: dict | None, n_priors: int):
 
 
 def _pose_init(params: SfmParams, intr: dict | None, pitch: float | None, rows: list[dict]) -> str:
-    """'gnss' or 'mapper': auto picks gnss when intrinsics, mounting pitch and 3+ GNSS fixes are known."""
+    """'gnss', 'global' or 'mapper': auto picks gnss when intrinsics, mounting pitch and 3+ GNSS fixes are known,
+    else global when the intrinsics are."""
     if params.pose_init == "auto":
-        return "gnss" if intr and pitch is not None and sum(r.get("east_m") is not None for r in rows) >= 3 \
-            else "mapper"
+        if intr and pitch is not None and sum(r.get("east_m") is not None for r in rows) >= 3:
+            return "gnss"
+        return "global" if intr else "mapper"
     return params.pose_init
 
 
 def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dict | None, pitch: float | None,
          options, work: Path, params: SfmParams, progress) -> tuple[dict, str]:
-    """Models by index: one GNSS-initialised model, or what COLMAP's incremental mapper finds (mapped once more
-    with relaxed registration when it splits the drive), and which of the three it is."""
+    """Models by index: one GNSS-initialised model, what global SfM finds, or what COLMAP's incremental mapper
+    finds (mapped once more with relaxed registration when it splits the drive), and which of the four it is."""
     import pycolmap
 
     if pose_init == "gnss":
         if pitch is None or not intr:
             raise StageError("sfm: pose_init=gnss needs known intrinsics and camera_pitch_deg (drive.json or params)")
         return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}, "gnss"
+    if pose_init == "global":
+        return _global_models(db, image_root, intr, work / "global", params, progress), "global"
     if pose_init != "mapper":
-        raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss or mapper")
+        raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss, global or mapper")
     done = [0]
 
     def next_image() -> None:
@@ -351,6 +366,24 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
         if _largest(relaxed) > _largest(models):
             return relaxed, "relaxed"
     return models, "mapper"
+
+
+def _global_models(db: Path, image_root: Path, intr: dict | None, out: Path, params: SfmParams, progress) -> dict:
+    """pycolmap's global SfM (GLOMAP) on the matched keyframes; known intrinsics stay fixed in its BA."""
+    import pycolmap
+
+    options = pycolmap.GlobalPipelineOptions()
+    options.num_threads = params.num_threads
+    options.random_seed = params.seed
+    options.min_model_size = params.min_model_size
+    if intr:
+        options.mapper.bundle_adjustment.refine_focal_length = False
+        options.mapper.bundle_adjustment.refine_extra_params = False
+    out.mkdir(parents=True, exist_ok=True)
+    progress.update("sfm: global mapping", 0, 1)
+    models = pycolmap.global_mapping(db, image_root, out, options=options)
+    progress.update("sfm: global mapping", 1, 1)
+    return models
 
 
 def _largest(models) -> int:
