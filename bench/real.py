@@ -361,13 +361,53 @@ SURVEYS = {
     "laila": ("pothole_road_seq_laila/Scene2", [], 1.0),
     "walk": ("pothole_videos/damaged_road_walk_prabhakarsharma.mp4", [], 1.2),
     "fox": ("sfm_fox_instantngp/images", ["ingest.target_motion=0.0", "dense.mode=fronto"], None),
+    # the issue's "a letterboxed, watermarked clip behaves like the same clip uncropped", on real footage: the walk
+    # re-encoded as it is, and re-encoded (same encoder) in a 4:3 letterbox with a watermark over the picture and a
+    # caption in the lower bar, both written into the work folder
+    "walk_reencoded": ("pothole_videos/damaged_road_walk_prabhakarsharma.mp4", [], 1.2),
+    "walk_letterboxed": ("pothole_videos/damaged_road_walk_prabhakarsharma.mp4", [], 1.2),
 }
+LETTERBOX_PX = 60
+
+
+def reencoded(source: Path, out: Path, letterbox: bool) -> Path:
+    """`source` written again with libx264 (crf 17), in a black letterbox with static overlays when asked."""
+    import av
+    import cv2
+
+    if out.is_file():
+        return out
+    part = out.with_suffix(".part.mp4")
+    with av.open(str(source)) as src, av.open(str(part), "w") as dst:
+        stream = src.streams.video[0]
+        enc = None
+        for frame in src.decode(stream):
+            rgb = frame.to_ndarray(format="rgb24")
+            if letterbox:
+                h, w = rgb.shape[:2]
+                box = np.zeros((h + 2 * LETTERBOX_PX, w, 3), np.uint8)
+                box[LETTERBOX_PX:LETTERBOX_PX + h] = rgb
+                cv2.putText(box, "(c) StreetCam", (12, LETTERBOX_PX + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8,
+                            (235, 235, 235), 2, cv2.LINE_AA)
+                cv2.putText(box, "SURVEY 2026-12-24  CAM 1", (12, h + LETTERBOX_PX + 38), cv2.FONT_HERSHEY_SIMPLEX,
+                            0.7, (200, 200, 200), 1, cv2.LINE_AA)
+                rgb = box
+            if enc is None:
+                enc = dst.add_stream("libx264", rate=stream.average_rate)
+                enc.width, enc.height, enc.pix_fmt = rgb.shape[1], rgb.shape[0], "yuv420p"
+                enc.options = {"crf": "17"}
+            dst.mux(enc.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")))
+        dst.mux(enc.encode())
+    part.replace(out)
+    return out
 
 
 def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: list[str] = ()) -> dict:
     """A real sample through the survey path; laila and walk on to potholes with an assumed camera height."""
     source, overrides, height_m = SURVEYS[name]
     source = data / source
+    if name.startswith("walk_"):
+        source = reencoded(source, work / f"{name}.mp4", letterbox=name == "walk_letterboxed")
     overrides = [*overrides, *extra]
     metric = height_m is not None
     if metric:
