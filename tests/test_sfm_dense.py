@@ -98,6 +98,19 @@ def test_known_intrinsics_without_gnss_map_globally(drive, tmp_path):
     assert path_error(io, frames, bare) < 0.03  # 0.010 here; the incremental mapper's 0.204
 
 
+def test_a_drive_the_mapper_cannot_hold_is_mapped_whole_at_an_assumed_focal(drive, reconstruction, tmp_path):
+    """No intrinsics, and an incremental mapper that builds nothing (every pair below its match floor, as a
+    split forward drive's pieces are too small): global SfM at COLMAP's prior focal, with a warning naming the
+    flag that gives the true one."""
+    frames = reconstruction["ingest"].outputs["frames"]
+    io = run_plain(sfm.STAGE, sfm.SfmParams(use_known_intrinsics=False, mapper_options={"min_num_matches": 100000}),
+                   {"frames": frames}, tmp_path / "sfm")
+    assert io.metrics["mapping"] == "global_assumed_focal" and io.metrics["n_models"] == 1, io.metrics
+    assert io.metrics["registered_fraction"] >= 0.95 and io.metrics["focal_px"] == pytest.approx(1.2 * 320)
+    assert any("--focal-px" in w for w in io.warnings)
+    assert path_error(io, frames, drive / "drive") < 0.03  # 0.011 at a focal 68% too long
+
+
 @pytest.fixture(scope="module")
 def metric(drive, reconstruction):
     frames = reconstruction["ingest"].outputs["frames"]

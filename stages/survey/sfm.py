@@ -41,7 +41,8 @@ class SfmParams:
     # positioned at once); else COLMAP's incremental mapper, which estimates the lens. On road drives the
     # incremental mapper falls into the planar two-fold ambiguity (a 'diving' camera): on the rendered 10 s drive
     # without its GNSS, with the true intrinsics, its path was 20.8% of the path length off (RMS after a
-    # similarity), global SfM's 0.07%. Without intrinsics global SfM's focal went astray there (1242 px for 457)
+    # similarity), global SfM's 0.07%. A mapper that still splits the drive after a relaxed pass hands it to global
+    # SfM at COLMAP's prior focal (`_map`)
     pose_init: str = "auto"  # auto | gnss | global | mapper
     camera_pitch_deg: float | None = None  # mounting pitch (negative looks down); None: from drive.json
     gnss_window: int = 6  # keyframes each side for the local line fit that smooths GNSS positions and heading
@@ -254,6 +255,11 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
     _write_outputs(io, ordered, cam_rows, pose_init, intr, meta, frames_path, len(names))
     io.metric("mapping", mapping)
+    if mapping == "global_assumed_focal":
+        focal = next(iter(ordered[0].cameras.values())).params[0]
+        io.warn(f"sfm: the incremental mapper did not hold the drive in one model; mapped it whole by global SfM at an "
+                f"assumed focal length of {focal:.0f} px (1.2 x the picture's larger side): pass --focal-px F (or "
+                "drive.json intrinsics) for true depths")
 
 
 def _extract_features(db: Path, image_root: Path, names: list[str], intr: dict | None, params: SfmParams,
@@ -338,7 +344,8 @@ def _pose_init(params: SfmParams, intr: dict | None, pitch: float | None, rows: 
 def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dict | None, pitch: float | None,
          options, work: Path, params: SfmParams, progress) -> tuple[dict, str]:
     """Models by index: one GNSS-initialised model, what global SfM finds, or what COLMAP's incremental mapper
-    finds (mapped once more with relaxed registration when it splits the drive), and which of the four it is."""
+    finds (mapped once more with relaxed registration when it splits the drive, then, if it is still split, by
+    global SfM at the assumed focal), and which it is: gnss, global, mapper, relaxed or global_assumed_focal."""
     import pycolmap
 
     if pose_init == "gnss":
@@ -346,7 +353,7 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
             raise StageError("sfm: pose_init=gnss needs known intrinsics and camera_pitch_deg (drive.json or params)")
         return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}, "gnss"
     if pose_init == "global":
-        return _global_models(db, image_root, intr, work / "global", params, progress), "global"
+        return _global_models(db, image_root, work / "global", params, progress), "global"
     if pose_init != "mapper":
         raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss, global or mapper")
     done = [0]
@@ -357,6 +364,7 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
 
     models = pycolmap.incremental_mapping(db, image_root, work / "sparse", options=options,
                                           next_image_callback=next_image)
+    mapping = "mapper"
     progress.update("sfm: registering keyframes", len(rows), len(rows))
     if len(models) > 1 and _largest(models) < params.stitch_below * len(rows):
         done[0] = 0
@@ -364,21 +372,29 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
                                                next_image_callback=next_image)
         progress.update("sfm: registering keyframes", len(rows), len(rows))
         if _largest(relaxed) > _largest(models):
-            return relaxed, "relaxed"
-    return models, "mapper"
+            models, mapping = relaxed, "relaxed"
+    if _largest(models) < params.stitch_below * len(rows):
+        # a forward drive under-determines the focal length: the rendered 10 s drive without intrinsics split
+        # into pieces (the largest 44 of 98 keyframes, its focal 178 px for 457); global SfM holding COLMAP's
+        # prior focal (768 px) put all 98 in one model, 0.21% of the path off (0.07% at the true focal)
+        whole = _global_models(db, image_root, work / "global", params, progress)
+        if _largest(whole) > _largest(models):
+            return whole, "global_assumed_focal"
+    return models, mapping
 
 
-def _global_models(db: Path, image_root: Path, intr: dict | None, out: Path, params: SfmParams, progress) -> dict:
-    """pycolmap's global SfM (GLOMAP) on the matched keyframes; known intrinsics stay fixed in its BA."""
+def _global_models(db: Path, image_root: Path, out: Path, params: SfmParams, progress) -> dict:
+    """pycolmap's global SfM (GLOMAP) on the matched keyframes. The lens is held as the database has it, the
+    known intrinsics or COLMAP's prior (focal 1.2 x the larger image side): refined from that prior, the
+    rendered drive's focal went to 1242 px for 457 and its path 2.2% off."""
     import pycolmap
 
     options = pycolmap.GlobalPipelineOptions()
     options.num_threads = params.num_threads
     options.random_seed = params.seed
     options.min_model_size = params.min_model_size
-    if intr:
-        options.mapper.bundle_adjustment.refine_focal_length = False
-        options.mapper.bundle_adjustment.refine_extra_params = False
+    options.mapper.bundle_adjustment.refine_focal_length = False
+    options.mapper.bundle_adjustment.refine_extra_params = False
     out.mkdir(parents=True, exist_ok=True)
     progress.update("sfm: global mapping", 0, 1)
     models = pycolmap.global_mapping(db, image_root, out, options=options)
