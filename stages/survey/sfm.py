@@ -374,9 +374,11 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
         if _largest(relaxed) > _largest(models):
             models, mapping = relaxed, "relaxed"
     if _largest(models) < params.stitch_below * len(rows):
-        # a forward drive under-determines the focal length: the rendered 10 s drive without intrinsics split
-        # into pieces (the largest 44 of 98 keyframes, its focal 178 px for 457); global SfM holding COLMAP's
-        # prior focal (768 px) put all 98 in one model, 0.21% of the path off (0.07% at the true focal)
+        # one model is better than pieces, but a forward drive under-determines the focal length: the rendered
+        # 10 s drive without intrinsics, mapped plainly, split (the largest piece 44 of 98 keyframes, focal 178 px
+        # for 457); global SfM at the prior focal (768 px) held all 98, its path 0.21% off, but its road is
+        # distorted (scale 61% off, road height RMS 0.9 m: no true pothole found), hence the warning. (On that
+        # drive the relaxed pass already holds all 98, at a focal of 138 px: scale 46% off, no true pothole.)
         whole = _global_models(db, image_root, work / "global", params, progress)
         if _largest(whole) > _largest(models):
             return whole, "global_assumed_focal"
