@@ -98,6 +98,17 @@ def test_known_intrinsics_without_gnss_map_globally(drive, tmp_path):
     assert path_error(io, frames, bare) < 0.03  # 0.010 here; the incremental mapper's 0.204
 
 
+def test_an_estimated_lens_comes_with_its_uncertainty(reconstruction, tmp_path):
+    """Without intrinsics the mapper estimates the focal length and k1; bundle adjustment's covariance gives
+    their 1-sigma. On this 2 s forward drive the focal comes out 268 px for 228.5 (16 px, 2.4 sigma)."""
+    frames = reconstruction["ingest"].outputs["frames"]
+    io = run_plain(sfm.STAGE, sfm.SfmParams(use_known_intrinsics=False), {"frames": frames}, tmp_path / "sfm")
+    m = io.metrics
+    assert m["mapping"] in ("mapper", "relaxed") and 0 < m["focal_px_std"] < 0.2 * m["focal_px"], m
+    assert 0 < m["k1_std"] < 1, m
+    assert abs(m["focal_px"] - 228.5) < 4 * m["focal_px_std"], m  # the drive's true focal, within 4 sigma
+
+
 def test_a_drive_the_mapper_cannot_hold_is_mapped_whole_at_an_assumed_focal(drive, reconstruction, tmp_path):
     """No intrinsics, and an incremental mapper that builds nothing (every pair below its match floor, as a
     split forward drive's pieces are too small): global SfM at COLMAP's prior focal, with a warning naming the

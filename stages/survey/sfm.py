@@ -255,6 +255,9 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
     _write_outputs(io, ordered, cam_rows, pose_init, intr, meta, frames_path, len(names))
     io.metric("mapping", mapping)
+    if not intr and mapping in ("mapper", "relaxed"):  # the lens was estimated: how well the images pin it
+        for key, value in lens_uncertainty(ordered[0]).items():
+            io.metric(key, value)
     if mapping == "global_assumed_focal":
         focal = next(iter(ordered[0].cameras.values())).params[0]
         io.warn(f"sfm: the incremental mapper did not hold the drive in one model; mapped it whole by global SfM at an "
@@ -402,6 +405,29 @@ def _global_models(db: Path, image_root: Path, out: Path, params: SfmParams, pro
     models = pycolmap.global_mapping(db, image_root, out, options=options)
     progress.update("sfm: global mapping", 1, 1)
     return models
+
+
+def lens_uncertainty(model) -> dict:
+    """1-sigma of the focal length (px) and k1 the mapper estimated, from bundle adjustment's covariance at the
+    solution (residuals at the model's own reprojection noise). A formal figure: it says how well the images pin
+    the lens given the poses, not how far a drive's geometry can mislead it (a forward drive's focal can be
+    wrong by far more; see the README)."""
+    import pycolmap
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_sensor_from_rig = False
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in model.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)  # unfixed, a 13-keyframe model gave no covariance
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, model)
+    covariance = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), model, adjuster)
+    camera = next(iter(model.cameras.values()))
+    cov = None if covariance is None else covariance.get_other_params_cov(camera.params)
+    if cov is None or cov.shape != (2, 2):  # SIMPLE_RADIAL refines f and k1 (the principal point is held)
+        return {}
+    sigma2 = (model.compute_mean_reprojection_error() / np.sqrt(np.pi / 2)) ** 2  # per axis, from the mean norm
+    return {"focal_px_std": float(np.sqrt(cov[0, 0] * sigma2)), "k1_std": float(np.sqrt(cov[1, 1] * sigma2))}
 
 
 def _largest(models) -> int:
