@@ -107,6 +107,7 @@ def test_an_estimated_lens_comes_with_its_uncertainty(reconstruction, tmp_path):
     assert m["mapping"] in ("mapper", "relaxed") and 0 < m["focal_px_std"] < 0.2 * m["focal_px"], m
     assert 0 < m["k1_std"] < 1, m
     assert abs(m["focal_px"] - 228.5) < 4 * m["focal_px_std"], m  # the drive's true focal, within 4 sigma
+    assert any("--focal-px" in w and "estimated at 268 px" in w for w in io.warnings), io.warnings
 
 
 def test_a_drive_the_mapper_cannot_hold_is_mapped_whole_at_an_assumed_focal(drive, reconstruction, tmp_path):

@@ -256,8 +256,14 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     _write_outputs(io, ordered, cam_rows, pose_init, intr, meta, frames_path, len(names))
     io.metric("mapping", mapping)
     if not intr and mapping in ("mapper", "relaxed"):  # the lens was estimated: how well the images pin it
-        for key, value in lens_uncertainty(ordered[0]).items():
+        lens = lens_uncertainty(ordered[0])
+        for key, value in lens.items():
             io.metric(key, value)
+        focal = next(iter(ordered[0].cameras.values())).params[0]
+        spread = f", formal 1-sigma {lens['focal_px_std']:.1f} px" if lens else ""
+        io.warn(f"sfm: no intrinsics given: the focal length was estimated at {focal:.0f} px{spread}; a camera that "
+                "drives straight on cannot pin it (a rendered drive's came out 138 +- 2 px for a true 457), and depths "
+                "are only as true as it: pass --focal-px F (or drive.json intrinsics) where it is known")
     if mapping == "global_assumed_focal":
         focal = next(iter(ordered[0].cameras.values())).params[0]
         io.warn(f"sfm: the incremental mapper did not hold the drive in one model; mapped it whole by global SfM at an "
