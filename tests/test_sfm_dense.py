@@ -96,6 +96,12 @@ def test_known_intrinsics_without_gnss_map_globally(drive, tmp_path):
     assert io.metrics["pose_init"] == "global" and io.metrics["n_models"] == 1, io.metrics
     assert io.metrics["registered_fraction"] >= 0.95, io.metrics
     assert path_error(io, frames, bare) < 0.03  # 0.010 here; the incremental mapper's 0.204
+    # a bare focal length (--focal-px): the focal held, the lens's k1 still estimated
+    io = run_plain(sfm.STAGE, sfm.SfmParams(focal_px=228.5), {"frames": frames}, tmp_path / "sfm_focal")
+    cams = read_rows(io.outputs["cameras"])
+    assert io.metrics["pose_init"] == "global" and all(c["camera_model"] == "SIMPLE_RADIAL" for c in cams)
+    assert io.metrics["focal_px"] == 228.5 and abs(io.metrics["k1"]) < 0.05, io.metrics  # the render has no distortion
+    assert path_error(io, frames, bare) < 0.03
 
 
 def test_an_estimated_lens_comes_with_its_uncertainty(reconstruction, tmp_path):

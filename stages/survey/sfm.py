@@ -202,9 +202,13 @@ def gnss_initialised_model(db: Path, image_root: Path, rows: list[dict], pitch_d
 
 def known_intrinsics(meta: dict, focal_px: float = 0.0) -> dict | None:
     """fx, fy, cx, cy of the keyframes: `focal_px` with the principal point at the centre, else the drive's
-    intrinsics (of the decoded frame, moved by the crop ingest made), else None."""
+    intrinsics (of the decoded frame, moved by the crop ingest made), else None. A bare focal length says
+    nothing of the lens's distortion, so SfM still estimates k1 there ("radial"); a drive's intrinsics are a
+    calibrated pinhole. (Held at k1 = 0, the real walk given its mapper's own 531 px mapped 42 m2 of road with 7
+    potholes, three of them 147-362 mm deep, against 81 m2 with k1 estimated: k1 -0.08.)"""
     if focal_px > 0:
-        return {"fx": float(focal_px), "fy": float(focal_px), "cx": meta["width"] / 2, "cy": meta["height"] / 2}
+        return {"fx": float(focal_px), "fy": float(focal_px), "cx": meta["width"] / 2, "cy": meta["height"] / 2,
+                "radial": True}
     intr = (meta.get("drive") or {}).get("intrinsics")
     if intr and all(k in intr for k in ("fx", "fy", "cx", "cy")):
         x0, y0 = (meta.get("crop") or (0, 0))[:2]
@@ -280,7 +284,10 @@ def _extract_features(db: Path, image_root: Path, names: list[str], intr: dict |
     reader = pycolmap.ImageReaderOptions()
     if mask is not None:
         reader.camera_mask_path = str(mask)
-    if intr:
+    if intr and intr.get("radial"):
+        reader.camera_model = "SIMPLE_RADIAL"
+        reader.camera_params = f"{intr['fx']},{intr['cx']},{intr['cy']},0"
+    elif intr:
         reader.camera_model = "PINHOLE"
         reader.camera_params = f"{intr['fx']},{intr['fy']},{intr['cx']},{intr['cy']}"
     else:
@@ -334,7 +341,7 @@ def _mapper_options(params: SfmParams, intr: dict | None, n_priors: int, n_keyfr
     options.mapper.abs_pose_min_num_inliers = params.abs_pose_min_inliers
     if intr:
         options.ba_refine_focal_length = False
-        options.ba_refine_extra_params = False
+        options.ba_refine_extra_params = bool(intr.get("radial"))
         options.mapper.abs_pose_refine_focal_length = False
         options.mapper.abs_pose_refine_extra_params = False
     return options
@@ -362,7 +369,8 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
             raise StageError("sfm: pose_init=gnss needs known intrinsics and camera_pitch_deg (drive.json or params)")
         return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}, "gnss"
     if pose_init == "global":
-        return _global_models(db, image_root, work / "global", params, progress), "global"
+        return _global_models(db, image_root, work / "global", params, progress, bool(intr and intr.get("radial"))), \
+            "global"
     if pose_init != "mapper":
         raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss, global or mapper")
     done = [0]
@@ -394,10 +402,11 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
     return models, mapping
 
 
-def _global_models(db: Path, image_root: Path, out: Path, params: SfmParams, progress) -> dict:
-    """pycolmap's global SfM (GLOMAP) on the matched keyframes. The lens is held as the database has it, the
-    known intrinsics or COLMAP's prior (focal 1.2 x the larger image side): refined from that prior, the
-    rendered drive's focal went to 1242 px for 457 and its path 2.2% off."""
+def _global_models(db: Path, image_root: Path, out: Path, params: SfmParams, progress,
+                   refine_k1: bool = False) -> dict:
+    """pycolmap's global SfM (GLOMAP) on the matched keyframes. The focal length is held as the database has it,
+    the known one or COLMAP's prior (1.2 x the larger image side): refined from that prior, the rendered drive's
+    focal went to 1242 px for 457 and its path 2.2% off; k1 is refined when `refine_k1` (a bare focal length)."""
     import pycolmap
 
     options = pycolmap.GlobalPipelineOptions()
@@ -405,7 +414,7 @@ def _global_models(db: Path, image_root: Path, out: Path, params: SfmParams, pro
     options.random_seed = params.seed
     options.min_model_size = params.min_model_size
     options.mapper.bundle_adjustment.refine_focal_length = False
-    options.mapper.bundle_adjustment.refine_extra_params = False
+    options.mapper.bundle_adjustment.refine_extra_params = refine_k1
     out.mkdir(parents=True, exist_ok=True)
     progress.update("sfm: global mapping", 0, 1)
     models = pycolmap.global_mapping(db, image_root, out, options=options)
@@ -462,7 +471,7 @@ def _write_outputs(io: StageIO, ordered: list, cam_rows: list[dict], pose_init: 
     """cameras.parquet and sparse.las, the metrics, and the camera path and sparse cloud for the recording."""
     registered = [sum(r["model"] == i for r in cam_rows) for i in range(len(ordered))]
     out_meta = {"n_models": len(ordered), "pose_init": pose_init, "registered_per_model": registered,
-                "keyframes": n_keyframes, "intrinsics": "known" if intr else "estimated",
+                "keyframes": n_keyframes, "intrinsics": "estimated" if not intr else "focal known" if intr.get("radial") else "known",
                 "mean_reprojection_error_px": float(ordered[0].compute_mean_reprojection_error()),
                 "width": meta.get("width"), "height": meta.get("height"), "frames": str(frames_path)}
     write_table(io.output("cameras", "cameras.parquet", kind="cameras"), cam_rows, meta=out_meta)
@@ -476,7 +485,7 @@ def _write_outputs(io: StageIO, ordered: list, cam_rows: list[dict], pose_init: 
     io.metric("sparse_points", len(sparse))
     io.metric("mean_reprojection_error_px", out_meta["mean_reprojection_error_px"])
     model0 = [r for r in cam_rows if r["model"] == 0]
-    if model0 and not intr:  # estimated: what SfM made of the lens
+    if model0 and (not intr or intr.get("radial")):  # estimated (k1 at least): what SfM made of the lens
         io.metric("focal_px", model0[0]["fx"])
         io.metric("k1", model0[0]["k1"])
     if len(ordered) > 1:
