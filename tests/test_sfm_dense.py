@@ -106,7 +106,8 @@ def test_known_intrinsics_without_gnss_map_globally(drive, tmp_path):
 
 def test_an_estimated_lens_comes_with_its_uncertainty(reconstruction, tmp_path):
     """Without intrinsics the mapper estimates the focal length and k1; bundle adjustment's covariance gives
-    their 1-sigma. On this 2 s forward drive the focal comes out 268 px for 228.5 (16 px, 2.4 sigma)."""
+    their 1-sigma. On this 2 s forward drive the focal comes out 268 px for 228.5 (16 px, 2.4 sigma); with
+    global_from_mapper, global SfM maps the drive again from that lens, in one model."""
     frames = reconstruction["ingest"].outputs["frames"]
     io = run_plain(sfm.STAGE, sfm.SfmParams(use_known_intrinsics=False), {"frames": frames}, tmp_path / "sfm")
     m = io.metrics
@@ -114,6 +115,10 @@ def test_an_estimated_lens_comes_with_its_uncertainty(reconstruction, tmp_path):
     assert 0 < m["k1_std"] < 1, m
     assert abs(m["focal_px"] - 228.5) < 4 * m["focal_px_std"], m  # the drive's true focal, within 4 sigma
     assert any("--focal-px" in w and "estimated at 268 px" in w for w in io.warnings), io.warnings
+    again = run_plain(sfm.STAGE, sfm.SfmParams(use_known_intrinsics=False, global_from_mapper=True), {"frames": frames},
+                      tmp_path / "sfm_global")
+    assert again.metrics["mapping"].endswith("+global") and again.metrics["n_models"] == 1, again.metrics
+    assert again.metrics["focal_px"] == pytest.approx(m["focal_px"]) and again.metrics["focal_px_std"] == m["focal_px_std"]
 
 
 def test_a_drive_the_mapper_cannot_hold_is_mapped_whole_at_an_assumed_focal(drive, reconstruction, tmp_path):

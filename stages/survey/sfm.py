@@ -71,6 +71,12 @@ class SfmParams:
     # when the mapper splits the drive and its largest model holds less than this share of the keyframes, map
     # once more with relaxed registration (fewer inliers, forward-motion initial pairs) and keep the larger model
     stitch_below: float = 0.9
+    # without intrinsics, hand the lens the incremental mapper estimated to global SfM, which maps the drive again
+    # with the focal held and k1 refined. Off: on the real 40 s walk the camera's height over the road varied 24%
+    # along the walk instead of 130% and level's plane held 75% instead of 63%, but the road was 58 m2 instead of
+    # 81, its 8 m coverage 21% instead of 29%, and SfM took 476 s instead of 220; laila kept its one real pothole
+    # (7 calls either way); fox's centres 0.46% of the radius off COLMAP's instead of 0.39%
+    global_from_mapper: bool = False
 
 
 def _set_option(options, key: str, value) -> None:
@@ -249,7 +255,8 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         options = _mapper_options(params, intr, n_priors, len(names))
         pitch = _mount_pitch(meta, params)
         pose_init = _pose_init(params, intr, pitch, rows)
-        models, mapping = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params, io.progress)
+        models, mapping, lens_model = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params,
+                                           io.progress)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     if not models:
@@ -259,11 +266,11 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
     _write_outputs(io, ordered, cam_rows, pose_init, intr, meta, frames_path, len(names))
     io.metric("mapping", mapping)
-    if not intr and mapping in ("mapper", "relaxed"):  # the lens was estimated: how well the images pin it
-        lens = lens_uncertainty(ordered[0])
+    if lens_model is not None:  # the mapper estimated the lens: how well the images pin it
+        lens = lens_uncertainty(lens_model)
         for key, value in lens.items():
             io.metric(key, value)
-        focal = next(iter(ordered[0].cameras.values())).params[0]
+        focal = next(iter(lens_model.cameras.values())).params[0]
         spread = f", formal 1-sigma {lens['focal_px_std']:.1f} px" if lens else ""
         io.warn(f"sfm: no intrinsics given: the focal length was estimated at {focal:.0f} px{spread}; a camera that "
                 "drives straight on cannot pin it (a rendered drive's came out 138 +- 2 px for a true 457), and depths "
@@ -358,19 +365,21 @@ def _pose_init(params: SfmParams, intr: dict | None, pitch: float | None, rows: 
 
 
 def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dict | None, pitch: float | None,
-         options, work: Path, params: SfmParams, progress) -> tuple[dict, str]:
-    """Models by index: one GNSS-initialised model, what global SfM finds, or what COLMAP's incremental mapper
-    finds (mapped once more with relaxed registration when it splits the drive, then, if it is still split, by
-    global SfM at the assumed focal), and which it is: gnss, global, mapper, relaxed or global_assumed_focal."""
+         options, work: Path, params: SfmParams, progress) -> tuple[dict, str, object]:
+    """Models by index, how they were made, and the model whose lens the mapper estimated (or None): one
+    GNSS-initialised model ('gnss'); what global SfM finds ('global'); or what COLMAP's incremental mapper finds
+    ('mapper'; 'relaxed' when mapped once more with relaxed registration because it split the drive), mapped again
+    by global SfM from the mapper's lens ('mapper+global', 'relaxed+global'), or, if it is still split, by global
+    SfM at the assumed focal ('global_assumed_focal')."""
     import pycolmap
 
     if pose_init == "gnss":
         if pitch is None or not intr:
             raise StageError("sfm: pose_init=gnss needs known intrinsics and camera_pitch_deg (drive.json or params)")
-        return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}, "gnss"
+        return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}, "gnss", None
     if pose_init == "global":
         return _global_models(db, image_root, work / "global", params, progress, bool(intr and intr.get("radial"))), \
-            "global"
+            "global", None
     if pose_init != "mapper":
         raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss, global or mapper")
     done = [0]
@@ -390,6 +399,12 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
         progress.update("sfm: registering keyframes", len(rows), len(rows))
         if _largest(relaxed) > _largest(models):
             models, mapping = relaxed, "relaxed"
+    estimated = None if intr else max(models.values(), key=lambda m: m.num_reg_images(), default=None)
+    if estimated is not None and params.global_from_mapper and _largest(models) >= params.stitch_below * len(rows):
+        _set_lens(db, next(iter(estimated.cameras.values())))
+        whole = _global_models(db, image_root, work / "global", params, progress, refine_k1=True)
+        if _largest(whole) >= _largest(models):
+            return whole, mapping + "+global", estimated
     if _largest(models) < params.stitch_below * len(rows):
         # one model is better than pieces, but a forward drive under-determines the focal length: the rendered
         # 10 s drive without intrinsics, mapped plainly, split (the largest piece 44 of 98 keyframes, focal 178 px
@@ -398,8 +413,21 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
         # drive the relaxed pass already holds all 98, at a focal of 138 px: scale 46% off, no true pothole.)
         whole = _global_models(db, image_root, work / "global", params, progress)
         if _largest(whole) > _largest(models):
-            return whole, "global_assumed_focal"
-    return models, mapping
+            return whole, "global_assumed_focal", None
+    return models, mapping, estimated
+
+
+def _set_lens(db: Path, camera) -> None:
+    """The database's camera set to `camera`'s parameters (same model), for global SfM to start from."""
+    import pycolmap
+
+    database = pycolmap.Database.open(str(db))
+    try:
+        for stored in database.read_all_cameras():
+            stored.params = camera.params
+            database.update_camera(stored)
+    finally:
+        database.close()
 
 
 def _global_models(db: Path, image_root: Path, out: Path, params: SfmParams, progress,
