@@ -368,15 +368,35 @@ SURVEYS = {
     "walk_letterboxed": ("pothole_videos/damaged_road_walk_prabhakarsharma.mp4", [], 1.2),
 }
 LETTERBOX_PX = 60
+REENCODED = {"walk_reencoded": False, "walk_letterboxed": True}  # sample -> in a letterbox
 
 
 def reencoded(source: Path, out: Path, letterbox: bool) -> Path:
-    """`source` written again with libx264 (crf 17), in a black letterbox with static overlays when asked."""
+    """`source` written again with libx264 (crf 17, its default preset), in a black letterbox with static overlays
+    when asked: a watermark over the picture (the generator's `overlay` burns one into the bar only) and a caption
+    in the lower bar."""
     import av
     import cv2
 
+    from stages.synth.render import write_video
+
     if out.is_file():
         return out
+
+    def frames(src):
+        for frame in src.decode(src.streams.video[0]):
+            rgb = frame.to_ndarray(format="rgb24")
+            if letterbox:
+                h, w = rgb.shape[:2]
+                rgb = np.pad(rgb, ((LETTERBOX_PX, LETTERBOX_PX), (0, 0), (0, 0)))
+                cv2.putText(rgb, "(c) StreetCam", (12, LETTERBOX_PX + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8,
+                            (235, 235, 235), 2, cv2.LINE_AA)
+                cv2.putText(rgb, "SURVEY 2026-12-24  CAM 1", (12, h + LETTERBOX_PX + 38), cv2.FONT_HERSHEY_SIMPLEX,
+                            0.7, (200, 200, 200), 1, cv2.LINE_AA)
+            yield rgb
+
+    with av.open(str(source)) as src:
+        return write_video(out, frames(src), float(src.streams.video[0].average_rate), crf=17, preset="medium")
     part = out.with_suffix(".part.mp4")
     with av.open(str(source)) as src, av.open(str(part), "w") as dst:
         stream = src.streams.video[0]
@@ -406,8 +426,8 @@ def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: l
     """A real sample through the survey path; laila and walk on to potholes with an assumed camera height."""
     source, overrides, height_m = SURVEYS[name]
     source = data / source
-    if name.startswith("walk_"):
-        source = reencoded(source, work / f"{name}.mp4", letterbox=name == "walk_letterboxed")
+    if name in REENCODED:
+        source = reencoded(source, work / f"{name}.mp4", letterbox=REENCODED[name])
     overrides = [*overrides, *extra]
     metric = height_m is not None
     if metric:

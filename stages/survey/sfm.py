@@ -270,13 +270,13 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         lens = lens_uncertainty(lens_model)
         for key, value in lens.items():
             io.metric(key, value)
-        focal = next(iter(lens_model.cameras.values())).params[0]
+        focal = _lens(lens_model).params[0]
         spread = f", formal 1-sigma {lens['focal_px_std']:.1f} px" if lens else ""
         io.warn(f"sfm: no intrinsics given: the focal length was estimated at {focal:.0f} px{spread}; a camera that "
                 "drives straight on cannot pin it (a rendered drive's came out 138 +- 2 px for a true 457), and depths "
                 "are only as true as it: pass --focal-px F (or drive.json intrinsics) where it is known")
     if mapping == "global_assumed_focal":
-        focal = next(iter(ordered[0].cameras.values())).params[0]
+        focal = _lens(ordered[0]).params[0]
         io.warn(f"sfm: the incremental mapper did not hold the drive in one model; mapped it whole by global SfM at an "
                 f"assumed focal length of {focal:.0f} px (1.2 x the picture's larger side): pass --focal-px F (or "
                 "drive.json intrinsics) for true depths")
@@ -401,7 +401,7 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
             models, mapping = relaxed, "relaxed"
     estimated = None if intr else max(models.values(), key=lambda m: m.num_reg_images(), default=None)
     if estimated is not None and params.global_from_mapper and _largest(models) >= params.stitch_below * len(rows):
-        _set_lens(db, next(iter(estimated.cameras.values())))
+        _set_lens(db, _lens(estimated))
         whole = _global_models(db, image_root, work / "global", params, progress, refine_k1=True)
         if _largest(whole) >= _largest(models):
             return whole, mapping + "+global", estimated
@@ -415,6 +415,11 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
         if _largest(whole) > _largest(models):
             return whole, "global_assumed_focal", None
     return models, mapping, estimated
+
+
+def _lens(model):
+    """A model's camera: one for the whole drive (CameraMode.SINGLE)."""
+    return next(iter(model.cameras.values()))
 
 
 def _set_lens(db: Path, camera) -> None:
@@ -465,7 +470,7 @@ def lens_uncertainty(model) -> dict:
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)  # unfixed, a 13-keyframe model gave no covariance
     adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, model)
     covariance = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), model, adjuster)
-    camera = next(iter(model.cameras.values()))
+    camera = _lens(model)
     cov = None if covariance is None else covariance.get_other_params_cov(camera.params)
     if cov is None or cov.shape != (2, 2):  # SIMPLE_RADIAL refines f and k1 (the principal point is held)
         return {}

@@ -429,7 +429,7 @@ def render_frames(scene, p: RenderParams, poses: list[dict] | None = None,
 
 
 def write_video(path: str | os.PathLike, frames: Iterator[np.ndarray], fps: float, crf: int = 16,
-                timings: dict | None = None) -> Path:
+                timings: dict | None = None, preset: str = "ultrafast") -> Path:
     """H.264 MP4 through PyAV, atomically; frames are RGB uint8 of equal size (`timings`: encode_s)."""
     from fractions import Fraction
 
@@ -446,7 +446,7 @@ def write_video(path: str | os.PathLike, frames: Iterator[np.ndarray], fps: floa
                     stream = out.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
                     stream.width, stream.height = rgb.shape[1], rgb.shape[0]
                     stream.pix_fmt = "yuv420p"
-                    stream.options = {"crf": str(crf), "preset": "ultrafast"}  # same PSNR at this crf, 3x faster
+                    stream.options = {"crf": str(crf), "preset": preset}  # ultrafast: same PSNR at this crf, 3x faster
                 t0 = time.perf_counter()
                 for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
                     out.mux(packet)
