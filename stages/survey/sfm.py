@@ -77,6 +77,14 @@ class SfmParams:
     # 81, its 8 m coverage 21% instead of 29%, and SfM took 476 s instead of 220; laila kept its one real pothole
     # (7 calls either way); fox's centres 0.46% of the radius off COLMAP's instead of 0.39%
     global_from_mapper: bool = False
+    # without intrinsics, a known mounting pitch gives the focal length: the road's horizon lies f * tan(pitch)
+    # above the picture's centre, and that row is what SfM measures at any focal (on the rendered 10 s drive,
+    # global SfM held at focals of 200 to 768 px put it 133.7 +- 0.1 px up). Global SfM at COLMAP's prior focal
+    # measures it, then maps again at the focal it gives. Below `focal_from_pitch_min_deg` of pitch one degree of
+    # error would move the focal by more than 20%, and the mapper estimates the lens instead
+    focal_from_pitch: bool = True
+    focal_from_pitch_min_deg: float = 5.0
+    pitch_check_deg: float = 3.0  # warn when the known intrinsics see the camera pitched this much off drive.json's
 
 
 def _set_option(options, key: str, value) -> None:
@@ -275,8 +283,19 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         io.warn(f"sfm: no intrinsics given: the focal length was estimated at {focal:.0f} px{spread}; a camera that "
                 "drives straight on cannot pin it (a rendered drive's came out 138 +- 2 px for a true 457), and depths "
                 "are only as true as it: pass --focal-px F (or drive.json intrinsics) where it is known")
+    focal = _lens(ordered[0]).mean_focal_length()
+    seen_pitch = float(np.degrees(np.arctan2(horizon_row_offset(ordered[0]), focal)))
+    io.metric("camera_pitch_to_road_deg", seen_pitch)  # as SfM sees it, at its focal (negative looks down)
+    if intr and not intr.get("radial") and pitch is not None and abs(seen_pitch - pitch) > params.pitch_check_deg:
+        io.warn(f"sfm: the camera pitch given is {pitch:g} degrees but SfM sees the camera pitched {seen_pitch:.1f} "
+                "degrees to the road at the drive's intrinsics: check the mounting (or the intrinsics)")
+    if mapping.endswith("pitch_focal"):
+        per_degree = np.radians(1.0) / abs(np.sin(2 * np.radians(pitch)) / 2)
+        io.metric("focal_from_pitch_px", focal)
+        io.warn(f"sfm: no intrinsics given: the focal length was set to {focal:.0f} px from the "
+                f"camera pitch of {pitch:g} degrees (the road's horizon is where SfM sees it); each degree of error in "
+                f"that pitch moves it by {100 * per_degree:.0f}%: pass --focal-px F where it is known")
     if mapping == "global_assumed_focal":
-        focal = _lens(ordered[0]).params[0]
         io.warn(f"sfm: the incremental mapper did not hold the drive in one model; mapped it whole by global SfM at an "
                 f"assumed focal length of {focal:.0f} px (1.2 x the picture's larger side): pass --focal-px F (or "
                 "drive.json intrinsics) for true depths")
@@ -355,13 +374,20 @@ def _mapper_options(params: SfmParams, intr: dict | None, n_priors: int, n_keyfr
 
 
 def _pose_init(params: SfmParams, intr: dict | None, pitch: float | None, rows: list[dict]) -> str:
-    """'gnss', 'global' or 'mapper': auto picks gnss when intrinsics, mounting pitch and 3+ GNSS fixes are known,
-    else global when the intrinsics are."""
+    """'gnss', 'global', 'pitch_focal' or 'mapper': auto picks gnss when intrinsics, mounting pitch and 3+ GNSS
+    fixes are known, else global when the intrinsics are, else pitch_focal when a steep enough pitch is."""
     if params.pose_init == "auto":
-        if intr and pitch is not None and sum(r.get("east_m") is not None for r in rows) >= 3:
+        if intr and pitch is not None and _gnss_fixes(rows) >= 3:
             return "gnss"
-        return "global" if intr else "mapper"
+        if intr:
+            return "global"
+        pitch_known = pitch is not None and abs(pitch) >= params.focal_from_pitch_min_deg
+        return "pitch_focal" if pitch_known and params.focal_from_pitch else "mapper"
     return params.pose_init
+
+
+def _gnss_fixes(rows: list[dict]) -> int:
+    return sum(r.get("east_m") is not None for r in rows)
 
 
 def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dict | None, pitch: float | None,
@@ -380,8 +406,22 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
     if pose_init == "global":
         return _global_models(db, image_root, work / "global", params, progress, bool(intr and intr.get("radial"))), \
             "global", None
+    if pose_init == "pitch_focal":
+        if pitch is None or intr:
+            raise StageError("sfm: pose_init=pitch_focal needs camera_pitch_deg (drive.json or params) and no intrinsics")
+        models = _global_models(db, image_root, work / "global_prior", params, progress)
+        focal = focal_from_pitch(max(models.values(), key=lambda m: m.num_reg_images()), pitch) if models else None
+        if focal is not None:  # then as if the focal were known: GNSS-initialised where the drive has GNSS
+            _set_lens(db, focal)
+            _match_sequential(db, params)  # the pairs verified again, calibrated (essential matrices)
+            if _gnss_fixes(rows) >= 3:
+                return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}, \
+                    "gnss_pitch_focal", None
+            return _global_models(db, image_root, work / "global", params, progress, refine_k1=True), \
+                "global_pitch_focal", None
+        pose_init = "mapper"  # the horizon is not where a camera looking down by `pitch` would see it
     if pose_init != "mapper":
-        raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss, global or mapper")
+        raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss, global, pitch_focal or mapper")
     done = [0]
 
     def next_image() -> None:
@@ -401,7 +441,7 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
             models, mapping = relaxed, "relaxed"
     estimated = None if intr else max(models.values(), key=lambda m: m.num_reg_images(), default=None)
     if estimated is not None and params.global_from_mapper and _largest(models) >= params.stitch_below * len(rows):
-        _set_lens(db, _lens(estimated))
+        _set_lens(db, _lens(estimated).params)
         whole = _global_models(db, image_root, work / "global", params, progress, refine_k1=True)
         if _largest(whole) >= _largest(models):
             return whole, mapping + "+global", estimated
@@ -422,14 +462,22 @@ def _lens(model):
     return next(iter(model.cameras.values()))
 
 
-def _set_lens(db: Path, camera) -> None:
-    """The database's camera set to `camera`'s parameters (same model), for global SfM to start from."""
+def _set_lens(db: Path, lens) -> None:
+    """The database's camera set to `lens`: its parameters (same model), or a focal length (the others kept) as a
+    prior, its pairs' two-view geometries cleared to be verified again with it: global SfM at the focal from the
+    pitch, from pairs verified uncalibrated (fundamental matrices), registered 93 of the rendered drive's 97
+    keyframes; verified again, all 97, on the same path (within 0.001% of its length) as with --focal-px."""
     import pycolmap
 
     database = pycolmap.Database.open(str(db))
     try:
         for stored in database.read_all_cameras():
-            stored.params = camera.params
+            if np.isscalar(lens):  # a prior: two-view geometry and global SfM take it as calibrated
+                stored.focal_length = float(lens)
+                stored.has_prior_focal_length = True
+                database.clear_two_view_geometries()
+            else:
+                stored.params = lens
             database.update_camera(stored)
     finally:
         database.close()
@@ -453,6 +501,31 @@ def _global_models(db: Path, image_root: Path, out: Path, params: SfmParams, pro
     models = pycolmap.global_mapping(db, image_root, out, options=options)
     progress.update("sfm: global mapping", 1, 1)
     return models
+
+
+def horizon_row_offset(model) -> float:
+    """Median over the cameras of how far below the principal point (pixels; negative: above) the road's horizon
+    crosses the picture's centre column, the road's plane being the sparse points under each camera."""
+    from stages.geometry.road_up import road_up_vectors
+
+    images = sorted((im for im in model.images.values() if im.has_pose), key=lambda im: im.name)
+    rotations = [im.cam_from_world().rotation.matrix() for im in images]
+    centres = np.array([im.projection_center() for im in images])
+    points = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
+    camera = _lens(model)
+    offsets = []
+    for R, up in zip(rotations, road_up_vectors(rotations, centres, points)):
+        ahead = np.cross(up, R[0])  # along the road, in the plane of the camera's optical axis and image y
+        ahead = ahead if ahead @ R[2] > 0 else -ahead
+        offsets.append(camera.img_from_cam((R @ ahead)[None], check_cheirality=False)[0, 1] - camera.principal_point_y)
+    return float(np.median(offsets))
+
+
+def focal_from_pitch(model, pitch_deg: float) -> float | None:
+    """The focal length (px) at which a camera pitched by `pitch_deg` to the road sees the road's horizon where
+    `model` puts it; None when it is on the wrong side of the centre for that pitch."""
+    focal = horizon_row_offset(model) / np.tan(np.radians(pitch_deg))
+    return float(focal) if focal > 0 else None
 
 
 def lens_uncertainty(model) -> dict:

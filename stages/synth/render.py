@@ -40,7 +40,7 @@ class RenderParams:
     speed_mps: float = 5.0
     start_s: float = 3.0  # distance along the road at the first frame
     camera_height_m: float = 1.5  # above the road surface under the camera
-    pitch_deg: float = -15.0  # negative looks down
+    pitch_deg: float = -15.0  # to the road under the car (the car pitches with the grade); negative looks down
     lateral_offset_m: float = -0.6  # from the centreline, + is left (right lane, clear of parked cars)
     hfov_deg: float = 70.0
     mesh_res_m: float = 0.05
@@ -155,11 +155,17 @@ def camera_poses(scene, p: RenderParams) -> list[dict]:
     x, y = scene.to_world(s, np.full_like(s, p.lateral_offset_m))
     z = scene.height(x, y) + p.camera_height_m
     intr = intrinsics(p)
+    # the camera is mounted on a car, which pitches with the road: its pitch is to the line between the wheels
+    wheelbase = 2.7
+    ahead = scene.undamaged_height(*scene.to_world(s + wheelbase / 2, np.full_like(s, p.lateral_offset_m)))
+    behind = scene.undamaged_height(*scene.to_world(s - wheelbase / 2, np.full_like(s, p.lateral_offset_m)))
+    grade = np.arctan((ahead - behind) / wheelbase)
     pitch = np.radians(p.pitch_deg)
     rows = []
     for i in range(len(t)):
-        f = np.array([np.cos(heading[i]), np.sin(heading[i]), 0.0])
-        up = np.array([0.0, 0.0, 1.0])
+        level = np.array([np.cos(heading[i]), np.sin(heading[i]), 0.0])
+        f = np.cos(grade[i]) * level + np.array([0.0, 0.0, np.sin(grade[i])])
+        up = np.cross(np.cross(f, [0.0, 0.0, 1.0]), f)
         z_axis = np.cos(pitch) * f + np.sin(pitch) * up
         y_axis = np.sin(pitch) * f - np.cos(pitch) * up
         x_axis = np.cross(y_axis, z_axis)
