@@ -4,7 +4,8 @@ plus the real samples in ../shared/data. Prints the figures of the survey's targ
     .venv/bin/python -m bench.survey [--sizes 640x360,1280x720] [--duration 10] [--seed 0] [--real]
         [--no-potholes] [--work DIR (a drive rendered there before is reused)] [--trap footage ...]
 
---trap renders the drive with one of the generator's traps of real footage as well (TRAPS: a skyline at
+Each size runs twice: with the drive's intrinsics, and as a bare video (`bare`: no intrinsics, so SfM takes
+the focal length from the mounting pitch; --no-bare skips it). --trap renders the drive with one of the generator's traps of real footage as well (TRAPS: a skyline at
 infinity over a forward drive, letterbox bars with a watermark in them, both, water mirroring the sky in
 potholes (under a blue sky, or an overcast one: `overcast`, grey water as in the real walk clip), low-contrast
 asphalt, a bonnet in view, camera-shake blur), judged against the same truth.
@@ -316,7 +317,9 @@ def road_coverage(results: dict, road_half_width_m: float | None = None, reach_m
 
 
 def run_synthetic(width: int, height: int, duration: float, potholes: bool, work: Path, overrides: list[str],
-                  seed: int = 0, trap: str = "") -> dict:
+                  seed: int = 0, trap: str = "", bare: bool = False) -> dict:
+    """One rendered drive through the survey flow; `bare`: as a bare video's user runs it, without the drive's
+    intrinsics (its camera height and pitch as the flags give them)."""
     from flows.pipelines import SURVEY, parse_params
     from flows.survey import run_survey
     from stages.synth.drive import DriveParams, write_drive
@@ -328,13 +331,15 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
     drive = drive.with_name(f"{drive.name}_{trap}") if trap else drive
     render = RenderParams(width=width, height=height, duration_s=duration, seed=seed, **TRAPS.get(trap, {}))
     road = RoadParams(seed=seed, **TRAP_ROADS.get(trap, {}))
-    row = {"input": f"synthetic {width}x{height} {duration:g}s seed {seed}" + (f" trap {trap}" if trap else "")}
+    row = {"input": f"synthetic {width}x{height} {duration:g}s seed {seed}" + (f" trap {trap}" if trap else "")
+                    + (" bare: no intrinsics, pitch and height given" if bare else "")}
+    overrides = overrides + ["sfm.use_known_intrinsics=false"] if bare else overrides
     if _rendered(drive, render, road):
         row["render_s"] = "reused"
     else:
         row["render_s"] = write_drive(make_road(road), drive, DriveParams(render=render))["render_video_s"]
     t0 = time.perf_counter()
-    with Session.open(work / f"store_{drive.name.removeprefix('drive_')}", survey_id=f"bench-{width}",
+    with Session.open(work / f"store_{drive.name.removeprefix('drive_')}{'_bare' if bare else ''}", survey_id=f"bench-{width}",
                       flow="bench") as session:
         results = run_survey(session, drive, parse_params(SURVEY, overrides), until=None if potholes else "scale")
     row["total_s"] = time.perf_counter() - t0
@@ -414,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--real", action="store_true", help="also the real samples in ../shared/data")
     ap.add_argument("--no-potholes", action="store_true")
+    ap.add_argument("--no-bare", action="store_true",
+                    help="skip the plain drive run as a bare video (no intrinsics: the focal from the pitch)")
     ap.add_argument("--seed", type=int, default=0, help="scene and sensor-noise seed of the rendered drives")
     ap.add_argument("--work", type=Path, default=None, help="keep drives and stores here")
     ap.add_argument("--trap", action="append", default=[], choices=sorted(TRAPS),
@@ -428,6 +435,9 @@ def main(argv: list[str] | None = None) -> int:
         w, h = (int(v) for v in size.lower().split("x"))
         for trap in ([] if args.traps_only and args.trap else [""]) + args.trap:
             rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work, args.param, args.seed, trap))
+            _print_table(rows[-1:])
+        if not args.no_bare and not args.traps_only:
+            rows.append(run_synthetic(w, h, args.duration, not args.no_potholes, work, args.param, args.seed, bare=True))
             _print_table(rows[-1:])
     if args.real:
         rows.append(run_real("laila_scene2", DATA / "pothole_road_seq_laila" / "Scene2", work, args.param))

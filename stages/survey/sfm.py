@@ -84,6 +84,7 @@ class SfmParams:
     # error would move the focal by more than 20%, and the mapper estimates the lens instead
     focal_from_pitch: bool = True
     focal_from_pitch_min_deg: float = 5.0
+    focal_from_pitch_rounds: int = 2
     pitch_check_deg: float = 3.0  # warn when the known intrinsics see the camera pitched this much off drive.json's
 
 
@@ -293,7 +294,8 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         per_degree = np.radians(1.0) / abs(np.sin(2 * np.radians(pitch)) / 2)
         io.metric("focal_from_pitch_px", focal)
         io.warn(f"sfm: no intrinsics given: the focal length was set to {focal:.0f} px from the "
-                f"camera pitch of {pitch:g} degrees (the road's horizon is where SfM sees it); each degree of error in "
+                f"camera pitch of {pitch:g} degrees (where SfM sees the road's horizon; at that focal it sees the camera "
+                f"pitched {seen_pitch:.1f}); each degree of error in "
                 f"that pitch moves it by {100 * per_degree:.0f}%: pass --focal-px F where it is known")
     if mapping == "global_assumed_focal":
         io.warn(f"sfm: the incremental mapper did not hold the drive in one model; mapped it whole by global SfM at an "
@@ -409,16 +411,9 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
     if pose_init == "pitch_focal":
         if pitch is None or intr:
             raise StageError("sfm: pose_init=pitch_focal needs camera_pitch_deg (drive.json or params) and no intrinsics")
-        models = _global_models(db, image_root, work / "global_prior", params, progress)
-        focal = focal_from_pitch(max(models.values(), key=lambda m: m.num_reg_images()), pitch) if models else None
-        if focal is not None:  # then as if the focal were known: GNSS-initialised where the drive has GNSS
-            _set_lens(db, focal)
-            _match_sequential(db, params)  # the pairs verified again, calibrated (essential matrices)
-            if _gnss_fixes(rows) >= 3:
-                return {0: gnss_initialised_model(db, image_root, rows, pitch, work / "tri", params, progress)}, \
-                    "gnss_pitch_focal", None
-            return _global_models(db, image_root, work / "global", params, progress, refine_k1=True), \
-                "global_pitch_focal", None
+        found = _pitch_focal_models(db, image_root, rows, pitch, work, params, progress)
+        if found is not None:
+            return (*found, None)
         pose_init = "mapper"  # the horizon is not where a camera looking down by `pitch` would see it
     if pose_init != "mapper":
         raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss, global, pitch_focal or mapper")
@@ -455,6 +450,31 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
         if _largest(whole) > _largest(models):
             return whole, "global_assumed_focal", None
     return models, mapping, estimated
+
+
+def _pitch_focal_models(db: Path, image_root: Path, rows: list[dict], pitch: float, work: Path, params: SfmParams,
+                        progress) -> tuple[dict, str] | None:
+    """Models mapped at the focal length the mounting pitch gives, and how ('gnss_pitch_focal' where the drive
+    has GNSS, else 'global_pitch_focal'); None when the horizon is not where a camera pitched so would see it.
+    The horizon's row is measured at COLMAP's prior focal with k1 held at 0, then again at the focal it gave,
+    until the two agree within 1% (`focal_from_pitch_rounds` mappings at most): a lens with distortion moves the
+    row a little with the focal (the real walk, pitch -27.7 as seen at 531 px: 483 px, then 506)."""
+    models = _global_models(db, image_root, work / "global_prior", params, progress)
+    used, mapping = None, "gnss_pitch_focal" if _gnss_fixes(rows) >= 3 else "global_pitch_focal"
+    for round_ in range(params.focal_from_pitch_rounds):
+        focal = focal_from_pitch(max(models.values(), key=lambda m: m.num_reg_images()), pitch) if models else None
+        if focal is None or (used is not None and abs(focal - used) <= 0.01 * used):
+            break
+        _set_lens(db, focal)
+        progress.update(f"sfm: pairs verified again at {focal:.0f} px", 0, 1)
+        _match_sequential(db, params)  # calibrated now (essential matrices)
+        progress.update(f"sfm: pairs verified again at {focal:.0f} px", 1, 1)
+        if mapping == "gnss_pitch_focal":  # as if the focal were known
+            models = {0: gnss_initialised_model(db, image_root, rows, pitch, work / f"tri{round_}", params, progress)}
+        else:
+            models = _global_models(db, image_root, work / f"global{round_}", params, progress, refine_k1=True)
+        used = focal
+    return None if used is None else (models, mapping)
 
 
 def _lens(model):
