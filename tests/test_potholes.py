@@ -11,6 +11,7 @@ from flows import pipelines
 from flows.pipelines import POTHOLES
 from stages.geometry.transform import apply
 from stages.potholes import clean, heatmap, level, road_isolate, tiles
+from stages.potholes.potholes import PotholeParams
 from storage.pointcloud import Cloud, read_cloud, write_las
 from storage.stage import StageError, run_plain
 from storage.tables import read_rows, read_table, table_meta, write_table
@@ -199,6 +200,23 @@ def test_a_road_cut_by_a_gap_in_the_cloud_is_kept_on_both_sides(tmp_path):
         assert min(math.hypot(p[0] - b.x, p[1] - b.y) for p in found) < 0.2 * b.radius
     road = apply(np.linalg.inv(matrix), read_cloud(run["road"]).xyz)
     assert np.abs(road[:, 1]).max() < 2.6  # the verges beside the road are separate sheets too, and stay out
+
+
+def test_a_step_in_the_surface_is_not_a_pothole(tmp_path):
+    """Beyond 12 m the road lies 0.3 m lower (two passes of a hand-held camera that SfM left apart, as on the
+    real walk): the smooth surface, pulled up by the kerbs beside the drop, puts two 'potholes' of 105 and 133 mm
+    over 4.7-4.9 m2 along them, whose rims are level with their floors on the far side; the bowls stay."""
+    xyz, matrix = road_patch(n=200_000, length=18.0, bowls=BOWLS[:2], hole=None)
+    level_xyz = (xyz - matrix[:3, 3]) @ matrix[:3, :3]
+    level_xyz[:, 2] -= 0.3 * np.clip((level_xyz[:, 0] - 12.0) / 0.5, 0, 1)
+    stepped = level_xyz @ matrix[:3, :3].T + matrix[:3, 3]
+    for guard, expect in ((0.0, 4), (PotholeParams().rim_min_sectors, 2)):
+        run = run_chain(tmp_path / str(guard), stepped, rim_min_sectors=guard)
+        found = to_level(read_rows(run["p_potholes"]), matrix)
+        assert len(found) == expect, found
+        for b in BOWLS[:2]:
+            assert min(math.hypot(p[0] - b.x, p[1] - b.y) for p in found) < 0.2 * b.radius
+    assert sum("step" in r["why"] and r["max_depth_m"] > 0.1 for r in run["metrics"]["rejected"]) == 2
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,8 @@
    depth maps agreed with it (`views_agreeing`); a candidate whose points were confirmed by one view
    only, on average, was seen too poorly to be measured (rendered drives: 6 of 9 false positives at
    1.00-1.01, true potholes at 1.10 or more). A candidate whose max depth is under `min_depth_snr` times
-   its rim's RMS residual is the road's roughness or the cloud's noise ("noise"). Confidence combines
+   its rim's RMS residual is the road's roughness or the cloud's noise ("noise"); one whose rim is not above its
+   floor all round is a step in the surface, not a hole ("step"). Confidence combines
    coverage, density and depth-to-noise.
 5. Water: standing water in a pothole mirrors the sky, so the cloud has a hole where its surface is. A
    hole in the data enclosed by the road (at least `water_min_area_m2`) joins the candidate around it (or
@@ -94,6 +95,10 @@ class PotholeParams:
     # rim 5.4 mm) went too; water is exempt, its depth is a lower bound
     min_depth_snr: float = 3.0
     ring_m: float = 0.08
+    # the road above a pothole's floor all round it (see `enclosed`): in this share of the sectors with rim cells,
+    # by this share of its depth (the downhill rim of a 40 mm pothole 1 m across on a 2% cross slope: 0.75)
+    rim_min_sectors: float = 0.8
+    rim_min_rise: float = 0.25
     min_coverage: float = 0.85
     deep_m: float = 0.04  # candidates at least this deep need only deep_min_coverage
     deep_min_coverage: float = 0.6
@@ -378,12 +383,33 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         reasons.append("noise")
     if not water and deep_points(points, local, inside, params.min_depth_m) < params.min_support_points:
         reasons.append("unsupported")
+    if not water and inside.any() and not enclosed(X, Y, height, ring & valid, inside & (np.nan_to_num(depth) >= 0.5 * max_depth),
+                                                   max_depth, params):
+        reasons.append("step")
     return {"s_m": float(centre[0]), "t_m": float(centre[1]), "z_level": z, "max_depth_m": max_depth,
             "mean_depth_m": float(d_in.mean()) if len(d_in) else 0.0, "area_m2": area, "volume_m3": volume,
             "diameter_m": diameter, "length_m": float(length), "width_m": float(width),
             "coverage": coverage, "density_ratio": density_ratio, "rim_rms_m": rim_rms,
             "confidence": float(confidence), "rejected": ",".join(dict.fromkeys(reasons)),
             "outline_level": outline_xy, "local": local, "filled": filled, "water_filled": water}
+
+
+def enclosed(X: np.ndarray, Y: np.ndarray, height: np.ndarray, ring: np.ndarray, floor: np.ndarray, max_depth: float,
+             params: PotholeParams) -> bool:
+    """Whether the road stands above a candidate's floor all round it: in at least `rim_min_sectors` of the
+    eight compass sectors around it that have rim cells, the rim's median height is `rim_min_rise` x its max depth
+    above the floor's. A pothole is a hole in the road; a step in the surface is not (a kerb, or two passes of
+    a hand-held camera that SfM left 0.4 m apart: the real walk's '383 mm, 11 m2 pothole' was the lower one,
+    level with its rim on the far side). Too few sectors with rim cells (the edge of the data) tell nothing."""
+    if not floor.any():
+        return True
+    cx, cy = X[floor].mean(), Y[floor].mean()
+    sector = ((np.arctan2(Y[ring] - cy, X[ring] - cx) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
+    floor_z = float(np.median(height[floor]))
+    rises = [float(np.median(height[ring][sector == k])) - floor_z for k in range(8) if (sector == k).sum() >= 3]
+    if len(rises) < 4:
+        return True
+    return sum(r >= params.rim_min_rise * max_depth for r in rises) >= params.rim_min_sectors * len(rises)
 
 
 def _sky_in_it(rgb: np.ndarray, valid: np.ndarray, depth: np.ndarray, filled: np.ndarray, hole: np.ndarray,
