@@ -96,9 +96,11 @@ class PotholeParams:
     min_depth_snr: float = 3.0
     ring_m: float = 0.08
     # the road above a pothole's floor all round it (see `enclosed`): in this share of the sectors with rim cells,
-    # by this share of its depth (the downhill rim of a 40 mm pothole 1 m across on a 2% cross slope: 0.75)
+    # by this share of its depth, less the drop of a slope of rim_max_grade (grade and crown) out to the rim
     rim_min_sectors: float = 0.8
     rim_min_rise: float = 0.25
+    rim_max_grade: float = 0.04
+    rim_grade_reach_m: float = 0.5  # ... over at most this distance (a wide 'pothole' is no bowl on a slope)
     min_coverage: float = 0.85
     deep_m: float = 0.04  # candidates at least this deep need only deep_min_coverage
     deep_min_coverage: float = 0.6
@@ -398,18 +400,22 @@ def enclosed(X: np.ndarray, Y: np.ndarray, height: np.ndarray, ring: np.ndarray,
              params: PotholeParams) -> bool:
     """Whether the road stands above a candidate's floor all round it: in at least `rim_min_sectors` of the
     eight compass sectors around it that have rim cells, the rim's median height is `rim_min_rise` x its max depth
-    above the floor's. A pothole is a hole in the road; a step in the surface is not (a kerb, or two passes of
-    a hand-held camera that SfM left 0.4 m apart: the real walk's '383 mm, 11 m2 pothole' was the lower one,
-    level with its rim on the far side). Too few sectors with rim cells (the edge of the data) tell nothing."""
+    above the floor's, less what a `rim_max_grade` slope drops over the sector's distance from the floor, up to
+    `rim_grade_reach_m` (a shallow wide pothole on a grade: the generated drives' 26 mm one, 1 m across). A pothole is a hole in the
+    road; a step in the surface is not (a kerb, or two passes of a hand-held camera that SfM left 0.4 m apart:
+    the real walk's '383 mm, 11 m2 pothole' was the lower one, level with its rim on the far side). Too few
+    sectors with rim cells (the edge of the data) tell nothing."""
     if not floor.any():
         return True
     cx, cy = X[floor].mean(), Y[floor].mean()
-    sector = ((np.arctan2(Y[ring] - cy, X[ring] - cx) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
-    floor_z = float(np.median(height[floor]))
-    rises = [float(np.median(height[ring][sector == k])) - floor_z for k in range(8) if (sector == k).sum() >= 3]
-    if len(rises) < 4:
-        return True
-    return sum(r >= params.rim_min_rise * max_depth for r in rises) >= params.rim_min_sectors * len(rises)
+    dx, dy = X[ring] - cx, Y[ring] - cy
+    sector = ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
+    floor_z, rim_z, reach = float(np.median(height[floor])), height[ring], np.hypot(dx, dy)
+    above = [float(np.median(rim_z[sector == k])) - floor_z
+             >= params.rim_min_rise * max_depth - params.rim_max_grade * min(float(np.median(reach[sector == k])),
+                                                                             params.rim_grade_reach_m)
+             for k in range(8) if (sector == k).sum() >= 3]
+    return len(above) < 4 or sum(above) >= params.rim_min_sectors * len(above)
 
 
 def _sky_in_it(rgb: np.ndarray, valid: np.ndarray, depth: np.ndarray, filled: np.ndarray, hole: np.ndarray,
