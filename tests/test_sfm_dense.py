@@ -72,25 +72,28 @@ def test_sfm_is_reproducible(drive, reconstruction, tmp_path):
 
 
 def path_error(sfm_io, frames_path, drive_dir) -> float:
-    """RMS of model 0's camera centres from the true ones after a similarity, as a fraction of the path length."""
+    """RMS of model 0's camera centres from the true ones after a similarity fitted to the centres, as a fraction
+    of the path length (centres only: the SfM frame's unit is arbitrary, so no lever arm off the path is)."""
+    from stages.geometry.transform import umeyama
+
     cams = [r for r in read_rows(sfm_io.outputs["cameras"]) if r["model"] == 0]
     truth = {r["frame"]: r for r in read_rows(drive_dir / "poses.parquet")}
-    frames = read_rows(frames_path)
-    s, R, t = align_to_truth(cams, truth, frames, with_scale=True)
-    frame_of = {f["keyframe"]: f["frame_index"] for f in frames}
-    est = s * np.array([[c["cx"], c["cy"], c["cz"]] for c in cams]) @ R.T + t
+    frame_of = {f["keyframe"]: f["frame_index"] for f in read_rows(frames_path)}
+    est = np.array([[c["cx"], c["cy"], c["cz"]] for c in cams])
     true = np.array([[truth[frame_of[c["keyframe"]]][k] for k in ("cx", "cy", "cz")] for c in cams])
+    s, R, t = umeyama(est, true, with_scale=True)
     path = np.linalg.norm(np.diff(true, axis=0), axis=1).sum()
-    return float(np.sqrt(np.mean(np.sum((est - true) ** 2, axis=1))) / path)
+    return float(np.sqrt(np.mean(np.sum((s * est @ R.T + t - true) ** 2, axis=1))) / path)
 
 
 def test_sfm_follows_the_true_path(drive, reconstruction):
-    assert path_error(reconstruction["sfm"], reconstruction["ingest"].outputs["frames"], drive / "drive") < 0.05
+    assert path_error(reconstruction["sfm"], reconstruction["ingest"].outputs["frames"], drive / "drive") < 0.01  # 0.0015
 
 
 def test_known_intrinsics_without_gnss_map_globally(drive, tmp_path):
     """A forward drive with its intrinsics but no GNSS (a dash cam given --focal-px) goes to global SfM: COLMAP's
-    incremental mapper falls into the road plane's two-fold ambiguity there (this drive's path 20% off)."""
+    incremental mapper falls into the road plane's two-fold ambiguity there (on this drive 8 of its 13 keyframes,
+    the path 11% off)."""
     bare = tmp_path / "drive"
     shutil.copytree(drive / "drive", bare)
     (bare / "gnss.csv").unlink()
@@ -98,13 +101,13 @@ def test_known_intrinsics_without_gnss_map_globally(drive, tmp_path):
     io = run_plain(sfm.STAGE, sfm.SfmParams(), {"frames": frames}, tmp_path / "sfm")
     assert io.metrics["pose_init"] == "global" and io.metrics["n_models"] == 1, io.metrics
     assert io.metrics["registered_fraction"] >= 0.95, io.metrics
-    assert path_error(io, frames, bare) < 0.03  # 0.010 here; the incremental mapper's 0.204
+    assert path_error(io, frames, bare) < 0.01  # 0.0036 here
     # a bare focal length (--focal-px): the focal held, the lens's k1 still estimated
     io = run_plain(sfm.STAGE, sfm.SfmParams(focal_px=228.5), {"frames": frames}, tmp_path / "sfm_focal")
     cams = read_rows(io.outputs["cameras"])
     assert io.metrics["pose_init"] == "global" and all(c["camera_model"] == "SIMPLE_RADIAL" for c in cams)
     assert io.metrics["focal_px"] == 228.5 and abs(io.metrics["k1"]) < 0.05, io.metrics  # the render has no distortion
-    assert path_error(io, frames, bare) < 0.03
+    assert path_error(io, frames, bare) < 0.01  # 0.0036
 
 
 def test_an_estimated_lens_comes_with_its_uncertainty(reconstruction, tmp_path):
@@ -136,7 +139,7 @@ def test_a_drive_the_mapper_cannot_hold_is_mapped_whole_at_an_assumed_focal(driv
     assert io.metrics["mapping"] == "global_assumed_focal" and io.metrics["n_models"] == 1, io.metrics
     assert io.metrics["registered_fraction"] >= 0.95 and io.metrics["focal_px"] == pytest.approx(1.2 * 320)
     assert any("--focal-px" in w for w in io.warnings)
-    assert path_error(io, frames, drive / "drive") < 0.03  # 0.011 at a focal 68% too long
+    assert path_error(io, frames, drive / "drive") < 0.01  # 0.0017 at a focal 68% too long
 
 
 @pytest.mark.parametrize("with_gnss", [True, False])
@@ -156,7 +159,7 @@ def test_a_known_pitch_gives_the_focal(drive, tmp_path, with_gnss):
     assert m["focal_px"] == pytest.approx(228.5, rel=0.05), m  # the mapper's own estimate: 279 (22% long)
     assert m["camera_pitch_to_road_deg"] == pytest.approx(-15.0, abs=0.5), m  # consistent at the focal it gave
     assert any("--focal-px" in w and "camera pitch of -15" in w for w in io.warnings), io.warnings
-    assert path_error(io, frames, bare) < 0.03
+    assert path_error(io, frames, bare) < 0.01  # 0.0015-0.0042
 
 
 @pytest.fixture(scope="module")
@@ -371,7 +374,7 @@ def test_sfm_on_the_cropped_trap_drive(trap_drive):
     cams = read_rows(io.outputs["cameras"])
     # drive.json gives the letterboxed frame's intrinsics; the crop moved the principal point with the picture
     assert all(abs(c["ppy"] - (90 + 24 - 26)) < 1e-6 and abs(c["fx"] - 228.5) < 0.1 for c in cams)
-    assert path_error(io, frames, trap_drive / "drive") < 0.05
+    assert path_error(io, frames, trap_drive / "drive") < 0.01  # 0.0009
 
 
 def test_metric_frame_is_put_on_the_map_by_gnss(drive, reconstruction, metric):
