@@ -486,7 +486,7 @@ def _set_lens(db: Path, lens) -> None:
     """The database's camera set to `lens`: its parameters (same model), or a focal length (the others kept) as a
     prior, its pairs' two-view geometries cleared to be verified again with it: global SfM at the focal from the
     pitch, from pairs verified uncalibrated (fundamental matrices), registered 93 of the rendered drive's 97
-    keyframes; verified again, all 97, on the same path (within 0.001% of its length) as with --focal-px."""
+    keyframes; verified again, all 97, its centres 0.036% of the path off the truth (0.032% with --focal-px)."""
     import pycolmap
 
     database = pycolmap.Database.open(str(db))
