@@ -372,7 +372,7 @@ REENCODED = {"walk_reencoded": False, "walk_letterboxed": True}  # sample -> in 
 
 
 def reencoded(source: Path, out: Path, letterbox: bool) -> Path:
-    """`source` written again with libx264 (crf 17, its default preset), in a black letterbox with static overlays
+    """`source` written again with libx264 (crf 17, libx264's default preset), in a black letterbox with static overlays
     when asked: a watermark over the picture (the generator's `overlay` burns one into the bar only) and a caption
     in the lower bar."""
     import av
@@ -387,7 +387,7 @@ def reencoded(source: Path, out: Path, letterbox: bool) -> Path:
         for frame in src.decode(src.streams.video[0]):
             rgb = frame.to_ndarray(format="rgb24")
             if letterbox:
-                h, w = rgb.shape[:2]
+                h = rgb.shape[0]
                 rgb = np.pad(rgb, ((LETTERBOX_PX, LETTERBOX_PX), (0, 0), (0, 0)))
                 cv2.putText(rgb, "(c) StreetCam", (12, LETTERBOX_PX + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8,
                             (235, 235, 235), 2, cv2.LINE_AA)
@@ -397,29 +397,6 @@ def reencoded(source: Path, out: Path, letterbox: bool) -> Path:
 
     with av.open(str(source)) as src:
         return write_video(out, frames(src), float(src.streams.video[0].average_rate), crf=17, preset="medium")
-    part = out.with_suffix(".part.mp4")
-    with av.open(str(source)) as src, av.open(str(part), "w") as dst:
-        stream = src.streams.video[0]
-        enc = None
-        for frame in src.decode(stream):
-            rgb = frame.to_ndarray(format="rgb24")
-            if letterbox:
-                h, w = rgb.shape[:2]
-                box = np.zeros((h + 2 * LETTERBOX_PX, w, 3), np.uint8)
-                box[LETTERBOX_PX:LETTERBOX_PX + h] = rgb
-                cv2.putText(box, "(c) StreetCam", (12, LETTERBOX_PX + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8,
-                            (235, 235, 235), 2, cv2.LINE_AA)
-                cv2.putText(box, "SURVEY 2026-12-24  CAM 1", (12, h + LETTERBOX_PX + 38), cv2.FONT_HERSHEY_SIMPLEX,
-                            0.7, (200, 200, 200), 1, cv2.LINE_AA)
-                rgb = box
-            if enc is None:
-                enc = dst.add_stream("libx264", rate=stream.average_rate)
-                enc.width, enc.height, enc.pix_fmt = rgb.shape[1], rgb.shape[0], "yuv420p"
-                enc.options = {"crf": "17"}
-            dst.mux(enc.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")))
-        dst.mux(enc.encode())
-    part.replace(out)
-    return out
 
 
 def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: list[str] = ()) -> dict:

@@ -5,8 +5,8 @@ plus the real samples in ../shared/data. Prints the figures of the survey's targ
         [--no-potholes] [--work DIR (a drive rendered there before is reused)] [--trap footage ...]
 
 Each size runs twice: with the drive's intrinsics, and as a bare video (`bare`: no intrinsics, so SfM takes
-the focal length from the mounting pitch; --no-bare skips it). --trap renders the drive with one of the generator's traps of real footage as well (TRAPS: a skyline at
-infinity over a forward drive, letterbox bars with a watermark in them, both, water mirroring the sky in
+the focal length from the mounting pitch; --no-bare skips it). --trap renders the drive with one of the
+generator's traps of real footage as well (TRAPS: a skyline at infinity over a forward drive, letterbox bars with a watermark in them, both, water mirroring the sky in
 potholes (under a blue sky, or an overcast one: `overcast`, grey water as in the real walk clip), low-contrast
 asphalt, a bonnet in view, camera-shake blur), judged against the same truth.
 
@@ -339,8 +339,8 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
     else:
         row["render_s"] = write_drive(make_road(road), drive, DriveParams(render=render))["render_video_s"]
     t0 = time.perf_counter()
-    with Session.open(work / f"store_{drive.name.removeprefix('drive_')}{'_bare' if bare else ''}", survey_id=f"bench-{width}",
-                      flow="bench") as session:
+    store = work / f"store_{drive.name.removeprefix('drive_')}{'_bare' if bare else ''}"
+    with Session.open(store, survey_id=f"bench-{width}", flow="bench") as session:
         results = run_survey(session, drive, parse_params(SURVEY, overrides), until=None if potholes else "scale")
     row["total_s"] = time.perf_counter() - t0
     survey_steps = [s.name for s in SURVEY.between(until="scale")]

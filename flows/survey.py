@@ -66,9 +66,9 @@ def register(subparsers) -> None:
                    help="camera height above the road in metres: the metric scale of a bare video "
                         "(= -p scale.camera_height_m=M; default drive.json camera_height_m)")
     p.add_argument("--camera-pitch", type=float, default=None, metavar="DEG",
-                   help="mounting pitch in degrees to the road, negative looks down (-15: the optical axis 15 degrees below "
-                        "the road ahead); with GNSS and a focal length it gives SfM its initial poses, without a focal "
-                        "length (5 degrees or more) the focal length "
+                   help="mounting pitch in degrees to the road, negative looks down (-15: the optical axis 15 "
+                        "degrees below the road ahead); with GNSS and a focal length it gives SfM its initial poses, "
+                        "without a focal length (5 degrees or more) the focal length "
                         "(= -p sfm.camera_pitch_deg=DEG; default drive.json camera_pitch_deg)")
     p.add_argument("--focal-px", type=float, default=None, metavar="F",
                    help="focal length in pixels of the video as decoded, principal point at the picture's centre "

@@ -385,8 +385,8 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         reasons.append("noise")
     if not water and deep_points(points, local, inside, params.min_depth_m) < params.min_support_points:
         reasons.append("unsupported")
-    if not water and inside.any() and not enclosed(X, Y, height, ring & valid, inside & (np.nan_to_num(depth) >= 0.5 * max_depth),
-                                                   max_depth, params):
+    floor = inside & (np.nan_to_num(depth) >= 0.5 * max_depth)
+    if not water and inside.any() and not enclosed(X, Y, height, ring & valid, floor, max_depth, params):
         reasons.append("step")
     return {"s_m": float(centre[0]), "t_m": float(centre[1]), "z_level": z, "max_depth_m": max_depth,
             "mean_depth_m": float(d_in.mean()) if len(d_in) else 0.0, "area_m2": area, "volume_m3": volume,
@@ -401,10 +401,10 @@ def enclosed(X: np.ndarray, Y: np.ndarray, height: np.ndarray, ring: np.ndarray,
     """Whether the road stands above a candidate's floor all round it: in at least `rim_min_sectors` of the
     eight compass sectors around it that have rim cells, the rim's median height is `rim_min_rise` x its max depth
     above the floor's, less what a `rim_max_grade` slope drops over the sector's distance from the floor, up to
-    `rim_grade_reach_m` (a shallow wide pothole on a grade: the generated drives' 26 mm one, 1 m across). A pothole is a hole in the
-    road; a step in the surface is not (a kerb, or two passes of a hand-held camera that SfM left 0.4 m apart:
-    the real walk's '383 mm, 11 m2 pothole' was the lower one, level with its rim on the far side). Too few
-    sectors with rim cells (the edge of the data) tell nothing."""
+    `rim_grade_reach_m` (a shallow wide pothole on a grade: the generated drives' 26 mm one, 1 m across). A
+    pothole is a hole in the road; a step in the surface is not (a kerb, or two passes of a hand-held camera that
+    SfM left 0.4 m apart: the real walk's '383 mm, 11 m2 pothole' was the lower one, level with its rim on the far
+    side). Too few sectors with rim cells (the edge of the data) tell nothing."""
     if not floor.any():
         return True
     cx, cy = X[floor].mean(), Y[floor].mean()

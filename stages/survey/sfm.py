@@ -279,11 +279,11 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         lens = lens_uncertainty(lens_model)
         for key, value in lens.items():
             io.metric(key, value)
-        focal = _lens(lens_model).params[0]
         spread = f", formal 1-sigma {lens['focal_px_std']:.1f} px" if lens else ""
-        io.warn(f"sfm: no intrinsics given: the focal length was estimated at {focal:.0f} px{spread}; a camera that "
-                "drives straight on cannot pin it (a rendered drive's came out 138 +- 2 px for a true 457), and depths "
-                "are only as true as it: pass --focal-px F (or drive.json intrinsics) where it is known")
+        io.warn(f"sfm: no intrinsics given: the focal length was estimated at {_lens(lens_model).params[0]:.0f} px"
+                f"{spread}; a camera that drives straight on cannot pin it (a rendered drive's came out 138 +- 2 px for "
+                "a true 457), and depths are only as true as it: pass --focal-px F (or drive.json intrinsics) where it "
+                "is known")
     focal = _lens(ordered[0]).mean_focal_length()
     seen_pitch = float(np.degrees(np.arctan2(horizon_row_offset(ordered[0]), focal)))
     io.metric("camera_pitch_to_road_deg", seen_pitch)  # as SfM sees it, at its focal (negative looks down)
@@ -434,7 +434,7 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
         progress.update("sfm: registering keyframes", len(rows), len(rows))
         if _largest(relaxed) > _largest(models):
             models, mapping = relaxed, "relaxed"
-    estimated = None if intr else max(models.values(), key=lambda m: m.num_reg_images(), default=None)
+    estimated = None if intr else _largest_model(models)
     if estimated is not None and params.global_from_mapper and _largest(models) >= params.stitch_below * len(rows):
         _set_lens(db, _lens(estimated).params)
         whole = _global_models(db, image_root, work / "global", params, progress, refine_k1=True)
@@ -462,7 +462,7 @@ def _pitch_focal_models(db: Path, image_root: Path, rows: list[dict], pitch: flo
     models = _global_models(db, image_root, work / "global_prior", params, progress)
     used, mapping = None, "gnss_pitch_focal" if _gnss_fixes(rows) >= 3 else "global_pitch_focal"
     for round_ in range(params.focal_from_pitch_rounds):
-        focal = focal_from_pitch(max(models.values(), key=lambda m: m.num_reg_images()), pitch) if models else None
+        focal = focal_from_pitch(_largest_model(models), pitch) if models else None
         if focal is None or (used is not None and abs(focal - used) <= 0.01 * used):
             break
         _set_lens(db, focal)
@@ -489,16 +489,17 @@ def _set_lens(db: Path, lens) -> None:
     keyframes; verified again, all 97, its centres 0.036% of the path off the truth (0.032% with --focal-px)."""
     import pycolmap
 
+    prior = np.isscalar(lens)  # a focal length: two-view geometry and global SfM take it as calibrated
     database = pycolmap.Database.open(str(db))
     try:
         for stored in database.read_all_cameras():
-            if np.isscalar(lens):  # a prior: two-view geometry and global SfM take it as calibrated
-                stored.focal_length = float(lens)
-                stored.has_prior_focal_length = True
-                database.clear_two_view_geometries()
+            if prior:
+                stored.focal_length, stored.has_prior_focal_length = float(lens), True
             else:
                 stored.params = lens
             database.update_camera(stored)
+        if prior:
+            database.clear_two_view_geometries()
     finally:
         database.close()
 
@@ -571,8 +572,13 @@ def lens_uncertainty(model) -> dict:
     return {"focal_px_std": float(np.sqrt(cov[0, 0] * sigma2)), "k1_std": float(np.sqrt(cov[1, 1] * sigma2))}
 
 
+def _largest_model(models):
+    """The model with the most registered keyframes (None when there is none)."""
+    return max(models.values(), key=lambda m: m.num_reg_images(), default=None)
+
+
 def _largest(models) -> int:
-    return max((m.num_reg_images() for m in models.values()), default=0)
+    return _largest_model(models).num_reg_images() if models else 0
 
 
 def relax(options):
