@@ -34,6 +34,8 @@ from storage.tables import read_rows
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 LABELS = Path(__file__).parent / "labels" / "kitti_odom02_signs.csv"  # our own 2D sign boxes for those frames
+# our labels of the real signs GTSDB's photos hold and its truth leaves out (plates, signs under 16 px)
+GTSDB_UNLABELLED = Path(__file__).parent / "labels" / "gtsdb_unlabelled_signs.csv"
 
 
 def read_pfm(path: Path) -> np.ndarray:
@@ -326,9 +328,12 @@ def bench_detector(data: Path, weights: Path = sign_detect.DEFAULT_WEIGHTS) -> d
         by_stem = {q.stem: q for q in images}
         val = [s for s in ckpt["val_stems"] if s in by_stem]
         truth = {s: np.array([b[:4] for b in boxes[s]]).reshape(-1, 4) for s in val}
-        ev = sign_verifier.evaluate(lambda img: det(img, low), [by_stem[s] for s in val], truth)
+        extra = sign_net.read_unlabelled_signs(GTSDB_UNLABELLED) if GTSDB_UNLABELLED.is_file() else {}
+        ignore = {s: np.array([b[:4] for b in extra[s]]) for s in val if extra.get(s)}
+        ev = sign_verifier.evaluate(lambda img: det(img, low), [by_stem[s] for s in val], truth, ignore or None)
         at = ev["scores"] >= p.min_score
-        res["gtsdb"] = {"n_images": len(val), "n_boxes": ev["n_boxes"], "ap50": ev["ap50"],
+        res["gtsdb"] = {"n_images": len(val), "n_boxes": ev["n_boxes"], "ap50": ev["ap50_truth_only"],
+                        "ap50_unlabelled_ignored": ev["ap50"], "n_ignored": sum(len(v) for v in ignore.values()),
                         "max_recall": float(ev["recall"][-1]) if len(ev["recall"]) else 0.0,
                         "precision": float(ev["precision"][at][-1]) if at.any() else float("nan"),
                         "recall": float(ev["recall"][at][-1]) if at.any() else 0.0}
@@ -372,8 +377,11 @@ def print_detector(d: dict) -> None:
     if "gtsdb" in d:
         g = d["gtsdb"]
         print(f"{'GTSDB validation split (' + str(g['n_images']) + ' photos, ' + str(g['n_boxes']) + ' signs)':44s} "
-              f"{g['ap50']:7.3f} {g['precision']:9.3f} {g['recall']:7.3f} {'AP >= 0.90':>28s}  (max recall "
-              f"{g['max_recall']:.3f})")
+              f"{g['ap50']:7.3f} {'':>9s} {'':>7s} {'AP >= 0.90':>28s}  (its labels only: a real sign they "
+              f"leave out counts as false)")
+        print(f"{'  ignoring ' + str(g['n_ignored']) + ' real signs GTSDB leaves unlabelled':44s} "
+              f"{g['ap50_unlabelled_ignored']:7.3f} {g['precision']:9.3f} {g['recall']:7.3f} {'':>28s}  (max recall "
+              f"{g['max_recall']:.3f}; P/R at the default score)")
     if "kitti" in d:
         k = d["kitti"]
         print(f"{'KITTI odometry 02, our ' + str(k['n_labels']) + ' labels':44s} {'':>7s} {k['precision']:9.3f} "

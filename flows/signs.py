@@ -394,6 +394,8 @@ def cmd_train_detector(args) -> int:
         raise StageError(f"{args.gtsdb}: no gt.txt (a GTSDB folder: gt.txt and images/*.jpg)")
     if args.proposer is not None and not args.proposer.is_file():
         raise StageError(f"{args.proposer}: no such proposer weights (SignNet's, e.g. stages/signs/weights/sign_net.pt)")
+    if args.unlabelled_signs is not None and not args.unlabelled_signs.is_file():
+        raise StageError(f"{args.unlabelled_signs}: no such labels file (image,u1,v1,u2,v2,shape)")
     if args.kind == "verifier":
         torch.set_num_threads(2)
         out = args.out or sign_detect.VERIFIER_WEIGHTS
@@ -402,7 +404,9 @@ def cmd_train_detector(args) -> int:
                             inverted_faces=args.inverted_faces)
             fig = sign_verifier.train_and_report(args.gtsdb, out, dirs, negatives, epochs=args.epochs or 20,
                                                  seed=0 if args.seed is None else args.seed, n_val=args.val,
-                                                 proposer_path=args.proposer, command=command)
+                                                 proposer_path=args.proposer, info_plates=args.info_plates,
+                                                 unlabelled=args.unlabelled_signs, blur_p=args.blur_share,
+                                                 command=command)
         print(f"sign detector (proposals + SignVerifier): {fig['n_train_images']} GTSDB photos, {fig['n_crops']} crops, "
               f"{fig['epochs']} epochs in {fig['train_seconds']:.0f} s ({fig['train_cpu_seconds']:.0f} CPU s, "
               f"{fig['threads']} threads, {fig['device']}); validation split ({fig['n_val_images']} photos, "
@@ -417,7 +421,8 @@ def cmd_train_detector(args) -> int:
     command = " ".join(["roadhealth", "signs", "train-detector", *args.argv[args.argv.index("train-detector") + 1:]])
     fig = sign_net.train_and_report(args.gtsdb, out, steps=args.steps, batch=args.batch,
                                     seed=0 if args.seed is None else args.seed, n_val=args.val, width=args.width,
-                                    crop=args.crop, command=command, lr=args.lr, init=args.init)
+                                    crop=args.crop, command=command, lr=args.lr, init=args.init,
+                                    unlabelled=args.unlabelled_signs)
     print(f"sign detector: {fig['n_train_images']} GTSDB photos, {args.steps} steps of {args.batch} crops in "
           f"{fig['train_seconds']:.0f} s ({fig['device']}); validation split ({fig['n_val_images']} photos, "
           f"{fig['val_boxes']} signs): AP@0.5 {fig['val_ap50']:.3f}, at score {fig['min_score']:.2f} precision "
@@ -580,6 +585,16 @@ def register(subparsers) -> None:
     net.add_argument("--proposer", type=Path, default=None, metavar="SIGNNET_PT",
                      help="SignNet weights (trained on the same split, e.g. stages/signs/weights/sign_net.pt) whose "
                           "boxes join the colour proposals, in training and after; they go into the verifier's file")
+    net.add_argument("--info-plates", type=int, default=0, metavar="N",
+                     help="drawn information plates (direction, street-name, blue and yellow plates, which GTSDB "
+                          "never labels) pasted into a copy of each training photo as rectangle signs (default 0)")
+    net.add_argument("--unlabelled-signs", type=Path, default=None, metavar="CSV",
+                     help="our labels of the real signs GTSDB leaves unlabelled (image,u1,v1,u2,v2,shape; shape "
+                          "'unsure' for can't-tell), e.g. bench/labels/gtsdb_unlabelled_signs.csv: signs in "
+                          "training, ignored in validation")
+    net.add_argument("--blur-share", type=float, default=0.0, metavar="P",
+                     help="share of the verifier's training crops blurred by up to 1.2 px (cameras blurrier than "
+                          "GTSDB's; default 0)")
     net.add_argument("--steps", type=int, default=2000, help="SignNet's training batches")
     net.add_argument("--batch", type=int, default=16)
     net.add_argument("--crop", type=int, default=160, help="training crop side (px of the half-size photo)")

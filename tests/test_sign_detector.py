@@ -18,7 +18,7 @@ from flows import pipelines
 from flows.pipelines import DETECT
 from stages.signs import sign_net, sign_verifier
 from stages.signs.detect_images import image_files
-from stages.signs.sign_detect import box_iou
+from stages.signs.sign_detect import CLASSES, box_iou
 from storage.runner import Session
 from storage.stage import StageError
 from storage.tables import read_rows
@@ -60,7 +60,7 @@ def tiny_detector(tmp_path_factory) -> Path:
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     backgrounds = [_background(rng, 120, 160) for _ in range(6)]
-    sampler = sign_net.CropSampler(backgrounds, [np.zeros((0, 5))] * 6, size=64, paste_p=1.0, paste_px=(12, 24),
+    sampler = sign_net.CropSampler(backgrounds, [np.zeros((0, 6))] * 6, size=64, paste_p=1.0, paste_px=(12, 24),
                                    scale=(0.8, 1.25))
     net = sign_net.SignNet(width=8)
     sign_net.fit(net, sampler, steps=STEPS, batch=8, lr=1e-2, rng=rng, log=lambda *_: None)
@@ -193,6 +193,39 @@ def test_average_precision_counts_each_truth_once():
     assert ap == pytest.approx(1 / 3 + 1 / 3 * 2 / 3)
 
 
+def test_a_box_on_a_real_sign_the_truth_leaves_out_is_neither_found_nor_false():
+    truth = {"a": np.array([[0, 0, 10, 10.0]])}
+    dets = [("a", 0.9, np.array([40, 40, 50, 50.0])), ("a", 0.8, np.array([0, 0, 10, 10.0])),
+            ("a", 0.7, np.array([80, 80, 90, 90.0]))]
+    ap, precision, _, scores = sign_net.average_precision(dets, truth)
+    assert ap == pytest.approx(0.5) and list(precision) == pytest.approx([0, 0.5, 1 / 3])
+    ap, precision, _, scores = sign_net.average_precision(dets, truth, ignore={"a": np.array([[41, 40, 51, 50.0]])})
+    assert ap == pytest.approx(1.0) and list(scores) == [0.8, 0.7] and list(precision) == pytest.approx([1, 0.5])
+
+
+def test_unlabelled_signs_are_read_and_kept_out_of_the_background(tmp_path):
+    csv = tmp_path / "more.csv"
+    csv.write_text("# ours\nimage,u1,v1,u2,v2,shape\n00001.jpg,10,20,40,50,rectangle\n00001.jpg,100,20,130,50,unsure\n")
+    rows = sign_net.read_unlabelled_signs(csv)["00001"]
+    signs, shapes, unsure = sign_verifier.unlabelled_truth(rows)
+    assert signs.tolist() == [[10, 20, 40, 50]] and shapes.tolist() == [CLASSES.index("rectangle")]
+    assert unsure.tolist() == [[100, 20, 130, 50]]
+    (tmp_path / "bad.csv").write_text("image,u1,v1,u2,v2,shape\n1.jpg,0,0,9,9,hexagon\n")
+    with pytest.raises(ValueError, match="hexagon"):
+        sign_net.read_unlabelled_signs(tmp_path / "bad.csv")
+    img = np.random.default_rng(0).integers(0, 255, (200, 300, 3), dtype=np.uint8)
+    p = sign_verifier.VerifierParams()
+
+    def background(skip):
+        """Background crops of the photo's proposals and 3000 random boxes (the same draws each call)."""
+        return int((sign_verifier.image_samples(img, np.zeros((0, 4)), np.zeros(0, np.int64), np.zeros(0, np.int64),
+                                                np.random.default_rng(1), p, n_neg=10**6, n_random=3000,
+                                                skip=skip).shape == 0).sum())
+
+    everywhere, beside_a_sign = background(None), background(np.array([[40, 40, 90, 90.0]]))
+    assert 20 < everywhere - beside_a_sign < everywhere / 4  # the boxes on the 50 px sign only
+
+
 def test_gtsdb_classes_map_to_categories_and_shapes():
     assert [sign_net.gtsdb_category(c) for c in (1, 11, 38, 14)] == ["prohibitory", "danger", "mandatory", "other"]
     assert [sign_net.gtsdb_shape(c) for c in (1, 13, 12, 14, 25)] == ["circle", "triangle", "diamond", "octagon",
@@ -291,3 +324,12 @@ def test_one_default_detector_for_the_stereo_flow_and_plain_photos():
     with pytest.raises(StageError, match="detector must be one of"):
         sign_detect.STAGE.make_params({"detector": "cnn"})
 
+
+
+def test_training_blur_keeps_a_crops_light_and_spreads_it_by_its_sigma():
+    x = torch.zeros(3, 3, 32, 32)
+    x[:, :, 16, 16] = 1.0
+    y = sign_verifier.blur(x, torch.tensor([0.0, 0.6, 1.2]))
+    assert torch.allclose(y[0], x[0], atol=1e-6)  # sigma 0: the crop as it was
+    assert torch.allclose(y.sum((1, 2, 3)), x.sum((1, 2, 3)), atol=1e-4)
+    assert 1.0 > y[1, 0, 16, 16] > y[2, 0, 16, 16] > 0.05

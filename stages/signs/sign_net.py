@@ -162,6 +162,25 @@ def read_gtsdb(root: Path) -> tuple[list[Path], dict[str, list[tuple]]]:
     return images, boxes
 
 
+def read_unlabelled_signs(path: Path) -> dict[str, list[tuple]]:
+    """Our labels of the real signs GTSDB leaves unlabelled in its photos (information plates, signs under
+    16 px, signs outside its 43 classes), by image stem: (u1 v1 u2 v2 in pixel-centre coordinates, shape or
+    "unsure"). CSV: image,u1,v1,u2,v2,shape."""
+    import csv
+
+    out: dict[str, list[tuple]] = {}
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(line for line in f if not line.startswith("#")))
+    if rows and not {"image", "u1", "v1", "u2", "v2", "shape"} <= set(rows[0]):
+        raise ValueError(f"{path}: needs the columns image,u1,v1,u2,v2,shape")
+    for r in rows:
+        if r["shape"] not in (*SHAPES, "unsure"):
+            raise ValueError(f"{path}: shape {r['shape']!r} is none of {', '.join(SHAPES)}, unsure")
+        out.setdefault(Path(r["image"]).stem, []).append(
+            (float(r["u1"]), float(r["v1"]), float(r["u2"]), float(r["v2"]), r["shape"]))
+    return out
+
+
 def split_gtsdb(stems: list[str], seed: int, n_val: int) -> tuple[list[str], list[str]]:
     order = np.random.default_rng(seed).permutation(len(stems))
     val = sorted(stems[i] for i in order[:n_val])
@@ -272,7 +291,7 @@ def photometric(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 @dataclass
 class CropSampler:
     images: list[np.ndarray]  # half-size GTSDB photos
-    boxes: list[np.ndarray]  # (n, 5): u1 v1 u2 v2 class in the half-size pixels
+    boxes: list[np.ndarray]  # (n, 6): u1 v1 u2 v2 in the half-size pixels, SHAPES index, class (-1: unknown)
     size: int = 160
     paste_p: float = 0.6
     paste_px: tuple[float, float] = (7.0, 60.0)  # heights of the pasted plates, log-uniform
@@ -293,11 +312,11 @@ class CropSampler:
         M = np.float32([[f, 0, -x0 * f], [0, f, -y0 * f]])
         crop = cv2.warpAffine(img, M, (self.size, self.size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         out = []
-        for u1, v1, u2, v2, c in gt:
+        for u1, v1, u2, v2, sh, c in gt:
             a = ((u1 + 0.5 - x0) * f - 0.5, (v1 + 0.5 - y0) * f - 0.5, (u2 + 0.5 - x0) * f - 0.5, (v2 + 0.5 - y0) * f - 0.5)
             cu, cv_ = (a[0] + a[2]) / 2, (a[1] + a[3]) / 2
             if 0 <= cu < self.size and 0 <= cv_ < self.size:
-                out.append((*a, gtsdb_shape(int(c)), int(c)))
+                out.append((*a, SHAPES[int(sh)], int(c)))
         if rng.random() < self.paste_p:
             for _ in range(int(rng.integers(1, 4))):
                 shape = SHAPES[int(rng.choice(5, p=[0.55, 0.1, 0.1, 0.12, 0.13]))]
@@ -396,9 +415,11 @@ def fit(net: SignNet, sampler: CropSampler, steps: int, batch: int, lr: float, r
 
 
 def train(gtsdb: Path, steps: int, batch: int, seed: int, n_val: int, width: int = 16, crop: int = 160,
-          lr: float = 3e-3, log=print, init: Path | None = None) -> tuple[SignNet, dict, list[dict]]:
-    """Train on GTSDB's photos minus a seeded validation split (from `init`'s weights when given);
-    returns the net, the split and the loss log."""
+          lr: float = 3e-3, log=print, init: Path | None = None, unlabelled: Path | None = None
+          ) -> tuple[SignNet, dict, list[dict]]:
+    """Train on GTSDB's photos minus a seeded validation split (from `init`'s weights when given), with
+    our labels of the signs its truth leaves out (`unlabelled`: read_unlabelled_signs; the unsure ones are
+    left as they were, background); returns the net, the split and the loss log."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     device = pick_device()
@@ -406,8 +427,11 @@ def train(gtsdb: Path, steps: int, batch: int, seed: int, n_val: int, width: int
     by_stem = {p.stem: p for p in images}
     train_stems, val_stems = split_gtsdb(sorted(by_stem), seed, n_val)
     imgs = [load_half(by_stem[s]) for s in train_stems]
-    gts = [np.array([((b[0] + 0.5) / 2 - 0.5, (b[1] + 0.5) / 2 - 0.5, (b[2] + 0.5) / 2 - 0.5, (b[3] + 0.5) / 2 - 0.5,
-                      b[4]) for b in boxes[s]]).reshape(-1, 5) for s in train_stems]
+    extra = read_unlabelled_signs(unlabelled) if unlabelled is not None else {}
+    half = lambda b: [(v + 0.5) / 2 - 0.5 for v in b[:4]]  # noqa: E731
+    gts = [np.array([[*half(b), SHAPES.index(gtsdb_shape(b[4])), b[4]] for b in boxes[s]]
+                    + [[*half(b), SHAPES.index(b[4]), -1] for b in extra.get(s, []) if b[4] != "unsure"]
+                    ).reshape(-1, 6) for s in train_stems]
     sampler = CropSampler(imgs, gts, size=crop)
     if init is not None:
         net, ckpt = load(init, device)
@@ -420,15 +444,18 @@ def train(gtsdb: Path, steps: int, batch: int, seed: int, n_val: int, width: int
     return net, {"train": train_stems, "val": val_stems}, log_rows
 
 
-def average_precision(dets: list[tuple[str, float, np.ndarray]], truth: dict[str, np.ndarray], iou: float = 0.5
-                      ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-    """Class-agnostic AP (all points, VOC 2010+), with the precision/recall curve and its score thresholds."""
+def average_precision(dets: list[tuple[str, float, np.ndarray]], truth: dict[str, np.ndarray], iou: float = 0.5,
+                      ignore: dict[str, np.ndarray] | None = None) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Class-agnostic AP (all points, VOC 2010+), with the precision/recall curve and its score thresholds.
+    A detection that finds no truth but lies on an `ignore` box (a real sign the truth does not label:
+    PASCAL's "difficult", KITTI's DontCare) is left out of the curve, neither found nor false."""
     from stages.signs.sign_detect import box_iou
 
     n_gt = sum(len(v) for v in truth.values())
     used = {k: np.zeros(len(v), bool) for k, v in truth.items()}
     dets = sorted(dets, key=lambda d: -d[1])
     tp = np.zeros(len(dets))
+    counted = np.ones(len(dets), bool)
     for k, (frame, _, b) in enumerate(dets):
         g = truth.get(frame, np.zeros((0, 4)))
         if len(g):
@@ -437,6 +464,10 @@ def average_precision(dets: list[tuple[str, float, np.ndarray]], truth: dict[str
             if ious[j] >= iou and not used[frame][j]:
                 used[frame][j] = True
                 tp[k] = 1
+                continue
+        skip = ignore.get(frame, np.zeros((0, 4))) if ignore else np.zeros((0, 4))
+        counted[k] = not (len(skip) and box_iou(b, skip)[0].max() >= iou)
+    dets, tp = [d for d, c in zip(dets, counted) if c], tp[counted]
     ctp = np.cumsum(tp)
     recall = ctp / max(n_gt, 1)
     precision = ctp / np.arange(1, len(dets) + 1)
@@ -553,14 +584,15 @@ def metrics_json(weights: Path) -> Path:
 
 def train_and_report(gtsdb: Path, out: Path, steps: int = 2000, batch: int = 16, seed: int = 0, n_val: int = 120,
                      width: int = 16, crop: int = 160, command: str = "", log=print, lr: float = 3e-3,
-                     init: Path | None = None) -> dict:
+                     init: Path | None = None, unlabelled: Path | None = None) -> dict:
     """Train, measure on the validation split, write the weights (with their command and figures), a
     metrics json and the loss and PR curves beside them."""
     import json
 
     t0 = time.perf_counter()
     before = torch.load(init, map_location="cpu", weights_only=True).get("figures", {}) if init else {}
-    net, split, log_rows = train(gtsdb, steps, batch, seed, n_val, width, crop, lr=lr, log=log, init=init)
+    net, split, log_rows = train(gtsdb, steps, batch, seed, n_val, width, crop, lr=lr, log=log, init=init,
+                                 unlabelled=unlabelled)
     train_s = time.perf_counter() - t0
     images, boxes = read_gtsdb(gtsdb)
     by_stem = {p.stem: p for p in images}
@@ -573,7 +605,8 @@ def train_and_report(gtsdb: Path, out: Path, steps: int = 2000, batch: int = 16,
                "val_seconds_per_image": ev["seconds_per_image"], "min_score": op["threshold"],
                "val_precision_at_min_score": op["precision"], "val_recall_at_min_score": op["recall"],
                "loss_first": float(np.mean([r["loss"] for r in log_rows[:20]])),
-               "loss_last": float(np.mean([r["loss"] for r in log_rows[-50:]])), "lr": lr}
+               "loss_last": float(np.mean([r["loss"] for r in log_rows[-50:]])), "lr": lr,
+               "unlabelled": unlabelled.name if unlabelled is not None else None}
     if before:
         figures["init"] = before  # how the starting weights were made
         figures["total_train_seconds"] = train_s + before.get("total_train_seconds", before.get("train_seconds", 0.0))

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stages.signs import sign_net
+from stages.signs import sign_net, sign_plates
 from stages.signs.sign_detect import _HSV_RANGES, CLASSES, box_iou, warp_crops
 
 CROP = 32
@@ -273,9 +273,11 @@ def jitter(boxes: np.ndarray, n: int, rng: np.random.Generator, shift: float = 0
 
 def image_samples(img: np.ndarray, gt: np.ndarray, gt_shape: np.ndarray, gt_cls: np.ndarray,
                   rng: np.random.Generator, p: VerifierParams, n_jitter: int = 10, n_neg: int = 120,
-                  n_random: int = 20, proposer: sign_net.SignNet | None = None) -> Samples:
+                  n_random: int = 20, proposer: sign_net.SignNet | None = None,
+                  skip: np.ndarray | None = None) -> Samples:
     """Crops of one photo: its signs jittered, its proposals (near a sign: that sign; far from all: the
-    hard negatives, at most n_neg), and random boxes."""
+    hard negatives, at most n_neg), and random boxes. Nothing near a `skip` box is background: a real
+    sign the labels leave out, or one we cannot tell."""
     props = all_proposals(img, p, proposer)
     H, W = img.shape[:2]
     side = np.exp(rng.uniform(np.log(10), np.log(100), (n_random, 1)))
@@ -286,6 +288,8 @@ def image_samples(img: np.ndarray, gt: np.ndarray, gt_shape: np.ndarray, gt_cls:
         best, arg = iou.max(1), iou.argmax(1)
     else:
         best, arg = np.zeros(len(cand)), np.zeros(len(cand), int)
+    if skip is not None and len(skip):
+        best = np.where((box_iou(cand, skip).max(1) >= 0.25) & (best < 0.25), 0.3, best)  # neither sign nor not
     neg = np.flatnonzero(best < 0.25)
     if len(neg) > n_neg:
         neg = rng.choice(neg, n_neg, replace=False)
@@ -311,20 +315,41 @@ def gtsdb_truth(boxes: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return gt, shape, cls
 
 
-def pasted_samples(img: np.ndarray, rng: np.random.Generator, p: VerifierParams, n_plates: int = 3) -> Samples:
-    """Drawn plates (mostly rectangles: direction, street-name and bus-stop plates) pasted into a copy
-    of a photo; their jittered crops, class unknown."""
+def pasted_samples(img: np.ndarray, rng: np.random.Generator, p: VerifierParams, n_plates: int = 3,
+                   info_plates: int = 0, plates: sign_plates.PlateParams = sign_plates.PlateParams(),
+                   skip: np.ndarray | None = None) -> Samples:
+    """Drawn plates pasted into a copy of a photo: n_plates of the five shapes (mostly rectangles: direction,
+    street-name and bus-stop plates), then info_plates information plates (sign_plates: direction,
+    street-name, blue and yellow plates, which GTSDB never labels) as rectangles; their jittered crops,
+    class unknown. With `skip` (the photo's own signs) no plate covers them and they are not background."""
     img = img.copy()
+    skip = np.zeros((0, 4)) if skip is None else skip
     boxes, shapes = [], []
     for _ in range(n_plates):
         shape = sign_net.SHAPES[int(rng.choice(5, p=[0.7, 0.05, 0.05, 0.1, 0.1]))]
         b = sign_net.paste(img, rng, shape, math.exp(rng.uniform(np.log(9), np.log(70))))
-        if b is not None and not any(sign_net._overlap(b, o) for o in boxes):
+        if b is not None and not any(sign_net._overlap(b, o) for o in [*boxes, *skip]):
             boxes.append(b)
             shapes.append(CLASSES.index(shape))
+    for _ in range(info_plates):
+        copy = img.copy()
+        b = sign_plates.paste_plate(copy, rng, plates)
+        if b is not None and not any(sign_net._overlap(b, o) for o in [*boxes, *skip]):
+            img = copy
+            boxes.append(b)
+            shapes.append(CLASSES.index("rectangle"))
     gt = np.array(boxes, float).reshape(-1, 4)
     return image_samples(img, gt, np.array(shapes, np.int64), np.full(len(gt), -1, np.int64), rng, p,
-                         n_jitter=6, n_neg=20, n_random=0)
+                         n_jitter=6, n_neg=20, n_random=0, skip=skip if len(skip) else None)
+
+
+def unlabelled_truth(rows: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Our labels of one photo's unlabelled signs (sign_net.read_unlabelled_signs): the boxes and shapes
+    of the signs, and the boxes we were unsure of."""
+    sure = [r for r in rows if r[4] != "unsure"]
+    return (np.array([r[:4] for r in sure], float).reshape(-1, 4),
+            np.array([CLASSES.index(r[4]) for r in sure], np.int64),
+            np.array([r[:4] for r in rows if r[4] == "unsure"], float).reshape(-1, 4))
 
 
 def scene_samples(scene_dir: Path, rng: np.random.Generator, p: VerifierParams,
@@ -358,9 +383,25 @@ def negative_samples(paths: list[Path], rng: np.random.Generator, p: VerifierPar
     return Samples.cat(parts)
 
 
-def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """Photometric jitter of a batch (already centred on 0): contrast, brightness, colour gains, noise."""
+def blur(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """Each crop of a batch blurred by its own Gaussian (sigma in crop pixels; 0: unchanged)."""
+    n, c, h, w = x.shape
+    t = torch.arange(-3, 4, dtype=x.dtype)
+    k = torch.exp(-t[None] ** 2 / (2 * sigma.clamp(min=1e-3)[:, None] ** 2))
+    k = (k / k.sum(1, keepdim=True)).repeat_interleave(c, 0)  # (n*c, 7)
+    y = F.conv2d(F.pad(x.reshape(1, n * c, h, w), (3, 3, 0, 0), mode="replicate"), k[:, None, None, :], groups=n * c)
+    y = F.conv2d(F.pad(y, (0, 0, 3, 3), mode="replicate"), k[:, None, :, None], groups=n * c)
+    return y.reshape(n, c, h, w)
+
+
+def augment(x: torch.Tensor, gen: torch.Generator, blur_p: float = 0.0) -> torch.Tensor:
+    """Photometric jitter of a batch (already centred on 0): contrast, brightness, colour gains, noise; and
+    in a blur_p share of the crops a blur of up to 1.2 px (a blurrier camera than GTSDB's: KITTI's, a dash
+    cam's)."""
     n = len(x)
+    if blur_p > 0:
+        sigma = torch.rand(n, generator=gen) * 1.2 * (torch.rand(n, generator=gen) < blur_p)
+        x = blur(x, sigma)
     u = lambda lo, hi, *shape: torch.rand(n, *shape, generator=gen) * (hi - lo) + lo  # noqa: E731
     mean = x.mean((1, 2, 3), keepdim=True)
     x = (x - mean) * u(0.6, 1.4, 1, 1, 1) + mean * u(0.5, 1.5, 1, 1, 1) + u(-0.15, 0.15, 1, 1, 1)
@@ -369,7 +410,7 @@ def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
 
 
 def fit(net: SignVerifier, data: Samples, epochs: int, batch: int, lr: float, seed: int, neg_ratio: float = 2.0,
-        log=print) -> list[dict]:
+        blur_p: float = 0.0, log=print) -> list[dict]:
     """AdamW, one-cycle schedule. Each epoch: every sign crop and neg_ratio times as many background crops,
     drawn with weights that follow their last score (hard negatives come back more often)."""
     device = next(net.parameters()).device
@@ -393,7 +434,7 @@ def fit(net: SignVerifier, data: Samples, epochs: int, batch: int, lr: float, se
         net.train()
         for k in range(0, len(order), batch):
             idx = torch.from_numpy(order[k:k + batch])
-            x = augment(x_all[idx].permute(0, 3, 1, 2).float() / 255.0 - 0.5, gen).to(device)
+            x = augment(x_all[idx].permute(0, 3, 1, 2).float() / 255.0 - 0.5, gen, blur_p).to(device)
             s_t, c_t, d_t = shape_t[idx].to(device), cls_t[idx].to(device), delta_t[idx].to(device)
             s, c, d = net(x)
             ls = F.cross_entropy(s, s_t)
@@ -438,25 +479,35 @@ def load(path: Path, device: torch.device | None = None
     return net, ckpt, proposer
 
 
-def evaluate(detector, paths: list[Path], truth: dict[str, np.ndarray]) -> dict:
+def evaluate(detector, paths: list[Path], truth: dict[str, np.ndarray],
+             ignore: dict[str, np.ndarray] | None = None) -> dict:
     """Class-agnostic AP at IoU 0.5 over full-size photos, the PR curve and the seconds per photo;
-    `detector(img)` gives the boxes (down to a low score: the curve ends there)."""
+    `detector(img)` gives the boxes (down to a low score: the curve ends there). With `ignore` (real signs
+    the truth leaves unlabelled) the curve leaves out the boxes on them, and `ap50_truth_only` is the AP
+    that counts them as false, as the truth alone does."""
     dets, t0 = [], time.perf_counter()
     for path in paths:
         for d in detector(cv2.imread(str(path))):
             dets.append((path.stem, d["score"], np.array([d["u1"], d["v1"], d["u2"], d["v2"]])))
     seconds = (time.perf_counter() - t0) / max(len(paths), 1)
-    ap, precision, recall, scores = sign_net.average_precision(dets, truth)
+    ap, precision, recall, scores = sign_net.average_precision(dets, truth, ignore=ignore)
     return {"ap50": ap, "precision": precision, "recall": recall, "scores": scores, "seconds_per_image": seconds,
-            "n_images": len(paths), "n_boxes": int(sum(len(v) for v in truth.values()))}
+            "n_images": len(paths), "n_boxes": int(sum(len(v) for v in truth.values())),
+            "ap50_truth_only": sign_net.average_precision(dets, truth)[0] if ignore else ap}
 
 
 def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: list[Path], epochs: int = 20,
                      batch: int = 128, seed: int = 0, n_val: int = 120, width: int = 16, lr: float = 3e-3,
-                     proposer_path: Path | None = None, command: str = "", log=print) -> dict:
+                     proposer_path: Path | None = None, info_plates: int = 0, unlabelled: Path | None = None,
+                     blur_p: float = 0.0, command: str = "", log=print) -> dict:
     """Build the crops, train, measure on the GTSDB validation split; write the weights (with their
     command and figures, and the proposer net's weights when one is given: SignNet, trained on the same
-    split, so it has not seen the validation photos either), a metrics json and the loss and PR curves."""
+    split, so it has not seen the validation photos either), a metrics json and the loss and PR curves.
+    info_plates: drawn information plates pasted into each training photo's copy (sign_plates).
+    unlabelled: our labels of the real signs GTSDB leaves unlabelled (sign_net.read_unlabelled_signs): in
+    training they are signs (shape known, class not), the unsure ones neither sign nor background, and no
+    sign of a photo is background in its pasted copy; in validation both are ignored (the AP counting them
+    as false is recorded beside it). Without it the crops are drawn as the shipped weights' were."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     p = VerifierParams()
@@ -464,6 +515,7 @@ def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: 
     images, boxes = sign_net.read_gtsdb(gtsdb)
     by_stem = {q.stem: q for q in images}
     train_stems, val_stems = sign_net.split_gtsdb(sorted(by_stem), seed, n_val)
+    extra = sign_net.read_unlabelled_signs(unlabelled) if unlabelled is not None else {}
     proposer = None
     if proposer_path is not None:
         proposer, pckpt = sign_net.load(proposer_path)
@@ -473,8 +525,11 @@ def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: 
     parts = []
     for s in train_stems:
         img = cv2.imread(str(by_stem[s]))
-        parts.append(image_samples(img, *gtsdb_truth(boxes[s]), rng, p, proposer=proposer))
-        parts.append(pasted_samples(img, rng, p))
+        (gt, shape, cls), (more, more_shape, unsure) = gtsdb_truth(boxes[s]), unlabelled_truth(extra.get(s, []))
+        parts.append(image_samples(img, np.r_[gt, more], np.r_[shape, more_shape],
+                                   np.r_[cls, np.full(len(more), -1)], rng, p, proposer=proposer, skip=unsure))
+        parts.append(pasted_samples(img, rng, p, info_plates=info_plates,
+                                    skip=np.r_[gt, more, unsure] if unlabelled is not None else None))
     parts += [scene_samples(d, rng, p, proposer) for d in scene_dirs]
     if negatives:
         parts.append(negative_samples(negatives, rng, p, proposer))
@@ -482,20 +537,25 @@ def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: 
     crops_s = time.perf_counter() - t0
     log(f"{len(data.shape)} crops ({int((data.shape > 0).sum())} of signs) in {crops_s:.0f} s")
     net = SignVerifier(width).to(sign_net.pick_device())
-    rows = fit(net, data, epochs, batch, lr, seed, log=log)
+    rows = fit(net, data, epochs, batch, lr, seed, blur_p=blur_p, log=log)
     train_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     truth = {s: gtsdb_truth(boxes[s])[0] for s in val_stems}
+    ignore = {s: np.array([b[:4] for b in extra[s]]) for s in val_stems if extra.get(s)}
     low = VerifierParams(min_score=0.05)
-    ev = evaluate(lambda img: detect(net, img, low, proposer), [by_stem[s] for s in val_stems], truth)
+    ev = evaluate(lambda img: detect(net, img, low, proposer), [by_stem[s] for s in val_stems], truth,
+                  ignore or None)
     op = sign_net.operating_point(ev, 0.9)
     figures = {"command": command, "seed": seed, "epochs": epochs, "batch": batch, "width": width, "lr": lr,
-               "device": str(sign_net.pick_device()), "threads": torch.get_num_threads(),
+               "info_plates": info_plates, "blur_p": blur_p, "device": str(sign_net.pick_device()), "threads": torch.get_num_threads(),
                "train_seconds": train_s, "train_cpu_seconds": cpu_s, "crop_seconds": crops_s,
                "n_crops": len(data.shape), "n_sign_crops": int((data.shape > 0).sum()),
                "n_train_images": len(train_stems), "n_scene_dirs": len(scene_dirs),
                "negatives": [q.name for q in negatives],
                "proposer": proposer_path.name if proposer_path is not None else None, "n_val_images": len(val_stems), "val_boxes": ev["n_boxes"],
-               "val_ap50": ev["ap50"], "val_max_recall": float(ev["recall"][-1]) if len(ev["recall"]) else 0.0,
+               "val_ap50": ev["ap50_truth_only"], "val_ap50_unlabelled_ignored": ev["ap50"],
+               "unlabelled": unlabelled.name if unlabelled is not None else None,
+               "n_unlabelled_train": sum(len(extra.get(s, [])) for s in train_stems),
+               "n_unlabelled_val": sum(len(v) for v in ignore.values()), "val_max_recall": float(ev["recall"][-1]) if len(ev["recall"]) else 0.0,
                "val_seconds_per_image": ev["seconds_per_image"], "score_at_precision_0.9": op["threshold"],
                "val_recall_at_precision_0.9": op["recall"],
                "loss_first": float(np.mean([r["loss"] for r in rows[:20]])),
