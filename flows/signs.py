@@ -405,7 +405,7 @@ def cmd_train_detector(args) -> int:
             fig = sign_verifier.train_and_report(args.gtsdb, out, dirs, negatives, epochs=args.epochs or 20,
                                                  seed=0 if args.seed is None else args.seed, n_val=args.val,
                                                  proposer_path=args.proposer, info_plates=args.info_plates,
-                                                 unlabelled=args.unlabelled_signs, blur_p=args.blur_share,
+                                                 unlabelled=args.unlabelled_signs, blur_p=args.blur_share, width=args.width,
                                                  command=command)
         print(f"sign detector (proposals + SignVerifier): {fig['n_train_images']} GTSDB photos, {fig['n_crops']} crops, "
               f"{fig['epochs']} epochs in {fig['train_seconds']:.0f} s ({fig['train_cpu_seconds']:.0f} CPU s, "
@@ -598,7 +598,7 @@ def register(subparsers) -> None:
     net.add_argument("--steps", type=int, default=2000, help="SignNet's training batches")
     net.add_argument("--batch", type=int, default=16)
     net.add_argument("--crop", type=int, default=160, help="training crop side (px of the half-size photo)")
-    net.add_argument("--width", type=int, default=16, help="channels of the net's first stage")
+    net.add_argument("--width", type=int, default=16, help="channels of the net's (SignNet's or the verifier's) first stage")
     net.add_argument("--val", type=int, default=120, help="photos held out as the validation split")
     net.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (one-cycle schedule)")
     net.add_argument("--init", type=Path, default=None,
