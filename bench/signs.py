@@ -329,7 +329,7 @@ def bench_detector(data: Path, weights: Path = sign_detect.DEFAULT_WEIGHTS) -> d
         val = [s for s in ckpt["val_stems"] if s in by_stem]
         truth = {s: np.array([b[:4] for b in boxes[s]]).reshape(-1, 4) for s in val}
         extra = sign_net.read_unlabelled_signs(GTSDB_UNLABELLED) if GTSDB_UNLABELLED.is_file() else {}
-        ignore = {s: np.array([b[:4] for b in extra[s]]) for s in val if extra.get(s)}
+        ignore = sign_net.unlabelled_boxes(extra, val)
         ev = sign_verifier.evaluate(lambda img: det(img, low), [by_stem[s] for s in val], truth, ignore or None)
         at = ev["scores"] >= p.min_score
         res["gtsdb"] = {"n_images": len(val), "n_boxes": ev["n_boxes"], "ap50": ev["ap50_truth_only"],

@@ -411,10 +411,10 @@ def enclosed(X: np.ndarray, Y: np.ndarray, height: np.ndarray, ring: np.ndarray,
     dx, dy = X[ring] - cx, Y[ring] - cy
     sector = ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
     floor_z, rim_z, reach = float(np.median(height[floor])), height[ring], np.hypot(dx, dy)
-    above = [float(np.median(rim_z[sector == k])) - floor_z
-             >= params.rim_min_rise * max_depth - params.rim_max_grade * min(float(np.median(reach[sector == k])),
+    above = [float(np.median(rim_z[m])) - floor_z
+             >= params.rim_min_rise * max_depth - params.rim_max_grade * min(float(np.median(reach[m])),
                                                                              params.rim_grade_reach_m)
-             for k in range(8) if (sector == k).sum() >= 3]
+             for m in (sector == k for k in range(8)) if m.sum() >= 3]
     return len(above) < 4 or sum(above) >= params.rim_min_sectors * len(above)
 
 

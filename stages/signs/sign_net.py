@@ -181,6 +181,11 @@ def read_unlabelled_signs(path: Path) -> dict[str, list[tuple]]:
     return out
 
 
+def unlabelled_boxes(labels: dict[str, list[tuple]], stems: list[str]) -> dict[str, np.ndarray]:
+    """The boxes of our labels (signs and unsure alike) in these photos: what their validation ignores."""
+    return {s: np.array([b[:4] for b in labels[s]], float) for s in stems if labels.get(s)}
+
+
 def split_gtsdb(stems: list[str], seed: int, n_val: int) -> tuple[list[str], list[str]]:
     order = np.random.default_rng(seed).permutation(len(stems))
     val = sorted(stems[i] for i in order[:n_val])

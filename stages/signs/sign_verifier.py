@@ -288,9 +288,8 @@ def image_samples(img: np.ndarray, gt: np.ndarray, gt_shape: np.ndarray, gt_cls:
         best, arg = iou.max(1), iou.argmax(1)
     else:
         best, arg = np.zeros(len(cand)), np.zeros(len(cand), int)
-    if skip is not None and len(skip):
-        best = np.where((box_iou(cand, skip).max(1) >= 0.25) & (best < 0.25), 0.3, best)  # neither sign nor not
-    neg = np.flatnonzero(best < 0.25)
+    near_skip = box_iou(cand, skip).max(1) >= 0.25 if skip is not None and len(skip) else np.zeros(len(cand), bool)
+    neg = np.flatnonzero((best < 0.25) & ~near_skip)
     if len(neg) > n_neg:
         neg = rng.choice(neg, n_neg, replace=False)
     pos = np.flatnonzero(best >= 0.45)
@@ -340,7 +339,7 @@ def pasted_samples(img: np.ndarray, rng: np.random.Generator, p: VerifierParams,
             shapes.append(CLASSES.index("rectangle"))
     gt = np.array(boxes, float).reshape(-1, 4)
     return image_samples(img, gt, np.array(shapes, np.int64), np.full(len(gt), -1, np.int64), rng, p,
-                         n_jitter=6, n_neg=20, n_random=0, skip=skip if len(skip) else None)
+                         n_jitter=6, n_neg=20, n_random=0, skip=skip)
 
 
 def unlabelled_truth(rows: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -540,7 +539,7 @@ def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: 
     rows = fit(net, data, epochs, batch, lr, seed, blur_p=blur_p, log=log)
     train_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     truth = {s: gtsdb_truth(boxes[s])[0] for s in val_stems}
-    ignore = {s: np.array([b[:4] for b in extra[s]]) for s in val_stems if extra.get(s)}
+    ignore = sign_net.unlabelled_boxes(extra, val_stems)
     low = VerifierParams(min_score=0.05)
     ev = evaluate(lambda img: detect(net, img, low, proposer), [by_stem[s] for s in val_stems], truth,
                   ignore or None)
