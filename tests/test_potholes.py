@@ -275,17 +275,17 @@ def test_a_depression_confirmed_by_one_view_only_is_rejected(tmp_path):
     assert any("one_view" in r["why"] for r in run["metrics"]["rejected"])
 
 
-def _water_in_a_bowl(fill: float = 0.7):
+def _water_in_a_bowl(fill: float = 0.7, noise: float = 0.003):
     """The patch with the 60 mm bowl filled to `fill` of its depth with level water: (xyz, matrix, levelled xyz,
     points under the water, water z, lowest rim z)."""
-    xyz, matrix = road_patch(n=200_000)
+    xyz, matrix = road_patch(n=200_000, noise=noise)
     lv = (xyz - matrix[:3, 3]) @ matrix[:3, :3]
     b = BOWLS[1]
     a = np.linspace(0, 2 * np.pi, 360)
     z_rim = float(np.min(0.01 * (b.x + b.radius * np.cos(a)) - 0.02 * np.abs(b.y + b.radius * np.sin(a))))
     z_floor = 0.01 * b.x - 0.02 * abs(b.y) - b.depth
     z_water = z_floor + fill * (z_rim - z_floor)
-    wet = (np.hypot(lv[:, 0] - b.x, lv[:, 1] - b.y) < b.radius) & (lv[:, 2] < z_water + 0.003)  # + noise
+    wet = (np.hypot(lv[:, 0] - b.x, lv[:, 1] - b.y) < b.radius) & (lv[:, 2] < z_water + noise)  # + noise
     return xyz, matrix, lv, wet, z_water, z_rim
 
 
@@ -322,6 +322,35 @@ def test_water_whose_mirror_gave_depths_is_found_by_the_sky_in_it(tmp_path):
     rgb[wet] = rng.normal([150, 180, 225], 10, (wet.sum(), 3))  # the sky, mirrored
     run = run_chain(tmp_path, xyz, rgb=np.clip(rgb, 0, 255).astype(np.uint8))
     _one_water_pothole(run, matrix, z_rim, z_water)
+
+
+def test_turbid_water_is_found_by_its_waterline_all_round_a_small_hole(tmp_path):
+    """Muddy water has texture: the matcher finds its surface, level at the waterline, and only the mirror in its
+    middle is a hole in the data, a seventh of the pothole (the real walk's brown pools, in a cloud as noisy as
+    that walk's: 8 mm). Water all the same, its waterline all round the hole. A hole as big behind the near wall
+    of a dry pothole with a flat floor has a level shore too, but on one side only: the wall's top is on the
+    other; it is a pothole, not water."""
+    noise, b = 0.008, BOWLS[1]
+    xyz, matrix, lv, _, z_water, z_rim = _water_in_a_bowl(noise=noise)
+    r = np.hypot(lv[:, 0] - b.x, lv[:, 1] - b.y)
+    wet = (r < b.radius) & (0.01 * lv[:, 0] - 0.02 * np.abs(lv[:, 1]) - b.depth_at(lv[:, 0], lv[:, 1]) < z_water)
+    rng = np.random.default_rng(7)
+    turbid = lv.copy()
+    turbid[wet, 2] = z_water + rng.normal(0, noise, wet.sum())
+    mirror = wet & (r < 0.15)
+    dry = lv.copy()  # a flat floor b.depth down, a vertical wall
+    inside = r < b.radius
+    dry[inside, 2] = 0.01 * lv[inside, 0] - 0.02 * np.abs(lv[inside, 1]) - b.depth + rng.normal(0, noise, inside.sum())
+    behind_wall = inside & (lv[:, 0] < b.x - 0.5 * b.radius)
+    for name, levelled, water in (("turbid", turbid[~mirror], True), ("dry", dry[~behind_wall], False)):
+        (tmp_path / name).mkdir()
+        run = run_chain(tmp_path / name, levelled @ matrix[:3, :3].T + matrix[:3, 3])
+        rows = read_rows(run["p_potholes"])
+        at = [r for r, p in zip(rows, to_level(rows, matrix)) if math.hypot(p[0] - b.x, p[1] - b.y) < 0.5 * b.radius]
+        assert len(at) == 1 and at[0]["water_filled"] == water, (name, at)
+        if water:
+            assert 0.3 * (z_rim - z_water) < at[0]["max_depth_m"] <= b.depth
+        assert not any(r["water_filled"] for r in rows if r is not at[0])
 
 
 def test_water_mirroring_an_overcast_sky_is_found_beside_its_hole(tmp_path):

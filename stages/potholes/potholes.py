@@ -25,12 +25,14 @@
    coverage, density and depth-to-noise.
 5. Water: standing water in a pothole mirrors the sky, so the cloud has a hole where its surface is. A
    hole in the data enclosed by the road (at least `water_min_area_m2`) joins the candidate around it (or
-   is one). It is water when it is at least `water_min_share` of the pothole, its shore below the local
-   surface (the cells at least `rim_depth_m` deep: the near shore is the rim that hid the near wall) is
-   one plane (still water is level; a dry pothole's unseen floor leaves a hole whose shore crosses the
-   bowl, deep in the middle, shallow at the sides) and nothing visible inside lies much deeper than that
-   waterline. A water-filled pothole is reported however shallow, the hole not held against its coverage,
-   its depth a lower bound (the waterline, not the floor).
+   is one). It is water when its shore below the local surface (the cells at least `rim_depth_m` deep: the
+   near shore is the rim that hid the near wall) is one plane (still water is level; a dry pothole's unseen
+   floor leaves a hole whose shore crosses the bowl, deep in the middle, shallow at the sides), twice the
+   cloud's noise below the road at least, and nothing visible inside lies much deeper than that waterline;
+   and the hole is at least `water_min_share` of the pothole, or, smaller, its shore is at the waterline all
+   round it and level within the noise (turbid water gives depths on its surface, its mirrored middle none).
+   A water-filled pothole is reported however shallow, the hole not held against its coverage, its depth a
+   lower bound (the waterline, not the floor).
 
 `surface="plane"` measures against the tile planes only (the MATLAB baseline's notion of depth), and
 its detection (second-plane inliers) is used when the plane table came from `method=report`.
@@ -456,8 +458,10 @@ def _water_filled(X: np.ndarray, Y: np.ndarray, height: np.ndarray, valid: np.nd
                   filled: np.ndarray, hole: np.ndarray, rim_rms: float, params: PotholeParams) -> tuple[bool, float]:
     """(whether the hole in a candidate is standing water, the depth of its waterline): see the module doc.
     The wall seen above the water may reach below the waterline by the cloud's noise (`rim_rms`, the rim's
-    residual): its 95th percentile of depth by up to three of it (cells straddling the waterline add to that)."""
-    if not hole.any() or hole.sum() < params.water_min_share * (filled | hole).sum():
+    residual): its 95th percentile of depth by up to three of it (cells straddling the waterline add to that).
+    A waterline within twice that noise of the road is none (a hole in shade on a real walk, 11 mm below a
+    7 mm-noise road)."""
+    if not hole.any():
         return False, 0.0
     shore = ndimage.binary_dilation(hole, disk(1)) & valid & ~hole
     wet = shore & (np.nan_to_num(depth) >= params.rim_depth_m)  # the near shore is the rim that hid the wall
@@ -469,12 +473,32 @@ def _water_filled(X: np.ndarray, Y: np.ndarray, height: np.ndarray, valid: np.nd
     a = np.column_stack([X[wet], Y[wet], np.ones(wet.sum())])
     coef, *_ = np.linalg.lstsq(a, height[wet], rcond=None)
     level_rms = float(np.sqrt(np.mean((height[wet] - a @ coef) ** 2)))
+    noise = rim_rms if math.isfinite(rim_rms) else 0.0
+    level = max(0.003, 0.15 * waterline)
+    # a big hole's shore must be level beyond the noise (a sparse cloud's holes are everywhere, their shores as
+    # flat as its noise: laila's dry road). Turbid water gives depths on its surface, at the waterline, so only
+    # the mirror in its middle is a hole, a small share of the pothole; its shore, level within the noise, lies
+    # at the waterline all round it, where the hole behind a dry pothole's near wall has that wall's top on one
+    # side
+    big = hole.sum() >= params.water_min_share * (filled | hole).sum()
+    level_ok = (level_rms <= level if big else
+                level_rms <= math.hypot(level, noise) and _ringed(X, Y, depth, shore, hole, waterline, params))
     seen = filled & valid & ~shore
     deepest_seen = float(np.nanpercentile(depth[seen], 95)) if seen.sum() >= 4 else waterline
-    water = (level_rms <= max(0.003, 0.15 * waterline)
-             and deepest_seen <= waterline + max(params.rim_depth_m, 0.25 * waterline,
-                                                 3.0 * rim_rms if math.isfinite(rim_rms) else 0.0))
+    water = (level_ok and waterline >= 2.0 * noise
+             and deepest_seen <= waterline + max(params.rim_depth_m, 0.25 * waterline, 3.0 * noise))
     return water, waterline
+
+
+def _ringed(X: np.ndarray, Y: np.ndarray, depth: np.ndarray, shore: np.ndarray, hole: np.ndarray, waterline: float,
+            params: PotholeParams) -> bool:
+    """Whether the shore lies at least half the waterline deep in `rim_min_sectors` of the eight compass sectors
+    around the hole that have shore cells (and at least six of them do)."""
+    dx, dy = X[shore] - X[hole].mean(), Y[shore] - Y[hole].mean()
+    sector = ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
+    d = np.nan_to_num(depth[shore])
+    deep = [float(np.median(d[m])) >= 0.5 * waterline for m in (sector == k for k in range(8)) if m.sum() >= 2]
+    return len(deep) >= 6 and sum(deep) >= params.rim_min_sectors * len(deep)
 
 
 def deepest(depth: np.ndarray, smooth: np.ndarray, inside: np.ndarray, r: int = 2) -> float:
