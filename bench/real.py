@@ -430,7 +430,8 @@ def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: l
     if metric:
         found = read_rows(arts["potholes"].path)
         row.update(scale_rel_unc_pct=100 * results["scale"].metrics["scale_rel_uncertainty"], potholes_found=len(found),
-                   pothole_depths_mm=" ".join(f"{1000 * p['max_depth_m']:.0f}" for p in found))
+                   pothole_depths_mm=" ".join(f"{1000 * p['max_depth_m']:.0f}" for p in found),
+                   potholes_water_filled=sum(bool(p["water_filled"]) for p in found))
         row.update(road_coverage(results))
         if figures is not None:
             survey_figure(figures / f"{name}_top_view.png", name, height_m, results["scale"].outputs["cloud"].path, arts)
