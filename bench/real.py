@@ -360,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
 SURVEYS = {
     "laila": ("pothole_road_seq_laila/Scene2", [], 1.0),
     "walk": ("pothole_videos/damaged_road_walk_prabhakarsharma.mp4", [], 1.2),
-    "fox": ("sfm_fox_instantngp/images", ["ingest.target_motion=0.0", "dense.mode=fronto"], None),
+    "fox": ("sfm_fox_instantngp/images", ["ingest.target_motion=0.0", "dense.mode=fronto", "sfm.max_height_change=0"],
+            None),
     # the "a letterboxed, watermarked clip behaves like the same clip uncropped", on real footage: the walk
     # re-encoded as it is, and re-encoded (same encoder) in a 4:3 letterbox with a watermark over the picture and a
     # caption in the lower bar, both written into the work folder

@@ -444,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(run_real("walk_video_40s", DATA / "pothole_videos" / "damaged_road_walk_prabhakarsharma.mp4",
                              work, args.param))
         rows.append(run_real("fox", DATA / "sfm_fox_instantngp" / "images", work, args.param, fox_pose_figures,
-                             **{"ingest.target_motion": 0.0, "dense.mode": "fronto"}))
+                             **{"ingest.target_motion": 0.0, "dense.mode": "fronto", "sfm.max_height_change": 0}))
         _print_table(rows[-3:])
     print(f"\nwork folder: {work}")
     return 0

@@ -463,3 +463,33 @@ def test_each_pothole_is_drawn_on_the_keyframes_that_saw_it(drive, reconstructio
     assert shown[marked[0]] and not any(shown[f] for f in unmarked[:3]), shown  # drawn at its frames only
     assert any("mm" in label for label in logged_values(path, "/world/sv/camera/image/potholes", "LineStrips2D:labels"))
     assert ["evidence", "camera"] in blueprint_tabs(path)  # the evidence tab opens, the live camera beside it
+
+
+def test_a_camera_that_sinks_through_its_own_road_is_off_the_drive():
+    """The real walk's SfM lost its track near the end: the camera sank towards the road it saw, then under it.
+    A camera's height over the road in the lower part of its picture tells: one at a quarter of the height, one
+    under the road looking up at it, one at nearly twice the height: out; the others, 1.2 m over a road with
+    1 cm of noise and a kerb beside it, in."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    road = np.column_stack([rng.uniform(-4, 4, 80000), rng.uniform(0, 40, 80000), rng.normal(0, 0.01, 80000)])
+    kerb = np.column_stack([rng.uniform(4, 4.2, 2000), rng.uniform(0, 40, 2000), rng.uniform(0, 0.15, 2000)])
+
+    def looking_ahead(pitch_deg):  # x_cam = R (x - c): ahead is +y, pitched up (+) or down (-)
+        a = np.radians(pitch_deg)
+        return np.array([[1, 0, 0], [0, np.sin(a), -np.cos(a)], [0, np.cos(a), np.sin(a)]])
+
+    poses = {k: (1.2, -30) for k in range(12)} | {5: (0.3, -30), 7: (-1.0, 30), 9: (2.2, -30)}
+    rows = []
+    for k, (h, pitch) in poses.items():
+        R = looking_ahead(pitch)
+        t = -R @ np.array([0.2 * k, 2.0 * k, h])
+        qx, qy, qz, qw = Rotation.from_matrix(R).as_quat()
+        rows.append({"keyframe": k, "qx": qx, "qy": qy, "qz": qz, "qw": qw, "tx": t[0], "ty": t[1], "tz": t[2],
+                     "fx": 300.0, "fy": 300.0, "ppx": 320.0, "ppy": 180.0, "width": 640, "height": 360})
+    xyz = np.vstack([road, kerb])
+    assert sfm.road_height(rows[0], xyz)[0] == pytest.approx(1.2, abs=0.05)
+    assert sfm.road_height(rows[7], xyz)[0] == pytest.approx(-1.0, abs=0.05)
+    assert sfm.off_the_road(rows, xyz, 0.4) == [5, 7, 9]
+    assert sfm.off_the_road(rows, xyz, 4.0) == [7]  # under the road is off however lenient

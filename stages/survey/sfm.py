@@ -11,6 +11,7 @@ largest.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import shutil
 import sys
@@ -77,6 +78,13 @@ class SfmParams:
     # 81, its 8 m coverage 21% instead of 29%, and SfM took 476 s instead of 220; laila kept its one real pothole
     # (7 calls either way); fox's centres 0.46% of the radius off COLMAP's instead of 0.39%
     global_from_mapper: bool = False
+    # a camera on a car or in a hand keeps its height over the road it sees (`road_height`); one under that road,
+    # or over it but more than this fraction off the drive's median height, is off the drive: SfM lost the track
+    # there, and the keyframe is left out like one BA threw away (0 = off, for scenes that are no road). The real
+    # 40 s walk: 0.75-1.27 of the median up to keyframe 119, then 0.61, 0.44, 0.01, 2.5-3.0 under its road and
+    # 1.4-2.4 over it to the end (keyframes 122-143 out; the road it left as a 0.4 m step, gone); the rendered
+    # drives and laila's stills: 0.94-1.06, none out
+    max_height_change: float = 0.4
     # without intrinsics, a known mounting pitch gives the focal length: the road's horizon lies f * tan(pitch)
     # above the picture's centre, and that row is what SfM measures at any focal (on the rendered 10 s drive,
     # global SfM held at focals of 200 to 768 px put it 133.7 +- 0.1 px up). Global SfM at COLMAP's prior focal
@@ -273,6 +281,13 @@ def sfm(io: StageIO, params: SfmParams) -> None:
                          "(too little texture or overlap?)")
     ordered = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
     cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
+    if params.max_height_change > 0:
+        cam_rows, off = _over_the_road(ordered, cam_rows, params.max_height_change)
+        io.metric("off_road_keyframes", len(off))
+        if off:
+            io.warn(f"sfm: {len(off)} registered keyframe(s) put the camera at a height over the road it sees "
+                    f"more than {100 * params.max_height_change:.0f}% off the drive's median (SfM lost the track: "
+                    f"keyframes {_ranges(off)}); left out")
     _write_outputs(io, ordered, cam_rows, pose_init, intr, meta, frames_path, len(names))
     io.metric("mapping", mapping)
     if lens_model is not None:  # the mapper estimated the lens: how well the images pin it
@@ -661,6 +676,62 @@ def _on_track(rows: list[dict], min_points: int) -> list[dict]:
     d = np.linalg.norm(c[:, None] - c[None], axis=2)
     np.fill_diagonal(d, np.inf)
     return [r for r, nearest in zip(rows, d.min(1)) if nearest <= 10 * spacing]
+
+
+def road_height(row: dict, xyz: np.ndarray, min_points: int = 100) -> tuple[float, float]:
+    """(a camera's height over the road it sees, how far off that road is): the MSAC plane of the nearer half of
+    the points `xyz` in the lower 60% of its picture (inliers within 2% of the median distance of those points),
+    negative under it (the plane's up is the picture's), and that distance; NaNs with fewer than `min_points`."""
+    from stages.geometry.msac import fit_plane
+
+    K, R, t = camera_matrices(row)
+    cam = xyz @ R.T + t
+    uv = cam[:, :2] / np.maximum(cam[:, 2:3], 1e-9) * [K[0, 0], K[1, 1]] + K[:2, 2]
+    seen = xyz[(cam[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < row["width"]) & (uv[:, 1] >= 0.4 * row["height"])
+               & (uv[:, 1] < row["height"])]
+    if len(seen) < min_points:
+        return float("nan"), float("nan")
+    centre = -R.T @ t
+    d = np.linalg.norm(seen - centre, axis=1)
+    reach = float(np.median(d))
+    fit = fit_plane(seen[d <= reach], max_distance=0.02 * reach, seed=0)
+    normal = fit.normal if fit.normal @ (R.T @ [0.0, -1.0, 0.0]) >= 0 else -fit.normal
+    return float(centre @ normal + fit.d * (1 if normal @ fit.normal > 0 else -1)), reach
+
+
+def _over_the_road(ordered: list, cam_rows: list[dict], max_change: float) -> tuple[list[dict], list[int]]:
+    """The camera rows without those `off_the_road` of their model, and those keyframes."""
+    off = []
+    for i, model in enumerate(ordered):
+        xyz = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
+        off += off_the_road([r for r in cam_rows if r["model"] == i], xyz, max_change)
+    return [r for r in cam_rows if r["keyframe"] not in off], sorted(off)
+
+
+def off_the_road(rows: list[dict], xyz: np.ndarray, max_change: float) -> list[int]:
+    """Keyframes of the camera rows under the road they see (`road_height` over the points `xyz`), or over it
+    but off the rows' median height by more than `max_change` (see SfmParams.max_height_change). Over a road more
+    than twice as far off as the rows' median, a camera is not judged: its near road has no sparse points (the
+    last keyframes of a rendered drive, whose near road no other keyframe saw: the plane of points 8-30 m ahead,
+    at '4 times the height')."""
+    heights, reach = np.array([road_height(r, xyz) for r in rows]).reshape(-1, 2).T
+    if not (heights > 0).any():
+        return []
+    heights[(heights > 0) & (reach > 2 * np.nanmedian(reach))] = np.nan
+    median = float(np.nanmedian(heights[heights > 0]))
+    return [r["keyframe"] for r, h in zip(rows, heights)
+            if math.isfinite(h) and (h <= 0 or abs(h / median - 1) > max_change)]
+
+
+def _ranges(keyframes: list[int]) -> str:
+    """'3, 7-9, 12' for [3, 7, 8, 9, 12]."""
+    runs: list[list[int]] = []
+    for k in keyframes:
+        if runs and k == runs[-1][-1] + 1:
+            runs[-1].append(k)
+        else:
+            runs.append([k])
+    return ", ".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else f"{r[0]}" for r in runs)
 
 
 def _sparse_cloud(models: list) -> Cloud:
