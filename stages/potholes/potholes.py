@@ -475,14 +475,14 @@ def _water_filled(X: np.ndarray, Y: np.ndarray, height: np.ndarray, valid: np.nd
     level_rms = float(np.sqrt(np.mean((height[wet] - a @ coef) ** 2)))
     noise = rim_rms if math.isfinite(rim_rms) else 0.0
     level = max(0.003, 0.15 * waterline)
-    # a big hole's shore must be level beyond the noise (a sparse cloud's holes are everywhere, their shores as
-    # flat as its noise: laila's dry road). Turbid water gives depths on its surface, at the waterline, so only
-    # the mirror in its middle is a hole, a small share of the pothole; its shore, level within the noise, lies
-    # at the waterline all round it, where the hole behind a dry pothole's near wall has that wall's top on one
-    # side
+    # a big hole whose shore is level beyond the noise is water (by noise alone a sparse cloud's holes, which are
+    # everywhere, have shores as flat as its noise: laila's dry road); so is a hole of any size whose shore is
+    # level within the noise and lies at the waterline all round it. Turbid water gives depths on its surface,
+    # at the waterline, so only the mirror in its middle is a hole, a small share of the pothole; the hole behind
+    # a dry pothole's near wall has that wall's top on one side
     big = hole.sum() >= params.water_min_share * (filled | hole).sum()
-    level_ok = (level_rms <= level if big else
-                level_rms <= math.hypot(level, noise) and _ringed(X, Y, depth, shore, hole, waterline, params))
+    level_ok = ((big and level_rms <= level) or
+                (level_rms <= math.hypot(level, noise) and _ringed(X, Y, depth, valid, hole, waterline, params)))
     seen = filled & valid & ~shore
     deepest_seen = float(np.nanpercentile(depth[seen], 95)) if seen.sum() >= 4 else waterline
     water = (level_ok and waterline >= 2.0 * noise
@@ -490,15 +490,24 @@ def _water_filled(X: np.ndarray, Y: np.ndarray, height: np.ndarray, valid: np.nd
     return water, waterline
 
 
-def _ringed(X: np.ndarray, Y: np.ndarray, depth: np.ndarray, shore: np.ndarray, hole: np.ndarray, waterline: float,
+def _ringed(X: np.ndarray, Y: np.ndarray, depth: np.ndarray, valid: np.ndarray, hole: np.ndarray, waterline: float,
             params: PotholeParams) -> bool:
-    """Whether the shore lies at least half the waterline deep in `rim_min_sectors` of the eight compass sectors
-    around the hole that have shore cells (and at least six of them do)."""
-    dx, dy = X[shore] - X[hole].mean(), Y[shore] - Y[hole].mean()
-    sector = ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
-    d = np.nan_to_num(depth[shore])
-    deep = [float(np.median(d[m])) >= 0.5 * waterline for m in (sector == k for k in range(8)) if m.sum() >= 2]
-    return len(deep) >= 6 and sum(deep) >= params.rim_min_sectors * len(deep)
+    """Whether one of the hole's pieces (at least `water_min_area_m2`) has its shore at least half the waterline
+    deep in `rim_min_sectors` of the eight compass sectors around it that have shore cells (six of them at least)."""
+    pieces, n = ndimage.label(hole)
+    least = params.water_min_area_m2 / (X[0, 1] - X[0, 0]) ** 2 if X.shape[1] > 1 else 1
+    for k in range(1, n + 1):
+        piece = pieces == k
+        if piece.sum() < least:
+            continue
+        shore = ndimage.binary_dilation(piece, disk(1)) & valid & ~hole
+        dx, dy = X[shore] - X[piece].mean(), Y[shore] - Y[piece].mean()
+        sector = ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
+        d = np.nan_to_num(depth[shore])
+        deep = [float(np.median(d[m])) >= 0.5 * waterline for m in (sector == j for j in range(8)) if m.sum() >= 2]
+        if len(deep) >= 6 and sum(deep) >= params.rim_min_sectors * len(deep):
+            return True
+    return False
 
 
 def deepest(depth: np.ndarray, smooth: np.ndarray, inside: np.ndarray, r: int = 2) -> float:
