@@ -480,16 +480,24 @@ def test_a_camera_that_sinks_through_its_own_road_is_off_the_drive():
         a = np.radians(pitch_deg)
         return np.array([[1, 0, 0], [0, np.sin(a), -np.cos(a)], [0, np.cos(a), np.sin(a)]])
 
-    poses = {k: (1.2, -30) for k in range(12)} | {5: (0.3, -30), 7: (-1.0, 30), 9: (2.2, -30)}
-    rows = []
-    for k, (h, pitch) in poses.items():
+    def camera(k, h, pitch, model=0):
         R = looking_ahead(pitch)
         t = -R @ np.array([0.2 * k, 2.0 * k, h])
         qx, qy, qz, qw = Rotation.from_matrix(R).as_quat()
-        rows.append({"keyframe": k, "qx": qx, "qy": qy, "qz": qz, "qw": qw, "tx": t[0], "ty": t[1], "tz": t[2],
-                     "fx": 300.0, "fy": 300.0, "ppx": 320.0, "ppy": 180.0, "width": 640, "height": 360})
+        return {"model": model, "keyframe": k, "qx": qx, "qy": qy, "qz": qz, "qw": qw, "tx": t[0], "ty": t[1],
+                "tz": t[2], "fx": 300.0, "fy": 300.0, "ppx": 320.0, "ppy": 180.0, "width": 640, "height": 360}
+
+    poses = {k: (1.2, -30) for k in range(12)} | {5: (0.3, -30), 7: (-1.0, 30), 9: (2.2, -30)}
+    rows = [camera(k, h, pitch) for k, (h, pitch) in poses.items()]
     xyz = np.vstack([road, kerb])
     assert sfm.road_height(rows[0], xyz)[0] == pytest.approx(1.2, abs=0.05)
     assert sfm.road_height(rows[7], xyz)[0] == pytest.approx(-1.0, abs=0.05)
     assert sfm.off_the_road(rows, xyz, 0.4) == [5, 7, 9]
     assert sfm.off_the_road(rows, xyz, 4.0) == [7]  # under the road is off however lenient
+    # each model judges its own cameras: keyframe 7 under the road in a second, small model leaves model 0's
+    # keyframe 7 where it is
+    good = [camera(k, 1.2, -30) for k in range(12)]
+    second = [camera(k, 1.2, -30, model=1) for k in range(3)] + [camera(7, -1.0, 30, model=1)]
+    kept, off = sfm.over_the_road([xyz, xyz], good + second, 0.4)
+    assert off == [] and [(r["model"], r["keyframe"]) for r in kept] == [(0, k) for k in range(12)] + [(1, 0), (1, 1),
+                                                                                                       (1, 2)]

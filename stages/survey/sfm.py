@@ -282,7 +282,8 @@ def sfm(io: StageIO, params: SfmParams) -> None:
     ordered = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
     cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
     if params.max_height_change > 0:
-        cam_rows, off = _over_the_road(ordered, cam_rows, params.max_height_change)
+        points = [np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3) for model in ordered]
+        cam_rows, off = over_the_road(points, cam_rows, params.max_height_change)
         io.metric("off_road_keyframes", len(off))
         if off:
             io.warn(f"sfm: {len(off)} registered keyframe(s) put the camera at a height over the road it sees "
@@ -699,13 +700,12 @@ def road_height(row: dict, xyz: np.ndarray, min_points: int = 100) -> tuple[floa
     return float(centre @ normal + fit.d * (1 if normal @ fit.normal > 0 else -1)), reach
 
 
-def _over_the_road(ordered: list, cam_rows: list[dict], max_change: float) -> tuple[list[dict], list[int]]:
-    """The camera rows without those `off_the_road` of their model, and those keyframes."""
-    off = []
-    for i, model in enumerate(ordered):
-        xyz = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
-        off += off_the_road([r for r in cam_rows if r["model"] == i], xyz, max_change)
-    return [r for r in cam_rows if r["keyframe"] not in off], sorted(off)
+def over_the_road(points: list[np.ndarray], cam_rows: list[dict], max_change: float) -> tuple[list[dict], list[int]]:
+    """The camera rows without those `off_the_road` of their model (`points`: each model's sparse points), and
+    those keyframes of model 0 (the other models go unused downstream)."""
+    off = {(i, k) for i, xyz in enumerate(points)
+           for k in off_the_road([r for r in cam_rows if r["model"] == i], xyz, max_change)}
+    return [r for r in cam_rows if (r["model"], r["keyframe"]) not in off], sorted(k for i, k in off if i == 0)
 
 
 def off_the_road(rows: list[dict], xyz: np.ndarray, max_change: float) -> list[int]:
