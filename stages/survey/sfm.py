@@ -711,14 +711,14 @@ def over_the_road(points: list[np.ndarray], cam_rows: list[dict], max_change: fl
 def off_the_road(rows: list[dict], xyz: np.ndarray, max_change: float) -> list[int]:
     """Keyframes of the camera rows under the road they see (`road_height` over the points `xyz`), or over it
     but off the rows' median height by more than `max_change` (see SfmParams.max_height_change). Over a road more
-    than twice as far off as the rows' median, a camera is not judged: its near road has no sparse points (the
-    last keyframes of a rendered drive, whose near road no other keyframe saw: the plane of points 8-30 m ahead,
-    at '4 times the height')."""
+    than twice as far off as the rows' median, a camera is not judged too high: its near road may have no sparse
+    points (the last keyframes of a rendered drive, whose near road no other keyframe saw: the plane of points
+    8-30 m ahead, at '4 times the height'); too low, it is (the real walk's keyframe 121, at 1% of the height)."""
     heights, reach = np.array([road_height(r, xyz) for r in rows]).reshape(-1, 2).T
     if not (heights > 0).any():
         return []
-    heights[(heights > 0) & (reach > 2 * np.nanmedian(reach))] = np.nan
     median = float(np.nanmedian(heights[heights > 0]))
+    heights[(heights > median) & (reach > 2 * np.nanmedian(reach))] = np.nan
     return [r["keyframe"] for r, h in zip(rows, heights)
             if math.isfinite(h) and (h <= 0 or abs(h / median - 1) > max_change)]
 
