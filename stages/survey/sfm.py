@@ -81,10 +81,11 @@ class SfmParams:
     # a camera on a car or in a hand keeps its height over the road it sees (`road_height`); one under that road,
     # or over it but more than this fraction off the drive's median height, is off the drive: SfM lost the track
     # there, and the keyframe is left out like one BA threw away (0 = off, for scenes that are no road). The real
-    # 40 s walk: 0.75-1.27 of the median up to keyframe 119, then 0.61, 0.44, 0.01, 2.5-3.0 under its road and
-    # 1.4-2.4 over it to the end (keyframes 122-143 out; the road it left as a 0.4 m step, gone); the rendered
+    # 40 s walk: 0.75-1.27 of the median up to keyframe 118, then 0.61, 0.44, 0.01, 2.5-3.0 under its road and
+    # 1.4-2.4 over it to the end; at 0.4 keyframe 119 stayed and its depths still folded the road 0.1 m down past
+    # 17.5 m (a '123 mm, 5 m2 pothole'), at 0.3 keyframes 119-143 are out and the fold is gone. The rendered
     # drives and laila's stills: 0.94-1.06, none out
-    max_height_change: float = 0.4
+    max_height_change: float = 0.3
     # without intrinsics, a known mounting pitch gives the focal length: the road's horizon lies f * tan(pitch)
     # above the picture's centre, and that row is what SfM measures at any focal (on the rendered 10 s drive,
     # global SfM held at focals of 200 to 768 px put it 133.7 +- 0.1 px up). Global SfM at COLMAP's prior focal
