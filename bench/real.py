@@ -421,7 +421,8 @@ def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: l
     row["total_s"] = time.perf_counter() - t0
     row.update({f"{k}_s": results[k].seconds for k in ("ingest", "sfm", "dense", "scale") if k in results})
     sm = results["sfm"].metrics
-    row.update(registered=f"{sm['registered']}/{sm['keyframes']}", n_models=sm["n_models"],
+    row.update(registered=f"{sm['registered']}/{sm['keyframes']}", off_road_keyframes=sm.get("off_road_keyframes", 0),
+               n_models=sm["n_models"],
                registered_per_model=str(read_table_meta(results["sfm"].outputs["cameras"].path)
                                         .get("registered_per_model")),
                dense_points=results["dense"].metrics["dense_points"],

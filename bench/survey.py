@@ -96,7 +96,7 @@ def evaluate_drive(drive: Path, results: dict) -> dict:
     sfm_m = results["sfm"].metrics
     return {
         "keyframes": sfm_m["keyframes"], "registered_pct": 100 * sfm_m["registered_fraction"],
-        "n_models": sfm_m["n_models"],
+        "off_road_keyframes": sfm_m.get("off_road_keyframes", 0), "n_models": sfm_m["n_models"],
         "scale_err_pct": 100 * (1 / s - 1), "scale_unc_pct": 100 * results["scale"].metrics["scale_rel_uncertainty"],
         "cam_pos_rms_mm": 1000 * float(np.sqrt((pos_err ** 2).mean())),
         "road_pts": len(err_rigid),
@@ -369,6 +369,7 @@ def run_real(name: str, source: Path, work: Path, overrides: list[str], compare=
         row.update({f"{k}_s": r.seconds for k, r in results.items()})
         row.update(registered_pct=100 * results["sfm"].metrics["registered_fraction"],
                    keyframes=results["sfm"].metrics["keyframes"], n_models=results["sfm"].metrics["n_models"],
+                   off_road_keyframes=results["sfm"].metrics.get("off_road_keyframes", 0),
                    dense_points=results["dense"].metrics["dense_points"])
         if compare is not None:
             row.update(compare(results, source))
