@@ -398,6 +398,11 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
             "outline_level": outline_xy, "local": local, "filled": filled, "water_filled": water}
 
 
+def compass_sector(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """Which of eight 45-degree sectors (0-7) each offset (dx, dy) from a centre falls in."""
+    return ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
+
+
 def enclosed(X: np.ndarray, Y: np.ndarray, height: np.ndarray, ring: np.ndarray, floor: np.ndarray, max_depth: float,
              params: PotholeParams) -> bool:
     """Whether the road stands above a candidate's floor all round it: in at least `rim_min_sectors` of the
@@ -411,7 +416,7 @@ def enclosed(X: np.ndarray, Y: np.ndarray, height: np.ndarray, ring: np.ndarray,
         return True
     cx, cy = X[floor].mean(), Y[floor].mean()
     dx, dy = X[ring] - cx, Y[ring] - cy
-    sector = ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
+    sector = compass_sector(dx, dy)
     floor_z, rim_z, reach = float(np.median(height[floor])), height[ring], np.hypot(dx, dy)
     above = [float(np.median(rim_z[m])) - floor_z
              >= params.rim_min_rise * max_depth - params.rim_max_grade * min(float(np.median(reach[m])),
@@ -501,8 +506,7 @@ def _ringed(X: np.ndarray, Y: np.ndarray, depth: np.ndarray, valid: np.ndarray, 
         if piece.sum() < least:
             continue
         shore = ndimage.binary_dilation(piece, disk(1)) & valid & ~hole
-        dx, dy = X[shore] - X[piece].mean(), Y[shore] - Y[piece].mean()
-        sector = ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
+        sector = compass_sector(X[shore] - X[piece].mean(), Y[shore] - Y[piece].mean())
         d = np.nan_to_num(depth[shore])
         deep = [float(np.median(d[m])) >= 0.5 * waterline for m in (sector == j for j in range(8)) if m.sum() >= 2]
         if len(deep) >= 6 and sum(deep) >= params.rim_min_sectors * len(deep):

@@ -282,15 +282,16 @@ def sfm(io: StageIO, params: SfmParams) -> None:
                          "(too little texture or overlap?)")
     ordered = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
     cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
+    sparse = _sparse_cloud(ordered)
     if params.max_height_change > 0:
-        points = [np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3) for model in ordered]
+        points = [sparse.xyz[sparse.extra["model"] == i] for i in range(len(ordered))]
         cam_rows, off = over_the_road(points, cam_rows, params.max_height_change)
         io.metric("off_road_keyframes", len(off))
         if off:
             io.warn(f"sfm: {len(off)} registered keyframe(s) put the camera at a height over the road it sees "
                     f"more than {100 * params.max_height_change:.0f}% off the drive's median (SfM lost the track: "
                     f"keyframes {_ranges(off)}); left out")
-    _write_outputs(io, ordered, cam_rows, pose_init, intr, meta, frames_path, len(names))
+    _write_outputs(io, ordered, cam_rows, sparse, pose_init, intr, meta, frames_path, len(names))
     io.metric("mapping", mapping)
     if lens_model is not None:  # the mapper estimated the lens: how well the images pin it
         lens = lens_uncertainty(lens_model)
@@ -615,8 +616,8 @@ def _pruned_camera_rows(ordered: list, rows: list[dict], min_points: int) -> lis
     return [row for i, model in enumerate(ordered) for row in _on_track(_camera_rows(i, model, keyframe_of), min_points)]
 
 
-def _write_outputs(io: StageIO, ordered: list, cam_rows: list[dict], pose_init: str, intr: dict | None, meta: dict,
-                   frames_path: Path, n_keyframes: int) -> None:
+def _write_outputs(io: StageIO, ordered: list, cam_rows: list[dict], sparse: Cloud, pose_init: str, intr: dict | None,
+                   meta: dict, frames_path: Path, n_keyframes: int) -> None:
     """cameras.parquet and sparse.las, the metrics, and the camera path and sparse cloud for the recording."""
     registered = [sum(r["model"] == i for r in cam_rows) for i in range(len(ordered))]
     out_meta = {"n_models": len(ordered), "pose_init": pose_init, "registered_per_model": registered,
@@ -624,7 +625,6 @@ def _write_outputs(io: StageIO, ordered: list, cam_rows: list[dict], pose_init: 
                 "mean_reprojection_error_px": float(ordered[0].compute_mean_reprojection_error()),
                 "width": meta.get("width"), "height": meta.get("height"), "frames": str(frames_path)}
     write_table(io.output("cameras", "cameras.parquet", kind="cameras"), cam_rows, meta=out_meta)
-    sparse = _sparse_cloud(ordered)
     write_las(io.output("sparse", "sparse.las", kind="pointcloud"), sparse)
     io.metric("keyframes", n_keyframes)
     io.metric("registered", registered[0])
@@ -697,8 +697,8 @@ def road_height(row: dict, xyz: np.ndarray, min_points: int = 100) -> tuple[floa
     d = np.linalg.norm(seen - centre, axis=1)
     reach = float(np.median(d))
     fit = fit_plane(seen[d <= reach], max_distance=0.02 * reach, seed=0)
-    normal = fit.normal if fit.normal @ (R.T @ [0.0, -1.0, 0.0]) >= 0 else -fit.normal
-    return float(centre @ normal + fit.d * (1 if normal @ fit.normal > 0 else -1)), reach
+    height = float(centre @ fit.normal + fit.d)  # the plane is n.x + d = 0; its up is the picture's
+    return (height if fit.normal @ (R.T @ [0.0, -1.0, 0.0]) >= 0 else -height), reach
 
 
 def over_the_road(points: list[np.ndarray], cam_rows: list[dict], max_change: float) -> tuple[list[dict], list[int]]:
