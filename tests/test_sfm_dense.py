@@ -501,3 +501,27 @@ def test_a_camera_that_sinks_through_its_own_road_is_off_the_drive():
     kept, off = sfm.over_the_road([xyz, xyz], good + second, 0.4)
     assert off == [] and [(r["model"], r["keyframe"]) for r in kept] == [(0, k) for k in range(12)] + [(1, 0), (1, 1),
                                                                                                        (1, 2)]
+
+
+def test_a_track_the_mapper_lost_is_mapped_again_by_global_sfm(tmp_path):
+    """Without intrinsics the incremental mapper estimates the lens; where it puts keyframes off the road (the
+    real walk: 25 of 144 over the pools at its end), global SfM maps the drive again from that lens and is used
+    when it holds more keyframes on the road in one model. A height tolerance of 1% judges this rendered drive's
+    keyframes as strictly as a lost track would be."""
+    render = RenderParams(width=640, height=360, fps=15, duration_s=2.0)
+    write_drive(make_road(SCENE), tmp_path / "drive", DriveParams(render=render, write_mcap=False))
+    frames = run_plain(ingest.STAGE, ingest.IngestParams(), {"drive": tmp_path / "drive"},
+                       tmp_path / "ingest").outputs["frames"]
+    params = sfm.SfmParams(use_known_intrinsics=False, focal_from_pitch=False, max_height_change=0.01)
+    io = run_plain(sfm.STAGE, params, {"frames": frames}, tmp_path / "sfm")
+    m = io.metrics
+    # the mapper's model had keyframes off the road, so global SfM was tried
+    mapper, whole = m["on_road_keyframes_mapper"], m["on_road_keyframes_global"]
+    assert m["registered"] == max(mapper, whole), m  # and the model with more keyframes on the road is used
+    assert m["mapping"] == ("mapper+global" if whole > mapper else "mapper"), m
+    assert (whole > mapper) == any("lost the track" in w and "global SfM" in w for w in io.warnings), io.warnings
+    assert sum(c["model"] == 0 for c in read_rows(io.outputs["cameras"])) == m["registered"]
+    # off: the mapper's model as it is, nothing tried
+    io = run_plain(sfm.STAGE, replace(params, remap_lost_track=False), {"frames": frames}, tmp_path / "sfm_off")
+    assert "on_road_keyframes_global" not in io.metrics and io.metrics["mapping"] == "mapper", io.metrics
+    assert io.metrics["registered"] == mapper, io.metrics

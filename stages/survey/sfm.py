@@ -86,6 +86,11 @@ class SfmParams:
     # 17.5 m (a '123 mm, 5 m2 pothole'), at 0.3 keyframes 119-143 are out and the fold is gone. The rendered
     # drives and laila's stills: 0.94-1.06, none out
     max_height_change: float = 0.3
+    # when the incremental mapper (its lens estimated) puts keyframes off the road, global SfM from its lens maps
+    # the drive again, and is kept where it holds more keyframes on the road in one model. The real 40 s walk:
+    # the mapper lost the track over the pools at its end (119 of 144 on the road); global SfM held 141 (3 off),
+    # its last pothole, a 3 m2 water-filled trench, reported, in 525 s of SfM instead of 267
+    remap_lost_track: bool = True
     # without intrinsics, a known mounting pitch gives the focal length: the road's horizon lies f * tan(pitch)
     # above the picture's centre, and that row is what SfM measures at any focal (on the rendered 10 s drive,
     # global SfM held at focals of 200 to 768 px put it 133.7 +- 0.1 px up). Global SfM at COLMAP's prior focal
@@ -275,17 +280,26 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         pose_init = _pose_init(params, intr, pitch, rows)
         models, mapping, lens_model = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params,
                                            io.progress)
+        if not models:
+            raise StageError(f"SfM could not reconstruct any model from {len(names)} keyframes "
+                             "(too little texture or overlap?)")
+        ordered, cam_rows, sparse, off = _on_the_road(models, rows, params)
+        if off and params.remap_lost_track and lens_model is not None and not mapping.endswith("+global"):
+            # the incremental mapper lost the track: global SfM from its lens maps the drive whole again
+            _set_lens(db, _lens(lens_model).params)
+            again = _on_the_road(_global_models(db, image_root, work / "global_lost", params, io.progress,
+                                                refine_k1=True), rows, params)
+            kept = {"mapper": sum(r["model"] == 0 for r in cam_rows), "global": sum(r["model"] == 0 for r in again[1])}
+            io.metric("on_road_keyframes_mapper", kept["mapper"])
+            io.metric("on_road_keyframes_global", kept["global"])
+            if kept["global"] > kept["mapper"]:
+                io.warn(f"sfm: the incremental mapper lost the track (keyframes {_ranges(off)} off the road); "
+                        f"global SfM from its lens held {kept['global']} keyframes on the road in one model against "
+                        f"its {kept['mapper']}, and is used")
+                (ordered, cam_rows, sparse, off), mapping = again, mapping + "+global"
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    if not models:
-        raise StageError(f"SfM could not reconstruct any model from {len(names)} keyframes "
-                         "(too little texture or overlap?)")
-    ordered = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
-    cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
-    sparse = _sparse_cloud(ordered)
     if params.max_height_change > 0:
-        points = [sparse.xyz[sparse.extra["model"] == i] for i in range(len(ordered))]
-        cam_rows, off = over_the_road(points, cam_rows, params.max_height_change)
         io.metric("off_road_keyframes", len(off))
         if off:
             io.warn(f"sfm: {len(off)} registered keyframe(s) put the camera at a height over the road it sees "
@@ -608,6 +622,19 @@ def relax(options):
     options.mapper.init_max_forward_motion = 0.995
     options.mapper.init_min_tri_angle = max(1.0, options.mapper.init_min_tri_angle / 2)
     return options
+
+
+def _on_the_road(models: dict, rows: list[dict], params: SfmParams) -> tuple[list, list[dict], Cloud, list[int]]:
+    """The models largest first, their camera rows without the cameras off the drive (`_on_track`, and
+    `over_the_road` unless max_height_change is 0), their sparse cloud, and the keyframes of model 0 off the road."""
+    ordered = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
+    cam_rows = _pruned_camera_rows(ordered, rows, params.abs_pose_min_inliers)
+    sparse = _sparse_cloud(ordered)
+    if params.max_height_change <= 0:
+        return ordered, cam_rows, sparse, []
+    points = [sparse.xyz[sparse.extra["model"] == i] for i in range(len(ordered))]
+    cam_rows, off = over_the_road(points, cam_rows, params.max_height_change)
+    return ordered, cam_rows, sparse, off
 
 
 def _pruned_camera_rows(ordered: list, rows: list[dict], min_points: int) -> list[dict]:
