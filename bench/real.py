@@ -422,7 +422,7 @@ def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: l
     row.update({f"{k}_s": results[k].seconds for k in ("ingest", "sfm", "dense", "scale") if k in results})
     sm = results["sfm"].metrics
     row.update(registered=f"{sm['registered']}/{sm['keyframes']}", off_road_keyframes=sm.get("off_road_keyframes", 0),
-               n_models=sm["n_models"],
+               n_models=sm["n_models"], mapping=sm.get("mapping"),
                registered_per_model=str(read_table_meta(results["sfm"].outputs["cameras"].path)
                                         .get("registered_per_model")),
                dense_points=results["dense"].metrics["dense_points"],
