@@ -406,6 +406,7 @@ def cmd_train_detector(args) -> int:
                                                  seed=0 if args.seed is None else args.seed, n_val=args.val,
                                                  proposer_path=args.proposer, info_plates=args.info_plates,
                                                  unlabelled=args.unlabelled_signs, blur_p=args.blur_share, width=args.width,
+                                                 context=args.context,
                                                  command=command)
         print(f"sign detector (proposals + SignVerifier): {fig['n_train_images']} GTSDB photos, {fig['n_crops']} crops, "
               f"{fig['epochs']} epochs in {fig['train_seconds']:.0f} s ({fig['train_cpu_seconds']:.0f} CPU s, "
@@ -595,6 +596,9 @@ def register(subparsers) -> None:
     net.add_argument("--blur-share", type=float, default=0.0, metavar="P",
                      help="share of the verifier's training crops blurred by up to 1.2 px (cameras blurrier than "
                           "GTSDB's; default 0)")
+    net.add_argument("--context", type=float, default=0.0, metavar="PAD",
+                     help="the verifier also sees a wide crop with this fraction of the box on each side (its "
+                          "pole, what stands behind and around it; e.g. 1.5; default 0: the box's crop only)")
     net.add_argument("--steps", type=int, default=2000, help="SignNet's training batches")
     net.add_argument("--batch", type=int, default=16)
     net.add_argument("--crop", type=int, default=160, help="training crop side (px of the half-size photo)")

@@ -333,3 +333,61 @@ def test_training_blur_keeps_a_crops_light_and_spreads_it_by_its_sigma():
     assert torch.allclose(y[0], x[0], atol=1e-6)  # sigma 0: the crop as it was
     assert torch.allclose(y.sum((1, 2, 3)), x.sum((1, 2, 3)), atol=1e-4)
     assert 1.0 > y[1, 0, 16, 16] > y[2, 0, 16, 16] > 0.05
+
+
+def _plates_in_and_out_of_cars(rng: np.random.Generator, h: int = 120, w: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """A photo with two identical blue-bordered white plates on the same background: one free (a sign), one
+    inside a dark car body that begins more than half the plate's size away (a rear window, not a sign). What
+    the verifier's own crop shows is the same for both; only farther around them do they differ. Returns the
+    image and the sign's box."""
+    img = _background(rng, h, w)
+    left = rng.random() < 0.5
+    boxes = []
+    for free, x0 in ((True, 25 if left else 125), (False, 125 if left else 25)):
+        pw, ph = int(rng.integers(14, 20)), int(rng.integers(10, 14))
+        x, y = x0 + int(rng.integers(0, 25)), int(rng.integers(25, 45))
+        if not free:  # the car body, with the background left as it was within 0.6 of the plate's size
+            around = img.copy()
+            cv2.rectangle(img, (x - pw, y - ph - 4), (x + 2 * pw, y + 2 * ph + 6), (40, 30, 150), -1)
+            u1, v1, u2, v2 = x - int(0.6 * pw), y - int(0.6 * ph), x + pw + int(0.6 * pw), y + ph + int(0.6 * ph)
+            img[v1:v2, u1:u2] = around[v1:v2, u1:u2]
+        cv2.rectangle(img, (x, y), (x + pw - 1, y + ph - 1), (150, 60, 20), -1)
+        cv2.rectangle(img, (x + 2, y + 2), (x + pw - 3, y + ph - 3), (245, 245, 245), -1)
+        if free:
+            boxes.append([x - 0.5, y - 0.5, x + pw - 0.5, y + ph - 0.5])
+    return img, np.array(boxes, float)
+
+
+def test_the_wide_crop_tells_a_plate_from_the_same_plate_in_a_car():
+    """With `context` the verifier sees a second crop of what stands around a box (KITTI's direction plate
+    and a car's rear window look alike in a 32 px crop of the box). Trained on photos where the same plate
+    is a sign alone and background in a car, only the verifier with the wide crop learns which is which."""
+    torch.set_num_threads(1)
+    p = sign_verifier.VerifierParams()
+    rect = sign_verifier.CLASSES.index("rectangle")
+
+    def trained(context: float) -> sign_verifier.SignVerifier:
+        torch.manual_seed(0)
+        rng = np.random.default_rng(0)
+        parts = []
+        for _ in range(12):
+            img, sign = _plates_in_and_out_of_cars(rng)
+            parts.append(sign_verifier.image_samples(img, sign, np.array([rect]), np.array([-1]), rng, p, n_neg=60,
+                                                     context=context))
+        net = sign_verifier.SignVerifier(width=8, context=context)
+        sign_verifier.fit(net, sign_verifier.Samples.cat(parts), epochs=8, batch=64, lr=1e-2, seed=0,
+                          log=lambda *_: None)
+        return net
+
+    def ap(net) -> float:
+        rng = np.random.default_rng(7)
+        truth, dets = {}, []
+        for k in range(8):
+            img, sign = _plates_in_and_out_of_cars(rng)
+            truth[str(k)] = sign
+            dets += [(str(k), d["score"], np.array([d["u1"], d["v1"], d["u2"], d["v2"]]))
+                     for d in sign_verifier.detect(net, img, sign_verifier.VerifierParams(min_score=0.05))]
+        return sign_net.average_precision(dets, truth)[0]
+
+    wide, narrow = ap(trained(1.5)), ap(trained(0.0))
+    assert wide >= 0.8 and wide >= narrow + 0.2, (wide, narrow)

@@ -140,9 +140,15 @@ def greedy_nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
     return order[np.array(keep, dtype=int)]
 
 
-def crop_u8(img: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(n, 32, 32, 3) uint8 crops of the boxes with PAD context on each side."""
-    return warp_crops(img.astype(np.uint8, copy=False), boxes, PAD, cv2.INTER_LINEAR)
+def crop_u8(img: np.ndarray, boxes: np.ndarray, context: float = 0.0) -> np.ndarray:
+    """(n, 32, 32, 3) uint8 crops of the boxes with PAD context on each side; with `context` > 0, (n, 32, 32, 6):
+    a second crop with that fraction of the box size on each side beside it (what stands around a sign: its
+    pole, the sky or trees behind a plate, the road around an arrow, the car around a rear window)."""
+    img = img.astype(np.uint8, copy=False)
+    crops = warp_crops(img, boxes, PAD, cv2.INTER_LINEAR)
+    if context <= 0:
+        return crops
+    return np.concatenate([crops, warp_crops(img, boxes, context, cv2.INTER_LINEAR)], axis=3)
 
 
 def to_input(crops: np.ndarray) -> torch.Tensor:
@@ -159,18 +165,20 @@ def _conv(cin: int, cout: int) -> list[nn.Module]:
 
 class SignVerifier(nn.Module):
     """32x32 crop -> shape logits (background + the 5 shapes), GTSDB class logits (43), box deltas (4:
-    centre shift over the box size, log size ratio)."""
+    centre shift over the box size, log size ratio). With `context` (crop_u8's) the wide crop comes in as three
+    more channels."""
 
-    def __init__(self, width: int = 16):
+    def __init__(self, width: int = 16, context: float = 0.0):
         super().__init__()
         w = width
-        self.features = nn.Sequential(*_conv(3, w), nn.MaxPool2d(2), *_conv(w, 2 * w), nn.MaxPool2d(2),
+        self.features = nn.Sequential(*_conv(6 if context > 0 else 3, w), nn.MaxPool2d(2), *_conv(w, 2 * w), nn.MaxPool2d(2),
                                       *_conv(2 * w, 4 * w), nn.MaxPool2d(2))
         self.fc = nn.Sequential(nn.Flatten(), nn.Linear(4 * w * 16, 128), nn.ReLU(inplace=True), nn.Dropout(0.2))
         self.shape = nn.Linear(128, len(CLASSES))
         self.cls = nn.Linear(128, N_CLASSES)
         self.box = nn.Linear(128, 4)
         self.width = width
+        self.context = context
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         z = self.fc(self.features(x))
@@ -199,7 +207,7 @@ def _verify(net: SignVerifier, img: np.ndarray, boxes: np.ndarray, device, batch
     shape, cls, box = [], [], []
     with torch.inference_mode():
         for k in range(0, len(boxes), batch):
-            s, c, b = net(to_input(crop_u8(img, boxes[k:k + batch])).to(device))
+            s, c, b = net(to_input(crop_u8(img, boxes[k:k + batch], net.context)).to(device))
             shape.append(torch.softmax(s, 1).cpu())
             cls.append(torch.softmax(c, 1).cpu())
             box.append(b.cpu())
@@ -274,7 +282,7 @@ def jitter(boxes: np.ndarray, n: int, rng: np.random.Generator, shift: float = 0
 def image_samples(img: np.ndarray, gt: np.ndarray, gt_shape: np.ndarray, gt_cls: np.ndarray,
                   rng: np.random.Generator, p: VerifierParams, n_jitter: int = 10, n_neg: int = 120,
                   n_random: int = 20, proposer: sign_net.SignNet | None = None,
-                  skip: np.ndarray | None = None) -> Samples:
+                  skip: np.ndarray | None = None, context: float = 0.0) -> Samples:
     """Crops of one photo: its signs jittered, its proposals (near a sign: that sign; far from all: the
     hard negatives, at most n_neg), and random boxes. Nothing near a `skip` box is background: a real
     sign the labels leave out, or one we cannot tell."""
@@ -304,7 +312,7 @@ def image_samples(img: np.ndarray, gt: np.ndarray, gt_shape: np.ndarray, gt_cls:
     if n_pos:
         shape[:n_pos], cls[:n_pos] = gt_shape[of], gt_cls[of]
         delta[:n_pos] = deltas(boxes[:n_pos], gt[of])
-    return Samples(crop_u8(img, boxes), shape, cls, delta.astype(np.float32))
+    return Samples(crop_u8(img, boxes, context), shape, cls, delta.astype(np.float32))
 
 
 def gtsdb_truth(boxes: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -316,7 +324,7 @@ def gtsdb_truth(boxes: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 
 def pasted_samples(img: np.ndarray, rng: np.random.Generator, p: VerifierParams, n_plates: int = 3,
                    info_plates: int = 0, plates: sign_plates.PlateParams = sign_plates.PlateParams(),
-                   skip: np.ndarray | None = None) -> Samples:
+                   skip: np.ndarray | None = None, context: float = 0.0) -> Samples:
     """Drawn plates pasted into a copy of a photo: n_plates of the five shapes (mostly rectangles: direction,
     street-name and bus-stop plates), then info_plates information plates (sign_plates: direction,
     street-name, blue and yellow plates, which GTSDB never labels) as rectangles; their jittered crops,
@@ -339,7 +347,7 @@ def pasted_samples(img: np.ndarray, rng: np.random.Generator, p: VerifierParams,
             shapes.append(CLASSES.index("rectangle"))
     gt = np.array(boxes, float).reshape(-1, 4)
     return image_samples(img, gt, np.array(shapes, np.int64), np.full(len(gt), -1, np.int64), rng, p,
-                         n_jitter=6, n_neg=20, n_random=0, skip=skip)
+                         n_jitter=6, n_neg=20, n_random=0, skip=skip, context=context)
 
 
 def unlabelled_truth(rows: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -352,7 +360,7 @@ def unlabelled_truth(rows: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 
 def scene_samples(scene_dir: Path, rng: np.random.Generator, p: VerifierParams,
-                  proposer: sign_net.SignNet | None = None) -> Samples:
+                  proposer: sign_net.SignNet | None = None, context: float = 0.0) -> Samples:
     """Crops of a generated stereo scene folder's left frames (truth: signs_truth.parquet)."""
     from storage.kitti import KittiStereo
     from storage.tables import read_rows
@@ -365,12 +373,12 @@ def scene_samples(scene_dir: Path, rng: np.random.Generator, p: VerifierParams,
         gt = np.array([[r["u1"], r["v1"], r["u2"], r["v2"]] for r in rows], float).reshape(-1, 4)
         shape = np.array([CLASSES.index(r["cls"]) for r in rows], np.int64)
         parts.append(image_samples(ds.image(frame, 2), gt, shape, np.full(len(gt), -1, np.int64), rng, p,
-                                   n_jitter=4, n_neg=60, proposer=proposer))
+                                   n_jitter=4, n_neg=60, proposer=proposer, context=context))
     return Samples.cat(parts)
 
 
 def negative_samples(paths: list[Path], rng: np.random.Generator, p: VerifierParams,
-                     proposer: sign_net.SignNet | None = None) -> Samples:
+                     proposer: sign_net.SignNet | None = None, context: float = 0.0) -> Samples:
     """Every crop of sign-free photos is background (their proposals: walls, cars, lights)."""
     parts = []
     for path in paths:
@@ -378,7 +386,7 @@ def negative_samples(paths: list[Path], rng: np.random.Generator, p: VerifierPar
         if img is None:
             raise ValueError(f"{path}: not an image")
         parts.append(image_samples(img, np.zeros((0, 4)), np.zeros(0, np.int64), np.zeros(0, np.int64), rng, p,
-                                   n_neg=400, n_random=40, proposer=proposer))
+                                   n_neg=400, n_random=40, proposer=proposer, context=context))
     return Samples.cat(parts)
 
 
@@ -404,7 +412,7 @@ def augment(x: torch.Tensor, gen: torch.Generator, blur_p: float = 0.0) -> torch
     u = lambda lo, hi, *shape: torch.rand(n, *shape, generator=gen) * (hi - lo) + lo  # noqa: E731
     mean = x.mean((1, 2, 3), keepdim=True)
     x = (x - mean) * u(0.6, 1.4, 1, 1, 1) + mean * u(0.5, 1.5, 1, 1, 1) + u(-0.15, 0.15, 1, 1, 1)
-    x = x * u(0.85, 1.15, 3, 1, 1) + torch.randn(x.shape, generator=gen) * u(0, 0.04, 1, 1, 1)
+    x = x * u(0.85, 1.15, 3, 1, 1).repeat(1, x.shape[1] // 3, 1, 1) + torch.randn(x.shape, generator=gen) * u(0, 0.04, 1, 1, 1)
     return x.clamp(-0.5, 0.5)
 
 
@@ -462,7 +470,7 @@ def save(net: SignVerifier, path: Path, meta: dict, proposer: sign_net.SignNet |
     path.parent.mkdir(parents=True, exist_ok=True)
     extra = {"proposer": {"width": proposer.width, "model": sign_net.half_state(proposer)}} if proposer is not None else {}
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"kind": "SignVerifier", "width": net.width, "model": sign_net.half_state(net), **extra, **meta}, tmp)
+    torch.save({"kind": "SignVerifier", "width": net.width, "context": net.context, "model": sign_net.half_state(net), **extra, **meta}, tmp)
     tmp.replace(path)
 
 
@@ -472,7 +480,7 @@ def load(path: Path, device: torch.device | None = None
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(ckpt, dict) or ckpt.get("kind") != "SignVerifier":
         raise ValueError(f"{path}: not SignVerifier weights")
-    net = sign_net.from_half(SignVerifier(int(ckpt["width"])), ckpt["model"], device)
+    net = sign_net.from_half(SignVerifier(int(ckpt["width"]), float(ckpt.get("context", 0.0))), ckpt["model"], device)
     proposer = sign_net.from_half(sign_net.SignNet(int(ckpt["proposer"]["width"])), ckpt["proposer"]["model"],
                                   device) if "proposer" in ckpt else None
     return net, ckpt, proposer
@@ -498,7 +506,7 @@ def evaluate(detector, paths: list[Path], truth: dict[str, np.ndarray],
 def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: list[Path], epochs: int = 20,
                      batch: int = 128, seed: int = 0, n_val: int = 120, width: int = 16, lr: float = 3e-3,
                      proposer_path: Path | None = None, info_plates: int = 0, unlabelled: Path | None = None,
-                     blur_p: float = 0.0, command: str = "", log=print) -> dict:
+                     blur_p: float = 0.0, context: float = 0.0, command: str = "", log=print) -> dict:
     """Build the crops, train, measure on the GTSDB validation split; write the weights (with their
     command and figures, and the proposer net's weights when one is given: SignNet, trained on the same
     split, so it has not seen the validation photos either), a metrics json and the loss and PR curves.
@@ -506,7 +514,8 @@ def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: 
     unlabelled: our labels of the real signs GTSDB leaves unlabelled (sign_net.read_unlabelled_signs): in
     training they are signs (shape known, class not), the unsure ones neither sign nor background, and no
     sign of a photo is background in its pasted copy; in validation both are ignored (the AP counting them
-    as false is recorded beside it). Without it the crops are drawn as the shipped weights' were."""
+    as false is recorded beside it). context: the verifier also sees a crop this wide (crop_u8). Without
+    these the crops are drawn as the shipped weights' were."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     p = VerifierParams()
@@ -526,16 +535,17 @@ def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: 
         img = cv2.imread(str(by_stem[s]))
         (gt, shape, cls), (more, more_shape, unsure) = gtsdb_truth(boxes[s]), unlabelled_truth(extra.get(s, []))
         parts.append(image_samples(img, np.r_[gt, more], np.r_[shape, more_shape],
-                                   np.r_[cls, np.full(len(more), -1)], rng, p, proposer=proposer, skip=unsure))
+                                   np.r_[cls, np.full(len(more), -1)], rng, p, proposer=proposer, skip=unsure,
+                                   context=context))
         parts.append(pasted_samples(img, rng, p, info_plates=info_plates,
-                                    skip=np.r_[gt, more, unsure] if unlabelled is not None else None))
-    parts += [scene_samples(d, rng, p, proposer) for d in scene_dirs]
+                                    skip=np.r_[gt, more, unsure] if unlabelled is not None else None, context=context))
+    parts += [scene_samples(d, rng, p, proposer, context) for d in scene_dirs]
     if negatives:
-        parts.append(negative_samples(negatives, rng, p, proposer))
+        parts.append(negative_samples(negatives, rng, p, proposer, context))
     data = Samples.cat(parts)
     crops_s = time.perf_counter() - t0
     log(f"{len(data.shape)} crops ({int((data.shape > 0).sum())} of signs) in {crops_s:.0f} s")
-    net = SignVerifier(width).to(sign_net.pick_device())
+    net = SignVerifier(width, context).to(sign_net.pick_device())
     rows = fit(net, data, epochs, batch, lr, seed, blur_p=blur_p, log=log)
     train_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     truth = {s: gtsdb_truth(boxes[s])[0] for s in val_stems}
@@ -545,7 +555,7 @@ def train_and_report(gtsdb: Path, out: Path, scene_dirs: list[Path], negatives: 
                   ignore or None)
     op = sign_net.operating_point(ev, 0.9)
     figures = {"command": command, "seed": seed, "epochs": epochs, "batch": batch, "width": width, "lr": lr,
-               "info_plates": info_plates, "blur_p": blur_p, "device": str(sign_net.pick_device()), "threads": torch.get_num_threads(),
+               "info_plates": info_plates, "blur_p": blur_p, "context": context, "device": str(sign_net.pick_device()), "threads": torch.get_num_threads(),
                "train_seconds": train_s, "train_cpu_seconds": cpu_s, "crop_seconds": crops_s,
                "n_crops": len(data.shape), "n_sign_crops": int((data.shape > 0).sum()),
                "n_train_images": len(train_stems), "n_scene_dirs": len(scene_dirs),
