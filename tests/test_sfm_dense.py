@@ -506,8 +506,8 @@ def test_a_camera_that_sinks_through_its_own_road_is_off_the_drive():
 def test_a_track_the_mapper_lost_is_mapped_again_by_global_sfm(tmp_path):
     """Without intrinsics the incremental mapper estimates the lens; where it puts keyframes off the road (the
     real walk: 25 of 144 over the pools at its end), global SfM maps the drive again from that lens and is used
-    when it holds more keyframes on the road in one model. A height tolerance of 1% judges this rendered drive's
-    keyframes as strictly as a lost track would be."""
+    when it holds more keyframes on the road in one model; not where the mapper kept stitch_below of them on
+    the road. A height tolerance of 1% judges this rendered drive's keyframes as strictly as a lost track would be."""
     render = RenderParams(width=640, height=360, fps=15, duration_s=2.0)
     write_drive(make_road(SCENE), tmp_path / "drive", DriveParams(render=render, write_mcap=False))
     frames = run_plain(ingest.STAGE, ingest.IngestParams(), {"drive": tmp_path / "drive"},
@@ -521,7 +521,8 @@ def test_a_track_the_mapper_lost_is_mapped_again_by_global_sfm(tmp_path):
     assert m["mapping"] == ("mapper+global" if whole > mapper else "mapper"), m
     assert (whole > mapper) == any("lost the track" in w and "global SfM" in w for w in io.warnings), io.warnings
     assert sum(c["model"] == 0 for c in read_rows(io.outputs["cameras"])) == m["registered"]
-    # off: the mapper's model as it is, nothing tried
-    io = run_plain(sfm.STAGE, replace(params, remap_lost_track=False), {"frames": frames}, tmp_path / "sfm_off")
-    assert "on_road_keyframes_global" not in io.metrics and io.metrics["mapping"] == "mapper", io.metrics
-    assert io.metrics["registered"] == mapper, io.metrics
+    # off, or the mapper's model holding at least stitch_below of the keyframes on the road: as it is, nothing tried
+    for name, change in (("off", {"remap_lost_track": False}), ("enough", {"stitch_below": mapper / m["keyframes"]})):
+        io = run_plain(sfm.STAGE, replace(params, **change), {"frames": frames}, tmp_path / f"sfm_{name}")
+        assert "on_road_keyframes_global" not in io.metrics and io.metrics["mapping"] == "mapper", io.metrics
+        assert io.metrics["registered"] == mapper, io.metrics

@@ -86,10 +86,11 @@ class SfmParams:
     # 17.5 m (a '123 mm, 5 m2 pothole'), at 0.3 keyframes 119-143 are out and the fold is gone. The rendered
     # drives and laila's stills: 0.94-1.06, none out
     max_height_change: float = 0.3
-    # when the incremental mapper (its lens estimated) puts keyframes off the road, global SfM from its lens maps
-    # the drive again, and is kept where it holds more keyframes on the road in one model. The real 40 s walk:
-    # the mapper lost the track over the pools at its end (119 of 144 on the road); global SfM held 141 (3 off),
-    # its last pothole, a 3 m2 water-filled trench, reported, in 525 s of SfM instead of 267
+    # when the incremental mapper (its lens estimated) puts keyframes off the road and keeps less than
+    # stitch_below of them on it in its model, global SfM from its lens maps the drive again, and is kept where
+    # it holds more keyframes on the road in one model (a few keyframes off are not worth a second SfM). The
+    # real 40 s walk: the mapper lost the track over the pools at its end (119 of 144 on the road); global SfM
+    # held 141 (3 off), its last pothole, a 3 m2 water-filled trench, reported, in 546 s of SfM instead of 267
     remap_lost_track: bool = True
     # without intrinsics, a known mounting pitch gives the focal length: the road's horizon lies f * tan(pitch)
     # above the picture's centre, and that row is what SfM measures at any focal (on the rendered 10 s drive,
@@ -284,12 +285,14 @@ def sfm(io: StageIO, params: SfmParams) -> None:
             raise StageError(f"SfM could not reconstruct any model from {len(names)} keyframes "
                              "(too little texture or overlap?)")
         ordered, cam_rows, sparse, off = _on_the_road(models, rows, params)
-        if off and params.remap_lost_track and lens_model is not None and not mapping.endswith("+global"):
+        kept = {"mapper": sum(r["model"] == 0 for r in cam_rows)}
+        if (off and params.remap_lost_track and lens_model is not None and not mapping.endswith("+global")
+                and kept["mapper"] < params.stitch_below * len(rows)):
             # the incremental mapper lost the track: global SfM from its lens maps the drive whole again
             _set_lens(db, _lens(lens_model).params)
             again = _on_the_road(_global_models(db, image_root, work / "global_lost", params, io.progress,
                                                 refine_k1=True), rows, params)
-            kept = {"mapper": sum(r["model"] == 0 for r in cam_rows), "global": sum(r["model"] == 0 for r in again[1])}
+            kept["global"] = sum(r["model"] == 0 for r in again[1])
             io.metric("on_road_keyframes_mapper", kept["mapper"])
             io.metric("on_road_keyframes_global", kept["global"])
             if kept["global"] > kept["mapper"]:
