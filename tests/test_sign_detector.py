@@ -106,12 +106,12 @@ def test_proposals_cover_drawn_signs_and_stay_sign_sized():
     assert np.mean(np.array(found) >= 0.5) >= 0.8, found
 
 
-def _ap_on_drawn_photos(detect) -> float:
-    """Class-agnostic AP of `detect(img) -> boxes` on six photos with drawn signs it never saw (seed 7)."""
+def _ap_on_drawn_photos(detect, photo=_photo_with_signs, n: int = 6) -> float:
+    """Class-agnostic AP of `detect(img) -> boxes` on n photos with drawn signs it never saw (seed 7)."""
     rng = np.random.default_rng(7)
     truth, dets = {}, []
-    for k in range(6):
-        img, boxes = _photo_with_signs(rng)
+    for k in range(n):
+        img, boxes = photo(rng)
         truth[str(k)] = boxes
         dets += [(str(k), d["score"], np.array([d["u1"], d["v1"], d["u2"], d["v2"]])) for d in detect(img)]
     return sign_net.average_precision(dets, truth)[0]
@@ -380,14 +380,8 @@ def test_the_wide_crop_tells_a_plate_from_the_same_plate_in_a_car():
         return net
 
     def ap(net) -> float:
-        rng = np.random.default_rng(7)
-        truth, dets = {}, []
-        for k in range(8):
-            img, sign = _plates_in_and_out_of_cars(rng)
-            truth[str(k)] = sign
-            dets += [(str(k), d["score"], np.array([d["u1"], d["v1"], d["u2"], d["v2"]]))
-                     for d in sign_verifier.detect(net, img, sign_verifier.VerifierParams(min_score=0.05))]
-        return sign_net.average_precision(dets, truth)[0]
+        return _ap_on_drawn_photos(lambda img: sign_verifier.detect(net, img, sign_verifier.VerifierParams(min_score=0.05)),
+                                   _plates_in_and_out_of_cars, n=8)
 
     wide, narrow = ap(trained(1.5)), ap(trained(0.0))
     assert wide >= 0.8 and wide >= narrow + 0.2, (wide, narrow)
