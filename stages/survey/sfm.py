@@ -284,22 +284,10 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         if not models:
             raise StageError(f"SfM could not reconstruct any model from {len(names)} keyframes "
                              "(too little texture or overlap?)")
-        ordered, cam_rows, sparse, off = _on_the_road(models, rows, params)
-        kept = {"mapper": sum(r["model"] == 0 for r in cam_rows)}
-        if (off and params.remap_lost_track and lens_model is not None and not mapping.endswith("+global")
-                and kept["mapper"] < params.stitch_below * len(rows)):
-            # the incremental mapper lost the track: global SfM from its lens maps the drive whole again
-            _set_lens(db, _lens(lens_model).params)
-            again = _on_the_road(_global_models(db, image_root, work / "global_lost", params, io.progress,
-                                                refine_k1=True), rows, params)
-            kept["global"] = sum(r["model"] == 0 for r in again[1])
-            io.metric("on_road_keyframes_mapper", kept["mapper"])
-            io.metric("on_road_keyframes_global", kept["global"])
-            if kept["global"] > kept["mapper"]:
-                io.warn(f"sfm: the incremental mapper lost the track (keyframes {_ranges(off)} off the road); "
-                        f"global SfM from its lens held {kept['global']} keyframes on the road in one model against "
-                        f"its {kept['mapper']}, and is used")
-                (ordered, cam_rows, sparse, off), mapping = again, mapping + "+global"
+        judged = _on_the_road(models, rows, params)
+        if params.remap_lost_track and lens_model is not None and not mapping.endswith("+global"):
+            judged, mapping = _remap_lost_track(judged, mapping, lens_model, db, image_root, rows, work, params, io)
+        ordered, cam_rows, sparse, off = judged
     finally:
         shutil.rmtree(work, ignore_errors=True)
     if params.max_height_change > 0:
@@ -471,8 +459,7 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
             models, mapping = relaxed, "relaxed"
     estimated = None if intr else _largest_model(models)
     if estimated is not None and params.global_from_mapper and _largest(models) >= params.stitch_below * len(rows):
-        _set_lens(db, _lens(estimated).params)
-        whole = _global_models(db, image_root, work / "global", params, progress, refine_k1=True)
+        whole = _global_from_lens(estimated, db, image_root, work / "global", params, progress)
         if _largest(whole) >= _largest(models):
             return whole, mapping + "+global", estimated
     if _largest(models) < params.stitch_below * len(rows):
@@ -537,6 +524,12 @@ def _set_lens(db: Path, lens) -> None:
             database.clear_two_view_geometries()
     finally:
         database.close()
+
+
+def _global_from_lens(lens_model, db: Path, image_root: Path, out: Path, params: SfmParams, progress) -> dict:
+    """Global SfM with the lens the incremental mapper estimated (`lens_model`'s camera): focal held, k1 refined."""
+    _set_lens(db, _lens(lens_model).params)
+    return _global_models(db, image_root, out, params, progress, refine_k1=True)
 
 
 def _global_models(db: Path, image_root: Path, out: Path, params: SfmParams, progress,
@@ -638,6 +631,30 @@ def _on_the_road(models: dict, rows: list[dict], params: SfmParams) -> tuple[lis
     points = [sparse.xyz[sparse.extra["model"] == i] for i in range(len(ordered))]
     cam_rows, off = over_the_road(points, cam_rows, params.max_height_change)
     return ordered, cam_rows, sparse, off
+
+
+def _in_model0(cam_rows: list[dict]) -> int:
+    return sum(r["model"] == 0 for r in cam_rows)
+
+
+def _remap_lost_track(judged: tuple, mapping: str, lens_model, db: Path, image_root: Path, rows: list[dict],
+                      work: Path, params: SfmParams, io: StageIO) -> tuple[tuple, str]:
+    """`_on_the_road`'s result and the mapping, or, where the incremental mapper lost the track (keyframes of its
+    model off the road, less than stitch_below of them left on it), global SfM's from the mapper's lens when it
+    holds more keyframes on the road in one model."""
+    off, mapper = judged[3], _in_model0(judged[1])
+    if not off or mapper >= params.stitch_below * len(rows):
+        return judged, mapping
+    again = _on_the_road(_global_from_lens(lens_model, db, image_root, work / "global_lost", params, io.progress),
+                         rows, params)
+    whole = _in_model0(again[1])
+    io.metric("on_road_keyframes_mapper", mapper)
+    io.metric("on_road_keyframes_global", whole)
+    if whole <= mapper:
+        return judged, mapping
+    io.warn(f"sfm: the incremental mapper lost the track (keyframes {_ranges(off)} off the road); global SfM from "
+            f"its lens held {whole} keyframes on the road in one model against its {mapper}, and is used")
+    return again, mapping + "+global"
 
 
 def _pruned_camera_rows(ordered: list, rows: list[dict], min_points: int) -> list[dict]:
