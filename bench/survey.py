@@ -37,10 +37,11 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 TRAPS = {"skyline": {"backdrop": True},
          "letterbox": {"letterbox_px": 60, "watermark": "(c) RoadCam 2026-12-15 12:04:33"},
          "footage": {"backdrop": True, "letterbox_px": 60, "watermark": "(c) RoadCam 2026-12-15 12:04:33"},
-         # water mirroring the sky in four of the deep potholes (two of them >= 40 mm, >= 0.3 m, in view of a 6 s drive)
-         "water": {"water_mirror": True, "start_s": 18.0},
+         # water mirroring the sky in four of the deep potholes (two of them >= 40 mm, >= 0.3 m, in view of a 10 s
+         # drive from s = 10 m: it ends at 60 m, the road at 70)
+         "water": {"water_mirror": True, "start_s": 10.0},
          # the same under an overcast sky: the water mirrors grey, as the real walk clip's pools do
-         "overcast": {"water_mirror": True, "overcast": True, "start_s": 18.0},
+         "overcast": {"water_mirror": True, "overcast": True, "start_s": 10.0},
          # worn grey asphalt: its grain at 30% of the contrast (the real 15-frame sequence's road looks so)
          "lowcontrast": {"asphalt_contrast": 0.3},
          "bonnet": {"bonnet_px": 54},  # the car's bonnet over the bottom 15% of the picture
@@ -322,15 +323,15 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
     intrinsics (its camera height and pitch as the flags give them)."""
     from flows.pipelines import SURVEY, parse_params
     from flows.survey import run_survey
-    from stages.synth.drive import DriveParams, write_drive
+    from stages.synth.drive import DriveParams, road_for, write_drive
     from stages.synth.render import RenderParams
-    from stages.synth.road import RoadParams, make_road
+    from stages.synth.road import make_road
     from storage.runner import Session
 
     drive = work / f"drive_{width}x{height}" if seed == 0 else work / f"drive_{width}x{height}_seed{seed}"
     drive = drive.with_name(f"{drive.name}_{trap}") if trap else drive
     render = RenderParams(width=width, height=height, duration_s=duration, seed=seed, **TRAPS.get(trap, {}))
-    road = RoadParams(seed=seed, **TRAP_ROADS.get(trap, {}))
+    road = road_for(render, seed=seed, **TRAP_ROADS.get(trap, {}))
     row = {"input": f"synthetic {width}x{height} {duration:g}s seed {seed}" + (f" trap {trap}" if trap else "")
                     + (" bare: no intrinsics, pitch and height given" if bare else "")}
     overrides = overrides + ["sfm.use_known_intrinsics=false"] if bare else overrides

@@ -103,15 +103,15 @@ def add_drive(sub) -> None:
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
-    from stages.synth.drive import DriveParams, write_drive
+    from stages.synth.drive import DriveParams, road_for, write_drive
     from stages.synth.render import RenderParams
-    from stages.synth.road import RoadParams, make_road
+    from stages.synth.road import make_road
 
     render = RenderParams(**{k: getattr(args, k) for k in RENDER_OPTIONS if getattr(args, k) is not None},
                           seed=args.seed)
     drive = DriveParams(write_mcap=not args.no_mcap, render=render,
                         **({"survey_id": args.survey_id} if args.survey_id else {}))
-    timings = write_drive(make_road(RoadParams(seed=args.seed)), args.out, drive)
+    timings = write_drive(make_road(road_for(render, seed=args.seed)), args.out, drive)
     print(json.dumps({"out": str(args.out), **{k: round(v, 2) for k, v in timings.items()}}))
     return 0
 

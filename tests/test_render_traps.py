@@ -65,3 +65,17 @@ def test_camera_shake_blurs_one_frame_in_four(scene):
     drawn = [np.random.default_rng([0, k, 31]).uniform() < 0.25 for k in range(8)]
     assert any(drawn) and not all(drawn)
     assert max(s for s, d in zip(sharp, drawn) if d) < 0.5 * min(s for s, d in zip(sharp, drawn) if not d)
+
+
+def test_a_drive_that_would_see_the_end_of_the_road_is_refused_or_given_a_longer_road(scene):
+    """The world's edge (road and texture stop) densifies as a row of holes across the road: the water trap's
+    drive from s = 18 m saw it and reported three 22-29 mm 'potholes' at s = 69.9 m, the scene's end."""
+    from stages.synth.drive import road_for
+
+    late = RenderParams(width=W, height=H, start_s=18.0, duration_s=10.0)
+    with pytest.raises(ValueError, match="road's end"):
+        camera_poses(scene, late)
+    road = road_for(late, seed=0, n_water=4)
+    assert road.length_m == 66.0 and road.n_water == 4
+    assert camera_poses(make_road(road), late)[-1]["s_m"] == pytest.approx(67.83, abs=0.01)
+    assert road_for(RenderParams(), seed=0) == RoadParams(seed=0)  # a drive that fits keeps its road

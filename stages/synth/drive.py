@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from stages.synth.render import (
+    VIEW_AHEAD_M,
     RenderParams,
     camera_poses,
     intrinsics,
@@ -27,6 +29,7 @@ from stages.synth.render import (
     video_intrinsics,
     write_video,
 )
+from stages.synth.road import RoadParams
 from storage.atomic import write_bytes_atomic
 from storage.mcap_io import GnssFix, local_to_gnss, write_drive_mcap
 from storage.tables import write_table
@@ -45,6 +48,14 @@ class DriveParams:
     write_mcap: bool = True
     jpeg_quality: int = 92
     render: RenderParams = field(default_factory=RenderParams)
+
+
+def road_for(render: RenderParams, **road) -> RoadParams:
+    """The generator's road (`road`: RoadParams options), lengthened where the drive would otherwise see its
+    end (a longer road spreads the same number of each feature over its length)."""
+    p = RoadParams(**road)
+    need = render.start_s + render.speed_mps * render.duration_s + VIEW_AHEAD_M - p.margin_m
+    return p if need <= p.length_m else replace(p, length_m=float(math.ceil(need)))
 
 
 def gnss_fixes(poses: list[dict], p: DriveParams) -> list[GnssFix]:

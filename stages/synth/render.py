@@ -29,6 +29,9 @@ OVERCAST_TOP = np.array([168.0, 172.0, 178.0])
 OVERCAST_HORIZON = np.array([212.0, 213.0, 215.0])
 RENDER_THREADS = 2
 ASPHALT_MEAN = np.array([92.0, 92.0, 94.0], np.float32)  # about the mean of the scene's asphalt albedo
+# the road ahead of a drive's last camera that its figures count (the coverage reach): the scene must hold it,
+# or the world's edge, where the road and its texture stop, is densified as a row of holes across the road
+VIEW_AHEAD_M = 8.0
 
 
 @dataclass(frozen=True)
@@ -151,6 +154,9 @@ def camera_poses(scene, p: RenderParams) -> list[dict]:
 
     t = np.arange(n_frames(p)) / p.fps
     s = p.start_s + p.speed_mps * t
+    if len(s) and s[-1] + VIEW_AHEAD_M > scene.s_max:
+        raise ValueError(f"the drive ends at s={s[-1]:.1f} m, within {VIEW_AHEAD_M:g} m of the road's end "
+                         f"(s={scene.s_max:g} m): lengthen the road (length_m, margin_m) or start or stop sooner")
     cl_x, cl_y, heading = scene.centerline(s)
     x, y = scene.to_world(s, np.full_like(s, p.lateral_offset_m))
     z = scene.height(x, y) + p.camera_height_m
