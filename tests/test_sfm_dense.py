@@ -505,9 +505,11 @@ def test_a_camera_that_sinks_through_its_own_road_is_off_the_drive():
 
 def test_a_track_the_mapper_lost_is_mapped_again_by_global_sfm(tmp_path):
     """Without intrinsics the incremental mapper estimates the lens; where it puts keyframes off the road (the
-    real walk: 25 of 144 over the pools at its end), global SfM maps the drive again from that lens and is used
-    when it holds more keyframes on the road in one model; not where the mapper kept stitch_below of them on
-    the road. A height tolerance of 1% judges this rendered drive's keyframes as strictly as a lost track would be."""
+    real walk: 25 of 144 over the pools at its end), global SfM maps the drive again from that lens, and the
+    keyframes the mapper lost are taken from it into the mapper's model (moved by the similarity of the keyframes
+    both hold), or, where that adds none, global SfM's model is used when it holds more keyframes on the road;
+    nothing is tried where the mapper kept stitch_below of them on the road. A height tolerance of 1% judges this
+    rendered drive's keyframes as strictly as a lost track would be."""
     render = RenderParams(width=640, height=360, fps=15, duration_s=2.0)
     write_drive(make_road(SCENE), tmp_path / "drive", DriveParams(render=render, write_mcap=False))
     frames = run_plain(ingest.STAGE, ingest.IngestParams(), {"drive": tmp_path / "drive"},
@@ -517,12 +519,25 @@ def test_a_track_the_mapper_lost_is_mapped_again_by_global_sfm(tmp_path):
     m = io.metrics
     # the mapper's model had keyframes off the road, so global SfM was tried
     mapper, whole = m["on_road_keyframes_mapper"], m["on_road_keyframes_global"]
-    assert m["registered"] == max(mapper, whole), m  # and the model with more keyframes on the road is used
-    assert m["mapping"] == ("mapper+global" if whole > mapper else "mapper"), m
-    assert (whole > mapper) == any("lost the track" in w and "global SfM" in w for w in io.warnings), io.warnings
-    assert sum(c["model"] == 0 for c in read_rows(io.outputs["cameras"])) == m["registered"]
+    joined = m.get("on_road_keyframes_stitched", 0)
+    used = ("mapper+stitched", joined) if joined > mapper else ("mapper+global", whole) if whole > mapper else ("mapper", mapper)
+    assert (m["mapping"], m["registered"]) == used, m
+    assert (used[0] != "mapper") == any("lost the track" in w and "global SfM" in w for w in io.warnings), io.warnings
+    stitched = sorted((c for c in read_rows(io.outputs["cameras"]) if c["model"] == 0), key=lambda c: c["keyframe"])
+    assert len(stitched) == m["registered"]
     # off, or the mapper's model holding at least stitch_below of the keyframes on the road: as it is, nothing tried
     for name, change in (("off", {"remap_lost_track": False}), ("enough", {"stitch_below": mapper / m["keyframes"]})):
         io = run_plain(sfm.STAGE, replace(params, **change), {"frames": frames}, tmp_path / f"sfm_{name}")
         assert "on_road_keyframes_global" not in io.metrics and io.metrics["mapping"] == "mapper", io.metrics
         assert io.metrics["registered"] == mapper, io.metrics
+    # here the stitch adds keyframes; each continues the mapper's track at its pace (in the mapper's frame)
+    assert used[0] == "mapper+stitched", m
+    own = {c["keyframe"] for c in read_rows(io.outputs["cameras"]) if c["model"] == 0}
+    k = np.array([c["keyframe"] for c in stitched])
+    centres = np.array([[c["cx"], c["cy"], c["cz"]] for c in stitched])
+    pace = np.linalg.norm(np.diff(centres, axis=0), axis=1) / np.diff(k)
+    added = [i for i, c in enumerate(stitched) if c["keyframe"] not in own]
+    assert added and own < set(k.tolist())
+    for i in added:
+        j = i - 1 if i > 0 and k[i - 1] in own else i + 1
+        assert 0.5 < np.linalg.norm(centres[i] - centres[j]) / abs(k[i] - k[j]) / np.median(pace) < 1.5, (k[i], pace)

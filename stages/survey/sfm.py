@@ -92,6 +92,14 @@ class SfmParams:
     # real 40 s walk: the mapper lost the track over the pools at its end (119 of 144 on the road); global SfM
     # held 141 (3 off), its last pothole, a 3 m2 water-filled trench, reported, in 546 s of SfM instead of 267
     remap_lost_track: bool = True
+    # ... and the keyframes the mapper lost are taken from global SfM's model into the mapper's, each run of them
+    # moved by the similarity of the `stitch_common` keyframes both models hold nearest to it, where that leaves
+    # those keyframes' centres within `stitch_max_residual` keyframe spacings (RMS) of the mapper's: global SfM's
+    # model can bend where the mapper's does not (the real walk: its first 45 keyframes rose from 1.2 to 6.3 m
+    # over the road, flat in the mapper's; their road lay off the levelled drive and went uncovered). The walk's
+    # lost keyframes 119-143 fit at 0.44 spacings (7 cm) with 20, 0.59 with 10, 0.32 with 40
+    stitch_common: int = 20
+    stitch_max_residual: float = 1.0
     # without intrinsics, a known mounting pitch gives the focal length: the road's horizon lies f * tan(pitch)
     # above the picture's centre, and that row is what SfM measures at any focal (on the rendered 10 s drive,
     # global SfM held at focals of 200 to 768 px put it 133.7 +- 0.1 px up). Global SfM at COLMAP's prior focal
@@ -650,11 +658,90 @@ def _remap_lost_track(judged: tuple, mapping: str, lens_model, db: Path, image_r
     whole = _in_model0(again[1])
     io.metric("on_road_keyframes_mapper", mapper)
     io.metric("on_road_keyframes_global", whole)
+    stitched = _stitched(judged, again, params)
+    if stitched is not None:
+        joined = _in_model0(stitched[1])
+        io.metric("on_road_keyframes_stitched", joined)
+        if joined > mapper:
+            io.warn(f"sfm: the incremental mapper lost the track (keyframes {_ranges(off)} off the road); the "
+                    f"keyframes it lost were taken from global SfM's model into its own: {joined} on the road "
+                    f"in one model against its {mapper} (global SfM's alone: {whole})")
+            return stitched, mapping + "+stitched"
     if whole <= mapper:
         return judged, mapping
     io.warn(f"sfm: the incremental mapper lost the track (keyframes {_ranges(off)} off the road); global SfM from "
             f"its lens held {whole} keyframes on the road in one model against its {mapper}, and is used")
     return again, mapping + "+global"
+
+
+def _stitched(judged: tuple, again: tuple, params: SfmParams) -> tuple | None:
+    """`_on_the_road`'s result for the mapper's model 0 with the keyframes it lost taken from global SfM's model 0
+    (`again`), with the points those keyframes see, each run moved into the mapper's frame (SfmParams.stitch_common);
+    None where the models share fewer than 5 keyframes or a run's similarity fits worse than stitch_max_residual."""
+    ordered, rows, sparse, _ = judged
+    mine = {r["keyframe"]: r for r in rows if r["model"] == 0}
+    theirs = {r["keyframe"]: r for r in again[1] if r["model"] == 0}
+    lost, common = sorted(set(theirs) - set(mine)), sorted(set(theirs) & set(mine))
+    if not lost or len(common) < 5:
+        return None
+    centres = np.array([[mine[k][c] for c in ("cx", "cy", "cz")] for k in sorted(mine)])
+    spacing = float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1)))
+    model = again[0][0]
+    image_of = {image.name: image for image in model.images.values()}
+    added_rows, added_points = [], []
+    for run in _runs(lost):
+        near = sorted(common, key=lambda k: min(abs(k - run[0]), abs(k - run[-1])))[:params.stitch_common]
+        move, residual = _similarity([theirs[k] for k in near], [mine[k] for k in near])
+        if residual > params.stitch_max_residual * spacing:
+            return None
+        added_rows += [_moved_row(theirs[k], move) for k in run]
+        ids = {p.point3D_id for k in run for p in image_of[theirs[k]["image"]].get_observation_points2D()}
+        added_points += [(0, model.points3D[i], move) for i in sorted(ids)]
+    merged = sorted(rows + added_rows, key=lambda r: (r["model"], r["keyframe"]))
+    joined = _concat(sparse, _points_cloud(added_points))
+    points = [joined.xyz[joined.extra["model"] == i] for i in range(len(ordered))]
+    kept, off = over_the_road(points, merged, params.max_height_change)
+    return ordered, kept, joined, off
+
+
+def _runs(keyframes: list[int]) -> list[list[int]]:
+    """[[3], [7, 8, 9], [12]] for [3, 7, 8, 9, 12]."""
+    runs: list[list[int]] = []
+    for k in keyframes:
+        if runs and k == runs[-1][-1] + 1:
+            runs[-1].append(k)
+        else:
+            runs.append([k])
+    return runs
+
+
+def _similarity(src: list[dict], dst: list[dict]) -> tuple[tuple[float, np.ndarray, np.ndarray], float]:
+    """(s, R, t) taking the frame of the camera rows `src` to that of the same cameras' `dst`
+    (x_dst = s R x_src + t: R the chordal mean of the cameras' rotations, then s and t from their centres),
+    and the RMS of the centres' residual."""
+    Rs = [camera_matrices(r)[1] for r in src]
+    Rd = [camera_matrices(r)[1] for r in dst]
+    U, _, Vt = np.linalg.svd(sum(b.T @ a for a, b in zip(Rs, Rd)))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    cs = np.array([[r["cx"], r["cy"], r["cz"]] for r in src])
+    cd = np.array([[r["cx"], r["cy"], r["cz"]] for r in dst])
+    ms, md = cs.mean(0), cd.mean(0)
+    s = float(np.sum((cd - md) * ((cs - ms) @ R.T)) / max(np.sum((cs - ms) ** 2), 1e-12))
+    t = md - s * R @ ms
+    return (s, R, t), float(np.sqrt(np.mean(np.sum((cd - (s * cs @ R.T + t)) ** 2, axis=1))))
+
+
+def _moved_row(row: dict, move: tuple[float, np.ndarray, np.ndarray]) -> dict:
+    """A camera row in the frame `move` takes its model to, as model 0."""
+    from scipy.spatial.transform import Rotation
+
+    s, R, t = move
+    R_cw = camera_matrices(row)[1] @ R.T
+    centre = s * R @ np.array([row["cx"], row["cy"], row["cz"]]) + t
+    qx, qy, qz, qw = (float(v) for v in Rotation.from_matrix(R_cw).as_quat())
+    tx, ty, tz = (float(v) for v in -R_cw @ centre)
+    return {**row, "model": 0, "qw": qw, "qx": qx, "qy": qy, "qz": qz, "tx": tx, "ty": ty, "tz": tz,
+            "cx": float(centre[0]), "cy": float(centre[1]), "cz": float(centre[2])}
 
 
 def _pruned_camera_rows(ordered: list, rows: list[dict], min_points: int) -> list[dict]:
@@ -773,28 +860,31 @@ def off_the_road(rows: list[dict], xyz: np.ndarray, max_change: float) -> list[i
 
 def _ranges(keyframes: list[int]) -> str:
     """'3, 7-9, 12' for [3, 7, 8, 9, 12]."""
-    runs: list[list[int]] = []
-    for k in keyframes:
-        if runs and k == runs[-1][-1] + 1:
-            runs[-1].append(k)
-        else:
-            runs.append([k])
-    return ", ".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else f"{r[0]}" for r in runs)
+    return ", ".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else f"{r[0]}" for r in _runs(keyframes))
 
 
 def _sparse_cloud(models: list) -> Cloud:
+    return _points_cloud([(i, p, None) for i, model in enumerate(models) for p in model.points3D.values()])
+
+
+def _points_cloud(points: list[tuple]) -> Cloud:
+    """The sparse cloud of (model index, pycolmap Point3D, similarity (s, R, t) to move it by or None)."""
     xyz, rgb, err, track, model_ix = [], [], [], [], []
-    for i, model in enumerate(models):
-        for p in model.points3D.values():
-            xyz.append(p.xyz)
-            rgb.append(p.color)
-            err.append(p.error)
-            track.append(p.track.length())
-            model_ix.append(i)
+    for i, p, move in points:
+        xyz.append(p.xyz if move is None else move[0] * move[1] @ p.xyz + move[2])
+        rgb.append(p.color)
+        err.append(p.error)
+        track.append(p.track.length())
+        model_ix.append(i)
     return Cloud(xyz=np.array(xyz).reshape(-1, 3), rgb=np.array(rgb, dtype=np.uint8).reshape(-1, 3),
                  extra={"reproj_error": np.array(err, np.float32), "track_length": np.array(track, np.uint16),
                         "model": np.array(model_ix, np.uint8)},
                  meta={"units": "sfm", "frame": "sfm", "note": "sparse SfM points, arbitrary similarity frame"})
+
+
+def _concat(a: Cloud, b: Cloud) -> Cloud:
+    return Cloud(xyz=np.vstack([a.xyz, b.xyz]), rgb=np.vstack([a.rgb, b.rgb]),
+                 extra={k: np.concatenate([a.extra[k], b.extra[k]]) for k in a.extra}, meta=a.meta)
 
 
 def read_cameras(path: Path, model: int = 0) -> list[dict]:
