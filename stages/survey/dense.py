@@ -42,7 +42,10 @@ from storage.tables import read_rows, table_meta
 class DenseParams:
     mode: str = "road"  # road | fronto
     # depth maps at this width (keyframes are downscaled to it, never up); at 320 a 0.3 m pothole 4-6 m away
-    # is 4 rows tall and vanishes into the 7 px window (rendered drive: found at 640, missed at 320)
+    # is 4 rows tall and vanishes into the 7 px window (rendered drive: found at 640, missed at 320). The
+    # rendered 10 s drive's 0.32 m, 106 mm pothole 3.1 m beside the path, seen only 5-6 m away: a 10-17 mm dip
+    # at 640 (recall 0.67, at 640x360 and at 1280x720), found at 1280 from the 1280x720 video (recall 1.00,
+    # depth error median 7.2 mm; that one at 34 mm, its floor hidden by its near rim), in 3.3x dense's time
     depth_width: int = 640
     source_offsets: tuple[int, ...] = (-2, -1, 1, 2)  # neighbour keyframes (by order) compared with a reference
     best_k: int = 2  # aggregate the best k source costs per pixel (occlusion robust)

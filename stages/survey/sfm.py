@@ -97,7 +97,8 @@ class SfmParams:
     # those keyframes' centres within `stitch_max_residual` keyframe spacings (RMS) of the mapper's: global SfM's
     # model can bend where the mapper's does not (the real walk: its first 45 keyframes rose from 1.2 to 6.3 m
     # over the road, flat in the mapper's; their road lay off the levelled drive and went uncovered). The walk's
-    # lost keyframes 119-143 fit at 0.44 spacings (7 cm) with 20, 0.59 with 10, 0.32 with 40
+    # lost keyframes 119-143 fit at 0.44 spacings (7 cm) with 20, 0.59 with 10, 0.32 with 40; stitched, 143 of
+    # its 144 keyframes in one model and 29% of the road within 8 m covered (global SfM's model: 141, 22%)
     stitch_common: int = 20
     stitch_max_residual: float = 1.0
     # without intrinsics, a known mounting pitch gives the focal length: the road's horizon lies f * tan(pitch)
