@@ -8,7 +8,7 @@ Each size runs twice: with the drive's intrinsics, and as a bare video (`bare`: 
 the focal length from the mounting pitch; --no-bare skips it). --trap renders the drive with one of the
 generator's traps of real footage as well (TRAPS: a skyline at infinity over a forward drive, letterbox bars with a watermark in them, both, water mirroring the sky in
 potholes (under a blue sky, or an overcast one: `overcast`, grey water as in the real walk clip), low-contrast
-asphalt, a bonnet in view, camera-shake blur), judged against the same truth.
+asphalt, a bonnet in view, camera-shake blur, a nearly level dash cam), judged against the same truth.
 
 Road coverage (road_coverage) is the issue's figure: of the road within 8 m of the camera path that a registered
 camera had in its picture (a rendered drive: the truth's carriageway; a real clip: everything within 8 m, its
@@ -45,7 +45,10 @@ TRAPS = {"skyline": {"backdrop": True},
          # worn grey asphalt: its grain at 30% of the contrast (the real 15-frame sequence's road looks so)
          "lowcontrast": {"asphalt_contrast": 0.3},
          "bonnet": {"bonnet_px": 54},  # the car's bonnet over the bottom 15% of the picture
-         "blur": {"shake_blur_px": 9.0}}  # camera shake smearing one frame in four
+         "blur": {"shake_blur_px": 9.0},  # camera shake smearing one frame in four
+         # a dash cam looking nearly level (3 degrees down): with -p sfm.use_known_intrinsics=false its focal
+         # comes from its height and the GNSS path, its pitch too small to give it
+         "level": {"pitch_deg": -3.0}}
 # road options of the traps (stages.synth.road.RoadParams), beside the rendering's
 TRAP_ROADS = {"water": {"n_water": 4}, "overcast": {"n_water": 4}}
 
@@ -97,6 +100,7 @@ def evaluate_drive(drive: Path, results: dict) -> dict:
     sfm_m = results["sfm"].metrics
     return {
         "keyframes": sfm_m["keyframes"], "registered_pct": 100 * sfm_m["registered_fraction"],
+        "mapping": sfm_m.get("mapping"), "focal_err_pct": 100 * (cams[0]["fx"] / truth[frames[0]["frame_index"]]["fx"] - 1),
         "off_road_keyframes": sfm_m.get("off_road_keyframes", 0), "n_models": sfm_m["n_models"],
         "scale_err_pct": 100 * (1 / s - 1), "scale_unc_pct": 100 * results["scale"].metrics["scale_rel_uncertainty"],
         "cam_pos_rms_mm": 1000 * float(np.sqrt((pos_err ** 2).mean())),

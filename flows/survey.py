@@ -16,12 +16,14 @@ from flows.cli import param_option, store_option
 from flows.pipelines import SURVEY
 
 # what a bare video needs to say about its camera, as shorthands written into the -p language
-SHORTHANDS = {"camera_height": "scale.camera_height_m", "camera_pitch": "sfm.camera_pitch_deg",
-              "focal_px": "sfm.focal_px"}
+# (the camera height scales the cloud, and with GNSS gives SfM the focal length of a level camera)
+SHORTHANDS = {"camera_height": ("scale.camera_height_m", "sfm.camera_height_m"),
+              "camera_pitch": ("sfm.camera_pitch_deg",), "focal_px": ("sfm.focal_px",)}
 
 
 def shorthand_params(args) -> list[str]:
-    return [f"{SHORTHANDS[k]}={getattr(args, k)}" for k in SHORTHANDS if getattr(args, k, None) is not None]
+    return [f"{key}={getattr(args, k)}" for k in SHORTHANDS if getattr(args, k, None) is not None
+            for key in SHORTHANDS[k]]
 
 
 def run_survey(session, drive: Path, params: dict | None = None, until: str | None = None) -> dict:
@@ -64,7 +66,8 @@ def register(subparsers) -> None:
     p.add_argument("--replace", action="store_true", help="let this drive replace the source of the survey of that id")
     p.add_argument("--camera-height", type=float, default=None, metavar="M",
                    help="camera height above the road in metres: the metric scale of a bare video "
-                        "(= -p scale.camera_height_m=M; default drive.json camera_height_m)")
+                        "(= -p scale.camera_height_m=M -p sfm.camera_height_m=M; default drive.json camera_height_m); "
+                        "with GNSS it gives a level camera's focal length")
     p.add_argument("--camera-pitch", type=float, default=None, metavar="DEG",
                    help="mounting pitch in degrees to the road, negative looks down (-15: the optical axis 15 "
                         "degrees below the road ahead); with GNSS and a focal length it gives SfM its initial poses, "

@@ -141,10 +141,11 @@ def test_bare_video_flags_are_shorthands_into_params():
     args = build_parser().parse_args(["survey", "clip.mp4", "--camera-height", "1.2", "--camera-pitch", "-12",
                                       "--focal-px", "480", "-p", "dense.depth_width=320"])
     given = shorthand_params(args) + args.param
-    assert given[:3] == ["scale.camera_height_m=1.2", "sfm.camera_pitch_deg=-12.0", "sfm.focal_px=480.0"]
+    assert given[:4] == ["scale.camera_height_m=1.2", "sfm.camera_height_m=1.2", "sfm.camera_pitch_deg=-12.0",
+                         "sfm.focal_px=480.0"]
     params = pipelines.parse_params(pipelines.SURVEY, given)
     from stages.survey import sfm
 
     sfm_params = sfm.STAGE.make_params(params["sfm"])
     assert scale.STAGE.make_params(params["scale"]).camera_height_m == 1.2
-    assert (sfm_params.focal_px, sfm_params.camera_pitch_deg) == (480.0, -12.0)
+    assert (sfm_params.focal_px, sfm_params.camera_pitch_deg, sfm_params.camera_height_m) == (480.0, -12.0, 1.2)

@@ -541,3 +541,27 @@ def test_a_track_the_mapper_lost_is_mapped_again_by_global_sfm(tmp_path):
     for i in added:
         j = i - 1 if i > 0 and k[i - 1] in own else i + 1
         assert 0.5 < np.linalg.norm(centres[i] - centres[j]) / abs(k[i] - k[j]) / np.median(pace) < 1.5, (k[i], pace)
+
+
+def test_a_level_camera_without_intrinsics_takes_its_focal_from_its_height_and_gnss(tmp_path):
+    """A dash cam pitched 3 degrees down gives no focal length by its pitch, and a forward drive does not pin it
+    (the mapper's estimate is far off); its height over the road and the GNSS path do: SfM at a wrong focal
+    stretches the scene across the view, so the camera stands too high or too low over the road."""
+    render = RenderParams(width=640, height=360, fps=15, duration_s=6.0, pitch_deg=-3.0)
+    write_drive(make_road(SCENE), tmp_path / "drive", DriveParams(render=render, write_mcap=False))
+    frames = run_plain(ingest.STAGE, ingest.IngestParams(), {"drive": tmp_path / "drive"},
+                       tmp_path / "ingest").outputs["frames"]
+    true_focal = read_rows(tmp_path / "drive" / "poses.parquet")[0]["fx"]
+    bare = sfm.SfmParams(use_known_intrinsics=False)  # drive.json's camera height (1.5 m), pitch and GNSS
+    io = run_plain(sfm.STAGE, bare, {"frames": frames}, tmp_path / "sfm")
+    m = io.metrics
+    assert m["mapping"] == "gnss_height_focal" and m["registered"] == m["keyframes"], m
+    assert abs(m["focal_from_height_px"] / true_focal - 1) < 0.03, (m["focal_from_height_px"], true_focal)
+    assert any("from the camera height of 1.5 m" in w for w in io.warnings), io.warnings
+    # the height sets it: a camera said to stand twice as high gets half the focal (the stretch that lifts it so)
+    high = run_plain(sfm.STAGE, replace(bare, camera_height_m=3.0), {"frames": frames}, tmp_path / "sfm_high")
+    assert abs(2 * high.metrics["focal_from_height_px"] / m["focal_from_height_px"] - 1) < 0.05, high.metrics
+    # off, the mapper estimates the lens from the images alone
+    off = run_plain(sfm.STAGE, replace(bare, focal_from_height=False), {"frames": frames}, tmp_path / "sfm_off")
+    assert off.metrics["mapping"] == "mapper", off.metrics
+    assert abs(off.metrics["focal_px"] / true_focal - 1) > 0.2, off.metrics

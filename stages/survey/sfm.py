@@ -44,8 +44,9 @@ class SfmParams:
     # without its GNSS, with the true intrinsics, its path was 20.8% of the path length off (RMS after a
     # similarity), global SfM's 0.07%. A mapper that still splits the drive after a relaxed pass hands it to global
     # SfM at COLMAP's prior focal (`_map`)
-    pose_init: str = "auto"  # auto | gnss | global | mapper
+    pose_init: str = "auto"  # auto | gnss | global | pitch_focal | height_focal | mapper
     camera_pitch_deg: float | None = None  # mounting pitch (negative looks down); None: from drive.json
+    camera_height_m: float = 0.0  # the camera's height over the road; 0: drive.json's (see focal_from_height)
     gnss_window: int = 6  # keyframes each side for the local line fit that smooths GNSS positions and heading
     ba_rounds: int = 4
     min_model_size: int = 3
@@ -108,7 +109,14 @@ class SfmParams:
     # error would move the focal by more than 20%, and the mapper estimates the lens instead
     focal_from_pitch: bool = True
     focal_from_pitch_min_deg: float = 5.0
-    focal_from_pitch_rounds: int = 2
+    focal_from_pitch_rounds: int = 2  # mappings at most, of the focal from the pitch or from the height
+    # without intrinsics and a pitch that gives the focal (a level dash cam), a known camera height and GNSS give
+    # it: SfM at a wrong focal f' stretches the scene across the view by f / f' and leaves it along the view, so
+    # with the path scaled to GNSS's the camera stands f / f' times its height over the road (rendered 6 s drive
+    # at -3 degrees of pitch, true 457 px: global SfM at the prior 768 px put it 0.905 m over the road for 1.5,
+    # hence 463 px; the mapper estimated 199 px, 3.44 m, hence 456 px). Needs 10 m of GNSS path
+    focal_from_height: bool = True
+    focal_from_height_min_path_m: float = 10.0
     pitch_check_deg: float = 3.0  # warn when the known intrinsics see the camera pitched this much off drive.json's
 
 
@@ -162,6 +170,11 @@ def _silenced_stderr():
         finally:
             os.dup2(saved, 2)
             os.close(saved)
+
+
+def _mount_height(meta: dict, params: SfmParams) -> float | None:
+    height = params.camera_height_m or (meta.get("drive") or {}).get("camera_height_m")
+    return float(height) if height else None
 
 
 def _mount_pitch(meta: dict, params: SfmParams) -> float | None:
@@ -286,10 +299,10 @@ def sfm(io: StageIO, params: SfmParams) -> None:
         _match_sequential(db, params)
         io.progress.update("sfm: features and matching", 2, 2)
         options = _mapper_options(params, intr, n_priors, len(names))
-        pitch = _mount_pitch(meta, params)
-        pose_init = _pose_init(params, intr, pitch, rows)
-        models, mapping, lens_model = _map(pose_init, db, image_root, rows, intr, pitch, options, work, params,
-                                           io.progress)
+        pitch, height = _mount_pitch(meta, params), _mount_height(meta, params)
+        pose_init = _pose_init(params, intr, pitch, height, rows)
+        models, mapping, lens_model = _map(pose_init, db, image_root, rows, intr, pitch, height, options, work,
+                                           params, io.progress)
         if not models:
             raise StageError(f"SfM could not reconstruct any model from {len(names)} keyframes "
                              "(too little texture or overlap?)")
@@ -329,6 +342,11 @@ def sfm(io: StageIO, params: SfmParams) -> None:
                 f"camera pitch of {pitch:g} degrees (where SfM sees the road's horizon; at that focal it sees the camera "
                 f"pitched {seen_pitch:.1f}); each degree of error in "
                 f"that pitch moves it by {100 * per_degree:.0f}%: pass --focal-px F where it is known")
+    if mapping.endswith("height_focal"):
+        io.metric("focal_from_height_px", focal)
+        io.warn(f"sfm: no intrinsics given: the focal length was set to {focal:.0f} px from the camera height of "
+                f"{height:g} m over the road and the GNSS path (the height SfM sees grows with the focal it holds); "
+                "each 1% of error in that height moves it by 1%: pass --focal-px F where it is known")
     if mapping == "global_assumed_focal":
         io.warn(f"sfm: the incremental mapper did not hold the drive in one model; mapped it whole by global SfM at an "
                 f"assumed focal length of {focal:.0f} px (1.2 x the picture's larger side): pass --focal-px F (or "
@@ -407,16 +425,19 @@ def _mapper_options(params: SfmParams, intr: dict | None, n_priors: int, n_keyfr
     return options
 
 
-def _pose_init(params: SfmParams, intr: dict | None, pitch: float | None, rows: list[dict]) -> str:
-    """'gnss', 'global', 'pitch_focal' or 'mapper': auto picks gnss when intrinsics, mounting pitch and 3+ GNSS
-    fixes are known, else global when the intrinsics are, else pitch_focal when a steep enough pitch is."""
+def _pose_init(params: SfmParams, intr: dict | None, pitch: float | None, height: float | None,
+               rows: list[dict]) -> str:
+    """'gnss', 'global', 'pitch_focal', 'height_focal' or 'mapper': auto picks gnss when intrinsics, mounting pitch
+    and 3+ GNSS fixes are known, else global when the intrinsics are, else pitch_focal when a steep enough pitch is,
+    else height_focal when the camera height and GNSS are."""
     if params.pose_init == "auto":
         if intr and pitch is not None and _gnss_fixes(rows) >= 3:
             return "gnss"
         if intr:
             return "global"
-        pitch_known = pitch is not None and abs(pitch) >= params.focal_from_pitch_min_deg
-        return "pitch_focal" if pitch_known and params.focal_from_pitch else "mapper"
+        if pitch is not None and abs(pitch) >= params.focal_from_pitch_min_deg and params.focal_from_pitch:
+            return "pitch_focal"
+        return "height_focal" if height and _gnss_fixes(rows) >= 3 and params.focal_from_height else "mapper"
     return params.pose_init
 
 
@@ -425,9 +446,10 @@ def _gnss_fixes(rows: list[dict]) -> int:
 
 
 def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dict | None, pitch: float | None,
-         options, work: Path, params: SfmParams, progress) -> tuple[dict, str, object]:
+         height: float | None, options, work: Path, params: SfmParams, progress) -> tuple[dict, str, object]:
     """Models by index, how they were made, and the model whose lens the mapper estimated (or None): one
-    GNSS-initialised model ('gnss'); what global SfM finds ('global'); or what COLMAP's incremental mapper finds
+    GNSS-initialised model ('gnss'); what global SfM finds ('global'); models at the focal the pitch or the
+    camera height gives ('gnss_pitch_focal', 'global_height_focal', ...); or what COLMAP's incremental mapper finds
     ('mapper'; 'relaxed' when mapped once more with relaxed registration because it split the drive), mapped again
     by global SfM from the mapper's lens ('mapper+global', 'relaxed+global'), or, if it is still split, by global
     SfM at the assumed focal ('global_assumed_focal')."""
@@ -443,12 +465,25 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
     if pose_init == "pitch_focal":
         if pitch is None or intr:
             raise StageError("sfm: pose_init=pitch_focal needs camera_pitch_deg (drive.json or params) and no intrinsics")
-        found = _pitch_focal_models(db, image_root, rows, pitch, work, params, progress)
+        found = _focal_measured_models(db, image_root, rows, lambda m: focal_from_pitch(m, pitch), "pitch_focal",
+                                       pitch, work, params, progress)
         if found is not None:
             return (*found, None)
         pose_init = "mapper"  # the horizon is not where a camera looking down by `pitch` would see it
+    if pose_init == "height_focal":
+        if not height or intr or _gnss_fixes(rows) < 3:
+            raise StageError("sfm: pose_init=height_focal needs the camera height (drive.json or params), GNSS and "
+                             "no intrinsics")
+        keyframe_of = {r["image"]: r["keyframe"] for r in rows}
+        found = _focal_measured_models(db, image_root, rows,
+                                       lambda m: focal_from_height(m, rows, keyframe_of, height, params),
+                                       "height_focal", pitch, work, params, progress)
+        if found is not None:
+            return (*found, None)
+        pose_init = "mapper"  # too little GNSS path, or no road under the cameras to stand over
     if pose_init != "mapper":
-        raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss, global, pitch_focal or mapper")
+        raise StageError(f"sfm: unknown pose_init {params.pose_init!r}; use auto, gnss, global, pitch_focal, "
+                         "height_focal or mapper")
     done = [0]
 
     def next_image() -> None:
@@ -483,29 +518,52 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
     return models, mapping, estimated
 
 
-def _pitch_focal_models(db: Path, image_root: Path, rows: list[dict], pitch: float, work: Path, params: SfmParams,
-                        progress) -> tuple[dict, str] | None:
-    """Models mapped at the focal length the mounting pitch gives, and how ('gnss_pitch_focal' where the drive
-    has GNSS, else 'global_pitch_focal'); None when the horizon is not where a camera pitched so would see it.
-    The horizon's row is measured at COLMAP's prior focal with k1 held at 0, then again at the focal it gave,
-    until the two agree within 1% (`focal_from_pitch_rounds` mappings at most): a lens with distortion moves the
-    row a little with the focal (the real walk, pitch -27.7 as seen at 531 px: 483 px, then 506)."""
+def _focal_measured_models(db: Path, image_root: Path, rows: list[dict], measure, how: str, pitch: float | None,
+                           work: Path, params: SfmParams, progress) -> tuple[dict, str] | None:
+    """Models mapped at the focal length `measure` (a model -> px, or None) gives, and how ('gnss_' + `how` where
+    the drive has GNSS and a pitch, else 'global_' + `how`); None when it gives none. It is measured at COLMAP's
+    prior focal with k1 held at 0, then again at the focal it gave, until the two agree within 1%
+    (`focal_from_pitch_rounds` mappings at most): a lens with distortion moves the horizon's row a little with
+    the focal (the real walk, pitch -27.7 as seen at 531 px: 483 px, then 506)."""
     models = _global_models(db, image_root, work / "global_prior", params, progress)
-    used, mapping = None, "gnss_pitch_focal" if _gnss_fixes(rows) >= 3 else "global_pitch_focal"
+    used = None
+    mapping = ("gnss_" if pitch is not None and _gnss_fixes(rows) >= 3 else "global_") + how
     for round_ in range(params.focal_from_pitch_rounds):
-        focal = focal_from_pitch(_largest_model(models), pitch) if models else None
+        focal = measure(_largest_model(models)) if models else None
         if focal is None or (used is not None and abs(focal - used) <= 0.01 * used):
             break
         _set_lens(db, focal)
         progress.update(f"sfm: pairs verified again at {focal:.0f} px", 0, 1)
         _match_sequential(db, params)  # calibrated now (essential matrices)
         progress.update(f"sfm: pairs verified again at {focal:.0f} px", 1, 1)
-        if mapping == "gnss_pitch_focal":  # as if the focal were known
+        if mapping.startswith("gnss_"):  # as if the focal were known
             models = {0: gnss_initialised_model(db, image_root, rows, pitch, work / f"tri{round_}", params, progress)}
         else:
             models = _global_models(db, image_root, work / f"global{round_}", params, progress, refine_k1=True)
         used = focal
     return None if used is None else (models, mapping)
+
+
+def focal_from_height(model, rows: list[dict], keyframe_of: dict, height_m: float, params: SfmParams) -> float | None:
+    """The focal length (px) at which `model`, its path scaled to the GNSS fixes of `rows`, puts its cameras
+    `height_m` over the road they see (see SfmParams.focal_from_height); None with under
+    focal_from_height_min_path_m of GNSS path or no road height."""
+    from stages.geometry.transform import umeyama
+
+    fixes = {r["keyframe"]: r for r in rows if r.get("east_m") is not None}
+    cams = [c for c in _camera_rows(0, model, keyframe_of) if c["keyframe"] in fixes]
+    if len(cams) < 3:
+        return None
+    gnss = np.array([[fixes[c["keyframe"]].get(k) or 0.0 for k in ("east_m", "north_m", "up_m")] for c in cams])
+    if np.linalg.norm(np.ptp(gnss[:, :2], axis=0)) < params.focal_from_height_min_path_m:
+        return None
+    scale, _, _ = umeyama(np.array([[c["cx"], c["cy"], c["cz"]] for c in cams]), gnss, with_scale=True)
+    points = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
+    heights = np.array([road_height(c, points)[0] for c in cams])
+    heights = heights[np.isfinite(heights) & (heights > 0)]
+    if len(heights) < 3:
+        return None
+    return float(_lens(model).mean_focal_length() * scale * np.median(heights) / height_m)
 
 
 def _lens(model):
