@@ -384,6 +384,7 @@ def _match_sequential(db: Path, params: SfmParams) -> None:
     """Match each keyframe with its `overlap` neighbours (plus loop closure with a vocabulary tree)."""
     import pycolmap
 
+    _quiet_colmap()  # again: a global mapping before (verifying again at a new focal) turns COLMAP's log back on
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = params.num_threads
     pairing = pycolmap.SequentialPairingOptions()
@@ -551,7 +552,9 @@ def focal_from_height(model, rows: list[dict], keyframe_of: dict, height_m: floa
     from stages.geometry.transform import umeyama
 
     fixes = {r["keyframe"]: r for r in rows if r.get("east_m") is not None}
-    cams = [c for c in _camera_rows(0, model, keyframe_of) if c["keyframe"] in fixes]
+    # without the cameras BA threw off the drive: one of 45 pulled the rendered level drive's scale 3% off
+    cams = [c for c in _on_track(_camera_rows(0, model, keyframe_of), params.abs_pose_min_inliers)
+            if c["keyframe"] in fixes]
     if len(cams) < 3:
         return None
     gnss = np.array([[fixes[c["keyframe"]].get(k) or 0.0 for k in ("east_m", "north_m", "up_m")] for c in cams])
