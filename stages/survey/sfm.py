@@ -114,7 +114,8 @@ class SfmParams:
     # it: SfM at a wrong focal f' stretches the scene across the view by f / f' and leaves it along the view, so
     # with the path scaled to GNSS's the camera stands f / f' times its height over the road (rendered 6 s drive
     # at -3 degrees of pitch, true 457 px: global SfM at the prior 768 px put it 0.905 m over the road for 1.5,
-    # hence 463 px; the mapper estimated 199 px, 3.44 m, hence 456 px). Needs 10 m of GNSS path
+    # hence 463 px; the mapper estimated 199 px, 3.44 m, hence 456 px; the 10 s drive: 445 px, -2.6%, the height
+    # SfM sees over the road 2.7% low at the true focal). Needs 10 m of GNSS path
     focal_from_height: bool = True
     focal_from_height_min_path_m: float = 10.0
     pitch_check_deg: float = 3.0  # warn when the known intrinsics see the camera pitched this much off drive.json's
