@@ -476,9 +476,7 @@ def _map(pose_init: str, db: Path, image_root: Path, rows: list[dict], intr: dic
         if not height or intr or _gnss_fixes(rows) < 3:
             raise StageError("sfm: pose_init=height_focal needs the camera height (drive.json or params), GNSS and "
                              "no intrinsics")
-        keyframe_of = {r["image"]: r["keyframe"] for r in rows}
-        found = _focal_measured_models(db, image_root, rows,
-                                       lambda m: focal_from_height(m, rows, keyframe_of, height, params),
+        found = _focal_measured_models(db, image_root, rows, lambda m: focal_from_height(m, rows, height, params),
                                        "height_focal", pitch, work, params, progress)
         if found is not None:
             return (*found, None)
@@ -546,7 +544,7 @@ def _focal_measured_models(db: Path, image_root: Path, rows: list[dict], measure
     return None if used is None else (models, mapping)
 
 
-def focal_from_height(model, rows: list[dict], keyframe_of: dict, height_m: float, params: SfmParams) -> float | None:
+def focal_from_height(model, rows: list[dict], height_m: float, params: SfmParams) -> float | None:
     """The focal length (px) at which `model`, its path scaled to the GNSS fixes of `rows`, puts its cameras
     `height_m` over the road they see (see SfmParams.focal_from_height); None with under
     focal_from_height_min_path_m of GNSS path or no road height."""
@@ -554,15 +552,14 @@ def focal_from_height(model, rows: list[dict], keyframe_of: dict, height_m: floa
 
     fixes = {r["keyframe"]: r for r in rows if r.get("east_m") is not None}
     # without the cameras BA threw off the drive: one of 45 pulled the rendered level drive's scale 3% off
-    cams = [c for c in _on_track(_camera_rows(0, model, keyframe_of), params.abs_pose_min_inliers)
-            if c["keyframe"] in fixes]
+    cams = [c for c in _pruned_camera_rows([model], rows, params.abs_pose_min_inliers) if c["keyframe"] in fixes]
     if len(cams) < 3:
         return None
     gnss = np.array([[fixes[c["keyframe"]].get(k) or 0.0 for k in ("east_m", "north_m", "up_m")] for c in cams])
     if np.linalg.norm(np.ptp(gnss[:, :2], axis=0)) < params.focal_from_height_min_path_m:
         return None
     scale, _, _ = umeyama(np.array([[c["cx"], c["cy"], c["cz"]] for c in cams]), gnss, with_scale=True)
-    points = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
+    points = _sparse_cloud([model]).xyz
     heights = np.array([road_height(c, points)[0] for c in cams])
     heights = heights[np.isfinite(heights) & (heights > 0)]
     if len(heights) < 3:
@@ -781,7 +778,8 @@ def _runs(keyframes: list[int]) -> list[list[int]]:
 def _similarity(src: list[dict], dst: list[dict]) -> tuple[tuple[float, np.ndarray, np.ndarray], float]:
     """(s, R, t) taking the frame of the camera rows `src` to that of the same cameras' `dst`
     (x_dst = s R x_src + t: R the chordal mean of the cameras' rotations, then s and t from their centres),
-    and the RMS of the centres' residual."""
+    and the RMS of the centres' residual. Not umeyama on the centres: along a nearly straight track they
+    leave the roll about it free."""
     Rs = [camera_matrices(r)[1] for r in src]
     Rd = [camera_matrices(r)[1] for r in dst]
     U, _, Vt = np.linalg.svd(sum(b.T @ a for a, b in zip(Rs, Rd)))
