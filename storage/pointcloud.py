@@ -63,6 +63,17 @@ class Cloud:
             meta=dict(self.meta),
         )
 
+    def transformed(self, T: np.ndarray) -> Cloud:
+        """The cloud moved by a 4x4 similarity, its length columns (meta `length_columns`: a dense point's
+        footprint) scaled with the coordinates."""
+        out = self.subset(np.arange(len(self)))
+        out.xyz = self.xyz @ T[:3, :3].T + T[:3, 3]
+        s = float(np.cbrt(abs(np.linalg.det(T[:3, :3]))))
+        for k in self.meta.get("length_columns", []):
+            if k in out.extra:
+                out.extra[k] = (out.extra[k] * s).astype(out.extra[k].dtype)
+        return out
+
 
 def _las_scale(xyz: np.ndarray) -> float:
     """Finest power-of-ten scale that keeps int32 coordinates in range: 0.1 mm or finer for a metric cloud under

@@ -17,10 +17,9 @@ from storage.stage import StageError, run_plain
 from storage.tables import read_rows, read_table, table_meta, write_table
 
 
-def run_chain(tmp_path, xyz, method="msac", tiling="static", views=None, rgb=None, **pothole_overrides):
+def run_chain(tmp_path, xyz, method="msac", tiling="static", extra=None, rgb=None, **pothole_overrides):
     """The declared potholes pipeline, step by step without a store."""
-    extra = {} if views is None else {"views_agreeing": views}
-    src = write_las(tmp_path / "in.laz", Cloud(xyz, rgb=rgb, extra=extra, meta={"input_units": "m"}))
+    src = write_las(tmp_path / "in.laz", Cloud(xyz, rgb=rgb, extra=extra or {}, meta={"input_units": "m"}))
     params = {"tiles": {"mode": tiling}, "plane_fit": {"method": method}, "potholes": pothole_overrides}
     res = pipelines.run(pipelines.PlainRunner(tmp_path), POTHOLES, {}, params,
                         done={"pointcloud_import": pipelines.given(cloud=src)},
@@ -268,11 +267,28 @@ def test_a_depression_confirmed_by_one_view_only_is_rejected(tmp_path):
     level_xy = ((xyz - matrix[:3, 3]) @ matrix[:3, :3])[:, :2]
     weak = BOWLS[2]
     views = np.where(np.hypot(level_xy[:, 0] - weak.x, level_xy[:, 1] - weak.y) < 2 * weak.radius, 1, 3).astype(np.uint8)
-    run = run_chain(tmp_path, xyz, views=views)
+    run = run_chain(tmp_path, xyz, extra={"views_agreeing": views})
     found = to_level(read_rows(run["p_potholes"]), matrix)
     near = lambda b: [p for p in found if math.hypot(p[0] - b.x, p[1] - b.y) < 0.2 * b.radius]  # noqa: E731
     assert near(BOWLS[0]) and near(BOWLS[1]) and not near(weak)
     assert any("one_view" in r["why"] for r in run["metrics"]["rejected"])
+
+
+@pytest.mark.parametrize("far", [False, True])
+def test_a_pothole_narrower_than_the_footprint_it_was_seen_with_is_below_the_resolution(tmp_path, far):
+    """Dense clouds carry each point's `footprint` (the road its matching window spanned); the 0.3 m bowl seen
+    only through a 0.4 m footprint (from afar) cannot be told from the window's correlated noise."""
+    xyz, matrix = road_patch(n=200_000)
+    level_xy = ((xyz - matrix[:3, 3]) @ matrix[:3, :3])[:, :2]
+    small = BOWLS[2]
+    seen_far = np.hypot(level_xy[:, 0] - small.x, level_xy[:, 1] - small.y) < 2 * small.radius
+    foot = np.where(seen_far & far, 0.4, 0.05).astype(np.float32)
+    run = run_chain(tmp_path, xyz, extra={"footprint": foot})
+    found = to_level(read_rows(run["p_potholes"]), matrix)
+    near = lambda b: [p for p in found if math.hypot(p[0] - b.x, p[1] - b.y) < 0.2 * b.radius]  # noqa: E731
+    assert near(BOWLS[0]) and near(BOWLS[1])
+    assert bool(near(small)) is not far
+    assert any("unresolved" in r["why"] for r in run["metrics"]["rejected"]) is far
 
 
 def _water_in_a_bowl(fill: float = 0.7, noise: float = 0.003):

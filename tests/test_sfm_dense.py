@@ -193,6 +193,26 @@ def test_dense_cloud_and_metric_frame(metric):
     assert len(heights) >= 3 and abs(np.median(heights) - 1.5) < 0.05, heights
 
 
+def test_each_dense_point_knows_the_road_its_matching_window_spans(metric):
+    """`footprint`: the window's extent on the road at the finest view of the point, a length scaled to metres
+    with the cloud; never finer than the window at the nearest camera's range, and coarser with range."""
+    d, m = metric
+    sfm_cloud, metric_cloud = read_cloud(d.outputs["cloud"]), read_cloud(m.outputs["cloud"])
+    assert metric_cloud.meta["length_columns"] == ["footprint"]
+    s = m.metrics["scale"]
+    assert np.allclose(metric_cloud.extra["footprint"], s * sfm_cloud.extra["footprint"], rtol=1e-5)
+    cams = read_rows(m.outputs["cameras"])
+    centres = np.array([[c["cx"], c["cy"], c["cz"]] for c in cams])
+    nearest = np.min(np.linalg.norm(metric_cloud.xyz[:, None] - centres[None], axis=2), axis=1)
+    across = dense.DenseParams().window * nearest / cams[0]["fx"]  # 320 px wide: the depth maps' own focal
+    foot = metric_cloud.extra["footprint"]
+    assert np.all(foot >= 0.999 * across)
+    assert 1.2 < np.median(foot / across) < 3.0  # stretched along the view by the grazing angle (the road at 2-6 m)
+    # coarser farther out (the nearest camera is not always the one that saw a point; medians 0.15 and 0.25 m)
+    near, far = np.median(foot[nearest < 3.0]), np.median(foot[nearest >= 4.0])
+    assert far > 1.3 * near, (near, far)
+
+
 def test_metric_road_matches_truth(drive, reconstruction, metric):
     _, m = metric
     frames = read_rows(reconstruction["ingest"].outputs["frames"])

@@ -19,8 +19,11 @@
    shallow (15-25 mm). When the cloud comes from our dense stage, each point says how many other
    depth maps agreed with it (`views_agreeing`); a candidate whose points were confirmed by one view
    only, on average, was seen too poorly to be measured (rendered drives: 6 of 9 false positives at
-   1.00-1.01, true potholes at 1.10 or more). A candidate whose max depth is under `min_depth_snr` times
-   its rim's RMS residual is the road's roughness or the cloud's noise ("noise"); one whose rim is not above its
+   1.00-1.01, true potholes at 1.10 or more), and each point the road its matching window spanned
+   (`footprint`): a candidate narrower than that was below the depth's resolution where it was seen
+   ("unresolved"; the far road's correlated noise makes such dips). A candidate whose max depth is under
+   `min_depth_snr` times its rim's RMS residual is the road's roughness or the cloud's noise ("noise"); one
+   whose rim is not above its
    floor all round is a step in the surface, not a hole ("step"). Confidence combines
    coverage, density and depth-to-noise.
 5. Water: standing water in a pothole mirrors the sky, so the cloud has a hole where its surface is. A
@@ -107,6 +110,11 @@ class PotholeParams:
     deep_m: float = 0.04  # candidates at least this deep need only deep_min_coverage
     deep_min_coverage: float = 0.6
     min_views: float = 1.05  # mean views_agreeing of a candidate's points, when the cloud has it
+    # a pothole at least this many of its points' footprints across (the road the dense matching window spans
+    # there, when the cloud has it): a narrower dip is below the depth's resolution, as the window's correlated
+    # noise is (rendered drive with the far road kept: a 0.12 m, 43 mm 'pothole' 3.4 m beside the path, seen from
+    # 6 m away through a 0.2 m footprint; the true potholes found were 2.5-12 footprints across)
+    min_resolved: float = 1.0
     min_density_ratio: float = 0.35
     # max depth: the deepest point of the depth surface smoothed over min(depth_sigma_m, depth_sigma_frac x
     # diameter), at least a cell (half a cell for a pothole under 4 cells across). The deepest of a wide
@@ -137,6 +145,7 @@ class Surface:
     point_cell: np.ndarray  # flat cell index of every point, sorted
     point_height: np.ndarray  # the points' heights in that order
     views: np.ndarray | None = None  # mean views_agreeing per cell, when the cloud has it
+    footprint: np.ndarray | None = None  # mean footprint per cell (the dense matching window's), when the cloud has it
     rgb: np.ndarray | None = None  # mean colour per cell (ny, nx, 3), when the cloud has it
 
     @property
@@ -187,7 +196,8 @@ def interpolated_median(counts: np.ndarray) -> float:
 
 
 def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, cell: float,
-                  views: np.ndarray | None = None, rgb: np.ndarray | None = None) -> Surface:
+                  views: np.ndarray | None = None, rgb: np.ndarray | None = None,
+                  footprint: np.ndarray | None = None) -> Surface:
     grid = Grid.covering(levelled[:, :2], cell, pad=3)
     flat = grid.flat_index(levelled[:, :2])
     h, counts = grid.robust_mean(flat, height, params.blunder_m)
@@ -203,11 +213,12 @@ def build_surface(levelled: np.ndarray, height: np.ndarray, params: PotholeParam
         surface, _ = robust_surface(h, valid, params.surface_sigma_m / cell, (0.01, 0.006), start=start)
     order = np.argsort(flat, kind="stable")
     cell_views = None if views is None else grid.mean(flat, views.astype(np.float64))
+    cell_foot = None if footprint is None else grid.mean(flat, footprint.astype(np.float64))
     cell_rgb = None
     if rgb is not None:
         n_all = grid.counts(flat)
         cell_rgb = np.stack([grid.mean(flat, rgb[:, k].astype(np.float64), n_all) for k in range(3)], axis=-1)
-    return Surface(grid, counts, h, surface, plane_z, flat[order], height[order], cell_views, cell_rgb)
+    return Surface(grid, counts, h, surface, plane_z, flat[order], height[order], cell_views, cell_foot, cell_rgb)
 
 
 def disk(radius: int) -> np.ndarray:
@@ -383,6 +394,9 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         reasons.append("shallow")
     if diameter < params.min_diameter_m:
         reasons.append("small")
+    if surf.footprint is not None and inside.any() and diameter < params.min_resolved * float(
+            np.nanmedian(surf.footprint[win][inside])):
+        reasons.append("unresolved")
     if not water and math.isfinite(rim_rms) and max_depth < params.min_depth_snr * rim_rms:
         reasons.append("noise")
     if not water and deep_points(points, local, inside, params.min_depth_m) < params.min_support_points:
@@ -579,14 +593,14 @@ def add_lonlat(rows: list[dict], meta: dict) -> None:
 
 
 def detect(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, report_points: np.ndarray | None = None,
-           views: np.ndarray | None = None, rgb: np.ndarray | None = None
+           views: np.ndarray | None = None, rgb: np.ndarray | None = None, footprint: np.ndarray | None = None
            ) -> tuple[Surface, list[dict], np.ndarray, np.ndarray]:
     """(surface grid, measured candidates (accepted and rejected), per-point pothole index (-1 none),
     per-point depth below the local surface)."""
     if params.surface not in SURFACES:
         raise StageError(f"potholes: unknown surface {params.surface!r}; use local or plane")
     cell = params.cell_m if params.cell_m > 0 else auto_cell(levelled[:, :2], params.points_per_cell)
-    surf = build_surface(levelled, height, params, cell, views, rgb)
+    surf = build_surface(levelled, height, params, cell, views, rgb, footprint)
     flat = surf.grid.flat_index(levelled[:, :2])
     report_cells = None
     if report_points is not None:
@@ -632,7 +646,7 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
         # local surface is fitted to the levelled heights directly and carries crown, grade and warp.
         height = levelled[:, 2]
     surf, found, point_owner, depth = detect(levelled, height, params, report_points, cloud.extra.get("views_agreeing"),
-                                             cloud.rgb)
+                                             cloud.rgb, cloud.extra.get("footprint"))
     back = invert(matrix)
     units = cloud.meta.get("input_units", "m")
     rows, rejected, rejects = [], {}, []

@@ -58,11 +58,13 @@ class DenseParams:
     # 12 mm at 8-11 m, 22 mm beyond)
     max_range: float = 4.0
     # ... and road that no keyframe sees within max_range, out to this many camera heights, in the views nearest to
-    # it: the road ahead of the last keyframe and beside a short path is seen no closer. Off by default (at most
-    # max_range): on one rendered drive's SfM (recall/precision, road covered within 8 m) 0.67/1.00 76% without,
-    # 1.00/0.80 87% at 7, 1.00/0.50 88% at 12 (ghost potholes in the far road); a real 15-still sequence: 42% at
-    # 7, 66% at 12. For short sequences whose keyframes see the road only from afar, at the cost of false holes
-    far_range: float = 0.0
+    # it: the road ahead of the last keyframe and beside the path is seen no closer (0: none). Its dips narrower
+    # than the matching window's footprint there are noise (each point's `footprint`; the potholes stage's
+    # "unresolved"). Rendered 10 s drive (recall/precision, road covered within 8 m): 0.67/1.00 76% at 0, 0.67/1.00
+    # 87% at 7 (0.67/0.75 before the footprint guard: a 0.12 m '43 mm pothole' 3.4 m beside the path); the water,
+    # overcast and level traps: precision 1.00, 1.00, 0.60 at 7 (0.75 and 0.50 at 0), road 88%, 84%, 89%; the real
+    # walk clip 29% -> 32%
+    far_range: float = 7.0
     window: int = 7  # ZNCC window (pixels, odd)
     min_zncc: float = 0.6
     min_texture: float = 2.0  # grey-level std in the window below which a pixel is not matched
@@ -347,8 +349,20 @@ def consistent(views: list[View], depths: dict[int, np.ndarray], i: int, neighbo
     return world, agree, valid
 
 
-def fuse(points: np.ndarray, rgb: np.ndarray, conf: np.ndarray, views_n: np.ndarray, voxel: float) -> Cloud:
-    """Average points, colours and confidence per voxel; keep the per-voxel support."""
+def footprint(K: np.ndarray, cam: np.ndarray, normal: np.ndarray | None, window: int) -> np.ndarray:
+    """Per camera-frame point: the side of the square of road that the matching window spans there (across the
+    view: window x range / focal; along it stretched by the grazing angle on the road plane, `normal` in the
+    camera frame; fronto mode, no plane: not stretched). A dip narrower than this is averaged into the window,
+    and noise correlated over one window looks like a dip this wide: the resolution of the depth at that point."""
+    r = np.linalg.norm(cam, axis=1)
+    cos = np.abs(cam @ normal) / np.maximum(r, 1e-12) if normal is not None else np.ones(len(cam))
+    return window * r / K[0, 0] / np.sqrt(np.maximum(cos, 0.05))
+
+
+def fuse(points: np.ndarray, rgb: np.ndarray, conf: np.ndarray, views_n: np.ndarray, foot: np.ndarray,
+         voxel: float) -> Cloud:
+    """Average points, colours and confidence per voxel; keep the per-voxel support and the finest footprint
+    any view had of it (a length in the cloud's units: meta `length_columns`)."""
     keys = np.floor(points / voxel).astype(np.int64)
     _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
@@ -361,9 +375,13 @@ def fuse(points: np.ndarray, rgb: np.ndarray, conf: np.ndarray, views_n: np.ndar
     colors = np.column_stack([wmean(rgb[:, k].astype(float)) for k in range(3)])
     agree = np.zeros(len(counts), np.int64)
     np.maximum.at(agree, inverse, views_n)
+    finest = np.full(len(counts), np.inf)
+    np.minimum.at(finest, inverse, foot)
     return Cloud(xyz=xyz, rgb=colors, extra={"confidence": (wsum / counts).astype(np.float32),
                                               "samples": np.minimum(counts, 65535).astype(np.uint16),
-                                              "views_agreeing": np.minimum(agree, 255).astype(np.uint8)})
+                                              "views_agreeing": np.minimum(agree, 255).astype(np.uint8),
+                                              "footprint": finest.astype(np.float32)},
+                 meta={"length_columns": ["footprint"]})
 
 
 def dense(io: StageIO, params: DenseParams) -> None:
@@ -376,15 +394,16 @@ def dense(io: StageIO, params: DenseParams) -> None:
         raise StageError(f"dense: SfM model {params.model} has {len(views)} registered keyframe(s); need 2")
     sparse = read_cloud(io.input("sparse"))
     sparse_xyz = sparse.xyz[sparse.extra["model"] == params.model] if "model" in sparse.extra else sparse.xyz
-    depths, confs, neighbours, units = _depth_maps(views, sparse_xyz, params, device, io.progress)
+    depths, confs, neighbours, units, normals = _depth_maps(views, sparse_xyz, params, device, io.progress)
     if not depths:
         raise StageError("dense: no reference keyframe had enough sparse points to set up the sweep")
-    points, colors, conf, support, n_depth_px = _consistent_points(views, depths, confs, neighbours, params)
+    points, colors, conf, support, foot, n_depth_px = _consistent_points(views, depths, confs, neighbours, normals,
+                                                                         params)
     if len(points) == 0:
         raise StageError("dense: no depth survived the consistency check (poses or texture too poor)")
     unit = float(np.median(units))
-    cloud = fuse(points, colors, conf, support, params.voxel * unit)
-    cloud.meta = {"units": "sfm", "frame": "sfm", "mode": params.mode, "scene_unit": unit,
+    cloud = fuse(points, colors, conf, support, foot, params.voxel * unit)
+    cloud.meta = {**cloud.meta, "units": "sfm", "frame": "sfm", "mode": params.mode, "scene_unit": unit,
                   "scene_unit_is": "median camera height above road" if params.mode == "road" else "median depth",
                   "cameras": str(cameras_path)}
     write_las(io.output("cloud", "dense.laz", kind="pointcloud"), cloud)
@@ -412,16 +431,18 @@ def sweep_plan(centres: np.ndarray, camera_height: float | None, params: DensePa
 
 
 def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, device, progress
-                ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, list[int]], list[float]]:
+                ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, list[int]], list[float],
+                           dict[int, np.ndarray | None]]:
     """Plane-sweep depth and confidence for every `ref_stride`-th view (every view of sparse keyframes), with the
-    neighbours each used and its scene unit; views without neighbours, sweep hypotheses or road pixels are
-    skipped, and so are the pixels of static overlays."""
+    neighbours each used, its scene unit and its road plane's normal (camera frame; None in fronto mode); views
+    without neighbours, sweep hypotheses or road pixels are skipped, and so are the pixels of static overlays."""
     centres = np.array([v.centre for v in views])
     ups = road_up_vectors([v.R for v in views], centres, sparse_xyz)
     depths: dict[int, np.ndarray] = {}
     confs: dict[int, np.ndarray] = {}
     units: list[float] = []
     neighbours: dict[int, list[int]] = {}
+    normals: dict[int, np.ndarray | None] = {}
     expected = None
     if params.mode == "road":  # the camera height over the whole drive guards each view's road plane
         planes = [local_road_plane(views[i], sparse_xyz, ups[i]) for i in range(0, len(views), max(1, params.ref_stride))]
@@ -445,17 +466,18 @@ def _depth_maps(views: list[View], sparse_xyz: np.ndarray, params: DenseParams, 
                             rows=(int(rows_used[0]), int(rows_used[-1]) + 1))
         depth, conf = np.where(keep, depth, 0), np.where(keep, conf, 0)
         depths[i], confs[i], neighbours[i] = depth, conf, nb
+        normals[i] = normal if params.mode == "road" else None
         units.append(unit)
     progress.update("dense: reference views", len(refs), len(refs))
-    return depths, confs, neighbours, units
+    return depths, confs, neighbours, units, normals
 
 
 def _consistent_points(views: list[View], depths: dict[int, np.ndarray], confs: dict[int, np.ndarray],
-                       neighbours: dict[int, list[int]], params: DenseParams
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+                       neighbours: dict[int, list[int]], normals: dict[int, np.ndarray | None], params: DenseParams
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
     """The depth pixels that at least `min_consistent` neighbours agree with, as world points with their
-    colour, confidence and number of agreeing views; and how many depth pixels there were in all."""
-    pts, cols, cfs, sup = [], [], [], []
+    colour, confidence, number of agreeing views and footprint; and how many depth pixels there were in all."""
+    pts, cols, cfs, sup, foot = [], [], [], [], []
     n_depth_px = 0
     for i in depths:
         world, agree, valid = consistent(views, depths, i, neighbours[i], params)
@@ -465,7 +487,9 @@ def _consistent_points(views: list[View], depths: dict[int, np.ndarray], confs: 
         cols.append(views[i].rgb[valid][good])
         cfs.append(confs[i][valid][good])
         sup.append(agree[good])
-    return np.concatenate(pts), np.concatenate(cols), np.concatenate(cfs), np.concatenate(sup), n_depth_px
+        foot.append(footprint(views[i].K, world[good] @ views[i].R.T + views[i].t, normals[i], params.window))
+    return (np.concatenate(pts), np.concatenate(cols), np.concatenate(cfs), np.concatenate(sup),
+            np.concatenate(foot), n_depth_px)
 
 
 STAGE = Stage(name="dense", fn=dense, params=DenseParams, inputs=("frames", "cameras", "sparse"),

@@ -263,8 +263,7 @@ def _sfm_to_metric(cloud_xyz: np.ndarray, centres: np.ndarray, h_sfm: np.ndarray
 def _write_metric(io: StageIO, cloud, cams: list[dict], mats, T: np.ndarray, s: float, method: str,
                   rel_unc: float, frames: list[dict]) -> None:
     """The metric cloud and cameras (on the map when the keyframes have GNSS fixes), and the scale's metrics."""
-    metric = cloud.subset(np.arange(len(cloud)))
-    metric.xyz = cloud.xyz @ T[:3, :3].T + T[:3, 3]
+    metric = cloud.transformed(T)
     metric_cams = _transform_cameras(cams, mats, T, s)
     metric.meta = {**cloud.meta, "units": "m", "frame": "levelled road frame (z up along the road normal)",
                    "scale": s, "scale_method": method, "scale_rel_uncertainty": rel_unc,
