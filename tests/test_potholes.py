@@ -288,7 +288,7 @@ def test_a_pothole_narrower_than_the_footprint_it_was_seen_with_is_below_the_res
     near = lambda b: [p for p in found if math.hypot(p[0] - b.x, p[1] - b.y) < 0.2 * b.radius]  # noqa: E731
     assert near(BOWLS[0]) and near(BOWLS[1])
     assert bool(near(small)) is not far
-    assert any("unresolved" in r["why"] for r in run["metrics"]["rejected"]) is far
+    assert any(r["why"] == "unresolved" for r in run["metrics"]["rejected"]) is far  # the bowl, and nothing else
 
 
 def _water_in_a_bowl(fill: float = 0.7, noise: float = 0.003):

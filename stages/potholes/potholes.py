@@ -111,10 +111,13 @@ class PotholeParams:
     deep_min_coverage: float = 0.6
     min_views: float = 1.05  # mean views_agreeing of a candidate's points, when the cloud has it
     # a pothole at least this many of its points' footprints across (the road the dense matching window spans
-    # there, when the cloud has it): a narrower dip is below the depth's resolution, as the window's correlated
-    # noise is (rendered drive with the far road kept: a 0.12 m, 43 mm 'pothole' 3.4 m beside the path, seen from
-    # 6 m away through a 0.2 m footprint; the true potholes found were 2.5-12 footprints across)
-    min_resolved: float = 1.0
+    # there, when the cloud has it): two windows, as a sampled signal needs two samples across a feature; a
+    # narrower dip is below the depth's resolution, as the window's correlated noise is. Rendered drives (the
+    # plain one and the water, overcast and level traps, far road swept): the true potholes found are 3.1-20
+    # footprints across, the false ones 0.3-1.9 (a 0.12 m, 43 mm one 3.4 m beside the path seen through a 0.23 m
+    # footprint; two 23-31 mm ones 0.35-0.47 m across ahead of the level drive's last camera, 1.4 and 1.9); the
+    # real laila pothole 4.0
+    min_resolved: float = 2.0
     min_density_ratio: float = 0.35
     # max depth: the deepest point of the depth surface smoothed over min(depth_sigma_m, depth_sigma_frac x
     # diameter), at least a cell (half a cell for a pothole under 4 cells across). The deepest of a wide
