@@ -26,7 +26,7 @@ import numpy as np
 
 from storage.errors import StoreError, one_line
 
-SCHEMA_VERSION = 10
+SCHEMA_VERSION = 11
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -213,6 +213,11 @@ MIGRATIONS: list[list[str]] = [
             FROM signs g JOIN surveys s USING (survey_id)
             LEFT JOIN sign_tracks t ON t.survey_id = g.survey_id AND t.sign_id = g.sign_id
             ORDER BY t.track_id, s.survey_date""",
+    ],
+    [  # 10 -> 11: how finely each pothole was measured (the dense matching window's footprint on the road
+        # there, m; NULL for a cloud that does not say): a depth change between two surveys measured at very
+        # different resolutions is partly the resolution's
+        "ALTER TABLE potholes ADD COLUMN resolution_m DOUBLE",
     ],
 ]
 

@@ -284,7 +284,9 @@ def test_a_pothole_narrower_than_the_footprint_it_was_seen_with_is_below_the_res
     seen_far = np.hypot(level_xy[:, 0] - small.x, level_xy[:, 1] - small.y) < 2 * small.radius
     foot = np.where(seen_far & far, 0.4, 0.05).astype(np.float32)
     run = run_chain(tmp_path, xyz, extra={"footprint": foot})
-    found = to_level(read_rows(run["p_potholes"]), matrix)
+    rows = read_rows(run["p_potholes"])
+    assert rows and all(r["resolution_m"] == pytest.approx(0.05) for r in rows)  # how finely each was measured
+    found = to_level(rows, matrix)
     near = lambda b: [p for p in found if math.hypot(p[0] - b.x, p[1] - b.y) < 0.2 * b.radius]  # noqa: E731
     assert near(BOWLS[0]) and near(BOWLS[1])
     assert bool(near(small)) is not far

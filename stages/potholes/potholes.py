@@ -68,8 +68,8 @@ SURFACES = ("local", "plane")
 _STRINGS = {"pothole_id", "severity_fhwa", "severity_astm", "tile_id", "outline_wkt", "units_assumed"}
 COLUMNS = ("pothole_id", "x", "y", "z", "max_depth_m", "mean_depth_m", "area_m2", "volume_m3", "diameter_m",
            "length_m", "width_m", "severity_fhwa", "severity_astm", "n_points", "tile_id", "confidence",
-           "outline_wkt", "s_m", "t_m", "coverage", "density_ratio", "rim_rms_m", "units_assumed", "water_filled",
-           "lat", "lon")
+           "outline_wkt", "s_m", "t_m", "coverage", "density_ratio", "rim_rms_m", "resolution_m", "units_assumed",
+           "water_filled", "lat", "lon")
 SCHEMA = pa.schema([(c, pa.string() if c in _STRINGS else pa.int64() if c == "n_points"
                      else pa.bool_() if c == "water_filled" else pa.float64()) for c in COLUMNS])
 
@@ -397,8 +397,9 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
         reasons.append("shallow")
     if diameter < params.min_diameter_m:
         reasons.append("small")
-    if surf.footprint is not None and inside.any() and diameter < params.min_resolved * float(
-            np.nanmedian(surf.footprint[win][inside])):
+    resolution = float(np.nanmedian(surf.footprint[win][inside])) if surf.footprint is not None and inside.any() \
+        else math.nan
+    if diameter < params.min_resolved * resolution:
         reasons.append("unresolved")
     if not water and math.isfinite(rim_rms) and max_depth < params.min_depth_snr * rim_rms:
         reasons.append("noise")
@@ -410,7 +411,7 @@ def measure(surf: Surface, cand: Candidate, params: PotholeParams, median_count:
     return {"s_m": float(centre[0]), "t_m": float(centre[1]), "z_level": z, "max_depth_m": max_depth,
             "mean_depth_m": float(d_in.mean()) if len(d_in) else 0.0, "area_m2": area, "volume_m3": volume,
             "diameter_m": diameter, "length_m": float(length), "width_m": float(width),
-            "coverage": coverage, "density_ratio": density_ratio, "rim_rms_m": rim_rms,
+            "coverage": coverage, "density_ratio": density_ratio, "rim_rms_m": rim_rms, "resolution_m": resolution,
             "confidence": float(confidence), "rejected": ",".join(dict.fromkeys(reasons)),
             "outline_level": outline_xy, "local": local, "filled": filled, "water_filled": water}
 
@@ -675,6 +676,7 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
             "n_points": int((point_owner == m["index"]).sum()), "tile_id": tile["tile_id"],
             "confidence": m["confidence"], "outline_wkt": wkt_polygon(outline), "s_m": m["s_m"], "t_m": m["t_m"],
             "coverage": m["coverage"], "density_ratio": m["density_ratio"], "rim_rms_m": m["rim_rms_m"],
+            "resolution_m": m["resolution_m"] if math.isfinite(m["resolution_m"]) else None,
             "units_assumed": units, "water_filled": bool(m["water_filled"]),
         })
     add_lonlat(rows, cloud.meta)
