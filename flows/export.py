@@ -5,7 +5,8 @@
 
 GeoJSON (RFC 7946): a FeatureCollection, one Feature per pothole, its geometry the pothole's outline
 as a lon/lat Polygon (exterior ring counterclockwise; a Point at its centre when it has no outline),
-its properties the measurements (depth, area, volume, severities), track, route, survey and date.
+its properties the measurements (depth, area, volume, severities; whether it is under standing water, its
+depth then a lower bound; the resolution it was measured at), track, route, survey and date.
 CSV: one row per pothole with lat, lon and the outline as lon/lat WKT (`wkt`), as QGIS's delimited
 text layer reads it. Parquet: the same rows as GeoParquet (a WKB `geometry` column, OGC:CRS84).
 Each survey's map frame is the one its pothole table names: a CRS (from the input cloud, or --crs) or,
@@ -27,7 +28,7 @@ from storage.errors import StageError
 # the properties of a pothole, in this order, in every format
 PROPERTIES = ("track_id", "route_id", "survey_id", "survey_date", "pothole_id", "lat", "lon", "max_depth_m",
               "mean_depth_m", "area_m2", "volume_m3", "diameter_m", "length_m", "width_m", "severity_fhwa",
-              "severity_astm", "confidence", "n_points")
+              "severity_astm", "confidence", "n_points", "water_filled", "resolution_m")
 DIGITS = 8  # 1e-8 degrees: about a millimetre
 
 
@@ -144,7 +145,7 @@ def write_parquet(path: Path, records: list[dict]) -> int:
 
     from storage.tables import write_table
 
-    types = {"n_points": pa.int64(), "lat": pa.float64(), "lon": pa.float64()}
+    types = {"n_points": pa.int64(), "lat": pa.float64(), "lon": pa.float64(), "water_filled": pa.bool_()}
     strings = {"track_id", "route_id", "survey_id", "survey_date", "pothole_id", "severity_fhwa", "severity_astm"}
     cols = {k: pa.array([r[k] for r in records], type=pa.string() if k in strings else types.get(k, pa.float64()))
             for k in PROPERTIES}

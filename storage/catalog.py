@@ -782,7 +782,8 @@ class Catalog:
         return self.rows(
             """SELECT h.track_id, h.route_id, h.survey_id, h.survey_date, h.pothole_id, h.lat, h.lon, h.x, h.y, h.z,
                       h.max_depth_m, h.mean_depth_m, h.area_m2, h.volume_m3, h.diameter_m, h.length_m, h.width_m,
-                      h.severity_fhwa, h.severity_astm, h.confidence, h.n_points, h.outline_wkt, h.artifact_id,
+                      h.severity_fhwa, h.severity_astm, h.confidence, h.n_points, h.water_filled, h.resolution_m,
+                      h.outline_wkt, h.artifact_id,
                       a.path AS artifact_path
                FROM pothole_history h LEFT JOIN artifacts a USING (artifact_id)
                WHERE (?::VARCHAR IS NULL OR h.route_id = ?) AND (?::DATE IS NULL OR h.survey_date >= ?)
