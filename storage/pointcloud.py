@@ -66,13 +66,11 @@ class Cloud:
     def transformed(self, T: np.ndarray) -> Cloud:
         """The cloud moved by a 4x4 similarity, its length columns (meta `length_columns`: a dense point's
         footprint) scaled with the coordinates."""
-        out = self.subset(np.arange(len(self)))
-        out.xyz = self.xyz @ T[:3, :3].T + T[:3, 3]
         s = float(np.cbrt(abs(np.linalg.det(T[:3, :3]))))
-        for k in self.meta.get("length_columns", []):
-            if k in out.extra:
-                out.extra[k] = (out.extra[k] * s).astype(out.extra[k].dtype)
-        return out
+        lengths = set(self.meta.get("length_columns", []))
+        return Cloud(xyz=self.xyz @ T[:3, :3].T + T[:3, 3], rgb=self.rgb,  # the other columns are shared, not copied
+                     extra={k: (v * s).astype(v.dtype) if k in lengths else v for k, v in self.extra.items()},
+                     meta=dict(self.meta))
 
 
 def _las_scale(xyz: np.ndarray) -> float:

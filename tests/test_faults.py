@@ -410,6 +410,27 @@ def _import_units(tmp_path, xyz, units="auto"):
     return io.metrics["units_assumed"], metric[np.lexsort(metric.T[::-1])]  # import keeps a canonical order
 
 
+def test_a_length_column_comes_into_metres_with_the_coordinates(tmp_path):
+    """A dense cloud's `footprint` (meta `length_columns`) written in millimetres is imported in metres, as its
+    points are, on the whole-cloud path and the chunked one; other columns are left as they are."""
+    xyz = plane_cloud(20_000).xyz * 1000
+    foot = np.linspace(20.0, 200.0, len(xyz)).astype(np.float32)
+    views = np.full(len(xyz), 3, np.uint8)
+    src = write_las(tmp_path / "mm.laz", Cloud(xyz, extra={"footprint": foot, "views_agreeing": views},
+                                                meta={"length_columns": ["footprint"]}))
+    io = run_plain(pointcloud_import.STAGE, pointcloud_import.ImportParams(units="mm"), {"source": src}, tmp_path / "o")
+    metric = read_cloud(io.outputs["cloud"])
+    assert np.allclose(np.sort(metric.extra["footprint"]), np.sort(foot) / 1000, rtol=1e-6)
+    assert np.all(metric.extra["views_agreeing"] == 3) and np.ptp(metric.xyz[:, 0]) < 100  # metres, not mm
+    from stages.potholes import chunk_split
+
+    io = run_plain(chunk_split.STAGE, chunk_split.ChunkParams(units="mm"), {"source": src},
+                   tmp_path / "c")
+    pieces = [read_cloud(a) for a in io.outputs.values() if str(a).endswith(".laz")]
+    assert pieces and all(np.all(c.extra["footprint"] < 0.21) and np.all(c.extra["footprint"] > 0.019)
+                          for c in pieces)
+
+
 def test_units_m_cm_mm_are_told_apart_and_an_ambiguous_foot_cloud_asks_for_units(tmp_path):
     xyz = plane_cloud(20_000).xyz
     xyz = xyz[np.lexsort(xyz.T[::-1])]

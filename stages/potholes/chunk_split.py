@@ -201,7 +201,7 @@ def chunk_split(io: StageIO, params: ChunkParams) -> None:
         try:
             for piece in chunks:
                 piece, _ = finite_part(piece, imp, source.name)
-                piece = Cloud(piece.xyz * factor, piece.rgb, piece.extra)
+                piece = piece.transformed(np.diag([factor] * 3 + [1.0]))
                 s = axis.station(piece.xyz)
                 order = np.argsort(s, kind="stable")
                 s_sorted = s[order]

@@ -178,7 +178,8 @@ def import_cloud(io: StageIO, params: ImportParams) -> None:
     cloud, n_bad = finite_part(cloud, params, source.name)
     check_count(len(cloud), n_read, n_bad, params, source.name)
     meta = metric_meta(cloud.meta, cloud.xyz, params, source.name, io)
-    out = Cloud(xyz=cloud.xyz * meta["input_to_m"], rgb=cloud.rgb, extra=cloud.extra, meta=meta)
+    out = cloud.transformed(np.diag([meta["input_to_m"]] * 3 + [1.0]))  # length columns to metres with it
+    out.meta = meta
     write_las(io.output("cloud", "cloud.laz", kind="pointcloud"), out)
     import_metrics(io, n_read, n_bad, len(out), meta)
     io.metric("extent_m", np.ptp(out.xyz, axis=0).round(3).tolist())
