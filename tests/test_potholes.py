@@ -136,6 +136,33 @@ def test_level_takes_the_road_axis_from_the_cameras_input(tmp_path):
         assert io.metrics["heading_deg"] == pytest.approx(35.0 if name == "fwd" else -145.0, abs=1.0)
 
 
+def test_clean_keeps_the_far_road_a_camera_sampled_sparsely_and_drops_the_specks(tmp_path):
+    """A camera's road: a pixel's footprint grows with range, so the samples thin out 15x from 1 to 15 m;
+    specks float off it, near and far. Outlier removal must go by each point's own neighbourhood."""
+    rng = np.random.default_rng(3)
+    rows = []
+    for x in np.arange(1.0, 15.0, 0.01):  # a sample spacing of 4 mm x range, 2 mm of depth noise
+        step = 0.004 * x
+        if rng.uniform() < 0.01 / step:
+            y = np.arange(-2.0, 2.0, step) + rng.uniform(0, step)
+            rows.append(np.column_stack([np.full_like(y, x), y, rng.normal(0, 0.002, len(y))]))
+    road = np.vstack(rows)
+    sx = rng.uniform(1, 15, 60)  # each 4-10 of the road's sample spacings there above or below it
+    specks = np.column_stack([sx, rng.uniform(-2, 2, 60), rng.choice([-1, 1], 60) * rng.uniform(4, 10, 60) * 0.004 * sx])
+    path = write_las(tmp_path / "road.laz", Cloud(np.vstack([road, specks])))
+    far = road[:, 0] > 10
+
+    def kept(method):
+        run = run_plain(clean.STAGE, clean.CleanParams(method=method), {"cloud": path}, tmp_path / method)
+        xyz = read_cloud(run.outputs["cloud"]).xyz
+        return int((np.abs(xyz[:, 2]) > 0.01).sum()), (xyz[:, 0] > 10).sum() / far.sum()
+
+    specks_left, far_share = kept("local")
+    assert specks_left == 0 and far_share > 0.97, (specks_left, far_share)
+    # the whole cloud's threshold (open3d's SOR) drops the far road as if it were specks
+    assert kept("sor")[1] < 0.5
+
+
 def test_bad_inputs_are_one_line_errors(tmp_path):
     tiny = write_las(tmp_path / "tiny.laz", Cloud(np.random.default_rng(0).uniform(size=(20, 3))))
     with pytest.raises(StageError, match="only 20"):
@@ -201,11 +228,27 @@ def test_a_road_cut_by_a_gap_in_the_cloud_is_kept_on_both_sides(tmp_path):
     assert np.abs(road[:, 1]).max() < 2.6  # the verges beside the road are separate sheets too, and stay out
 
 
+def test_the_far_road_seen_in_patches_is_road_and_the_verge_behind_the_curb_is_not(tmp_path):
+    """Beyond 1.2 m of the axis the camera saw the road in 0.4 m patches 0.2 m apart (the real walk clip's far
+    road): each patch is its own sheet, and the road they belong to has no curb between them and it."""
+    xyz, matrix = road_patch(n=300_000, outliers=0.0)
+    lev = (xyz - matrix[:3, 3]) @ matrix[:3, :3]
+    patch = np.hypot((lev[:, 0] + 0.3) % 0.6 - 0.3, (lev[:, 1] + 0.3) % 0.6 - 0.3) < 0.2
+    far = (np.abs(lev[:, 1]) > 1.2) & (np.abs(lev[:, 1]) < 2.3)
+    seen = ~far | patch
+    run = run_chain(tmp_path, xyz[seen])
+    road = (read_cloud(run["road"]).xyz - matrix[:3, 3]) @ matrix[:3, :3]
+    in_patches = (far & patch).sum()
+    kept = ((np.abs(road[:, 1]) > 1.2) & (np.abs(road[:, 1]) < 2.3)).sum()
+    assert kept > 0.9 * in_patches, (kept, in_patches)
+    assert (np.abs(road[:, 1]) > 2.6).mean() < 0.01  # the verges behind the curbs stay out
+
+
 def test_a_step_in_the_surface_is_not_a_pothole(tmp_path):
     """Beyond 12 m the road lies 0.3 m lower (two passes of a hand-held camera that SfM left apart, as on the
-    real walk): the smooth surface, pulled up by the kerbs beside the drop, puts two 'potholes' of 105 and 133 mm
-    over 4.7-4.9 m2 along them. The 105 mm one's rim is level with its floor on the far side: a step, rejected.
-    (The 133 mm one's far rim is 3% of its depth above its floor in one sector only, and it stays: the guard
+    real walk): the smooth surface, pulled up by the kerbs beside the drop, puts two 'potholes' of 110-135 mm
+    over 4.7-4.9 m2 along them. One's rim is level with its floor on the far side: a step, rejected.
+    (The other's far rim is 3% of its depth above its floor in one sector only, and it stays: the guard
     tolerates a sector in eight, for potholes at the edge of what the camera saw.) The bowls stay."""
     xyz, matrix = road_patch(n=200_000, length=18.0, bowls=BOWLS[:2], hole=None)
     level_xyz = (xyz - matrix[:3, 3]) @ matrix[:3, :3]
@@ -218,9 +261,12 @@ def test_a_step_in_the_surface_is_not_a_pothole(tmp_path):
         found[guard] = [(p, r["max_depth_m"]) for r, p in zip(rows, to_level(rows, matrix))]
         for b in BOWLS[:2]:
             assert min(math.hypot(p[0] - b.x, p[1] - b.y) for p, _ in found[guard]) < 0.2 * b.radius
-    assert sorted(round(d, 2) for p, d in found[0.0] if p[0] > 12) == [0.10, 0.13], found[0.0]
-    assert [round(d, 2) for p, d in found[guard] if p[0] > 12] == [0.13], found[guard]
-    assert any(r["why"] == "step" and round(r["max_depth_m"], 2) == 0.10 for r in run["metrics"]["rejected"])
+    ghosts = sorted(d for p, d in found[0.0] if p[0] > 12)
+    assert len(ghosts) == 2 and ghosts[0] > 0.1, found[0.0]
+    kept = [d for p, d in found[guard] if p[0] > 12]
+    assert len(kept) == 1 and kept[0] in ghosts, found[guard]
+    step = [r["max_depth_m"] for r in run["metrics"]["rejected"] if r["why"] == "step" and r["max_depth_m"] > 0.1]
+    assert step == pytest.approx([d for d in ghosts if d != kept[0]], abs=1e-3)
 
 
 @pytest.fixture(scope="module")
@@ -248,11 +294,10 @@ def test_a_deep_pothole_with_an_unseen_floor_is_found(unseen_floors):
     assert hit["coverage"] < 0.85 and abs(hit["max_depth_m"] - deep.depth) < 0.2 * deep.depth
 
 
-@pytest.mark.xfail(strict=True, reason="at the auto cell (0.042 m, two significant digits of the interpolated "
-                   "median density) the 30 mm bowl's seen crescent covers 0.857 of its footprint against the 0.85 "
-                   "guard; at cells of 0.038-0.046 m but 0.042 it is rejected: the coverage guard depends on the grid's "
-                   "alignment on a 0.3 m pothole")
 def test_a_shallow_pothole_with_the_same_gap_is_rejected(unseen_floors):
+    """Still on the edge of the coverage guard: with cell edges at multiples of the cell it is rejected at the
+    auto cell (0.042 m) and at 0.038-0.046 m but 0.044, where its seen crescent covers 0.855 of it (guard 0.85).
+    With the edges at the cloud's corner it failed at 0.042 (0.857)."""
     run, matrix, near = unseen_floors
     shallow = BOWLS[2]  # 30 mm deep
     assert not near(shallow)

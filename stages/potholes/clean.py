@@ -1,14 +1,20 @@
 """Clean a metric road cloud: drop duplicates (or thin to a voxel grid) and statistical outliers.
 
 Isolated specks above or below the road would otherwise become false "potholes" or bias the plane fits.
-Two outlier filters:
+Three outlier filters:
 
+- ``local``: a point whose mean distance to its k nearest neighbours is more than `local_ratio` times
+  the median of its neighbours' own mean distances is dropped (the local-density idea of LOF). A camera
+  samples the road ever more sparsely with range, so a threshold for the whole cloud (``sor``) drops the
+  far road as outliers for being sparse: on the real walk clip, 20% of the points with a 0.12-0.2 m
+  footprint and 58% beyond, a quarter of the 10 cm cells the dense road reached. This one compares a
+  point with its own neighbourhood, sparse or dense. ~4 s per million points on 2 cores (scipy's k-d tree).
 - ``sor``: CloudCompare/PDAL-style statistical outlier removal: a point whose mean distance to its
   k nearest neighbours is more than `std_ratio` standard deviations above the cloud's mean is dropped
-  (open3d's implementation). Exact, but a k-NN query per point: ~10 s per million points on 2 cores.
+  (open3d's implementation). For clouds sampled evenly (a scanner's): ~10 s per million points.
 - ``grid``: the same idea on a dense voxel grid, O(N): voxels are sized so a surface point expects
   about 4k points in its 3x3x3 voxel block; a point whose block holds fewer than k points (floaters
-  in the air, isolated blunders) is dropped. Used for large clouds (``auto``: above 1 M points).
+  in the air, isolated blunders) is dropped. Used for large clouds (``auto``: above 5 M points).
 """
 
 from __future__ import annotations
@@ -25,10 +31,12 @@ from storage.stage_cli import stage_main
 @dataclass(frozen=True)
 class CleanParams:
     k_neighbors: int = 16
-    std_ratio: float = 2.0
+    std_ratio: float = 2.0  # sor
+    local_ratio: float = 2.0  # local
     voxel_m: float = 0.0  # 0: only exact duplicates (within 0.01 mm) are merged
     min_points: int = 100
-    method: str = "auto"  # auto | sor | grid
+    method: str = "auto"  # auto (local up to local_max_points, grid above) | local | sor | grid
+    local_max_points: int = 5_000_000
     max_voxels: int = 40_000_000
 
 
@@ -56,6 +64,21 @@ def statistical_inliers(xyz: np.ndarray, k: int, std_ratio: float) -> np.ndarray
     return np.asarray(kept, dtype=np.int64)
 
 
+def local_inliers(xyz: np.ndarray, k: int, ratio: float) -> np.ndarray:
+    """Indices of the points whose mean k-NN distance is at most `ratio` x their neighbours' median one."""
+    from scipy.spatial import cKDTree
+
+    tree, k = cKDTree(xyz), min(k, len(xyz) - 1)
+    chunks = [slice(i, i + 250_000) for i in range(0, len(xyz), 250_000)]  # the distances a chunk at a time
+    spread = np.empty(len(xyz))
+    nbr = np.empty((len(xyz), k), np.int32)  # 64 bytes a point
+    for c in chunks:
+        d, n = tree.query(xyz[c], k=k + 1, workers=-1)
+        spread[c], nbr[c] = d[:, 1:].mean(axis=1), n[:, 1:]
+    local = np.concatenate([np.median(spread[nbr[c]], axis=1) for c in chunks])
+    return np.flatnonzero(spread <= ratio * local)
+
+
 def sparse_neighbourhood(xyz: np.ndarray, k: int, max_voxels: int) -> np.ndarray:
     """Bool mask of points with fewer than k points in their 3x3x3 voxel block (see module doc)."""
     from scipy import ndimage
@@ -75,8 +98,9 @@ def sparse_neighbourhood(xyz: np.ndarray, k: int, max_voxels: int) -> np.ndarray
 
 def clean(io: StageIO, params: CleanParams) -> None:
     """Remove duplicate points and statistical outliers; counts go into the run record."""
-    if params.k_neighbors < 2 or params.std_ratio <= 0:
-        raise StageError(f"clean: need k_neighbors >= 2 and std_ratio > 0, got {params.k_neighbors}, {params.std_ratio}")
+    if params.k_neighbors < 2 or params.std_ratio <= 0 or params.local_ratio <= 1:
+        raise StageError(f"clean: need k_neighbors >= 2, std_ratio > 0 and local_ratio > 1, got "
+                         f"{params.k_neighbors}, {params.std_ratio}, {params.local_ratio}")
     cloud = read_cloud(io.input("cloud"))
     finite = np.isfinite(cloud.xyz).all(axis=1)
     if not finite.all():
@@ -92,13 +116,15 @@ def clean(io: StageIO, params: CleanParams) -> None:
     keep = unique_voxels(cloud.xyz, params.voxel_m if params.voxel_m > 0 else 1e-5)
     n_dup = n_in - len(keep)
     cloud = cloud.subset(keep)
-    method = params.method if params.method != "auto" else ("sor" if len(cloud) <= 1_000_000 else "grid")
-    if method == "sor":
+    method = params.method if params.method != "auto" else ("local" if len(cloud) <= params.local_max_points else "grid")
+    if method == "local":
+        kept = local_inliers(cloud.xyz, params.k_neighbors, params.local_ratio)
+    elif method == "sor":
         kept = statistical_inliers(cloud.xyz, params.k_neighbors, params.std_ratio)
     elif method == "grid":
         kept = np.flatnonzero(~sparse_neighbourhood(cloud.xyz, params.k_neighbors, params.max_voxels))
     else:
-        raise StageError(f"clean: unknown method {params.method!r}; use auto, sor or grid")
+        raise StageError(f"clean: unknown method {params.method!r}; use auto, local, sor or grid")
     n_sor = len(cloud) - len(kept)
     cloud = cloud.subset(kept)
     write_las(io.output("cloud", "clean.laz", kind="pointcloud"), cloud)

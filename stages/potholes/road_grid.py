@@ -48,7 +48,9 @@ class Grid:
 
     @classmethod
     def covering(cls, xy: np.ndarray, cell: float, pad: int = 2) -> Grid:
-        lo = xy.min(axis=0) - pad * cell
+        # cell edges at whole multiples of the cell: where the cloud's outermost point lies (which an outlier
+        # filter keeps or drops) must not move every cell edge, and with it a small pothole's depth
+        lo = (np.floor(xy.min(axis=0) / cell) - pad) * cell
         hi = xy.max(axis=0) + pad * cell
         nx, ny = (np.ceil((hi - lo) / cell).astype(int) + 1).tolist()
         if nx * ny > 60_000_000:

@@ -6,6 +6,9 @@ that surface and are smooth (low height spread): curbs, verges behind them, cars
 stand off the surface or are rough. The largest connected sheet of road cells is the road; its holes are
 filled and its outline closed, so a pothole's interior is never cut out even though it sits below the
 surface. Points are kept if their cell is road and they are not clutter above the surface.
+A camera sees the far road in patches: a sheet within `close_m` of the road whose cells lie at the road's
+own surface carried out to them joins it (a verge behind a curb stands above it), ring after ring, and the
+road's edge ring of cells is dropped only where something not road lies beside it.
 A road cut by a gap in the cloud (the end of a drive, a missed stretch) or by a line of rough cells
 is several sheets along its axis (x of the levelled frame): a sheet of at least `min_sheet_fraction`
 of the largest whose centre lies within the largest's central cross-section (10th-90th percentile of
@@ -21,7 +24,7 @@ import numpy as np
 from scipy import ndimage
 
 from stages.geometry.transform import apply
-from stages.potholes.road_grid import Grid, read_transform, robust_surface
+from stages.potholes.road_grid import Grid, masked_plane_smooth, read_transform, robust_surface
 from storage.pointcloud import read_cloud, write_las
 from storage.stage import Stage, StageError, StageIO
 from storage.stage_cli import stage_main
@@ -42,6 +45,7 @@ class RoadIsolateParams:
     close_m: float = 0.3
     min_area_m2: float = 1.0
     min_sheet_fraction: float = 0.1
+    max_patch_rings: int = 20  # patches joined outwards from the road, at most this many steps of close_m
 
 
 def road_mask(levelled: np.ndarray, params: RoadIsolateParams) -> tuple[Grid, np.ndarray, np.ndarray]:
@@ -81,6 +85,8 @@ def road_mask(levelled: np.ndarray, params: RoadIsolateParams) -> tuple[Grid, np
     # on the road: not above the surface, and smooth unless below it (pothole walls are rough)
     road = (valid & (off <= params.height_band_m) & (off >= -params.below_max_m)
             & ((spread <= params.max_spread_m) | (off < -params.height_band_m)) & ~kerb)
+    r = max(1, int(round(params.close_m / params.cell_m)))
+    disk = np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r
     labels, n = ndimage.label(road)  # 4-connected: a one-cell curb line must not leak diagonally
     if n == 0:
         return grid, np.zeros(grid.shape, bool), surface
@@ -91,13 +97,37 @@ def road_mask(levelled: np.ndarray, params: RoadIsolateParams) -> tuple[Grid, np
     big = ((sizes >= max(params.min_sheet_fraction * sizes.max(), params.min_area_m2 / params.cell_m**2))
            & (centre >= lo) & (centre <= hi)) | (np.arange(1, n + 1) == largest)
     road = np.isin(labels, np.flatnonzero(big) + 1)
-    r = max(1, int(round(params.close_m / params.cell_m)))
-    disk = np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r
+    road = _with_patches(road, labels, mean, params, disk)
     road = ndimage.binary_closing(np.pad(road, r), structure=disk)[r:-r, r:-r]
     road = ndimage.binary_fill_holes(road)
-    # the outermost ring of cells holds the curb foot and gutter: half road, half curb
-    road = ndimage.binary_erosion(road, structure=np.ones((3, 3)), iterations=params.edge_cells)
+    # the outermost ring of cells holds the curb foot and gutter: half road, half curb. Only where something
+    # that is not road lies beside it: where the cloud just ends (what the camera saw of the far road) the
+    # edge cells are road (on the real walk clip, 7% of the road's cells)
+    if params.edge_cells > 0:
+        beside = ndimage.binary_dilation(valid & ~road, structure=np.ones((3, 3)), iterations=params.edge_cells)
+        road &= ~beside
     return grid, road, surface
+
+
+def _with_patches(road: np.ndarray, labels: np.ndarray, mean: np.ndarray, params: RoadIsolateParams,
+                  disk: np.ndarray) -> np.ndarray:
+    """The road and the patches of it a camera saw further out: sheets within close_m of it whose cells lie
+    at the road's own surface carried out to them (a verge behind a curb stands above it)."""
+    level = masked_plane_smooth(mean, road, params.surface_sigma_m / params.cell_m)
+    on = np.abs(mean - level) <= params.height_band_m
+    joined = np.zeros(labels.max() + 1, bool)
+    joined[np.unique(labels[road])] = True
+    for _ in range(params.max_patch_rings):
+        near = np.unique(labels[ndimage.binary_dilation(road, structure=disk) & (labels > 0)])
+        near = near[~joined[near]]
+        if not len(near):
+            break
+        ok = near[ndimage.mean(on, labels, index=near) >= 0.8]  # four cells in five at the road's height
+        if not len(ok):
+            break
+        joined[ok] = True
+        road = road | np.isin(labels, ok)
+    return road
 
 
 def road_isolate(io: StageIO, params: RoadIsolateParams) -> None:
