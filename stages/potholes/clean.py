@@ -8,7 +8,8 @@ Three outlier filters:
   samples the road ever more sparsely with range, so a threshold for the whole cloud (``sor``) drops the
   far road as outliers for being sparse: on the real walk clip, 20% of the points with a 0.12-0.2 m
   footprint and 58% beyond, a quarter of the 10 cm cells the dense road reached. This one compares a
-  point with its own neighbourhood, sparse or dense. ~4 s per million points on 2 cores (scipy's k-d tree).
+  point with its own neighbourhood, sparse or dense. ~7 s per million points on 2 cores (scipy's k-d tree;
+  5 M points: 34 s, the grid filter 15 s).
 - ``sor``: CloudCompare/PDAL-style statistical outlier removal: a point whose mean distance to its
   k nearest neighbours is more than `std_ratio` standard deviations above the cloud's mean is dropped
   (open3d's implementation). For clouds sampled evenly (a scanner's): ~10 s per million points.
