@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.survey import DATA, _print_table, fox_centres, road_coverage
+from bench.survey import DATA, _print_table, fox_centres, grid_phase_figures, road_coverage
 from flows.pipelines import SURVEY, parse_params
 from flows.potholes import detect_potholes
 from flows.survey import run_survey
@@ -435,6 +435,7 @@ def run_sample(name: str, data: Path, work: Path, figures: Path | None, extra: l
                    pothole_depths_mm=" ".join(f"{1000 * p['max_depth_m']:.0f}" for p in found),
                    potholes_water_filled=sum(bool(p["water_filled"]) for p in found))
         row.update(road_coverage(results))
+        row.update(grid_phase_figures(results, work / f"grid_phase_{name}", o))
         if figures is not None:
             survey_figure(figures / f"{name}_top_view.png", name, height_m, results["scale"].outputs["cloud"].path, arts)
     if name == "fox":

@@ -14,6 +14,8 @@ Road coverage (road_coverage) is the issue's figure: of the road within 8 m of t
 camera had in its picture (a rendered drive: the truth's carriageway; a real clip: everything within 8 m, its
 road's width unknown), the share of 10 cm cells holding points, after dense, clean and road_isolate, so the
 stage that loses road shows; road_cover_3m is the older lane figure (3 m either side, first to last camera).
+phase_*: how repeatable the calls are (grid_phase_figures): the pothole stages again with the grid moved by half
+a cell, as two surveys of one road never share a grid.
 """
 
 from __future__ import annotations
@@ -321,6 +323,47 @@ def road_coverage(results: dict, road_half_width_m: float | None = None, reach_m
     return out
 
 
+PHASES = ((0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5))
+
+
+def grid_phase_figures(results: dict, work: Path, overrides: dict, phases=PHASES) -> dict:
+    """How repeatable the calls are: the potholes and distresses stages again on the same road with the
+    levelled frame moved by half a cell along and across (the grid's phase, which two surveys of one road never share). Of the
+    calls at phase 0, the share found at every phase, and the median over them of the max depth's spread."""
+    from stages.potholes import distresses as dm
+    from stages.potholes import potholes as pm
+    from storage.stage import run_plain
+
+    cell = results["potholes"].metrics["cell_m"]
+    t_path = results["level"].outputs["transform"].path
+    level = json.loads(Path(t_path).read_text())
+    params = pm.STAGE.make_params(overrides.get("potholes", {}))
+    runs = []
+    for k, (fx, fy) in enumerate(phases):
+        m = np.array(level["input_to_level"])
+        m[0, 3] += fx * cell
+        m[1, 3] += fy * cell
+        folder = work / f"phase_{k}"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "transform.json").write_text(json.dumps({**level, "input_to_level": m.tolist()}))
+        inputs = {"cloud": results["road_isolate"].outputs["cloud"].path, "transform": folder / "transform.json",
+                  "tiles": results["tiles"].outputs["tiles"].path, "planes": results["plane_fit"].outputs["planes"].path}
+        found = run_plain(pm.STAGE, params, inputs, folder).outputs
+        calls = run_plain(dm.STAGE, dm.STAGE.make_params(overrides.get("distresses", {})),
+                          {"grid": found["grid"], "potholes": found["potholes"], "transform": inputs["transform"],
+                           "cloud": found["cloud"]}, folder / "distresses")
+        runs.append(read_rows(calls.outputs["potholes"]))
+    spread, stable = [], 0
+    for p in runs[0]:
+        depths = [q["max_depth_m"] for r in runs for q in r
+                  if np.hypot(q["x"] - p["x"], q["y"] - p["y"]) < max(0.5 * p["diameter_m"], 0.1)]
+        stable += len(depths) >= len(runs)
+        spread.append(1000 * float(np.ptp(depths)))
+    return {"phase_calls": " ".join(str(len(r)) for r in runs),
+            "phase_stable_pct": 100 * stable / max(len(runs[0]), 1),
+            "phase_depth_spread_med_mm": float(np.median(spread)) if spread else float("nan")}
+
+
 def run_synthetic(width: int, height: int, duration: float, potholes: bool, work: Path, overrides: list[str],
                   seed: int = 0, trap: str = "", bare: bool = False) -> dict:
     """One rendered drive through the survey flow; `bare`: as a bare video's user runs it, without the drive's
@@ -356,6 +399,8 @@ def run_synthetic(width: int, height: int, duration: float, potholes: bool, work
     row.update(pothole_figures(drive, results))
     row.update(water_figures(drive, results))
     row.update(road_coverage(results, on_road=truth_road(drive, results)) if potholes else {})
+    row.update(grid_phase_figures(results, work / f"grid_phase_{store.name}", parse_params(SURVEY, overrides))
+               if potholes else {})
     return row
 
 
