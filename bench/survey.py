@@ -14,8 +14,8 @@ Road coverage (road_coverage) is the issue's figure: of the road within 8 m of t
 camera had in its picture (a rendered drive: the truth's carriageway; a real clip: everything within 8 m, its
 road's width unknown), the share of 10 cm cells holding points, after dense, clean and road_isolate, so the
 stage that loses road shows; road_cover_3m is the older lane figure (3 m either side, first to last camera).
-phase_*: how repeatable the calls are (grid_phase_figures): the pothole stages again with the grid moved by half
-a cell, as two surveys of one road never share a grid.
+phase_*: how repeatable the calls are (grid_phase_figures): the pothole stages again with the grid moved by a
+quarter cell, as two surveys of one road never share a grid.
 """
 
 from __future__ import annotations
@@ -323,13 +323,16 @@ def road_coverage(results: dict, road_half_width_m: float | None = None, reach_m
     return out
 
 
-PHASES = ((0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5))
+# quarter cells: the potholes stage's own phases are half cells apart (PotholeParams.grid_phases), so a shift
+# by half a cell would give it the same grids again
+PHASES = ((0.0, 0.0), (0.25, 0.0), (0.0, 0.25), (0.25, 0.25))
 
 
 def grid_phase_figures(results: dict, work: Path, overrides: dict, phases=PHASES) -> dict:
     """How repeatable the calls are: the potholes and distresses stages again on the same road with the
-    levelled frame moved by half a cell along and across (the grid's phase, which two surveys of one road never share). Of the
-    calls at phase 0, the share found at every phase, and the median over them of the max depth's spread."""
+    levelled frame moved by a quarter cell along and across (the grid's phase, which two surveys of one road
+    never share). Of the calls at phase 0, the share found at every phase, and the median over them of the
+    max depth's spread."""
     from stages.potholes import distresses as dm
     from stages.potholes import potholes as pm
     from storage.stage import run_plain

@@ -28,7 +28,8 @@ from storage.errors import StageError
 # the properties of a pothole, in this order, in every format
 PROPERTIES = ("track_id", "route_id", "survey_id", "survey_date", "pothole_id", "lat", "lon", "max_depth_m",
               "mean_depth_m", "area_m2", "volume_m3", "diameter_m", "length_m", "width_m", "severity_fhwa",
-              "severity_astm", "confidence", "n_points", "water_filled", "resolution_m")
+              "severity_astm", "confidence", "n_points", "water_filled", "resolution_m",
+              "depth_spread_m")
 DIGITS = 8  # 1e-8 degrees: about a millimetre
 
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from storage.errors import StoreError, one_line
 
-SCHEMA_VERSION = 11
+SCHEMA_VERSION = 12
 
 # Each migration brings the schema from version i to i+1; never edit a released one, append.
 MIGRATIONS: list[list[str]] = [
@@ -218,6 +218,10 @@ MIGRATIONS: list[list[str]] = [
         # there, m; NULL for a cloud that does not say): a depth change between two surveys measured at very
         # different resolutions is partly the resolution's
         "ALTER TABLE potholes ADD COLUMN resolution_m DOUBLE",
+    ],
+    [  # 11 -> 12: how far apart the max depths at the grid's phases were (m): a depth change between two
+        # surveys under their spreads is the grid's, not the road's
+        "ALTER TABLE potholes ADD COLUMN depth_spread_m DOUBLE",
     ],
 ]
 
@@ -783,7 +787,7 @@ class Catalog:
             """SELECT h.track_id, h.route_id, h.survey_id, h.survey_date, h.pothole_id, h.lat, h.lon, h.x, h.y, h.z,
                       h.max_depth_m, h.mean_depth_m, h.area_m2, h.volume_m3, h.diameter_m, h.length_m, h.width_m,
                       h.severity_fhwa, h.severity_astm, h.confidence, h.n_points, h.water_filled, h.resolution_m,
-                      h.outline_wkt, h.artifact_id,
+                      h.depth_spread_m, h.outline_wkt, h.artifact_id,
                       a.path AS artifact_path
                FROM pothole_history h LEFT JOIN artifacts a USING (artifact_id)
                WHERE (?::VARCHAR IS NULL OR h.route_id = ?) AND (?::DATE IS NULL OR h.survey_date >= ?)

@@ -112,7 +112,7 @@ def test_geojson_export_has_every_pothole_in_lon_lat(serial, tmp_path, cli):
         assert abs(ring[:, 0].mean() - lon) < 1e-5 and abs(ring[:, 1].mean() - lat) < 1e-5  # outline around centre
         props = f["properties"]
         assert {"max_depth_m", "area_m2", "volume_m3", "severity_fhwa", "severity_astm", "track_id", "survey_id",
-                "survey_date", "water_filled", "resolution_m"} <= props.keys()
+                "survey_date", "water_filled", "resolution_m", "depth_spread_m"} <= props.keys()
         assert props["water_filled"] is False and props["resolution_m"] is None  # dry; a cloud without a footprint
     assert len(csv_file.read_text().splitlines()) == len(potholes) + 1
     rc, out, _ = cli("export", "--geojson", tmp_path / "r1.geojson", "--route", "r1", "--since", DATES[1],

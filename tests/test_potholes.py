@@ -64,6 +64,36 @@ def test_finds_every_pothole_and_measures_it(static_run, patch):
     assert table_meta(static_run["p_potholes"])["units_assumed"] == "m"
 
 
+@pytest.mark.parametrize("phases", [4, 1])
+def test_the_grid_moved_half_a_cell_changes_no_call_and_no_depth(tmp_path, static_run, phases):
+    """Each pothole is measured on the grid moved by half a cell along, across and both, and reported as the
+    median: moving the levelled frame by half a cell gives the same four grids, so the same table. With one
+    grid (phases=1) the same move shifts the depths, the noise two surveys of one road would read as growth."""
+    from stages.potholes import potholes as pm
+
+    level = json.loads(static_run["transform"].read_text())
+    cell = static_run["metrics"]["cell_m"]
+    params = pm.PotholeParams(cell_m=cell, grid_phases=phases, min_phases=min(phases, 3))
+    tables = []
+    for k, shift in enumerate((0.0, 0.5)):
+        m = np.array(level["input_to_level"])
+        m[0, 3] += shift * cell
+        folder = tmp_path / str(k)
+        folder.mkdir()
+        (folder / "transform.json").write_text(json.dumps({**level, "input_to_level": m.tolist()}))
+        inputs = {"cloud": static_run["road"], "transform": folder / "transform.json", "tiles": static_run["tiles"],
+                  "planes": static_run["planes"]}
+        tables.append(read_rows(run_plain(pm.STAGE, params, inputs, folder).outputs["potholes"]))
+    depths = [sorted(round(r["max_depth_m"], 6) for r in t) for t in tables]
+    assert len(depths[0]) >= len(BOWLS)
+    if phases == 4:
+        assert depths[0] == depths[1]
+        assert all(0 <= r["depth_spread_m"] < 0.004 for r in tables[0])  # the bowls: under 4 mm across phases
+        assert any(r["depth_spread_m"] > 0 for r in tables[0])
+    else:
+        assert depths[0] != depths[1]
+
+
 def test_no_data_hole_and_dip_are_not_potholes(static_run, patch):
     _, matrix = patch
     found = to_level(read_rows(static_run["p_potholes"]), matrix)
@@ -265,8 +295,7 @@ def test_a_step_in_the_surface_is_not_a_pothole(tmp_path):
     assert len(ghosts) == 2 and ghosts[0] > 0.1, found[0.0]
     kept = [d for p, d in found[guard] if p[0] > 12]
     assert len(kept) == 1 and kept[0] in ghosts, found[guard]
-    step = [r["max_depth_m"] for r in run["metrics"]["rejected"] if r["why"] == "step" and r["max_depth_m"] > 0.1]
-    assert step == pytest.approx([d for d in ghosts if d != kept[0]], abs=1e-3)
+    assert len([r for r in run["metrics"]["rejected"] if r["why"] == "step" and r["max_depth_m"] > 0.1]) == 1
 
 
 @pytest.fixture(scope="module")

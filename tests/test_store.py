@@ -200,7 +200,7 @@ def test_old_catalog_is_migrated(tmp_path):
     assert cat.schema_version() == SCHEMA_VERSION
     assert cat.rows("SELECT route_id FROM surveys") == [{"route_id": "r1"}]
     assert cat.rows("SELECT count(*) AS n FROM pothole_growth") == [{"n": 0}]
-    assert cat.rows("SELECT resolution_m FROM pothole_history") == []  # the newest column, through the old view
+    assert cat.rows("SELECT resolution_m, depth_spread_m FROM pothole_history") == []  # the newest columns, through the old view
 
 
 def test_sql_cli_and_external_readers(tmp_path, cloud_file, cli):

@@ -47,7 +47,7 @@ heights themselves; the planes remain the per-tile record of the road and the ba
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -68,7 +68,8 @@ SURFACES = ("local", "plane")
 _STRINGS = {"pothole_id", "severity_fhwa", "severity_astm", "tile_id", "outline_wkt", "units_assumed"}
 COLUMNS = ("pothole_id", "x", "y", "z", "max_depth_m", "mean_depth_m", "area_m2", "volume_m3", "diameter_m",
            "length_m", "width_m", "severity_fhwa", "severity_astm", "n_points", "tile_id", "confidence",
-           "outline_wkt", "s_m", "t_m", "coverage", "density_ratio", "rim_rms_m", "resolution_m", "units_assumed",
+           "outline_wkt", "s_m", "t_m", "coverage", "density_ratio", "rim_rms_m", "resolution_m", "depth_spread_m",
+           "units_assumed",
            "water_filled", "lat", "lon")
 SCHEMA = pa.schema([(c, pa.string() if c in _STRINGS else pa.int64() if c == "n_points"
                      else pa.bool_() if c == "water_filled" else pa.float64()) for c in COLUMNS])
@@ -134,6 +135,15 @@ class PotholeParams:
     # ... or, an overcast sky, as grey as the road but brighter by this many grey levels, next to a hole in the
     # data (the mirrored sky's flat middle gives the matcher nothing): the real walk clip's pools
     water_sky_bright: float = 40.0
+    # the grid's phase: cells are a lottery of which points share one, and two surveys of a road never share a
+    # grid. The candidates are found again with the grid moved by half a cell along, across and both; a pothole
+    # is one found at `min_phases` of these `grid_phases` (else "unstable"), its max depth their median and
+    # `depth_spread_m` their range. Moving the grid a quarter cell (bench.survey's phase_* figures) moved the
+    # real walk clip's calls between 17 and 21 and their max depths 6.1 mm (median) with one phase, 10-13
+    # and 4.1 mm with four; the rendered drive's depths 2.5 and 1.5 mm (its 3 calls at every phase); the
+    # pothole stages take 2.3x as long (rendered 10 s drive: 14 -> 33 s)
+    grid_phases: int = 4
+    min_phases: int = 3
 
 
 @dataclass
@@ -613,6 +623,9 @@ def detect(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, repo
     median_count = float(np.median(surf.counts[surf.valid]))
     found = [measure(surf, c, params, median_count) | {"cand": c} for c in candidates(surf, params, report_cells)]
     found.sort(key=lambda m: (m["s_m"], m["t_m"]))
+    if params.grid_phases > 1:
+        settle_by_phase(found, levelled, height, replace(params, cell_m=cell, grid_phases=1), params,
+                        report_points, views, rgb, footprint)
     cell_owner = np.full(surf.grid.nx * surf.grid.ny, -1, dtype=np.int64)
     cell_local = np.full(surf.grid.nx * surf.grid.ny, np.nan)
     k = 0
@@ -628,6 +641,38 @@ def detect(levelled: np.ndarray, height: np.ndarray, params: PotholeParams, repo
     point_owner = cell_owner[flat]
     depth = np.where(point_owner >= 0, cell_local[flat] - height, np.nan)
     return surf, found, point_owner, depth
+
+
+PHASE_SHIFTS = ((0.5, 0.0), (0.0, 0.5), (0.5, 0.5))  # of a cell, after phase 0
+
+
+def settle_by_phase(found: list[dict], levelled: np.ndarray, height: np.ndarray, fixed: PotholeParams,
+                    params: PotholeParams, *extra) -> None:
+    """Each accepted candidate found again at the other grid phases (see PotholeParams.grid_phases): its max
+    depth the median over the phases it is found at, depth_spread_m their range, 'unstable' if too few."""
+    if not 1 <= params.min_phases <= params.grid_phases <= len(PHASE_SHIFTS) + 1:
+        raise StageError(f"potholes: need 1 <= min_phases <= grid_phases <= {len(PHASE_SHIFTS) + 1}, got "
+                         f"{params.min_phases}, {params.grid_phases}")
+    others = []
+    for fx, fy in PHASE_SHIFTS[:params.grid_phases - 1]:
+        shift = np.array([fx * fixed.cell_m, fy * fixed.cell_m, 0.0])
+        again = detect(levelled + shift, height, fixed, *extra)[1]
+        others.append([(m["s_m"] - shift[0], m["t_m"] - shift[1], m["max_depth_m"]) for m in again if not m["rejected"]])
+    for m in found:
+        m["depth_spread_m"] = 0.0
+        if m["rejected"]:
+            continue
+        reach = max(0.5 * m["diameter_m"], 0.1)
+        depths = [m["max_depth_m"]]
+        for phase in others:
+            near = [(math.hypot(s - m["s_m"], t - m["t_m"]), d) for s, t, d in phase]
+            near = [nd for nd in near if nd[0] < reach]
+            if near:
+                depths.append(min(near)[1])
+        m["max_depth_m"] = float(np.median(depths))
+        m["depth_spread_m"] = float(np.ptp(depths))
+        if len(depths) < params.min_phases:
+            m["rejected"] = "unstable"
 
 
 def pothole_detect(io: StageIO, params: PotholeParams) -> None:
@@ -677,6 +722,7 @@ def pothole_detect(io: StageIO, params: PotholeParams) -> None:
             "confidence": m["confidence"], "outline_wkt": wkt_polygon(outline), "s_m": m["s_m"], "t_m": m["t_m"],
             "coverage": m["coverage"], "density_ratio": m["density_ratio"], "rim_rms_m": m["rim_rms_m"],
             "resolution_m": m["resolution_m"] if math.isfinite(m["resolution_m"]) else None,
+            "depth_spread_m": m.get("depth_spread_m", 0.0),
             "units_assumed": units, "water_filled": bool(m["water_filled"]),
         })
     add_lonlat(rows, cloud.meta)
