@@ -743,15 +743,19 @@ class Catalog:
 
     def pothole_change(self, from_survey: str, to_survey: str) -> tuple[list[str], list[tuple]]:
         """Each track seen in either survey: its depth and area in both, the change (also per 30 days) and
-        `status` (grown / shrunk / same within 2 mm, new since, gone since), in the route's reference frame."""
+        `status` (grown / shrunk / same, new since, gone since), in the route's reference frame. 'same' is a
+        change within 2 mm or within half the two depths' spreads over the grid's phases (depth_spread_m),
+        whichever is more: a change that moving the grid makes is not the road's."""
         return self.query(
             """WITH a AS (SELECT * FROM pothole_history WHERE survey_id = ? AND track_id IS NOT NULL),
                     b AS (SELECT * FROM pothole_history WHERE survey_id = ? AND track_id IS NOT NULL)
                SELECT coalesce(b.track_id, a.track_id) AS track_id, a.pothole_id AS from_pothole,
                       b.pothole_id AS to_pothole,
                       CASE WHEN a.track_id IS NULL THEN 'new' WHEN b.track_id IS NULL THEN 'gone'
-                           WHEN b.max_depth_m - a.max_depth_m > 0.002 THEN 'grown'
-                           WHEN b.max_depth_m - a.max_depth_m < -0.002 THEN 'shrunk' ELSE 'same' END AS status,
+                           WHEN b.max_depth_m - a.max_depth_m > greatest(0.002, (coalesce(a.depth_spread_m, 0)
+                                + coalesce(b.depth_spread_m, 0)) / 2) THEN 'grown'
+                           WHEN a.max_depth_m - b.max_depth_m > greatest(0.002, (coalesce(a.depth_spread_m, 0)
+                                + coalesce(b.depth_spread_m, 0)) / 2) THEN 'shrunk' ELSE 'same' END AS status,
                       round(a.max_depth_m*1000, 1) AS depth_from_mm, round(b.max_depth_m*1000, 1) AS depth_to_mm,
                       round((b.max_depth_m - a.max_depth_m)*1000, 1) AS depth_change_mm,
                       round((b.max_depth_m - a.max_depth_m)*1000*30.0

@@ -203,6 +203,25 @@ def test_old_catalog_is_migrated(tmp_path):
     assert cat.rows("SELECT resolution_m, depth_spread_m FROM pothole_history") == []  # the newest columns, through the old view
 
 
+def test_a_depth_change_within_the_grids_spread_is_no_growth(tmp_path):
+    """Four tracks from one survey to the next: the same 5 mm deeper with a 1 mm spread (grown), with 8 and
+    14 mm spreads (the grid's: same), and 5 mm shallower with a 1 mm spread (shrunk)."""
+    cat = Catalog(tmp_path / "catalog.duckdb")
+    with cat.write() as con:
+        for sid, date in (("a", "2026-09-01"), ("b", "2026-10-01")):
+            con.execute("INSERT INTO surveys (survey_id, route_id, survey_date) VALUES (?, 'r1', ?)", [sid, date])
+        for k, (before, after, spread) in enumerate(((0.050, 0.055, 0.001), (0.050, 0.055, 0.008),
+                                                      (0.050, 0.055, 0.014), (0.050, 0.045, 0.001))):
+            for sid, depth in (("a", before), ("b", after)):
+                con.execute("INSERT INTO potholes (survey_id, pothole_id, x, y, z, max_depth_m, area_m2, depth_spread_m)"
+                            " VALUES (?, ?, ?, 0, 0, ?, 0.1, ?)", [sid, f"P{k}", float(k), depth, spread])
+                con.execute("INSERT INTO pothole_tracks (track_id, survey_id, pothole_id) VALUES (?, ?, ?)",
+                            [f"T{k}", sid, f"P{k}"])
+    cols, rows = cat.pothole_change("a", "b")
+    status = {r[cols.index("track_id")]: r[cols.index("status")] for r in rows}
+    assert status == {"T0": "grown", "T1": "same", "T2": "same", "T3": "shrunk"}
+
+
 def test_sql_cli_and_external_readers(tmp_path, cloud_file, cli):
     store = tmp_path / "store"
     _chain(store, cloud_file)
