@@ -333,14 +333,13 @@ def grid_phase_figures(results: dict, work: Path, overrides: dict, phases=PHASES
     levelled frame moved by a quarter cell along and across (the grid's phase, which two surveys of one road
     never share). Of the calls at phase 0, the share found at every phase, and the median over them of the
     max depth's spread."""
-    from stages.potholes import distresses as dm
-    from stages.potholes import potholes as pm
-    from storage.stage import run_plain
+    from flows import pipelines
+    from flows.pipelines import SURVEY
 
     cell = results["potholes"].metrics["cell_m"]
-    t_path = results["level"].outputs["transform"].path
-    level = json.loads(Path(t_path).read_text())
-    params = pm.STAGE.make_params(overrides.get("potholes", {}))
+    level = json.loads(Path(results["level"].outputs["transform"].path).read_text())
+    road = {k: pipelines.given(**{name: a.path for name, a in results[k].outputs.items()})
+            for k in ("road_isolate", "tiles", "plane_fit")}
     runs = []
     for k, (fx, fy) in enumerate(phases):
         m = np.array(level["input_to_level"])
@@ -349,13 +348,11 @@ def grid_phase_figures(results: dict, work: Path, overrides: dict, phases=PHASES
         folder = work / f"phase_{k}"
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "transform.json").write_text(json.dumps({**level, "input_to_level": m.tolist()}))
-        inputs = {"cloud": results["road_isolate"].outputs["cloud"].path, "transform": folder / "transform.json",
-                  "tiles": results["tiles"].outputs["tiles"].path, "planes": results["plane_fit"].outputs["planes"].path}
-        found = run_plain(pm.STAGE, params, inputs, folder).outputs
-        calls = run_plain(dm.STAGE, dm.STAGE.make_params(overrides.get("distresses", {})),
-                          {"grid": found["grid"], "potholes": found["potholes"], "transform": inputs["transform"],
-                           "cloud": found["cloud"]}, folder / "distresses")
-        runs.append(read_rows(calls.outputs["potholes"]))
+        # the declared pothole steps from the road on, the levelled frame moved
+        res = pipelines.run(pipelines.PlainRunner(folder), SURVEY, {}, overrides,
+                            done={**road, "level": pipelines.given(transform=folder / "transform.json")},
+                            steps=SURVEY.between(after="plane_fit", until="distresses"))
+        runs.append(read_rows(res["distresses"].outputs["potholes"]))
     spread, stable = [], 0
     for p in runs[0]:
         depths = [q["max_depth_m"] for r in runs for q in r
